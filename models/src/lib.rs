@@ -1,0 +1,69 @@
+//! # adawam-models: the tensor math of AdaWAM
+//!
+//! Every module of the paper (§3.2) as a tch module with a typed config, the
+//! model directory format, and the batched adaptive step (§3.4). This crate
+//! has no sockets and no async: the `server` crate owns I/O, sessions and
+//! scheduling, and calls [`AdaWam::step`] with a batch.
+//!
+//! ## Layout, in the order data flows through one step
+//!
+//! | paper | module |
+//! |---|---|
+//! | o_t, proprio | [`observation`]: validation against the spec, to tensors |
+//! | visual encoder E, z_t = E(o_t) (and its decoder) | [`visual_encoder`] |
+//! | text embeddings e_l, e_c | [`tokenizer`] (`tokenizer.json`), [`text_encoder`] |
+//! | latent history z_≤t, subtask c_t, step, seed | [`episode`] |
+//! | Dynamic Router R_ψ, `<TR>` / `<VR>` | [`router`] |
+//! | Text Reasoning Module V_ω | [`text_reasoner`] |
+//! | VideoDiT M_θ, foresight z̃_f | [`video_dit`] |
+//! | ActionDiT π_φ, a_{t:t+H} | [`action_dit`] |
+//! | flow matching, Euler sampler | [`flow`] |
+//! | the batched adaptive step and its modes | [`pipeline`] |
+//! | shared layers (attention, adaLN DiT block) | [`nn`] |
+//! | `config.json`, presets, weights, loading | [`config`], [`presets`], [`weights`], [`model`] |
+//! | device and dtype | [`runtime`] |
+//!
+//! ## A first step
+//!
+//! ```no_run
+//! use adawam_models::{AdaWam, RuntimeOptions, ReasoningMode, StepRequest};
+//! # fn main() -> Result<(), adawam_models::ModelError> {
+//! let model = AdaWam::load_embedded(&RuntimeOptions::default())?;
+//! let episode = model.new_episode("put the red cube in the basket", 7)?;
+//! # let observation: adawam_models::Observation = unimplemented!();
+//! let obs = model.prepare(&observation)?;
+//! let out = model.step(&[StepRequest {
+//!     episode: &episode, observation: &obs, mode: ReasoningMode::Adaptive, return_dreams: false,
+//! }])?;
+//! println!("{:?}", out[0].chunk.actions);
+//! # Ok(()) }
+//! ```
+
+pub mod action_dit;
+pub mod config;
+pub mod episode;
+pub mod error;
+pub mod flow;
+pub mod model;
+pub mod nn;
+pub mod observation;
+pub mod pipeline;
+pub mod presets;
+pub mod router;
+pub mod runtime;
+pub mod text_encoder;
+pub mod text_reasoner;
+pub mod tokenizer;
+pub mod video_dit;
+pub mod visual_encoder;
+pub mod weights;
+
+pub use config::ModelConfig;
+pub use episode::EpisodeState;
+pub use error::{ConfigError, ModelError, ObservationError, TextError, WeightError};
+pub use model::{AdaWam, ModelSource};
+pub use observation::{ImageU8, Observation, PreparedObservation};
+pub use pipeline::{
+    ActionChunk, DreamFrame, ModuleTimings, ReasoningMode, RouterDecision, StepOutput, StepRequest,
+};
+pub use runtime::{DType, RuntimeOptions};

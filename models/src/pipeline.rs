@@ -1,0 +1,669 @@
+//! The batched adaptive step (paper §3.4): one action chunk for each of B
+//! sessions at once.
+//!
+//! ```text
+//!  observations ─► visual encoder E (all B) ─► z_t
+//!                  router R_ψ (all B) ─► p<TR>, p<VR> ─► bits (per sample mode)
+//!                  text reasoner V_ω (only <TR> rows, one batched decode) ─► c̃_t, e_c̃
+//!                  VideoDiT M_θ (only <VR> rows, one batched sampling) ─► z̃_f
+//!                  ActionDiT π_φ (all B: one call without foresight, one with) ─► a_{t:t+H}
+//! ```
+//!
+//! Each sample draws its noise from `(seed, step)` alone, so its outputs do not
+//! depend on which other samples share the batch (up to float reduction order).
+
+use std::fmt;
+use std::str::FromStr;
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor};
+
+use crate::action_dit::ActionConditioning;
+use crate::episode::{EpisodeState, LatentHistory};
+use crate::error::ModelError;
+use crate::flow::{seeded_noise, NoiseStream};
+use crate::model::{AdaWam, Module};
+use crate::observation::{prepare, ImageU8, Observation, PreparedObservation};
+use crate::router;
+use crate::text_encoder::TextEmbedding;
+use crate::text_reasoner::ReasonerInput;
+
+/// How a sample's `<TR>` and `<VR>` bits are decided.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ReasoningMode {
+    /// AdaWAM: the router decides both bits.
+    #[default]
+    Adaptive,
+    /// Video-action joint prediction every chunk (Motus, LingBot-VA):
+    /// `<VR>` always on; `<TR>` from the router.
+    AlwaysVisual,
+    /// Fast-WAM style: neither module runs; the subtask stays the task.
+    ActionOnly,
+    /// The paper's "w/o T.R.": `<TR>` off (subtask = task), `<VR>` from the router.
+    NoTextReasoning,
+    /// The paper's "w/o V.R.": `<VR>` off, `<TR>` from the router.
+    NoVisualReasoning,
+    /// Both bits fixed by the caller.
+    Forced {
+        /// `<TR>`.
+        text: bool,
+        /// `<VR>`.
+        visual: bool,
+    },
+}
+
+impl ReasoningMode {
+    /// The five named modes (those without caller-fixed bits).
+    pub const NAMED: [ReasoningMode; 5] = [
+        ReasoningMode::Adaptive,
+        ReasoningMode::AlwaysVisual,
+        ReasoningMode::ActionOnly,
+        ReasoningMode::NoTextReasoning,
+        ReasoningMode::NoVisualReasoning,
+    ];
+
+    /// `(<TR>, <VR>)` given the router's own bits.
+    pub fn decide(self, router_text: bool, router_visual: bool) -> (bool, bool) {
+        match self {
+            ReasoningMode::Adaptive => (router_text, router_visual),
+            ReasoningMode::AlwaysVisual => (router_text, true),
+            ReasoningMode::ActionOnly => (false, false),
+            ReasoningMode::NoTextReasoning => (false, router_visual),
+            ReasoningMode::NoVisualReasoning => (router_text, false),
+            ReasoningMode::Forced { text, visual } => (text, visual),
+        }
+    }
+}
+
+impl fmt::Display for ReasoningMode {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            ReasoningMode::Adaptive => f.write_str("adaptive"),
+            ReasoningMode::AlwaysVisual => f.write_str("always_visual"),
+            ReasoningMode::ActionOnly => f.write_str("action_only"),
+            ReasoningMode::NoTextReasoning => f.write_str("no_text_reasoning"),
+            ReasoningMode::NoVisualReasoning => f.write_str("no_visual_reasoning"),
+            ReasoningMode::Forced { text, visual } => {
+                write!(f, "forced:tr={},vr={}", u8::from(*text), u8::from(*visual))
+            }
+        }
+    }
+}
+
+impl FromStr for ReasoningMode {
+    type Err = String;
+    /// Parses the [`Display`](fmt::Display) forms; `forced:tr=B,vr=B` with B in {0, 1}.
+    fn from_str(s: &str) -> Result<Self, String> {
+        let err = || {
+            format!(
+                "mode `{s}`: expected adaptive, always_visual, action_only, no_text_reasoning, \
+                 no_visual_reasoning or forced:tr=0|1,vr=0|1"
+            )
+        };
+        if let Some(m) = ReasoningMode::NAMED.iter().find(|m| m.to_string() == s) {
+            return Ok(*m);
+        }
+        let rest = s.strip_prefix("forced:").ok_or_else(err)?;
+        let mut text = None;
+        let mut visual = None;
+        for part in rest.split(',') {
+            let (k, v) = part.split_once('=').ok_or_else(err)?;
+            let bit = match v {
+                "0" | "false" => false,
+                "1" | "true" => true,
+                _ => return Err(err()),
+            };
+            match k {
+                "tr" => text = Some(bit),
+                "vr" => visual = Some(bit),
+                _ => return Err(err()),
+            }
+        }
+        match (text, visual) {
+            (Some(text), Some(visual)) => Ok(ReasoningMode::Forced { text, visual }),
+            _ => Err(err()),
+        }
+    }
+}
+
+/// One sample of a step.
+#[derive(Debug)]
+pub struct StepRequest<'a> {
+    /// The session's episode context (not modified).
+    pub episode: &'a EpisodeState,
+    /// The new observation, already validated.
+    pub observation: &'a PreparedObservation,
+    /// How the bits are decided.
+    pub mode: ReasoningMode,
+    /// Decode the dreamed foresight to RGB frames (only when `<VR>` fires).
+    pub return_dreams: bool,
+}
+
+/// The router's view of one sample.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RouterDecision {
+    /// σ(`<TR>` logit).
+    pub text_prob: f32,
+    /// σ(`<VR>` logit).
+    pub visual_prob: f32,
+    /// Whether the text reasoner ran for this chunk.
+    pub text: bool,
+    /// Whether the VideoDiT ran for this chunk.
+    pub visual: bool,
+}
+
+/// Wall time of each module's batched call that this sample took part in.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct ModuleTimings {
+    /// Visual encoder.
+    pub encoder: Duration,
+    /// Router.
+    pub router: Duration,
+    /// Text reasoner (decode and re-embedding), zero when `<TR>` did not fire.
+    pub text_reasoner: Duration,
+    /// VideoDiT (prefill, sampling and dream decoding), zero when `<VR>` did not fire.
+    pub video_dit: Duration,
+    /// ActionDiT (prefill and sampling).
+    pub action_dit: Duration,
+}
+
+impl ModuleTimings {
+    /// Sum of all modules.
+    pub fn total(&self) -> Duration {
+        self.encoder + self.router + self.text_reasoner + self.video_dit + self.action_dit
+    }
+}
+
+/// One decoded dream frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DreamFrame {
+    /// 1-based offset into the future (t + k).
+    pub future: usize,
+    /// Camera name.
+    pub camera: String,
+    /// The RGB image.
+    pub image: ImageU8,
+}
+
+/// The chunk for one sample.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ActionChunk {
+    /// Step index of this chunk within the episode (0-based).
+    pub step: u64,
+    /// H.
+    pub horizon: usize,
+    /// A.
+    pub action_dim: usize,
+    /// `H x A` de-normalized actions, row-major.
+    pub actions: Vec<f32>,
+    /// Router output and the bits that were applied.
+    pub router: RouterDecision,
+    /// The subtask in force for this chunk (c̃_t).
+    pub subtask: String,
+    /// Decoded foresight, when asked for and `<VR>` fired.
+    pub dreams: Vec<DreamFrame>,
+    /// Per-module compute time.
+    pub timings: ModuleTimings,
+}
+
+/// A chunk and the episode state to keep for the next step.
+#[derive(Debug)]
+pub struct StepOutput {
+    /// The chunk.
+    pub chunk: ActionChunk,
+    /// The next episode state (history, subtask and step advanced).
+    pub episode: EpisodeState,
+}
+
+fn stopwatch(device: Device) -> impl Fn(Instant) -> Duration {
+    move |start| {
+        if let Device::Cuda(i) = device {
+            tch::Cuda::synchronize(i as i64);
+        }
+        start.elapsed()
+    }
+}
+
+fn index_tensor(rows: &[usize], device: Device) -> Tensor {
+    let v: Vec<i64> = rows.iter().map(|&i| i as i64).collect();
+    Tensor::from_slice(&v).to_device(device)
+}
+
+impl AdaWam {
+    /// Starts an episode for `task` with noise seed `seed`. The subtask starts
+    /// as the task itself; the text reasoner replaces it when `<TR>` fires.
+    pub fn new_episode(&self, task: &str, seed: u64) -> Result<EpisodeState, ModelError> {
+        let ids = self.tokenizer.encode("task", task)?;
+        let padded = self.tokenizer.padded(&ids);
+        let emb = tch::no_grad(|| {
+            self.text_encoder
+                .embed_rows(std::slice::from_ref(&padded), self.device)
+        });
+        Ok(EpisodeState {
+            task: task.trim().to_string(),
+            subtask: task.trim().to_string(),
+            step: 0,
+            seed,
+            task_ids: padded,
+            subtask_embedding: emb.shallow_clone(),
+            task_embedding: emb,
+            history: LatentHistory::new(self.config.video_dit.history_frames),
+        })
+    }
+
+    /// A fresh episode with the same task and seed (history cleared, step 0).
+    pub fn reset_episode(&self, episode: &EpisodeState) -> EpisodeState {
+        EpisodeState {
+            task: episode.task.clone(),
+            subtask: episode.task.clone(),
+            step: 0,
+            seed: episode.seed,
+            task_ids: episode.task_ids.clone(),
+            task_embedding: episode.task_embedding.shallow_clone(),
+            subtask_embedding: episode.task_embedding.shallow_clone(),
+            history: LatentHistory::new(self.config.video_dit.history_frames),
+        }
+    }
+
+    /// Validates an observation against this model's spec.
+    pub fn prepare(&self, obs: &Observation) -> Result<PreparedObservation, ModelError> {
+        Ok(prepare(&self.config, obs)?)
+    }
+
+    /// Runs the adaptive step on a batch. Returns one output per request, in
+    /// order. Inputs are never modified; a libtorch failure anywhere is
+    /// returned as [`ModelError::Internal`] and no output is produced.
+    pub fn step(&self, batch: &[StepRequest<'_>]) -> Result<Vec<StepOutput>, ModelError> {
+        if batch.is_empty() {
+            return Ok(Vec::new());
+        }
+        let run = std::panic::AssertUnwindSafe(|| tch::no_grad(|| self.step_inner(batch)));
+        match std::panic::catch_unwind(run) {
+            Ok(r) => r,
+            Err(payload) => {
+                let msg = payload
+                    .downcast_ref::<String>()
+                    .cloned()
+                    .or_else(|| payload.downcast_ref::<&str>().map(|s| s.to_string()))
+                    .unwrap_or_else(|| "unknown panic".into());
+                Err(ModelError::Internal(msg))
+            }
+        }
+    }
+
+    /// The seeded noise of `rows`, stacked: `[rows, shape…]` on the model's
+    /// device and dtype. Each row's draw depends only on its own seed and step.
+    fn batch_noise(
+        &self,
+        batch: &[StepRequest<'_>],
+        rows: &[usize],
+        stream: NoiseStream,
+        shape: &[i64],
+    ) -> Tensor {
+        let len: i64 = shape.iter().product();
+        let noise: Vec<f32> = rows
+            .iter()
+            .flat_map(|&i| {
+                seeded_noise(
+                    batch[i].episode.seed,
+                    batch[i].episode.step,
+                    stream,
+                    len as usize,
+                )
+            })
+            .collect();
+        let mut full = vec![rows.len() as i64];
+        full.extend_from_slice(shape);
+        Tensor::from_slice(&noise)
+            .view(full.as_slice())
+            .to_device(self.device)
+            .to_kind(self.kind)
+    }
+
+    fn step_inner(&self, batch: &[StepRequest<'_>]) -> Result<Vec<StepOutput>, ModelError> {
+        let cfg = &self.config;
+        let dev = self.device;
+        let kind = self.kind;
+        let elapsed = stopwatch(dev);
+        let b = batch.len();
+        let n = cfg.tokens_per_frame() as i64;
+        let c = cfg.visual_encoder.latent_channels as i64;
+        for (i, r) in batch.iter().enumerate() {
+            if r.episode.history.capacity() != cfg.video_dit.history_frames {
+                return Err(ModelError::InvalidRequest(format!(
+                    "batch[{i}]: episode was created by a model with another history length"
+                )));
+            }
+        }
+
+        // 1. Visual encoder E on all B.
+        let t0 = Instant::now();
+        let images: Vec<&Tensor> = batch.iter().map(|r| &r.observation.images).collect();
+        let images = Tensor::stack(&images, 0).to_device(dev).to_kind(kind);
+        let z = self.visual_encoder.encode(&images); // [B, N, C]
+        let t_encoder = elapsed(t0);
+        self.invocations.record(Module::Encoder, b);
+
+        // The latent history window z_{t-T+1..t} of every sample.
+        let mut windows = Vec::with_capacity(b);
+        let mut window_masks = Vec::with_capacity(b);
+        let mut current = Vec::with_capacity(b);
+        for (i, r) in batch.iter().enumerate() {
+            let zi = z.get(i as i64).copy(); // own storage: kept in the session's ring
+            if let Some(f) = r.episode.history.frames().next() {
+                if f.size() != zi.size() {
+                    return Err(ModelError::InvalidRequest(format!(
+                        "batch[{i}]: episode latents are {:?}, this model makes {:?}",
+                        f.size(),
+                        zi.size()
+                    )));
+                }
+            }
+            let (w, m) = r.episode.history.window_with(&zi);
+            windows.push(w);
+            window_masks.push(m);
+            current.push(zi);
+        }
+        let history = Tensor::stack(&windows, 0); // [B, T, N, C]
+        let history_mask = Tensor::stack(&window_masks, 0); // [B, T]
+
+        // 2. Router on all B.
+        let t0 = Instant::now();
+        let task_rows: Vec<&Tensor> = batch
+            .iter()
+            .map(|r| &r.episode.task_embedding.pooled)
+            .collect();
+        let sub_rows: Vec<&Tensor> = batch
+            .iter()
+            .map(|r| &r.episode.subtask_embedding.pooled)
+            .collect();
+        let logits =
+            self.router
+                .forward(&z, &Tensor::cat(&task_rows, 0), &Tensor::cat(&sub_rows, 0));
+        let probs: Vec<f32> = Vec::<f32>::try_from(
+            logits
+                .sigmoid()
+                .to_kind(Kind::Float)
+                .to_device(Device::Cpu)
+                .reshape([-1]),
+        )?;
+        let t_router = elapsed(t0);
+        self.invocations.record(Module::Router, b);
+        let decisions: Vec<RouterDecision> = batch
+            .iter()
+            .enumerate()
+            .map(|(i, r)| {
+                let tp = probs[2 * i + router::TEXT as usize];
+                let vp = probs[2 * i + router::VISUAL as usize];
+                let (text, visual) = r.mode.decide(
+                    tp >= cfg.router.text_threshold,
+                    vp >= cfg.router.visual_threshold,
+                );
+                RouterDecision {
+                    text_prob: tp,
+                    visual_prob: vp,
+                    text,
+                    visual,
+                }
+            })
+            .collect();
+
+        // 3. Text reasoner on the <TR> rows only: one batched greedy decode.
+        let mut subtasks: Vec<String> = batch.iter().map(|r| r.episode.subtask.clone()).collect();
+        let mut sub_emb: Vec<TextEmbedding> = batch
+            .iter()
+            .map(|r| r.episode.subtask_embedding.shallow_clone())
+            .collect();
+        let tr_rows: Vec<usize> = (0..b).filter(|&i| decisions[i].text).collect();
+        let mut t_text = Duration::ZERO;
+        if !tr_rows.is_empty() {
+            let t0 = Instant::now();
+            let idx = index_tensor(&tr_rows, dev);
+            let task_ids: Vec<i64> = tr_rows
+                .iter()
+                .flat_map(|&i| batch[i].episode.task_ids.0.iter().copied())
+                .collect();
+            let task_mask: Vec<bool> = tr_rows
+                .iter()
+                .flat_map(|&i| batch[i].episode.task_ids.1.iter().copied())
+                .collect();
+            let rows = tr_rows.len() as i64;
+            let task_ids = Tensor::from_slice(&task_ids)
+                .view([rows, -1])
+                .to_device(dev);
+            let task_mask = Tensor::from_slice(&task_mask)
+                .view([rows, -1])
+                .to_kind(Kind::Bool)
+                .to_device(dev);
+            let hist = history.index_select(0, &idx);
+            let pooled_history = hist.mean_dim(2, false, None); // [b, T, C]
+            let generated = self.text_reasoner.generate(&ReasonerInput {
+                latents: &z.index_select(0, &idx),
+                history: &pooled_history,
+                history_mask: &history_mask.index_select(0, &idx),
+                task_ids: &task_ids,
+                task_mask: &task_mask,
+            })?;
+            self.invocations.record(Module::TextReasoner, tr_rows.len());
+            // A generation that decodes to no text keeps the previous subtask.
+            let updated: Vec<(usize, Vec<i64>, String)> = tr_rows
+                .iter()
+                .zip(generated)
+                .map(|(&i, ids)| {
+                    let text = self.tokenizer.decode(&ids);
+                    (i, ids, text)
+                })
+                .filter(|(_, _, text)| !text.trim().is_empty())
+                .collect();
+            if !updated.is_empty() {
+                let padded: Vec<(Vec<i64>, Vec<bool>)> = updated
+                    .iter()
+                    .map(|(_, ids, _)| self.tokenizer.padded(ids))
+                    .collect();
+                let emb = self.text_encoder.embed_rows(&padded, dev);
+                for (j, (i, _, text)) in updated.into_iter().enumerate() {
+                    subtasks[i] = text;
+                    let row = emb.row(j as i64);
+                    sub_emb[i] = TextEmbedding {
+                        tokens: row.tokens.copy(),
+                        mask: row.mask.copy(),
+                        pooled: row.pooled.copy(),
+                    };
+                }
+            }
+            t_text = elapsed(t0);
+        }
+
+        // 4. VideoDiT on the <VR> rows only: one batched flow sampling.
+        let vr_rows: Vec<usize> = (0..b).filter(|&i| decisions[i].visual).collect();
+        let k = cfg.video_dit.future_frames as i64;
+        let mut t_video = Duration::ZERO;
+        let mut foresight: Option<Tensor> = None; // [b_vr, K·N, C]
+        let mut dreams: Vec<Vec<DreamFrame>> = vec![Vec::new(); b];
+        if !vr_rows.is_empty() {
+            let t0 = Instant::now();
+            let idx = index_tensor(&vr_rows, dev);
+            let rows: Vec<&TextEmbedding> = vr_rows.iter().map(|&i| &sub_emb[i]).collect();
+            let subtask = TextEmbedding::stack(&rows);
+            let ctx = self.video_dit.prefill(
+                &history.index_select(0, &idx),
+                &history_mask.index_select(0, &idx),
+                &subtask,
+            );
+            let noise = self.batch_noise(batch, &vr_rows, NoiseStream::Video, &[k * n, c]);
+            let future = self.video_dit.sample(&ctx, noise, &self.video_sampler); // [b, K, N, C]
+            self.invocations.record(Module::VideoDit, vr_rows.len());
+            let want: Vec<usize> = (0..vr_rows.len())
+                .filter(|&j| batch[vr_rows[j]].return_dreams)
+                .collect();
+            if !want.is_empty() {
+                let sel = future.index_select(0, &index_tensor(&want, dev));
+                let frames =
+                    self.visual_encoder
+                        .decode(&sel.reshape([want.len() as i64 * k, n, c]));
+                let rgb = ((frames.to_kind(Kind::Float) + 1.0) * 127.5)
+                    .round()
+                    .clamp(0.0, 255.0)
+                    .to_kind(Kind::Uint8)
+                    .permute([0, 1, 3, 4, 2]) // [b·K, cams, H, W, 3]
+                    .to_device(Device::Cpu)
+                    .contiguous();
+                let (hh, ww) = (cfg.observation.image_height, cfg.observation.image_width);
+                let bytes = Vec::<u8>::try_from(rgb.reshape([-1]))?;
+                let per_image = hh * ww * 3;
+                let cams = &cfg.observation.cameras;
+                for (wj, &j) in want.iter().enumerate() {
+                    for kk in 0..k as usize {
+                        for (ci, cam) in cams.iter().enumerate() {
+                            let off = ((wj * k as usize + kk) * cams.len() + ci) * per_image;
+                            dreams[vr_rows[j]].push(DreamFrame {
+                                future: kk + 1,
+                                camera: cam.clone(),
+                                image: ImageU8 {
+                                    height: hh,
+                                    width: ww,
+                                    channels: 3,
+                                    data: bytes[off..off + per_image].to_vec(),
+                                },
+                            });
+                        }
+                    }
+                }
+            }
+            foresight = Some(future.reshape([vr_rows.len() as i64, k * n, c]));
+            t_video = elapsed(t0);
+        }
+
+        // 5. ActionDiT on all B: one call for the rows without foresight, one with.
+        let (h, a) = self.action_dit.chunk_shape();
+        let mut actions: Vec<Vec<f32>> = vec![Vec::new(); b];
+        let mut t_action = vec![Duration::ZERO; b];
+        let plain_rows: Vec<usize> = (0..b).filter(|&i| !decisions[i].visual).collect();
+        let groups = [(plain_rows, None), (vr_rows.clone(), foresight.as_ref())];
+        for (rows, fs) in groups.iter() {
+            if rows.is_empty() {
+                continue;
+            }
+            let t0 = Instant::now();
+            let idx = index_tensor(rows, dev);
+            let states: Vec<&Tensor> = rows.iter().map(|&i| &batch[i].observation.state).collect();
+            let state = Tensor::stack(&states, 0).to_device(dev).to_kind(kind);
+            let emb_rows: Vec<&TextEmbedding> = rows.iter().map(|&i| &sub_emb[i]).collect();
+            let subtask = TextEmbedding::stack(&emb_rows);
+            let latents = z.index_select(0, &idx);
+            let ctx = self.action_dit.prefill(&ActionConditioning {
+                latents: &latents,
+                state: &state,
+                subtask: &subtask,
+                foresight: *fs,
+            });
+            let len = (h * a) as usize;
+            let noise = self.batch_noise(batch, rows, NoiseStream::Action, &[h, a]);
+            let out = self.action_dit.sample(&ctx, noise, &self.action_sampler);
+            let out = Vec::<f32>::try_from(
+                out.to_kind(Kind::Float)
+                    .to_device(Device::Cpu)
+                    .reshape([-1]),
+            )?;
+            self.invocations.record(Module::ActionDit, rows.len());
+            let took = elapsed(t0);
+            let norm = &cfg.normalization;
+            for (j, &i) in rows.iter().enumerate() {
+                let chunk = &out[j * len..(j + 1) * len];
+                actions[i] = chunk
+                    .iter()
+                    .enumerate()
+                    .map(|(e, x)| {
+                        let d = e % a as usize;
+                        x * norm.action_std[d] + norm.action_mean[d]
+                    })
+                    .collect();
+                t_action[i] = took;
+            }
+        }
+
+        // 6. Outputs and the next episode states.
+        let mut outputs = Vec::with_capacity(b);
+        for (i, r) in batch.iter().enumerate() {
+            let d = decisions[i];
+            let mut history = r.episode.history.clone();
+            history.push(current[i].shallow_clone());
+            let episode = EpisodeState {
+                task: r.episode.task.clone(),
+                subtask: subtasks[i].clone(),
+                step: r.episode.step + 1,
+                seed: r.episode.seed,
+                task_ids: r.episode.task_ids.clone(),
+                task_embedding: r.episode.task_embedding.shallow_clone(),
+                subtask_embedding: sub_emb[i].shallow_clone(),
+                history,
+            };
+            let chunk = ActionChunk {
+                step: r.episode.step,
+                horizon: h as usize,
+                action_dim: a as usize,
+                actions: std::mem::take(&mut actions[i]),
+                router: d,
+                subtask: subtasks[i].clone(),
+                dreams: std::mem::take(&mut dreams[i]),
+                timings: ModuleTimings {
+                    encoder: t_encoder,
+                    router: t_router,
+                    text_reasoner: if d.text { t_text } else { Duration::ZERO },
+                    video_dit: if d.visual { t_video } else { Duration::ZERO },
+                    action_dit: t_action[i],
+                },
+            };
+            outputs.push(StepOutput { chunk, episode });
+        }
+        Ok(outputs)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn modes_round_trip_and_decide_as_named() {
+        for m in ReasoningMode::NAMED {
+            assert_eq!(m.to_string().parse::<ReasoningMode>(), Ok(m));
+        }
+        let f = ReasoningMode::Forced {
+            text: true,
+            visual: false,
+        };
+        assert_eq!(f.to_string(), "forced:tr=1,vr=0");
+        assert_eq!(
+            "forced:vr=1,tr=0".parse(),
+            Ok(ReasoningMode::Forced {
+                text: false,
+                visual: true
+            })
+        );
+        assert!("forced:tr=1".parse::<ReasoningMode>().is_err());
+        assert!("sometimes"
+            .parse::<ReasoningMode>()
+            .unwrap_err()
+            .contains("sometimes"));
+
+        use ReasoningMode::*;
+        for (rt, rv) in [(false, false), (true, false), (false, true), (true, true)] {
+            assert_eq!(Adaptive.decide(rt, rv), (rt, rv));
+            assert_eq!(AlwaysVisual.decide(rt, rv), (rt, true));
+            assert_eq!(ActionOnly.decide(rt, rv), (false, false));
+            assert_eq!(NoTextReasoning.decide(rt, rv), (false, rv));
+            assert_eq!(NoVisualReasoning.decide(rt, rv), (rt, false));
+            assert_eq!(
+                Forced {
+                    text: true,
+                    visual: true
+                }
+                .decide(rt, rv),
+                (true, true)
+            );
+        }
+    }
+}

@@ -1,0 +1,541 @@
+//! The batched adaptive step: batch invariance, determinism, invocation
+//! counting, `<TR>` updating the subtask, each mode, finiteness and dreams.
+//! All on the embedded default model (seeded weights), on the CPU.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use adawam_models::model::Module;
+use adawam_models::{
+    AdaWam, ImageU8, ModelSource, Observation, PreparedObservation, ReasoningMode, RuntimeOptions,
+    StepOutput, StepRequest,
+};
+
+fn model() -> AdaWam {
+    AdaWam::load_embedded(&RuntimeOptions::default()).unwrap()
+}
+
+/// The embedded model with both router thresholds set to `thr`.
+fn model_with_thresholds(text: f32, visual: f32) -> AdaWam {
+    let mut src = ModelSource::embedded();
+    let mut cfg: serde_json::Value = serde_json::from_str(&src.config_json).unwrap();
+    cfg["router"]["text_threshold"] = serde_json::json!(text);
+    cfg["router"]["visual_threshold"] = serde_json::json!(visual);
+    src.config_json = cfg.to_string();
+    AdaWam::load(&src, &RuntimeOptions::default()).unwrap()
+}
+
+/// A deterministic observation that differs by `variant`.
+fn observation(m: &AdaWam, variant: usize) -> PreparedObservation {
+    let spec = &m.config().observation;
+    let images = spec
+        .cameras
+        .iter()
+        .enumerate()
+        .map(|(ci, cam)| {
+            let img = ImageU8::from_fn(spec.image_height, spec.image_width, |r, c| {
+                let v = (r * 7 + c * 3 + variant * 31 + ci * 57) % 256;
+                [
+                    v as u8,
+                    ((v * 5) % 256) as u8,
+                    ((r + variant * 13) % 256) as u8,
+                ]
+            });
+            (cam.clone(), img)
+        })
+        .collect();
+    let state = (0..spec.state_dim)
+        .map(|i| (i as f32 - variant as f32) * 0.1)
+        .collect();
+    m.prepare(&Observation { images, state }).unwrap()
+}
+
+const TASKS: [&str; 3] = [
+    "put the red cube in the basket",
+    "put both the red cube and the blue cylinder in the basket",
+    "open the drawer and put the bowl inside",
+];
+
+fn run(
+    m: &AdaWam,
+    eps: &[adawam_models::EpisodeState],
+    obs: &[PreparedObservation],
+    modes: &[ReasoningMode],
+    dreams: bool,
+) -> Vec<StepOutput> {
+    let batch: Vec<StepRequest<'_>> = eps
+        .iter()
+        .zip(obs)
+        .zip(modes)
+        .map(|((e, o), &mode)| StepRequest {
+            episode: e,
+            observation: o,
+            mode,
+            return_dreams: dreams,
+        })
+        .collect();
+    m.step(&batch).unwrap()
+}
+
+fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
+/// Stated tolerance for batch invariance: BLAS reductions may block
+/// differently for different batch sizes.
+const BATCH_TOLERANCE: f32 = 1e-4;
+
+#[test]
+fn a_sample_does_not_depend_on_its_batch() {
+    let m = model();
+    let modes = [
+        ReasoningMode::Adaptive,
+        ReasoningMode::Forced {
+            text: true,
+            visual: true,
+        },
+        ReasoningMode::ActionOnly,
+        ReasoningMode::Forced {
+            text: false,
+            visual: true,
+        },
+        ReasoningMode::AlwaysVisual,
+        ReasoningMode::NoVisualReasoning,
+        ReasoningMode::Forced {
+            text: true,
+            visual: false,
+        },
+        ReasoningMode::NoTextReasoning,
+    ];
+    let n = modes.len();
+    let mut alone: Vec<_> = (0..n)
+        .map(|i| m.new_episode(TASKS[i % 3], 100 + i as u64).unwrap())
+        .collect();
+    let mut together = alone.clone();
+    for step in 0..3 {
+        let obs: Vec<_> = (0..n).map(|i| observation(&m, i + step * 10)).collect();
+        let joint = run(&m, &together, &obs, &modes, false);
+        for i in 0..n {
+            let single = run(&m, &alone[i..=i], &obs[i..=i], &modes[i..=i], false).remove(0);
+            let j = &joint[i].chunk;
+            let s = &single.chunk;
+            let d = max_abs_diff(&j.actions, &s.actions);
+            assert!(
+                d <= BATCH_TOLERANCE,
+                "step {step} sample {i}: actions differ by {d}"
+            );
+            assert_eq!(
+                (j.router.text, j.router.visual),
+                (s.router.text, s.router.visual),
+                "sample {i}"
+            );
+            assert!((j.router.text_prob - s.router.text_prob).abs() < 1e-5);
+            assert!((j.router.visual_prob - s.router.visual_prob).abs() < 1e-5);
+            assert_eq!(j.subtask, s.subtask, "sample {i}");
+            alone[i] = single.episode;
+        }
+        together = joint.into_iter().map(|o| o.episode).collect();
+    }
+}
+
+#[test]
+fn same_inputs_and_seed_give_identical_outputs_and_seeds_matter() {
+    let (m1, m2) = (model(), model());
+    let mode = [ReasoningMode::Forced {
+        text: true,
+        visual: true,
+    }];
+    let a = run(
+        &m1,
+        &[m1.new_episode(TASKS[1], 5).unwrap()],
+        &[observation(&m1, 1)],
+        &mode,
+        true,
+    );
+    let b = run(
+        &m2,
+        &[m2.new_episode(TASKS[1], 5).unwrap()],
+        &[observation(&m2, 1)],
+        &mode,
+        true,
+    );
+    assert_eq!(a[0].chunk.actions, b[0].chunk.actions);
+    assert_eq!(a[0].chunk.subtask, b[0].chunk.subtask);
+    assert_eq!(a[0].chunk.dreams, b[0].chunk.dreams);
+    let c = run(
+        &m1,
+        &[m1.new_episode(TASKS[1], 6).unwrap()],
+        &[observation(&m1, 1)],
+        &mode,
+        false,
+    );
+    assert!(
+        max_abs_diff(&a[0].chunk.actions, &c[0].chunk.actions) > 1e-3,
+        "another seed, other noise"
+    );
+}
+
+#[test]
+fn text_and_video_modules_run_only_for_rows_that_fire() {
+    let m = model_with_thresholds(1.0, 1.0); // the router never fires
+    let inv = m.invocations();
+    let eps: Vec<_> = (0..4)
+        .map(|i| m.new_episode(TASKS[i % 3], i as u64).unwrap())
+        .collect();
+    let obs: Vec<_> = (0..4).map(|i| observation(&m, i)).collect();
+    let adaptive = [ReasoningMode::Adaptive; 4];
+    let out = run(&m, &eps, &obs, &adaptive, false);
+    assert!(out
+        .iter()
+        .all(|o| !o.chunk.router.text && !o.chunk.router.visual));
+    assert_eq!(inv.calls(Module::TextReasoner), 0);
+    assert_eq!(inv.calls(Module::VideoDit), 0);
+    assert_eq!(
+        (inv.calls(Module::Encoder), inv.samples(Module::Encoder)),
+        (1, 4)
+    );
+    assert_eq!(
+        (inv.calls(Module::Router), inv.samples(Module::Router)),
+        (1, 4)
+    );
+    assert_eq!(
+        (inv.calls(Module::ActionDit), inv.samples(Module::ActionDit)),
+        (1, 4)
+    );
+    assert!(out
+        .iter()
+        .all(|o| o.chunk.timings.video_dit.is_zero() && o.chunk.timings.text_reasoner.is_zero()));
+
+    // Two rows force <VR>, one forces <TR>: one batched call each, with only those rows.
+    let mixed = [
+        ReasoningMode::Forced {
+            text: false,
+            visual: true,
+        },
+        ReasoningMode::Adaptive,
+        ReasoningMode::Forced {
+            text: true,
+            visual: true,
+        },
+        ReasoningMode::ActionOnly,
+    ];
+    let out = run(&m, &eps, &obs, &mixed, false);
+    assert_eq!(
+        (inv.calls(Module::VideoDit), inv.samples(Module::VideoDit)),
+        (1, 2)
+    );
+    assert_eq!(
+        (
+            inv.calls(Module::TextReasoner),
+            inv.samples(Module::TextReasoner)
+        ),
+        (1, 1)
+    );
+    // ActionDiT: one call without foresight (rows 1, 3) and one with (rows 0, 2).
+    assert_eq!(
+        (inv.calls(Module::ActionDit), inv.samples(Module::ActionDit)),
+        (3, 8)
+    );
+    let fired: Vec<bool> = out.iter().map(|o| o.chunk.router.visual).collect();
+    assert_eq!(fired, vec![true, false, true, false]);
+    assert!(!out[0].chunk.timings.video_dit.is_zero() && out[1].chunk.timings.video_dit.is_zero());
+}
+
+#[test]
+fn text_reasoning_updates_the_subtask_and_its_embedding() {
+    let m = model();
+    let ep = m.new_episode(TASKS[0], 3).unwrap();
+    assert_eq!(
+        ep.subtask, TASKS[0],
+        "an episode starts with the task as its subtask"
+    );
+    let obs = [observation(&m, 0)];
+    let tr = run(
+        &m,
+        std::slice::from_ref(&ep),
+        &obs,
+        &[ReasoningMode::Forced {
+            text: true,
+            visual: false,
+        }],
+        false,
+    )
+    .remove(0);
+    assert!(tr.chunk.router.text);
+    assert_ne!(
+        tr.chunk.subtask, TASKS[0],
+        "the reasoner wrote a new subtask"
+    );
+    assert!(!tr.chunk.subtask.is_empty());
+    assert_eq!(
+        tr.episode.subtask, tr.chunk.subtask,
+        "the next step keeps it"
+    );
+    let diff = (tr.episode.subtask_embedding() - ep.subtask_embedding())
+        .abs()
+        .max()
+        .double_value(&[]);
+    assert!(diff > 1e-4, "the subtask embedding changed too");
+    assert_eq!(ep.subtask, TASKS[0], "the input episode is not modified");
+    // Without <TR>, the subtask carries over unchanged.
+    let next = run(
+        &m,
+        std::slice::from_ref(&tr.episode),
+        &obs,
+        &[ReasoningMode::Forced {
+            text: false,
+            visual: false,
+        }],
+        false,
+    )
+    .remove(0);
+    assert_eq!(next.chunk.subtask, tr.chunk.subtask);
+    assert_eq!(next.episode.step, 2);
+}
+
+#[test]
+fn each_mode_behaves_as_named() {
+    // Thresholds at 0 make the router fire both bits, so every mode's override shows.
+    for (thr, router_fires) in [(0.0, true), (1.0, false)] {
+        let m = model_with_thresholds(thr, thr);
+        for mode in ReasoningMode::NAMED {
+            let mut ep = m.new_episode(TASKS[1], 9).unwrap();
+            let (calls_t, calls_v) = (
+                m.invocations().calls(Module::TextReasoner),
+                m.invocations().calls(Module::VideoDit),
+            );
+            let mut fired_t = 0;
+            let mut fired_v = 0;
+            for step in 0..2 {
+                let out = run(&m, &[ep], &[observation(&m, step)], &[mode], false).remove(0);
+                let r = out.chunk.router;
+                let (want_t, want_v) = match mode {
+                    ReasoningMode::Adaptive => (router_fires, router_fires),
+                    ReasoningMode::AlwaysVisual => (router_fires, true),
+                    ReasoningMode::ActionOnly => (false, false),
+                    ReasoningMode::NoTextReasoning => (false, router_fires),
+                    ReasoningMode::NoVisualReasoning => (router_fires, false),
+                    ReasoningMode::Forced { .. } => unreachable!(),
+                };
+                assert_eq!((r.text, r.visual), (want_t, want_v), "{mode} thr {thr}");
+                if !want_t {
+                    assert_eq!(
+                        out.chunk.subtask, TASKS[1],
+                        "{mode}: without <TR> the subtask stays the task"
+                    );
+                }
+                fired_t += usize::from(r.text);
+                fired_v += usize::from(r.visual);
+                ep = out.episode;
+            }
+            let inv = m.invocations();
+            assert_eq!(
+                inv.calls(Module::TextReasoner) - calls_t,
+                fired_t as u64,
+                "{mode}"
+            );
+            assert_eq!(
+                inv.calls(Module::VideoDit) - calls_v,
+                fired_v as u64,
+                "{mode}"
+            );
+        }
+    }
+}
+
+#[test]
+fn foresight_conditions_the_actions_and_dreams_decode() {
+    let m = model();
+    let cfg = m.config().clone();
+    let ep = m.new_episode(TASKS[2], 11).unwrap();
+    let obs = [observation(&m, 4)];
+    let with = run(
+        &m,
+        std::slice::from_ref(&ep),
+        &obs,
+        &[ReasoningMode::Forced {
+            text: false,
+            visual: true,
+        }],
+        true,
+    )
+    .remove(0);
+    let without = run(
+        &m,
+        std::slice::from_ref(&ep),
+        &obs,
+        &[ReasoningMode::Forced {
+            text: false,
+            visual: false,
+        }],
+        true,
+    )
+    .remove(0);
+    assert!(
+        max_abs_diff(&with.chunk.actions, &without.chunk.actions) > 1e-3,
+        "foresight is used"
+    );
+    assert!(without.chunk.dreams.is_empty());
+    let k = cfg.video_dit.future_frames;
+    assert_eq!(with.chunk.dreams.len(), k * cfg.observation.cameras.len());
+    for d in &with.chunk.dreams {
+        assert!((1..=k).contains(&d.future));
+        assert!(cfg.observation.cameras.contains(&d.camera));
+        assert_eq!(
+            d.image.data.len(),
+            cfg.observation.image_height * cfg.observation.image_width * 3
+        );
+    }
+}
+
+#[test]
+fn outputs_are_finite_and_shaped() {
+    let m = model();
+    let cfg = m.config().clone();
+    let n = 6;
+    let mut eps: Vec<_> = (0..n)
+        .map(|i| m.new_episode(TASKS[i % 3], i as u64).unwrap())
+        .collect();
+    let modes: Vec<_> = (0..n)
+        .map(|i| ReasoningMode::Forced {
+            text: i % 2 == 0,
+            visual: i % 3 == 0,
+        })
+        .collect();
+    for step in 0..4 {
+        let obs: Vec<_> = (0..n).map(|i| observation(&m, i * 3 + step)).collect();
+        let out = run(&m, &eps, &obs, &modes, true);
+        for (i, o) in out.iter().enumerate() {
+            let c = &o.chunk;
+            assert_eq!(c.step, step as u64);
+            assert_eq!(
+                (c.horizon, c.action_dim),
+                (cfg.action.chunk_len, cfg.action.action_dim)
+            );
+            assert_eq!(c.actions.len(), c.horizon * c.action_dim);
+            assert!(
+                c.actions.iter().all(|v| v.is_finite()),
+                "sample {i} step {step}"
+            );
+            for p in [c.router.text_prob, c.router.visual_prob] {
+                assert!(p.is_finite() && (0.0..=1.0).contains(&p));
+            }
+            assert!(o.episode.history().len() == (step + 1).min(cfg.video_dit.history_frames));
+        }
+        eps = out.into_iter().map(|o| o.episode).collect();
+    }
+}
+
+#[test]
+fn reset_starts_the_episode_over() {
+    let m = model();
+    let ep = m.new_episode(TASKS[0], 21).unwrap();
+    let mode = [ReasoningMode::Forced {
+        text: true,
+        visual: true,
+    }];
+    let first = run(
+        &m,
+        std::slice::from_ref(&ep),
+        &[observation(&m, 0)],
+        &mode,
+        false,
+    )
+    .remove(0);
+    let second = run(&m, &[first.episode], &[observation(&m, 1)], &mode, false).remove(0);
+    let reset = m.reset_episode(&second.episode);
+    assert_eq!(
+        (reset.step, reset.subtask.as_str(), reset.history().len()),
+        (0, TASKS[0], 0)
+    );
+    let again = run(&m, &[reset], &[observation(&m, 0)], &mode, false).remove(0);
+    assert_eq!(
+        again.chunk.actions, first.chunk.actions,
+        "a reset episode replays the first"
+    );
+}
+
+#[test]
+fn bad_observations_are_typed_errors_through_the_model() {
+    let m = model();
+    let spec = m.config().observation.clone();
+    let img = ImageU8::from_fn(spec.image_height, spec.image_width, |_, _| [1, 2, 3]);
+    let mut obs = Observation {
+        images: spec
+            .cameras
+            .iter()
+            .map(|c| (c.clone(), img.clone()))
+            .collect(),
+        state: vec![0.0; spec.state_dim],
+    };
+    obs.state[0] = f32::NAN;
+    let e = m.prepare(&obs).unwrap_err();
+    assert!(
+        matches!(e, adawam_models::ModelError::Observation(_)),
+        "{e:?}"
+    );
+    assert!(e.to_string().contains("observation.state[0]"));
+    let e = m.new_episode("", 0).unwrap_err();
+    assert!(e.to_string().contains("task: must not be empty"), "{e}");
+}
+
+#[test]
+fn reduced_precision_runs_and_stays_finite() {
+    let m = AdaWam::load_embedded(&RuntimeOptions {
+        device: tch::Device::Cpu,
+        dtype: adawam_models::DType::BF16,
+    })
+    .unwrap();
+    assert_eq!(m.kind(), tch::Kind::BFloat16);
+    let ep = m.new_episode(TASKS[0], 1).unwrap();
+    let out = run(
+        &m,
+        &[ep],
+        &[observation(&m, 0)],
+        &[ReasoningMode::Forced {
+            text: true,
+            visual: true,
+        }],
+        true,
+    )
+    .remove(0);
+    assert!(out.chunk.actions.iter().all(|v| v.is_finite()));
+    let f32_model = model();
+    let ep = f32_model.new_episode(TASKS[0], 1).unwrap();
+    let reference = run(
+        &f32_model,
+        &[ep],
+        &[observation(&f32_model, 0)],
+        &[ReasoningMode::Forced {
+            text: false,
+            visual: true,
+        }],
+        false,
+    )
+    .remove(0);
+    let bf16 = run(
+        &m,
+        &[m.new_episode(TASKS[0], 1).unwrap()],
+        &[observation(&m, 0)],
+        &[ReasoningMode::Forced {
+            text: false,
+            visual: true,
+        }],
+        false,
+    )
+    .remove(0);
+    let scale = reference
+        .chunk
+        .actions
+        .iter()
+        .map(|v| v.abs())
+        .fold(0.0, f32::max);
+    let d = max_abs_diff(&reference.chunk.actions, &bf16.chunk.actions);
+    assert!(
+        d < 0.25 * scale.max(1.0),
+        "bf16 stays close to f32: {d} vs scale {scale}"
+    );
+}

@@ -1,0 +1,191 @@
+//! End-to-end: the `adawam` command-line tool as a real process.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use common::adawam;
+
+fn json_lines(out: &std::process::Output) -> Vec<serde_json::Value> {
+    assert!(
+        out.status.success(),
+        "adawam failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("bad JSON line {l:?}: {e}")))
+        .collect()
+}
+
+fn stderr(out: &std::process::Output) -> String {
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+#[test]
+fn run_prints_chunks_router_decisions_and_timings() {
+    let out = adawam(&[
+        "run",
+        "--json",
+        "--steps",
+        "3",
+        "--batch",
+        "2",
+        "--mode",
+        "forced:tr=1,vr=1",
+    ]);
+    let lines = json_lines(&out);
+    assert_eq!(lines.len(), 6);
+    for (i, l) in lines.iter().enumerate() {
+        assert_eq!(l["step"], (i / 2) as u64);
+        assert_eq!(l["sample"], (i % 2) as u64);
+        let actions = l["actions"].as_array().unwrap();
+        assert_eq!(actions.len(), 16);
+        for row in actions {
+            let row = row.as_array().unwrap();
+            assert_eq!(row.len(), 7);
+            assert!(row.iter().all(|v| v.as_f64().is_some_and(f64::is_finite)));
+        }
+        assert_eq!(l["router"]["text"], true);
+        assert_eq!(l["router"]["visual"], true);
+        assert!(l["timings_ms"]["video_dit"].as_f64().unwrap() > 0.0);
+        assert!(l["subtask"].as_str().is_some_and(|s| !s.is_empty()));
+    }
+    // Two samples with different seeds get different actions.
+    assert_ne!(lines[0]["actions"], lines[1]["actions"]);
+}
+
+#[test]
+fn action_only_never_runs_the_reasoning_modules() {
+    let task = "put the red cube in the basket";
+    let out = adawam(&[
+        "run",
+        "--json",
+        "--steps",
+        "2",
+        "--mode",
+        "action_only",
+        "--task",
+        task,
+    ]);
+    for l in json_lines(&out) {
+        assert_eq!(l["router"]["text"], false);
+        assert_eq!(l["router"]["visual"], false);
+        assert_eq!(l["timings_ms"]["video_dit"], 0.0);
+        assert_eq!(l["timings_ms"]["text_reasoner"], 0.0);
+        assert_eq!(l["subtask"], task);
+    }
+}
+
+#[test]
+fn a_saved_model_directory_loads_like_the_embedded_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("m");
+    let out = adawam(&["init-model", "--out", dir.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let args = [
+        "run",
+        "--json",
+        "--steps",
+        "2",
+        "--mode",
+        "forced:tr=1,vr=1",
+        "--seed",
+        "4",
+    ];
+    let embedded = json_lines(&adawam(&args));
+    let mut with_dir = args.to_vec();
+    with_dir.extend(["--model-dir", dir.to_str().unwrap()]);
+    let from_dir = json_lines(&adawam(&with_dir));
+    for (a, b) in embedded.iter().zip(&from_dir) {
+        assert_eq!(a["actions"], b["actions"]);
+        assert_eq!(a["subtask"], b["subtask"]);
+    }
+}
+
+#[test]
+fn images_are_resized_and_dreams_are_written() {
+    let tmp = tempfile::tempdir().unwrap();
+    let png = tmp.path().join("front.png");
+    image::RgbImage::from_fn(100, 80, |x, y| image::Rgb([x as u8, y as u8, 128]))
+        .save(&png)
+        .unwrap();
+    let dreams = tmp.path().join("dreams");
+    let image_arg = format!("front={}", png.display());
+    let out = adawam(&[
+        "run",
+        "--json",
+        "--mode",
+        "forced:tr=0,vr=1",
+        "--image",
+        &image_arg,
+        "--dreams-dir",
+        dreams.to_str().unwrap(),
+    ]);
+    let lines = json_lines(&out);
+    assert_eq!(
+        lines[0]["dream_frames"], 4,
+        "K = 2 future frames x 2 cameras"
+    );
+    let mut files: Vec<_> = std::fs::read_dir(&dreams)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    files.sort();
+    assert_eq!(files.len(), 4);
+    for f in files {
+        let img = image::open(&f).unwrap();
+        assert_eq!((img.width(), img.height()), (64, 64), "{}", f.display());
+    }
+}
+
+#[test]
+fn bad_arguments_fail_with_a_message_that_names_the_problem() {
+    let cases: [(&[&str], &str); 5] = [
+        (&["run", "--mode", "sometimes"], "mode `sometimes`"),
+        (
+            &["run", "--state", "1,2"],
+            "observation.state: has 2 values, the model expects 8",
+        ),
+        (
+            &["run", "--model-dir", "/nonexistent/model"],
+            "/nonexistent/model",
+        ),
+        (&["run", "--task", "   "], "task: must not be empty"),
+        (&["run", "--device", "tpu"], "device `tpu`"),
+    ];
+    for (args, want) in cases {
+        let out = adawam(args);
+        assert!(!out.status.success(), "{args:?} should fail");
+        let err = stderr(&out);
+        assert!(err.contains(want), "{args:?}: expected `{want}` in:\n{err}");
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let junk = tmp.path().join("junk.png");
+    std::fs::write(&junk, b"not an image").unwrap();
+    let out = adawam(&["run", "--image", &format!("front={}", junk.display())]);
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("junk.png"), "{}", stderr(&out));
+}
+
+#[test]
+fn the_tensor_table_in_the_docs_matches_the_model() {
+    let out = adawam(&["inspect", "--markdown"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let table = String::from_utf8_lossy(&out.stdout).into_owned();
+    let doc = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../docs/model-format.md"
+    ))
+    .unwrap();
+    let begin = doc
+        .find("<!-- tensor-table:begin -->\n")
+        .expect("begin marker")
+        + "<!-- tensor-table:begin -->\n".len();
+    let end = doc.find("<!-- tensor-table:end -->").expect("end marker");
+    assert_eq!(
+        &doc[begin..end],
+        table,
+        "docs/model-format.md is stale: regenerate with `adawam inspect --markdown`"
+    );
+}
