@@ -217,6 +217,50 @@ pub struct StepOutput {
     pub episode: EpisodeState,
 }
 
+/// Stage-1 result for one row: the encoded observation, the history window,
+/// the router's bits and the subtask in force after text reasoning. Visual
+/// reasoning ([`AdaWam::imagine`]) and action sampling ([`AdaWam::act`])
+/// consume it; it lives on the model's device.
+#[derive(Debug)]
+pub struct Perception {
+    episode: EpisodeState,
+    latents: Tensor,
+    history: Tensor,
+    history_mask: Tensor,
+    state: Tensor,
+    router: RouterDecision,
+    subtask: String,
+    subtask_embedding: TextEmbedding,
+    return_dreams: bool,
+    timings: ModuleTimings,
+}
+
+impl Perception {
+    /// Whether `<VR>` fired: this row needs [`AdaWam::imagine`] before [`AdaWam::act`].
+    pub fn wants_foresight(&self) -> bool {
+        self.router.visual
+    }
+
+    /// The router's probabilities and the applied bits.
+    pub fn router(&self) -> RouterDecision {
+        self.router
+    }
+
+    /// The subtask in force for this chunk.
+    pub fn subtask(&self) -> &str {
+        &self.subtask
+    }
+}
+
+/// Stage-2 result for one row: the dreamed future latents z̃_f `[K·N, C]`,
+/// their decoded frames when asked for, and the VideoDiT time.
+#[derive(Debug)]
+pub struct Foresight {
+    latents: Tensor,
+    dreams: Vec<DreamFrame>,
+    time: Duration,
+}
+
 fn stopwatch(device: Device) -> impl Fn(Instant) -> Duration {
     move |start| {
         if let Device::Cuda(i) = device {
@@ -272,49 +316,78 @@ impl AdaWam {
         Ok(prepare(&self.config, obs)?)
     }
 
-    /// Runs the adaptive step on a batch. Returns one output per request, in
-    /// order. Inputs are never modified; a libtorch failure anywhere is
-    /// returned as [`ModelError::Internal`] and no output is produced.
+    /// Runs the adaptive step on a batch: [`perceive`](Self::perceive) all
+    /// rows, [`imagine`](Self::imagine) the `<VR>` rows, [`act`](Self::act) on
+    /// all. Returns one output per request, in order. Inputs are never
+    /// modified; a libtorch failure anywhere is returned as
+    /// [`ModelError::Internal`] and no output is produced.
     pub fn step(&self, batch: &[StepRequest<'_>]) -> Result<Vec<StepOutput>, ModelError> {
+        let perceptions = self.perceive(batch)?;
+        let vr: Vec<&Perception> = perceptions.iter().filter(|p| p.wants_foresight()).collect();
+        let mut foresight = self.imagine(&vr)?.into_iter();
+        let rows: Vec<(Perception, Option<Foresight>)> = perceptions
+            .into_iter()
+            .map(|p| {
+                let f = if p.wants_foresight() {
+                    foresight.next()
+                } else {
+                    None
+                };
+                (p, f)
+            })
+            .collect();
+        self.act(rows)
+    }
+
+    /// Stage 1, on all rows: the visual encoder, the router (one call for the
+    /// batch) and, for the rows whose `<TR>` fired, one batched text-reasoner
+    /// decode. The returned perceptions carry the decided bits.
+    pub fn perceive(&self, batch: &[StepRequest<'_>]) -> Result<Vec<Perception>, ModelError> {
         if batch.is_empty() {
             return Ok(Vec::new());
         }
-        let run = std::panic::AssertUnwindSafe(|| tch::no_grad(|| self.step_inner(batch)));
-        match std::panic::catch_unwind(run) {
-            Ok(r) => r,
-            Err(payload) => {
-                let msg = payload
-                    .downcast_ref::<String>()
-                    .cloned()
-                    .or_else(|| payload.downcast_ref::<&str>().map(|s| s.to_string()))
-                    .unwrap_or_else(|| "unknown panic".into());
-                Err(ModelError::Internal(msg))
-            }
-        }
+        guarded(|| self.perceive_inner(batch))
     }
 
-    /// The seeded noise of `rows`, stacked: `[rows, shape…]` on the model's
-    /// device and dtype. Each row's draw depends only on its own seed and step.
-    fn batch_noise(
+    /// Stage 2: one batched VideoDiT sampling over `rows` (normally the
+    /// perceptions whose `<VR>` fired, possibly gathered from several stage-1
+    /// batches). Returns their foresight in order.
+    pub fn imagine(&self, rows: &[&Perception]) -> Result<Vec<Foresight>, ModelError> {
+        if rows.is_empty() {
+            return Ok(Vec::new());
+        }
+        guarded(|| self.imagine_inner(rows))
+    }
+
+    /// Stage 3: the ActionDiT over every row, one call for the rows without
+    /// foresight and one for the rows with it. Returns the chunks and the next
+    /// episode states, in order.
+    pub fn act(
         &self,
-        batch: &[StepRequest<'_>],
-        rows: &[usize],
+        rows: Vec<(Perception, Option<Foresight>)>,
+    ) -> Result<Vec<StepOutput>, ModelError> {
+        if rows.is_empty() {
+            return Ok(Vec::new());
+        }
+        guarded(|| self.act_inner(rows))
+    }
+
+    /// The seeded noise of `episodes`, stacked: `[rows, shape…]` on the model's
+    /// device and dtype. Each row's draw depends only on its own seed and step.
+    fn batch_noise<'e>(
+        &self,
+        episodes: impl Iterator<Item = &'e EpisodeState>,
         stream: NoiseStream,
         shape: &[i64],
     ) -> Tensor {
         let len: i64 = shape.iter().product();
-        let noise: Vec<f32> = rows
-            .iter()
-            .flat_map(|&i| {
-                seeded_noise(
-                    batch[i].episode.seed,
-                    batch[i].episode.step,
-                    stream,
-                    len as usize,
-                )
-            })
-            .collect();
-        let mut full = vec![rows.len() as i64];
+        let mut rows = 0i64;
+        let mut noise: Vec<f32> = Vec::new();
+        for e in episodes {
+            noise.extend(seeded_noise(e.seed, e.step, stream, len as usize));
+            rows += 1;
+        }
+        let mut full = vec![rows];
         full.extend_from_slice(shape);
         Tensor::from_slice(&noise)
             .view(full.as_slice())
@@ -322,14 +395,12 @@ impl AdaWam {
             .to_kind(self.kind)
     }
 
-    fn step_inner(&self, batch: &[StepRequest<'_>]) -> Result<Vec<StepOutput>, ModelError> {
+    fn perceive_inner(&self, batch: &[StepRequest<'_>]) -> Result<Vec<Perception>, ModelError> {
         let cfg = &self.config;
         let dev = self.device;
         let kind = self.kind;
         let elapsed = stopwatch(dev);
         let b = batch.len();
-        let n = cfg.tokens_per_frame() as i64;
-        let c = cfg.visual_encoder.latent_channels as i64;
         for (i, r) in batch.iter().enumerate() {
             if r.episode.history.capacity() != cfg.video_dit.history_frames {
                 return Err(ModelError::InvalidRequest(format!(
@@ -338,7 +409,7 @@ impl AdaWam {
             }
         }
 
-        // 1. Visual encoder E on all B.
+        // Visual encoder E on all rows.
         let t0 = Instant::now();
         let images: Vec<&Tensor> = batch.iter().map(|r| &r.observation.images).collect();
         let images = Tensor::stack(&images, 0).to_device(dev).to_kind(kind);
@@ -346,7 +417,7 @@ impl AdaWam {
         let t_encoder = elapsed(t0);
         self.invocations.record(Module::Encoder, b);
 
-        // The latent history window z_{t-T+1..t} of every sample.
+        // The latent history window z_{t-T+1..t} of every row.
         let mut windows = Vec::with_capacity(b);
         let mut window_masks = Vec::with_capacity(b);
         let mut current = Vec::with_capacity(b);
@@ -369,7 +440,7 @@ impl AdaWam {
         let history = Tensor::stack(&windows, 0); // [B, T, N, C]
         let history_mask = Tensor::stack(&window_masks, 0); // [B, T]
 
-        // 2. Router on all B.
+        // Router on all rows.
         let t0 = Instant::now();
         let task_rows: Vec<&Tensor> = batch
             .iter()
@@ -382,7 +453,7 @@ impl AdaWam {
         let logits =
             self.router
                 .forward(&z, &Tensor::cat(&task_rows, 0), &Tensor::cat(&sub_rows, 0));
-        let probs: Vec<f32> = Vec::<f32>::try_from(
+        let probs = Vec::<f32>::try_from(
             logits
                 .sigmoid()
                 .to_kind(Kind::Float)
@@ -410,7 +481,7 @@ impl AdaWam {
             })
             .collect();
 
-        // 3. Text reasoner on the <TR> rows only: one batched greedy decode.
+        // Text reasoner on the <TR> rows only: one batched greedy decode.
         let mut subtasks: Vec<String> = batch.iter().map(|r| r.episode.subtask.clone()).collect();
         let mut sub_emb: Vec<TextEmbedding> = batch
             .iter()
@@ -421,6 +492,7 @@ impl AdaWam {
         if !tr_rows.is_empty() {
             let t0 = Instant::now();
             let idx = index_tensor(&tr_rows, dev);
+            let rows = tr_rows.len() as i64;
             let task_ids: Vec<i64> = tr_rows
                 .iter()
                 .flat_map(|&i| batch[i].episode.task_ids.0.iter().copied())
@@ -429,7 +501,6 @@ impl AdaWam {
                 .iter()
                 .flat_map(|&i| batch[i].episode.task_ids.1.iter().copied())
                 .collect();
-            let rows = tr_rows.len() as i64;
             let task_ids = Tensor::from_slice(&task_ids)
                 .view([rows, -1])
                 .to_device(dev);
@@ -437,8 +508,7 @@ impl AdaWam {
                 .view([rows, -1])
                 .to_kind(Kind::Bool)
                 .to_device(dev);
-            let hist = history.index_select(0, &idx);
-            let pooled_history = hist.mean_dim(2, false, None); // [b, T, C]
+            let pooled_history = history.index_select(0, &idx).mean_dim(2, false, None); // [b, T, C]
             let generated = self.text_reasoner.generate(&ReasonerInput {
                 latents: &z.index_select(0, &idx),
                 history: &pooled_history,
@@ -476,103 +546,170 @@ impl AdaWam {
             t_text = elapsed(t0);
         }
 
-        // 4. VideoDiT on the <VR> rows only: one batched flow sampling.
-        let vr_rows: Vec<usize> = (0..b).filter(|&i| decisions[i].visual).collect();
+        let mut out = Vec::with_capacity(b);
+        for (i, ((r, latents), subtask_embedding)) in
+            batch.iter().zip(current).zip(sub_emb).enumerate()
+        {
+            let d = decisions[i];
+            out.push(Perception {
+                episode: r.episode.clone(),
+                latents,
+                history: history.get(i as i64),
+                history_mask: history_mask.get(i as i64),
+                state: r.observation.state.to_device(dev).to_kind(kind),
+                router: d,
+                subtask: std::mem::take(&mut subtasks[i]),
+                subtask_embedding,
+                return_dreams: r.return_dreams,
+                timings: ModuleTimings {
+                    encoder: t_encoder,
+                    router: t_router,
+                    text_reasoner: if d.text { t_text } else { Duration::ZERO },
+                    ..ModuleTimings::default()
+                },
+            });
+        }
+        Ok(out)
+    }
+
+    fn imagine_inner(&self, rows: &[&Perception]) -> Result<Vec<Foresight>, ModelError> {
+        let cfg = &self.config;
+        let dev = self.device;
+        let elapsed = stopwatch(dev);
+        let t0 = Instant::now();
+        let (n, c) = (
+            cfg.tokens_per_frame() as i64,
+            cfg.visual_encoder.latent_channels as i64,
+        );
         let k = cfg.video_dit.future_frames as i64;
-        let mut t_video = Duration::ZERO;
-        let mut foresight: Option<Tensor> = None; // [b_vr, K·N, C]
+        let b = rows.len();
+        let history = Tensor::stack(&rows.iter().map(|p| &p.history).collect::<Vec<_>>(), 0);
+        let history_mask =
+            Tensor::stack(&rows.iter().map(|p| &p.history_mask).collect::<Vec<_>>(), 0);
+        let subtask = TextEmbedding::stack(
+            &rows
+                .iter()
+                .map(|p| &p.subtask_embedding)
+                .collect::<Vec<_>>(),
+        );
+        let ctx = self.video_dit.prefill(&history, &history_mask, &subtask);
+        let noise = self.batch_noise(
+            rows.iter().map(|p| &p.episode),
+            NoiseStream::Video,
+            &[k * n, c],
+        );
+        let future = self.video_dit.sample(&ctx, noise, &self.video_sampler); // [b, K, N, C]
+        self.invocations.record(Module::VideoDit, b);
+
         let mut dreams: Vec<Vec<DreamFrame>> = vec![Vec::new(); b];
-        if !vr_rows.is_empty() {
-            let t0 = Instant::now();
-            let idx = index_tensor(&vr_rows, dev);
-            let rows: Vec<&TextEmbedding> = vr_rows.iter().map(|&i| &sub_emb[i]).collect();
-            let subtask = TextEmbedding::stack(&rows);
-            let ctx = self.video_dit.prefill(
-                &history.index_select(0, &idx),
-                &history_mask.index_select(0, &idx),
-                &subtask,
-            );
-            let noise = self.batch_noise(batch, &vr_rows, NoiseStream::Video, &[k * n, c]);
-            let future = self.video_dit.sample(&ctx, noise, &self.video_sampler); // [b, K, N, C]
-            self.invocations.record(Module::VideoDit, vr_rows.len());
-            let want: Vec<usize> = (0..vr_rows.len())
-                .filter(|&j| batch[vr_rows[j]].return_dreams)
-                .collect();
-            if !want.is_empty() {
-                let sel = future.index_select(0, &index_tensor(&want, dev));
-                let frames =
-                    self.visual_encoder
-                        .decode(&sel.reshape([want.len() as i64 * k, n, c]));
-                let rgb = ((frames.to_kind(Kind::Float) + 1.0) * 127.5)
-                    .round()
-                    .clamp(0.0, 255.0)
-                    .to_kind(Kind::Uint8)
-                    .permute([0, 1, 3, 4, 2]) // [b·K, cams, H, W, 3]
-                    .to_device(Device::Cpu)
-                    .contiguous();
-                let (hh, ww) = (cfg.observation.image_height, cfg.observation.image_width);
-                let bytes = Vec::<u8>::try_from(rgb.reshape([-1]))?;
-                let per_image = hh * ww * 3;
-                let cams = &cfg.observation.cameras;
-                for (wj, &j) in want.iter().enumerate() {
-                    for kk in 0..k as usize {
-                        for (ci, cam) in cams.iter().enumerate() {
-                            let off = ((wj * k as usize + kk) * cams.len() + ci) * per_image;
-                            dreams[vr_rows[j]].push(DreamFrame {
-                                future: kk + 1,
-                                camera: cam.clone(),
-                                image: ImageU8 {
-                                    height: hh,
-                                    width: ww,
-                                    channels: 3,
-                                    data: bytes[off..off + per_image].to_vec(),
-                                },
-                            });
-                        }
+        let want: Vec<usize> = (0..b).filter(|&j| rows[j].return_dreams).collect();
+        if !want.is_empty() {
+            let sel = future.index_select(0, &index_tensor(&want, dev));
+            let frames = self
+                .visual_encoder
+                .decode(&sel.reshape([want.len() as i64 * k, n, c]));
+            let rgb = ((frames.to_kind(Kind::Float) + 1.0) * 127.5)
+                .round()
+                .clamp(0.0, 255.0)
+                .to_kind(Kind::Uint8)
+                .permute([0, 1, 3, 4, 2]) // [b·K, cams, H, W, 3]
+                .to_device(Device::Cpu)
+                .contiguous();
+            let (hh, ww) = (cfg.observation.image_height, cfg.observation.image_width);
+            let bytes = Vec::<u8>::try_from(rgb.reshape([-1]))?;
+            let per_image = hh * ww * 3;
+            let cams = &cfg.observation.cameras;
+            for (wj, &j) in want.iter().enumerate() {
+                for kk in 0..k as usize {
+                    for (ci, cam) in cams.iter().enumerate() {
+                        let off = ((wj * k as usize + kk) * cams.len() + ci) * per_image;
+                        dreams[j].push(DreamFrame {
+                            future: kk + 1,
+                            camera: cam.clone(),
+                            image: ImageU8 {
+                                height: hh,
+                                width: ww,
+                                channels: 3,
+                                data: bytes[off..off + per_image].to_vec(),
+                            },
+                        });
                     }
                 }
             }
-            foresight = Some(future.reshape([vr_rows.len() as i64, k * n, c]));
-            t_video = elapsed(t0);
         }
+        let future = future.reshape([b as i64, k * n, c]);
+        let took = elapsed(t0);
+        Ok(dreams
+            .into_iter()
+            .enumerate()
+            .map(|(j, dreams)| Foresight {
+                latents: future.get(j as i64),
+                dreams,
+                time: took,
+            })
+            .collect())
+    }
 
-        // 5. ActionDiT on all B: one call for the rows without foresight, one with.
+    fn act_inner(
+        &self,
+        rows: Vec<(Perception, Option<Foresight>)>,
+    ) -> Result<Vec<StepOutput>, ModelError> {
+        let cfg = &self.config;
+        let elapsed = stopwatch(self.device);
         let (h, a) = self.action_dit.chunk_shape();
+        let b = rows.len();
         let mut actions: Vec<Vec<f32>> = vec![Vec::new(); b];
         let mut t_action = vec![Duration::ZERO; b];
-        let plain_rows: Vec<usize> = (0..b).filter(|&i| !decisions[i].visual).collect();
-        let groups = [(plain_rows, None), (vr_rows.clone(), foresight.as_ref())];
-        for (rows, fs) in groups.iter() {
-            if rows.is_empty() {
+        let plain: Vec<usize> = (0..b).filter(|&i| rows[i].1.is_none()).collect();
+        let seeing: Vec<usize> = (0..b).filter(|&i| rows[i].1.is_some()).collect();
+        for group in [plain, seeing] {
+            if group.is_empty() {
                 continue;
             }
             let t0 = Instant::now();
-            let idx = index_tensor(rows, dev);
-            let states: Vec<&Tensor> = rows.iter().map(|&i| &batch[i].observation.state).collect();
-            let state = Tensor::stack(&states, 0).to_device(dev).to_kind(kind);
-            let emb_rows: Vec<&TextEmbedding> = rows.iter().map(|&i| &sub_emb[i]).collect();
-            let subtask = TextEmbedding::stack(&emb_rows);
-            let latents = z.index_select(0, &idx);
+            let stack = |f: fn(&Perception) -> &Tensor| {
+                Tensor::stack(&group.iter().map(|&i| f(&rows[i].0)).collect::<Vec<_>>(), 0)
+            };
+            let latents = stack(|p| &p.latents);
+            let state = stack(|p| &p.state);
+            let subtask = TextEmbedding::stack(
+                &group
+                    .iter()
+                    .map(|&i| &rows[i].0.subtask_embedding)
+                    .collect::<Vec<_>>(),
+            );
+            let foresight: Option<Tensor> = rows[group[0]].1.as_ref().map(|_| {
+                Tensor::stack(
+                    &group
+                        .iter()
+                        .filter_map(|&i| rows[i].1.as_ref().map(|f| &f.latents))
+                        .collect::<Vec<_>>(),
+                    0,
+                )
+            });
             let ctx = self.action_dit.prefill(&ActionConditioning {
                 latents: &latents,
                 state: &state,
                 subtask: &subtask,
-                foresight: *fs,
+                foresight: foresight.as_ref(),
             });
             let len = (h * a) as usize;
-            let noise = self.batch_noise(batch, rows, NoiseStream::Action, &[h, a]);
+            let noise = self.batch_noise(
+                group.iter().map(|&i| &rows[i].0.episode),
+                NoiseStream::Action,
+                &[h, a],
+            );
             let out = self.action_dit.sample(&ctx, noise, &self.action_sampler);
             let out = Vec::<f32>::try_from(
                 out.to_kind(Kind::Float)
                     .to_device(Device::Cpu)
                     .reshape([-1]),
             )?;
-            self.invocations.record(Module::ActionDit, rows.len());
+            self.invocations.record(Module::ActionDit, group.len());
             let took = elapsed(t0);
             let norm = &cfg.normalization;
-            for (j, &i) in rows.iter().enumerate() {
-                let chunk = &out[j * len..(j + 1) * len];
-                actions[i] = chunk
+            for (j, &i) in group.iter().enumerate() {
+                actions[i] = out[j * len..(j + 1) * len]
                     .iter()
                     .enumerate()
                     .map(|(e, x)| {
@@ -584,41 +721,58 @@ impl AdaWam {
             }
         }
 
-        // 6. Outputs and the next episode states.
         let mut outputs = Vec::with_capacity(b);
-        for (i, r) in batch.iter().enumerate() {
-            let d = decisions[i];
-            let mut history = r.episode.history.clone();
-            history.push(current[i].shallow_clone());
-            let episode = EpisodeState {
-                task: r.episode.task.clone(),
-                subtask: subtasks[i].clone(),
-                step: r.episode.step + 1,
-                seed: r.episode.seed,
-                task_ids: r.episode.task_ids.clone(),
-                task_embedding: r.episode.task_embedding.shallow_clone(),
-                subtask_embedding: sub_emb[i].shallow_clone(),
-                history,
+        for (i, (p, foresight)) in rows.into_iter().enumerate() {
+            let mut history = p.episode.history.clone();
+            history.push(p.latents);
+            let mut timings = p.timings;
+            timings.action_dit = t_action[i];
+            let dreams = match foresight {
+                Some(f) => {
+                    timings.video_dit = f.time;
+                    f.dreams
+                }
+                None => Vec::new(),
             };
             let chunk = ActionChunk {
-                step: r.episode.step,
+                step: p.episode.step,
                 horizon: h as usize,
                 action_dim: a as usize,
                 actions: std::mem::take(&mut actions[i]),
-                router: d,
-                subtask: subtasks[i].clone(),
-                dreams: std::mem::take(&mut dreams[i]),
-                timings: ModuleTimings {
-                    encoder: t_encoder,
-                    router: t_router,
-                    text_reasoner: if d.text { t_text } else { Duration::ZERO },
-                    video_dit: if d.visual { t_video } else { Duration::ZERO },
-                    action_dit: t_action[i],
-                },
+                router: p.router,
+                subtask: p.subtask.clone(),
+                dreams,
+                timings,
+            };
+            let episode = EpisodeState {
+                task: p.episode.task,
+                subtask: p.subtask,
+                step: p.episode.step + 1,
+                seed: p.episode.seed,
+                task_ids: p.episode.task_ids,
+                task_embedding: p.episode.task_embedding,
+                subtask_embedding: p.subtask_embedding,
+                history,
             };
             outputs.push(StepOutput { chunk, episode });
         }
         Ok(outputs)
+    }
+}
+
+/// Runs `f` without autograd, turning a libtorch exception (raised as a
+/// panic by tch's infallible calls) into [`ModelError::Internal`].
+fn guarded<T>(f: impl FnOnce() -> Result<T, ModelError>) -> Result<T, ModelError> {
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| tch::no_grad(f))) {
+        Ok(r) => r,
+        Err(payload) => {
+            let msg = payload
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| payload.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_else(|| "unknown panic".into());
+            Err(ModelError::Internal(msg))
+        }
     }
 }
 

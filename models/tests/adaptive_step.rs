@@ -539,3 +539,65 @@ fn reduced_precision_runs_and_stays_finite() {
         "bf16 stays close to f32: {d} vs scale {scale}"
     );
 }
+
+#[test]
+fn staged_execution_across_batches_equals_the_step() {
+    // The scheduler's pattern: two stage-1 batches, their <VR> rows imagined
+    // together, the other rows acted on at once.
+    let m = model();
+    let modes: Vec<ReasoningMode> = (0..8)
+        .map(|i| ReasoningMode::Forced {
+            text: i % 3 == 0,
+            visual: i % 2 == 0,
+        })
+        .collect();
+    let eps: Vec<_> = (0..8)
+        .map(|i| m.new_episode(TASKS[i % 3], 40 + i as u64).unwrap())
+        .collect();
+    let obs: Vec<_> = (0..8).map(|i| observation(&m, i)).collect();
+    let reference = run(&m, &eps, &obs, &modes, true);
+
+    let request = |i: usize| StepRequest {
+        episode: &eps[i],
+        observation: &obs[i],
+        mode: modes[i],
+        return_dreams: true,
+    };
+    let first: Vec<_> = (0..4).map(request).collect();
+    let second: Vec<_> = (4..8).map(request).collect();
+    let mut perceptions: Vec<_> = m.perceive(&first).unwrap();
+    perceptions.extend(m.perceive(&second).unwrap());
+    let (seeing, plain): (Vec<_>, Vec<_>) = perceptions
+        .into_iter()
+        .enumerate()
+        .partition(|(_, p)| p.wants_foresight());
+    let imagined = m
+        .imagine(&seeing.iter().map(|(_, p)| p).collect::<Vec<_>>())
+        .unwrap();
+    let mut staged: Vec<(usize, adawam_models::StepOutput)> = Vec::new();
+    let plain_idx: Vec<usize> = plain.iter().map(|(i, _)| *i).collect();
+    let plain_out = m
+        .act(plain.into_iter().map(|(_, p)| (p, None)).collect())
+        .unwrap();
+    staged.extend(plain_idx.into_iter().zip(plain_out));
+    let seeing_idx: Vec<usize> = seeing.iter().map(|(i, _)| *i).collect();
+    let seeing_out = m
+        .act(
+            seeing
+                .into_iter()
+                .map(|(_, p)| p)
+                .zip(imagined.into_iter().map(Some))
+                .collect(),
+        )
+        .unwrap();
+    staged.extend(seeing_idx.into_iter().zip(seeing_out));
+    staged.sort_by_key(|(i, _)| *i);
+    for ((i, s), r) in staged.iter().zip(&reference) {
+        let d = max_abs_diff(&s.chunk.actions, &r.chunk.actions);
+        assert!(d <= BATCH_TOLERANCE, "row {i}: {d}");
+        assert_eq!(s.chunk.subtask, r.chunk.subtask);
+        assert_eq!(s.chunk.router.visual, r.chunk.router.visual);
+        assert_eq!(s.chunk.dreams.len(), r.chunk.dreams.len());
+        assert_eq!(s.episode.step, 1);
+    }
+}
