@@ -189,3 +189,34 @@ fn the_tensor_table_in_the_docs_matches_the_model() {
         "docs/model-format.md is stale: regenerate with `adawam inspect --markdown`"
     );
 }
+
+#[test]
+fn every_serve_flag_and_variable_is_documented() {
+    let out = adawam(&["serve", "--help"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let help = String::from_utf8_lossy(&out.stdout).into_owned();
+    let doc = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../docs/configuration.md"
+    ))
+    .unwrap();
+    let mut seen = 0;
+    for word in
+        help.split(|c: char| c.is_whitespace() || c == '[' || c == ']' || c == '=' || c == ',')
+    {
+        let is_flag = word.starts_with("--") && word.len() > 2 && word != "--help";
+        let is_var = word.starts_with("ADAWAM_");
+        if is_flag || is_var {
+            let w = word.trim_end_matches(':');
+            assert!(
+                doc.contains(w),
+                "`{w}` from `adawam serve --help` is not in docs/configuration.md"
+            );
+            seen += 1;
+        }
+    }
+    assert!(
+        seen >= 30,
+        "parsed only {seen} flags and variables from --help"
+    );
+}

@@ -250,6 +250,18 @@ impl Perception {
     pub fn subtask(&self) -> &str {
         &self.subtask
     }
+
+    /// Stage-1 module times (encoder, router, text reasoner).
+    pub fn timings(&self) -> ModuleTimings {
+        self.timings
+    }
+}
+
+impl Foresight {
+    /// Wall time of the VideoDiT call (and dream decoding) this row took part in.
+    pub fn time(&self) -> Duration {
+        self.time
+    }
 }
 
 /// Stage-2 result for one row: the dreamed future latents z̃_f `[K·N, C]`,

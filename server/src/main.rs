@@ -1,5 +1,6 @@
 //! `adawam`: the AdaWAM Serve command-line tool.
 //!
+//! * `adawam serve` serves the model over gRPC and HTTP (see `adawam_server`).
 //! * `adawam run` loads a model (the embedded default unless `--model-dir`),
 //!   runs the batched adaptive step on an observation (PNG/JPEG files or a
 //!   built-in synthetic scene), and prints the action chunk, the router
@@ -14,8 +15,9 @@ use std::time::Instant;
 
 use adawam_models::{
     presets, tokenizer, ActionChunk, AdaWam, ImageU8, ModelConfig, Observation, ReasoningMode,
-    RuntimeOptions, StepRequest,
+    StepRequest,
 };
+use adawam_server::config::ModelArgs;
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 
@@ -31,47 +33,14 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Serve the model over gRPC and HTTP.
+    Serve(adawam_server::config::ServeArgs),
     /// Load a model, run the adaptive step on an observation, print the chunk.
     Run(RunArgs),
     /// Write a model directory with weights drawn from a fixed seed.
     InitModel(InitArgs),
     /// Print a model's config and its tensor names and shapes.
     Inspect(InspectArgs),
-}
-
-/// Which model to load, on which device, in which precision.
-#[derive(clap::Args, Debug)]
-struct ModelArgs {
-    /// Model directory (config.json, model.safetensors, tokenizer.json).
-    /// Default: the embedded model compiled from models/default/.
-    #[arg(long, env = "ADAWAM_MODEL_DIR")]
-    model_dir: Option<PathBuf>,
-    /// cpu, cuda or cuda:N.
-    #[arg(long, env = "ADAWAM_DEVICE", default_value = "cpu", value_parser = adawam_models::runtime::parse_device)]
-    device: adawam_models::runtime::Device,
-    /// f32, bf16 or f16.
-    #[arg(long, env = "ADAWAM_DTYPE", default_value = "f32")]
-    dtype: adawam_models::DType,
-    /// libtorch intra-op threads (0 = libtorch's default).
-    #[arg(long, env = "ADAWAM_TORCH_THREADS", default_value_t = 0)]
-    torch_threads: i32,
-}
-
-impl ModelArgs {
-    fn load(&self) -> Result<AdaWam> {
-        if self.torch_threads > 0 {
-            adawam_models::runtime::set_threads(self.torch_threads);
-        }
-        let opts = RuntimeOptions {
-            device: self.device,
-            dtype: self.dtype,
-        };
-        match &self.model_dir {
-            Some(dir) => AdaWam::load_dir(dir, &opts)
-                .with_context(|| format!("loading model directory {}", dir.display())),
-            None => AdaWam::load_embedded(&opts).context("loading the embedded default model"),
-        }
-    }
 }
 
 #[derive(clap::Args, Debug)]
@@ -135,12 +104,22 @@ struct InspectArgs {
 }
 
 fn main() -> Result<()> {
+    let cli = Cli::parse();
+    if let Command::Serve(args) = cli.command {
+        adawam_server::serve::init_logging(args.log_format);
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .enable_all()
+            .thread_name("adawam-io")
+            .build()
+            .context("starting the tokio runtime")?;
+        return rt.block_on(adawam_server::serve::serve(args));
+    }
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
         .with_writer(std::io::stderr)
         .init();
-    let cli = Cli::parse();
     match cli.command {
+        Command::Serve(_) => Ok(()),
         Command::Run(a) => run(a),
         Command::InitModel(a) => init_model(a),
         Command::Inspect(a) => inspect(a),

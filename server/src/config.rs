@@ -1,0 +1,108 @@
+//! Command-line configuration. Every flag is also an environment variable
+//! (`ADAWAM_*`); `adawam serve --help` lists them, and `docs/configuration.md`
+//! documents them.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use adawam_models::{AdaWam, DType, RuntimeOptions};
+use anyhow::Context;
+
+/// Which model to load, where, in which precision.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ModelArgs {
+    /// Model directory (config.json, model.safetensors, tokenizer.json).
+    /// Default: the embedded model compiled from models/default/.
+    #[arg(long, env = "ADAWAM_MODEL_DIR")]
+    pub model_dir: Option<PathBuf>,
+    /// cpu, cuda or cuda:N.
+    #[arg(long, env = "ADAWAM_DEVICE", default_value = "cpu", value_parser = adawam_models::runtime::parse_device)]
+    pub device: adawam_models::runtime::Device,
+    /// f32, bf16 or f16.
+    #[arg(long, env = "ADAWAM_DTYPE", default_value = "f32")]
+    pub dtype: DType,
+    /// libtorch intra-op threads (0 = libtorch's default, one per core).
+    #[arg(long, env = "ADAWAM_TORCH_THREADS", default_value_t = 0)]
+    pub torch_threads: i32,
+}
+
+impl ModelArgs {
+    /// Loads the model.
+    pub fn load(&self) -> anyhow::Result<AdaWam> {
+        if self.torch_threads > 0 {
+            adawam_models::runtime::set_threads(self.torch_threads);
+        }
+        let opts = RuntimeOptions {
+            device: self.device,
+            dtype: self.dtype,
+        };
+        match &self.model_dir {
+            Some(dir) => AdaWam::load_dir(dir, &opts)
+                .with_context(|| format!("loading model directory {}", dir.display())),
+            None => AdaWam::load_embedded(&opts).context("loading the embedded default model"),
+        }
+    }
+}
+
+/// Log line format.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LogFormat {
+    /// Human-readable lines.
+    Text,
+    /// One JSON object per line.
+    Json,
+}
+
+/// `adawam serve`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ServeArgs {
+    /// The model.
+    #[command(flatten)]
+    pub model: ModelArgs,
+    /// Address to listen on (use 0.0.0.0 to accept remote robots).
+    #[arg(long, env = "ADAWAM_HOST", default_value = "127.0.0.1")]
+    pub host: String,
+    /// gRPC port (0 = any free port).
+    #[arg(long, env = "ADAWAM_GRPC_PORT", default_value_t = 50051)]
+    pub grpc_port: u16,
+    /// HTTP port (0 = any free port).
+    #[arg(long, env = "ADAWAM_HTTP_PORT", default_value_t = 8080)]
+    pub http_port: u16,
+    /// Most rows per batched stage call.
+    #[arg(long, env = "ADAWAM_MAX_BATCH", default_value_t = 32)]
+    pub max_batch: usize,
+    /// Longest wait for more requests after the first of a batch, in microseconds.
+    #[arg(long, env = "ADAWAM_MAX_WAIT_US", default_value_t = 500)]
+    pub max_wait_us: u64,
+    /// Longest a <VR> row waits for its VideoDiT batch under load, in microseconds.
+    #[arg(long, env = "ADAWAM_VIDEO_MAX_WAIT_US", default_value_t = 20_000)]
+    pub video_max_wait_us: u64,
+    /// Requests that may wait in the scheduler queue; past it: 429 / RESOURCE_EXHAUSTED.
+    #[arg(long, env = "ADAWAM_QUEUE_CAPACITY", default_value_t = 256)]
+    pub queue_capacity: usize,
+    /// Idle seconds after which a session expires.
+    #[arg(long, env = "ADAWAM_SESSION_TTL_SECS", default_value_t = 600)]
+    pub session_ttl_secs: u64,
+    /// Most sessions held at once.
+    #[arg(long, env = "ADAWAM_MAX_SESSIONS", default_value_t = 10_000)]
+    pub max_sessions: usize,
+    /// Largest HTTP body and gRPC message, in bytes.
+    #[arg(long, env = "ADAWAM_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]
+    pub max_body_bytes: usize,
+    /// Reject images whose resolution differs from the model's instead of resizing them.
+    #[arg(long, env = "ADAWAM_NO_RESIZE")]
+    pub no_resize: bool,
+    /// Seconds that in-flight requests get to finish after SIGTERM/SIGINT.
+    #[arg(long, env = "ADAWAM_SHUTDOWN_GRACE_SECS", default_value_t = 30)]
+    pub shutdown_grace_secs: u64,
+    /// Log format.
+    #[arg(long, env = "ADAWAM_LOG_FORMAT", value_enum, default_value = "text")]
+    pub log_format: LogFormat,
+}
+
+impl ServeArgs {
+    /// The TTL.
+    pub fn session_ttl(&self) -> Duration {
+        Duration::from_secs(self.session_ttl_secs)
+    }
+}

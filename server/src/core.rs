@@ -1,0 +1,339 @@
+//! The policy service itself, independent of any wire format: create, act,
+//! get, reset and close sessions, and describe the model. The gRPC and HTTP
+//! front ends (and later the openpi WebSocket) translate to and from these
+//! calls, so every API shares one path through sessions and the scheduler.
+
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use adawam_models::{ModelConfig, ModuleTimings, ReasoningMode, RouterDecision};
+
+use crate::error::ServeError;
+use crate::metrics as m;
+use crate::observation::{encode_png, to_model, WireObservation};
+use crate::scheduler::Scheduler;
+use crate::session::{Session, SessionOptions, SessionStore};
+
+/// A duration in milliseconds, as the APIs report times.
+pub fn millis(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+/// Parameters of a new session.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CreateSession {
+    /// Task instruction l.
+    pub task: String,
+    /// How the bits are decided.
+    pub mode: ReasoningMode,
+    /// Episode seed.
+    pub seed: u64,
+    /// Return dream frames when `<VR>` fires.
+    pub return_dreams: bool,
+}
+
+/// A session as reported to clients.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SessionView {
+    /// Id.
+    pub session_id: String,
+    /// Task instruction.
+    pub task: String,
+    /// Subtask in force.
+    pub subtask: String,
+    /// Chunks produced in this episode.
+    pub step: u64,
+    /// Episode seed.
+    pub seed: u64,
+    /// Mode.
+    pub mode: ReasoningMode,
+    /// Whether dreams are returned.
+    pub return_dreams: bool,
+    /// Latent frames in the history ring.
+    pub history_frames: usize,
+    /// Seconds since last use.
+    pub idle_seconds: f64,
+}
+
+/// A decoded dream frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DreamPng {
+    /// 1-based future offset.
+    pub future: usize,
+    /// Camera.
+    pub camera: String,
+    /// PNG bytes.
+    pub png: Vec<u8>,
+}
+
+/// One chunk as answered.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ChunkView {
+    /// Session id.
+    pub session_id: String,
+    /// Step index within the episode.
+    pub step: u64,
+    /// H.
+    pub horizon: usize,
+    /// A.
+    pub action_dim: usize,
+    /// H x A actions, row-major.
+    pub actions: Vec<f32>,
+    /// Router output and applied bits.
+    pub router: RouterDecision,
+    /// Subtask in force.
+    pub subtask: String,
+    /// Queue time.
+    pub queue: Duration,
+    /// Per-module compute.
+    pub compute: ModuleTimings,
+    /// Dream frames.
+    pub dreams: Vec<DreamPng>,
+    /// Echo of the client's timestamp.
+    pub client_timestamp: Option<f64>,
+}
+
+/// What the model-info API reports.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelInfo {
+    /// The config.
+    pub config: ModelConfig,
+    /// Server version.
+    pub version: String,
+    /// Where the weights came from.
+    pub origin: String,
+    /// Parameter count.
+    pub parameters: u64,
+    /// Device, e.g. `Cpu` or `Cuda(0)`.
+    pub device: String,
+    /// Dtype.
+    pub dtype: String,
+}
+
+/// Limits and switches of the core.
+#[derive(Debug, Clone, Copy)]
+pub struct CoreConfig {
+    /// Resize images of another resolution (else reject them).
+    pub resize_images: bool,
+}
+
+/// The service.
+#[derive(Debug)]
+pub struct PolicyCore {
+    sessions: SessionStore,
+    scheduler: Scheduler,
+    info: ModelInfo,
+    cfg: CoreConfig,
+    ready: AtomicBool,
+    draining: AtomicBool,
+    in_flight: Arc<AtomicUsize>,
+}
+
+/// Counts a request as in flight until dropped (for the shutdown drain).
+struct InFlight(Arc<AtomicUsize>);
+
+impl Drop for InFlight {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::AcqRel);
+    }
+}
+
+impl PolicyCore {
+    /// A core over a started scheduler.
+    pub fn new(
+        sessions: SessionStore,
+        scheduler: Scheduler,
+        info: ModelInfo,
+        cfg: CoreConfig,
+    ) -> Self {
+        PolicyCore {
+            sessions,
+            scheduler,
+            info,
+            cfg,
+            ready: AtomicBool::new(false),
+            draining: AtomicBool::new(false),
+            in_flight: Arc::new(AtomicUsize::new(0)),
+        }
+    }
+
+    /// The model description.
+    pub fn model_info(&self) -> &ModelInfo {
+        &self.info
+    }
+
+    /// Marks the core ready (after warm-up).
+    pub fn set_ready(&self, ready: bool) {
+        self.ready.store(ready, Ordering::Release);
+        metrics::gauge!(m::READY).set(if ready { 1.0 } else { 0.0 });
+    }
+
+    /// Ready: loaded, warmed up and not draining.
+    pub fn is_ready(&self) -> bool {
+        self.ready.load(Ordering::Acquire) && !self.draining.load(Ordering::Acquire)
+    }
+
+    /// Stops accepting work; in-flight requests continue.
+    pub fn start_drain(&self) {
+        self.draining.store(true, Ordering::Release);
+        self.set_ready(false);
+    }
+
+    /// Requests still running.
+    pub fn in_flight(&self) -> usize {
+        self.in_flight.load(Ordering::Acquire)
+    }
+
+    /// The session store.
+    pub fn sessions(&self) -> &SessionStore {
+        &self.sessions
+    }
+
+    fn admit(&self) -> Result<InFlight, ServeError> {
+        self.in_flight.fetch_add(1, Ordering::AcqRel);
+        let guard = InFlight(Arc::clone(&self.in_flight));
+        if self.draining.load(Ordering::Acquire) {
+            return Err(ServeError::ShuttingDown);
+        }
+        Ok(guard)
+    }
+
+    fn view(s: &Session) -> SessionView {
+        SessionView {
+            session_id: s.id.clone(),
+            task: s.episode.task.clone(),
+            subtask: s.episode.subtask.clone(),
+            step: s.episode.step,
+            seed: s.episode.seed,
+            mode: s.options.mode,
+            return_dreams: s.options.return_dreams,
+            history_frames: s.episode.history().len(),
+            idle_seconds: s.last_active.elapsed().as_secs_f64(),
+        }
+    }
+
+    /// Starts a session.
+    pub async fn create_session(&self, req: CreateSession) -> Result<SessionView, ServeError> {
+        let _g = self.admit()?;
+        self.sessions.reserve()?;
+        let episode = match self.scheduler.new_episode(req.task, req.seed).await {
+            Ok(e) => e,
+            Err(e) => {
+                self.sessions.release();
+                return Err(e);
+            }
+        };
+        let id = uuid::Uuid::new_v4().simple().to_string();
+        let session = Session::new(
+            id,
+            SessionOptions {
+                mode: req.mode,
+                return_dreams: req.return_dreams,
+            },
+            episode,
+        );
+        let view = Self::view(&session);
+        self.sessions.insert(session);
+        metrics::gauge!(m::ACTIVE_SESSIONS).set(self.sessions.len() as f64);
+        tracing::info!(session_id = %view.session_id, mode = %view.mode, "session created");
+        Ok(view)
+    }
+
+    /// One step: validates the observation, runs it through the scheduler and
+    /// commits the session's next state. On any error the session is unchanged.
+    pub async fn act(
+        &self,
+        session_id: &str,
+        obs: WireObservation,
+        deadline: Option<Instant>,
+    ) -> Result<ChunkView, ServeError> {
+        let _g = self.admit()?;
+        let (permit, episode, options) = self.sessions.begin_step(session_id)?;
+        let client_timestamp = obs.client_timestamp;
+        let observation = to_model(obs, &self.info.config.observation, self.cfg.resize_images)?;
+        let prepared = adawam_models::observation::prepare(&self.info.config, &observation)
+            .map_err(|e| ServeError::InvalidArgument(e.to_string()))?;
+        let result = self
+            .scheduler
+            .step(
+                episode,
+                prepared,
+                options.mode,
+                options.return_dreams,
+                deadline,
+            )
+            .await?;
+        let chunk = result.output.chunk;
+        permit.commit(result.output.episode);
+        let dreams = chunk
+            .dreams
+            .iter()
+            .map(|d| {
+                Ok(DreamPng {
+                    future: d.future,
+                    camera: d.camera.clone(),
+                    png: encode_png(&d.image)?,
+                })
+            })
+            .collect::<Result<Vec<_>, ServeError>>()?;
+        Ok(ChunkView {
+            session_id: session_id.to_string(),
+            step: chunk.step,
+            horizon: chunk.horizon,
+            action_dim: chunk.action_dim,
+            actions: chunk.actions,
+            router: chunk.router,
+            subtask: chunk.subtask,
+            queue: result.queue,
+            compute: chunk.timings,
+            dreams,
+            client_timestamp,
+        })
+    }
+
+    /// The session's state.
+    pub fn get_session(&self, session_id: &str) -> Result<SessionView, ServeError> {
+        self.sessions.with(session_id, |s| Self::view(s))
+    }
+
+    /// A new episode: step 0, history cleared, subtask back to the task.
+    pub fn reset_session(&self, session_id: &str) -> Result<SessionView, ServeError> {
+        self.sessions.with(session_id, |s| {
+            if s.in_flight() {
+                return Err(ServeError::Busy(s.id.clone()));
+            }
+            s.episode = s.initial.clone();
+            s.last_active = Instant::now();
+            Ok(Self::view(s))
+        })?
+    }
+
+    /// Frees a session.
+    pub fn close_session(&self, session_id: &str) -> Result<(), ServeError> {
+        if !self.sessions.remove(session_id) {
+            return Err(ServeError::SessionNotFound(session_id.to_string()));
+        }
+        metrics::gauge!(m::ACTIVE_SESSIONS).set(self.sessions.len() as f64);
+        Ok(())
+    }
+
+    /// Expires idle sessions; returns how many.
+    pub fn reap(&self) -> usize {
+        let n = self.sessions.reap_expired();
+        if n > 0 {
+            metrics::gauge!(m::ACTIVE_SESSIONS).set(self.sessions.len() as f64);
+        }
+        n
+    }
+
+    /// Stops the executor after its queued work.
+    pub fn close_scheduler(&self) {
+        self.scheduler.close();
+    }
+
+    /// Queue depth now.
+    pub fn queue_depth(&self) -> usize {
+        self.scheduler.depth()
+    }
+}

@@ -1,0 +1,190 @@
+//! The serving layer's errors and their mapping to HTTP statuses and gRPC
+//! codes. Every API answers from this one table.
+
+use axum::http::StatusCode;
+use thiserror::Error;
+
+/// An error answered to a client.
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum ServeError {
+    /// The request is malformed or does not fit the model's spec.
+    #[error("{0}")]
+    InvalidArgument(String),
+    /// Unknown, closed or expired session.
+    #[error("session `{0}` not found (unknown, closed or expired)")]
+    SessionNotFound(String),
+    /// A second step for a session whose step is still running.
+    #[error(
+        "session `{0}` already has a step in flight; send the next observation after its reply"
+    )]
+    Busy(String),
+    /// The session limit is reached.
+    #[error("the server holds its maximum of {0} sessions; close idle ones or retry later")]
+    TooManySessions(usize),
+    /// The scheduler queue is full.
+    #[error("the scheduler queue is full ({0} requests waiting); retry later")]
+    QueueFull(usize),
+    /// The request's deadline passed before its chunk was ready.
+    #[error("deadline exceeded after {0} ms")]
+    DeadlineExceeded(u64),
+    /// The server is draining for shutdown.
+    #[error("the server is shutting down and accepts no new work")]
+    ShuttingDown,
+    /// The body is larger than the configured limit.
+    #[error("payload too large: {0}")]
+    PayloadTooLarge(String),
+    /// The body's content type is not JSON or msgpack.
+    #[error("unsupported content type `{0}`: send application/json or application/msgpack")]
+    UnsupportedMediaType(String),
+    /// A failure inside the server (never the client's fault).
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl ServeError {
+    /// The HTTP status.
+    pub fn http_status(&self) -> StatusCode {
+        match self {
+            ServeError::InvalidArgument(_) => StatusCode::BAD_REQUEST,
+            ServeError::SessionNotFound(_) => StatusCode::NOT_FOUND,
+            ServeError::Busy(_) => StatusCode::CONFLICT,
+            ServeError::TooManySessions(_) | ServeError::QueueFull(_) => {
+                StatusCode::TOO_MANY_REQUESTS
+            }
+            ServeError::DeadlineExceeded(_) => StatusCode::GATEWAY_TIMEOUT,
+            ServeError::ShuttingDown => StatusCode::SERVICE_UNAVAILABLE,
+            ServeError::PayloadTooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
+            ServeError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            ServeError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+        }
+    }
+
+    /// The gRPC status code.
+    pub fn grpc_code(&self) -> tonic::Code {
+        match self {
+            ServeError::InvalidArgument(_) | ServeError::UnsupportedMediaType(_) => {
+                tonic::Code::InvalidArgument
+            }
+            ServeError::SessionNotFound(_) => tonic::Code::NotFound,
+            ServeError::Busy(_) => tonic::Code::FailedPrecondition,
+            ServeError::TooManySessions(_)
+            | ServeError::QueueFull(_)
+            | ServeError::PayloadTooLarge(_) => tonic::Code::ResourceExhausted,
+            ServeError::DeadlineExceeded(_) => tonic::Code::DeadlineExceeded,
+            ServeError::ShuttingDown => tonic::Code::Unavailable,
+            ServeError::Internal(_) => tonic::Code::Internal,
+        }
+    }
+
+    /// A stable machine-readable name (the gRPC code's name), used in JSON
+    /// error bodies and as the `outcome` label of the request metrics.
+    pub fn code_name(&self) -> &'static str {
+        match self.grpc_code() {
+            tonic::Code::InvalidArgument => "INVALID_ARGUMENT",
+            tonic::Code::NotFound => "NOT_FOUND",
+            tonic::Code::FailedPrecondition => "FAILED_PRECONDITION",
+            tonic::Code::ResourceExhausted => "RESOURCE_EXHAUSTED",
+            tonic::Code::DeadlineExceeded => "DEADLINE_EXCEEDED",
+            tonic::Code::Unavailable => "UNAVAILABLE",
+            _ => "INTERNAL",
+        }
+    }
+
+    /// Seconds a client should wait before retrying, for 429 / 503 answers.
+    pub fn retry_after_secs(&self) -> Option<u64> {
+        match self {
+            ServeError::QueueFull(_) | ServeError::TooManySessions(_) => Some(1),
+            ServeError::ShuttingDown => Some(5),
+            _ => None,
+        }
+    }
+}
+
+impl From<adawam_models::ModelError> for ServeError {
+    fn from(e: adawam_models::ModelError) -> Self {
+        use adawam_models::ModelError as M;
+        match e {
+            M::Observation(_) | M::Text(_) | M::InvalidRequest(_) => {
+                ServeError::InvalidArgument(e.to_string())
+            }
+            other => ServeError::Internal(other.to_string()),
+        }
+    }
+}
+
+impl From<ServeError> for tonic::Status {
+    fn from(e: ServeError) -> Self {
+        let mut status = tonic::Status::new(e.grpc_code(), e.to_string());
+        if let Some(secs) = e.retry_after_secs() {
+            if let Ok(v) = secs.to_string().parse() {
+                status.metadata_mut().insert("retry-after", v);
+            }
+        }
+        status
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_error_maps_consistently() {
+        let cases = [
+            (
+                ServeError::InvalidArgument("x".into()),
+                400,
+                tonic::Code::InvalidArgument,
+            ),
+            (
+                ServeError::SessionNotFound("s".into()),
+                404,
+                tonic::Code::NotFound,
+            ),
+            (
+                ServeError::Busy("s".into()),
+                409,
+                tonic::Code::FailedPrecondition,
+            ),
+            (
+                ServeError::TooManySessions(3),
+                429,
+                tonic::Code::ResourceExhausted,
+            ),
+            (
+                ServeError::QueueFull(3),
+                429,
+                tonic::Code::ResourceExhausted,
+            ),
+            (
+                ServeError::DeadlineExceeded(5),
+                504,
+                tonic::Code::DeadlineExceeded,
+            ),
+            (ServeError::ShuttingDown, 503, tonic::Code::Unavailable),
+            (
+                ServeError::PayloadTooLarge("b".into()),
+                413,
+                tonic::Code::ResourceExhausted,
+            ),
+            (
+                ServeError::UnsupportedMediaType("t".into()),
+                415,
+                tonic::Code::InvalidArgument,
+            ),
+            (ServeError::Internal("i".into()), 500, tonic::Code::Internal),
+        ];
+        for (e, http, grpc) in cases {
+            assert_eq!(e.http_status().as_u16(), http, "{e}");
+            assert_eq!(e.grpc_code(), grpc, "{e}");
+        }
+        assert_eq!(ServeError::QueueFull(1).retry_after_secs(), Some(1));
+        let s: tonic::Status = ServeError::QueueFull(1).into();
+        assert_eq!(
+            s.metadata()
+                .get("retry-after")
+                .and_then(|v| v.to_str().ok()),
+            Some("1")
+        );
+    }
+}

@@ -1,0 +1,955 @@
+//! HTTP front end (axum), for Python simulation evaluators.
+//!
+//! | method and path | what it does |
+//! |---|---|
+//! | `POST /v1/sessions` | create a session; 201 with the session |
+//! | `POST /v1/sessions/{id}/act` | one step; the action chunk |
+//! | `GET /v1/sessions/{id}` | the session's state |
+//! | `POST /v1/sessions/{id}/reset` | a new episode |
+//! | `DELETE /v1/sessions/{id}` | close; 204 |
+//! | `GET /v1/model` | model info |
+//! | `GET /healthz`, `GET /readyz`, `GET /metrics`, `GET /openapi.json` | operations |
+//!
+//! Bodies are JSON (`application/json`) or msgpack with numpy arrays
+//! (`application/msgpack`), chosen by `Content-Type` and answered in the same
+//! form. Errors are `{"error": {"code", "message"}}` with the status of
+//! [`ServeError::http_status`]; 429 and 503 carry `Retry-After`. A request may
+//! carry a deadline in `X-Timeout-Ms`.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use axum::body::Bytes;
+use axum::extract::rejection::BytesRejection;
+use axum::extract::{DefaultBodyLimit, Path, State};
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::Router;
+use base64::engine::general_purpose::STANDARD as B64;
+use base64::Engine;
+use metrics_exporter_prometheus::PrometheusHandle;
+use rmpv::Value;
+use serde::{Deserialize, Serialize};
+use tracing::Instrument;
+use utoipa::{OpenApi, ToSchema};
+
+use crate::core::{millis as ms, ChunkView, CreateSession, PolicyCore, SessionView};
+use crate::error::ServeError;
+use crate::metrics;
+use crate::msgpack_numpy as mpn;
+use crate::observation::{WireImage, WireImageData, WireObservation};
+
+/// Deadline header, in milliseconds from receipt.
+pub const TIMEOUT_HEADER: &str = "x-timeout-ms";
+
+/// Shared state of the HTTP handlers.
+#[derive(Clone)]
+pub struct HttpState {
+    /// The service.
+    pub core: Arc<PolicyCore>,
+    /// Renders `/metrics`.
+    pub prometheus: PrometheusHandle,
+}
+
+/// Body format of a request and its answer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Format {
+    /// `application/json`.
+    Json,
+    /// `application/msgpack`.
+    Msgpack,
+}
+
+impl Format {
+    fn from_headers(h: &HeaderMap) -> Result<Format, ServeError> {
+        let ct = h
+            .get(header::CONTENT_TYPE)
+            .and_then(|v| v.to_str().ok())
+            .unwrap_or("")
+            .to_ascii_lowercase();
+        let mime = ct.split(';').next().unwrap_or("").trim();
+        match mime {
+            "application/json" => Ok(Format::Json),
+            "application/msgpack" | "application/x-msgpack" | "application/vnd.msgpack" => {
+                Ok(Format::Msgpack)
+            }
+            "" => Err(ServeError::UnsupportedMediaType("(none)".into())),
+            other => Err(ServeError::UnsupportedMediaType(other.to_string())),
+        }
+    }
+
+    /// For bodiless requests: msgpack if the client accepts it, else JSON.
+    fn from_accept(h: &HeaderMap) -> Format {
+        let accept = h
+            .get(header::ACCEPT)
+            .and_then(|v| v.to_str().ok())
+            .unwrap_or("");
+        if accept.contains("msgpack") {
+            Format::Msgpack
+        } else {
+            Format::Json
+        }
+    }
+
+    fn content_type(self) -> &'static str {
+        match self {
+            Format::Json => "application/json",
+            Format::Msgpack => "application/msgpack",
+        }
+    }
+}
+
+/// `POST /v1/sessions` body.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CreateSessionBody {
+    /// Task instruction.
+    pub task: String,
+    /// `adaptive` (default), `always_visual`, `action_only`, `no_text_reasoning`,
+    /// `no_visual_reasoning` or `forced:tr=0|1,vr=0|1`.
+    #[serde(default)]
+    pub mode: Option<String>,
+    /// Episode seed (default 0).
+    #[serde(default)]
+    pub seed: u64,
+    /// Return dreamed foresight frames as PNG when `<VR>` fires.
+    #[serde(default)]
+    pub return_dreams: bool,
+}
+
+/// A session.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct SessionBody {
+    session_id: String,
+    task: String,
+    subtask: String,
+    step: u64,
+    seed: u64,
+    mode: String,
+    return_dreams: bool,
+    history_frames: usize,
+    idle_seconds: f64,
+}
+
+impl From<SessionView> for SessionBody {
+    fn from(v: SessionView) -> Self {
+        SessionBody {
+            session_id: v.session_id,
+            task: v.task,
+            subtask: v.subtask,
+            step: v.step,
+            seed: v.seed,
+            mode: v.mode.to_string(),
+            return_dreams: v.return_dreams,
+            history_frames: v.history_frames,
+            idle_seconds: v.idle_seconds,
+        }
+    }
+}
+
+/// A camera image in JSON: a base64 PNG/JPEG string, `{"encoded": base64}`,
+/// or raw uint8 HWC pixels `{"shape": [h, w, c], "data": [..] | base64}`.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(untagged)]
+pub enum JsonImage {
+    /// Base64 of a PNG or JPEG file.
+    Base64(String),
+    /// Base64 of a PNG or JPEG file.
+    Encoded {
+        /// The file, base64.
+        encoded: String,
+    },
+    /// Raw pixels.
+    Raw {
+        /// `[height, width, channels]`.
+        shape: Vec<usize>,
+        /// Bytes, as a list of 0-255 or a base64 string.
+        data: RawData,
+    },
+}
+
+/// Raw pixel bytes in JSON.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(untagged)]
+pub enum RawData {
+    /// A list of 0-255 values.
+    List(Vec<u8>),
+    /// Base64 of the bytes.
+    Base64(String),
+}
+
+/// `POST /v1/sessions/{id}/act` body (JSON form).
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ActBody {
+    /// Camera name to image.
+    pub images: BTreeMap<String, JsonImage>,
+    /// Proprio state.
+    pub state: Vec<f32>,
+    /// Echoed back.
+    #[serde(default)]
+    pub client_timestamp: Option<f64>,
+}
+
+/// The router's decision for a chunk.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct RouterBody {
+    text_prob: f32,
+    visual_prob: f32,
+    text: bool,
+    visual: bool,
+}
+
+/// Per-module compute, milliseconds.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ComputeBody {
+    encoder: f64,
+    router: f64,
+    text_reasoner: f64,
+    video_dit: f64,
+    action_dit: f64,
+}
+
+/// A dream frame.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct DreamBody {
+    future: usize,
+    camera: String,
+    /// PNG, base64.
+    png: String,
+}
+
+/// An action chunk (JSON form; the msgpack form carries `actions` as a
+/// float32 ndarray and `png` as bytes).
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ChunkBody {
+    session_id: String,
+    step: u64,
+    horizon: usize,
+    action_dim: usize,
+    /// `horizon` rows of `action_dim` values.
+    actions: Vec<Vec<f32>>,
+    router: RouterBody,
+    subtask: String,
+    queue_ms: f64,
+    compute_ms: ComputeBody,
+    dreams: Vec<DreamBody>,
+    client_timestamp: Option<f64>,
+}
+
+impl From<ChunkView> for ChunkBody {
+    fn from(c: ChunkView) -> Self {
+        ChunkBody {
+            actions: c
+                .actions
+                .chunks(c.action_dim.max(1))
+                .map(|r| r.to_vec())
+                .collect(),
+            session_id: c.session_id,
+            step: c.step,
+            horizon: c.horizon,
+            action_dim: c.action_dim,
+            router: RouterBody {
+                text_prob: c.router.text_prob,
+                visual_prob: c.router.visual_prob,
+                text: c.router.text,
+                visual: c.router.visual,
+            },
+            subtask: c.subtask,
+            queue_ms: ms(c.queue),
+            compute_ms: ComputeBody {
+                encoder: ms(c.compute.encoder),
+                router: ms(c.compute.router),
+                text_reasoner: ms(c.compute.text_reasoner),
+                video_dit: ms(c.compute.video_dit),
+                action_dit: ms(c.compute.action_dit),
+            },
+            dreams: c
+                .dreams
+                .into_iter()
+                .map(|d| DreamBody {
+                    future: d.future,
+                    camera: d.camera,
+                    png: B64.encode(d.png),
+                })
+                .collect(),
+            client_timestamp: c.client_timestamp,
+        }
+    }
+}
+
+/// Model info.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ModelBody {
+    name: String,
+    version: String,
+    origin: String,
+    cameras: Vec<String>,
+    image_height: usize,
+    image_width: usize,
+    state_dim: usize,
+    action_dim: usize,
+    chunk_len: usize,
+    parameters: u64,
+    device: String,
+    dtype: String,
+    /// The full config.json.
+    #[schema(value_type = Object)]
+    config: serde_json::Value,
+}
+
+/// An error.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ErrorBody {
+    error: ErrorDetail,
+}
+
+/// Error code and message.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ErrorDetail {
+    /// gRPC-style code name, e.g. `INVALID_ARGUMENT`.
+    code: String,
+    /// What is wrong, naming the field.
+    message: String,
+}
+
+/// An answer in the request's format.
+struct Reply {
+    status: StatusCode,
+    format: Format,
+    json: serde_json::Value,
+    msgpack: Option<Value>,
+    retry_after: Option<u64>,
+}
+
+impl IntoResponse for Reply {
+    fn into_response(self) -> Response {
+        let body = match self.format {
+            Format::Json => serde_json::to_vec(&self.json).unwrap_or_default(),
+            Format::Msgpack => {
+                mpn::to_bytes(&self.msgpack.unwrap_or_else(|| json_to_msgpack(&self.json)))
+            }
+        };
+        let mut r = (self.status, body).into_response();
+        r.headers_mut().insert(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static(self.format.content_type()),
+        );
+        if let Some(s) = self.retry_after {
+            if let Ok(v) = HeaderValue::from_str(&s.to_string()) {
+                r.headers_mut().insert(header::RETRY_AFTER, v);
+            }
+        }
+        r
+    }
+}
+
+fn ok<T: Serialize>(status: StatusCode, format: Format, body: T) -> Reply {
+    Reply {
+        status,
+        format,
+        json: serde_json::to_value(body).unwrap_or_default(),
+        msgpack: None,
+        retry_after: None,
+    }
+}
+
+fn err(format: Format, e: &ServeError) -> Reply {
+    Reply {
+        status: e.http_status(),
+        format,
+        json: serde_json::json!({"error": {"code": e.code_name(), "message": e.to_string()}}),
+        msgpack: None,
+        retry_after: e.retry_after_secs(),
+    }
+}
+
+/// Plain msgpack of a JSON value (str keys, no arrays special-cased).
+fn json_to_msgpack(v: &serde_json::Value) -> Value {
+    use serde_json::Value as J;
+    match v {
+        J::Null => Value::Nil,
+        J::Bool(b) => Value::Boolean(*b),
+        J::Number(n) => {
+            if let Some(u) = n.as_u64() {
+                Value::from(u)
+            } else if let Some(i) = n.as_i64() {
+                Value::from(i)
+            } else {
+                Value::from(n.as_f64().unwrap_or(f64::NAN))
+            }
+        }
+        J::String(s) => Value::from(s.as_str()),
+        J::Array(a) => Value::Array(a.iter().map(json_to_msgpack).collect()),
+        J::Object(o) => Value::Map(
+            o.iter()
+                .map(|(k, v)| (Value::from(k.as_str()), json_to_msgpack(v)))
+                .collect(),
+        ),
+    }
+}
+
+/// msgpack to JSON, for bodies that hold no arrays (e.g. create-session).
+fn msgpack_to_json(v: &Value) -> Result<serde_json::Value, ServeError> {
+    use serde_json::Value as J;
+    Ok(match v {
+        Value::Nil => J::Null,
+        Value::Boolean(b) => J::Bool(*b),
+        Value::Integer(i) => match (i.as_u64(), i.as_i64()) {
+            (Some(u), _) => J::from(u),
+            (_, Some(s)) => J::from(s),
+            _ => J::Null,
+        },
+        Value::F32(f) => J::from(f64::from(*f)),
+        Value::F64(f) => J::from(*f),
+        Value::String(s) => J::String(s.as_str().unwrap_or("").to_string()),
+        Value::Binary(b) => J::String(String::from_utf8_lossy(b).into_owned()),
+        Value::Array(a) => J::Array(a.iter().map(msgpack_to_json).collect::<Result<_, _>>()?),
+        Value::Map(m) => {
+            let mut o = serde_json::Map::new();
+            for (k, v) in m {
+                let key = match k {
+                    Value::String(s) => s.as_str().unwrap_or("").to_string(),
+                    Value::Binary(b) => String::from_utf8_lossy(b).into_owned(),
+                    _ => {
+                        return Err(ServeError::InvalidArgument(
+                            "msgpack map keys must be strings".into(),
+                        ))
+                    }
+                };
+                o.insert(key, msgpack_to_json(v)?);
+            }
+            J::Object(o)
+        }
+        Value::Ext(..) => {
+            return Err(ServeError::InvalidArgument(
+                "msgpack extension types are not accepted".into(),
+            ))
+        }
+    })
+}
+
+fn body_bytes(body: Result<Bytes, BytesRejection>) -> Result<Bytes, ServeError> {
+    body.map_err(|rej| {
+        if rej.status() == StatusCode::PAYLOAD_TOO_LARGE {
+            ServeError::PayloadTooLarge(rej.body_text())
+        } else {
+            ServeError::InvalidArgument(format!(
+                "cannot read the request body: {}",
+                rej.body_text()
+            ))
+        }
+    })
+}
+
+fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, ServeError> {
+    let de = &mut serde_json::Deserializer::from_slice(bytes);
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let path = e.path().to_string();
+        if path == "." {
+            ServeError::InvalidArgument(format!("malformed JSON body: {}", e.inner()))
+        } else {
+            ServeError::InvalidArgument(format!("{path}: {}", e.inner()))
+        }
+    })
+}
+
+fn decode_b64(field: &str, s: &str) -> Result<Vec<u8>, ServeError> {
+    B64.decode(s.as_bytes())
+        .map_err(|e| ServeError::InvalidArgument(format!("{field}: not valid base64: {e}")))
+}
+
+fn raw_image(camera: &str, shape: &[usize], data: Vec<u8>) -> Result<WireImageData, ServeError> {
+    match shape {
+        [h, w, c] => Ok(WireImageData::Raw {
+            height: *h,
+            width: *w,
+            channels: *c,
+            data,
+        }),
+        _ => Err(ServeError::InvalidArgument(format!(
+            "images.{camera}.shape: expected [height, width, channels], got {shape:?}"
+        ))),
+    }
+}
+
+fn act_from_json(bytes: &[u8]) -> Result<WireObservation, ServeError> {
+    let body: ActBody = parse_json(bytes)?;
+    let mut images = Vec::with_capacity(body.images.len());
+    for (camera, img) in body.images {
+        let field = format!("images.{camera}");
+        let data = match img {
+            JsonImage::Base64(s) | JsonImage::Encoded { encoded: s } => {
+                WireImageData::Encoded(decode_b64(&field, &s)?)
+            }
+            JsonImage::Raw { shape, data } => {
+                let bytes = match data {
+                    RawData::List(v) => v,
+                    RawData::Base64(s) => decode_b64(&format!("{field}.data"), &s)?,
+                };
+                raw_image(&camera, &shape, bytes)?
+            }
+        };
+        images.push(WireImage { camera, data });
+    }
+    Ok(WireObservation {
+        images,
+        state: body.state,
+        client_timestamp: body.client_timestamp,
+    })
+}
+
+fn bad(msg: String) -> ServeError {
+    ServeError::InvalidArgument(msg)
+}
+
+fn numbers(field: &str, v: &Value) -> Result<Vec<f32>, ServeError> {
+    if mpn::is_ndarray(v) {
+        let a = mpn::decode(field, v).map_err(|e| bad(e.0))?;
+        if a.shape.len() != 1 {
+            return Err(bad(format!(
+                "{field}: expected a 1-D array, got shape {:?}",
+                a.shape
+            )));
+        }
+        return a.to_f32(field).map_err(|e| bad(e.0));
+    }
+    match v {
+        Value::Array(a) => a
+            .iter()
+            .enumerate()
+            .map(|(i, x)| match x {
+                Value::F32(f) => Ok(*f),
+                Value::F64(f) => Ok(*f as f32),
+                Value::Integer(n) => Ok(n.as_f64().unwrap_or(f64::NAN) as f32),
+                _ => Err(bad(format!("{field}[{i}]: expected a number"))),
+            })
+            .collect(),
+        _ => Err(bad(format!(
+            "{field}: expected a numpy array or a list of numbers"
+        ))),
+    }
+}
+
+fn act_from_msgpack(bytes: &[u8]) -> Result<WireObservation, ServeError> {
+    let v = mpn::from_bytes(bytes).map_err(|e| bad(e.0))?;
+    let map = v
+        .as_map()
+        .ok_or_else(|| bad("body: expected a msgpack map".into()))?;
+    for (k, _) in map {
+        let name = k.as_str().unwrap_or("");
+        if !["images", "state", "client_timestamp"].contains(&name) {
+            return Err(bad(format!("body: unknown field `{name}`")));
+        }
+    }
+    let images_v = mpn::get(map, "images").ok_or_else(|| bad("images: missing field".into()))?;
+    let images_m = images_v
+        .as_map()
+        .ok_or_else(|| bad("images: expected a map of camera to image".into()))?;
+    let mut images = Vec::with_capacity(images_m.len());
+    for (k, img) in images_m {
+        let camera = k
+            .as_str()
+            .ok_or_else(|| bad("images: camera names must be strings".into()))?
+            .to_string();
+        let field = format!("images.{camera}");
+        let data = match img {
+            Value::Binary(b) => WireImageData::Encoded(b.clone()),
+            v if mpn::is_ndarray(v) => {
+                let a = mpn::decode(&field, v).map_err(|e| bad(e.0))?;
+                let shape = a.shape.clone();
+                raw_image(&camera, &shape, a.into_u8(&field).map_err(|e| bad(e.0))?)?
+            }
+            _ => {
+                return Err(bad(format!(
+                    "{field}: expected PNG/JPEG bytes or a uint8 numpy array"
+                )))
+            }
+        };
+        images.push(WireImage { camera, data });
+    }
+    let state = numbers(
+        "state",
+        mpn::get(map, "state").ok_or_else(|| bad("state: missing field".into()))?,
+    )?;
+    let client_timestamp = match mpn::get(map, "client_timestamp") {
+        None | Some(Value::Nil) => None,
+        Some(v) => Some(
+            v.as_f64()
+                .ok_or_else(|| bad("client_timestamp: expected a number".into()))?,
+        ),
+    };
+    Ok(WireObservation {
+        images,
+        state,
+        client_timestamp,
+    })
+}
+
+fn chunk_msgpack(c: &ChunkBody, raw: &ChunkView) -> Value {
+    let mut json = serde_json::to_value(c).unwrap_or_default();
+    if let Some(o) = json.as_object_mut() {
+        o.remove("actions");
+        o.remove("dreams");
+    }
+    let mut v = json_to_msgpack(&json);
+    if let Value::Map(m) = &mut v {
+        m.push((
+            Value::from("actions"),
+            mpn::encode_f32(&[raw.horizon, raw.action_dim], &raw.actions),
+        ));
+        let dreams = raw
+            .dreams
+            .iter()
+            .map(|d| {
+                Value::Map(vec![
+                    (Value::from("future"), Value::from(d.future as u64)),
+                    (Value::from("camera"), Value::from(d.camera.as_str())),
+                    (Value::from("png"), Value::Binary(d.png.clone())),
+                ])
+            })
+            .collect();
+        m.push((Value::from("dreams"), Value::Array(dreams)));
+    }
+    v
+}
+
+fn deadline(h: &HeaderMap) -> Result<Option<Instant>, ServeError> {
+    match h.get(TIMEOUT_HEADER) {
+        None => Ok(None),
+        Some(v) => {
+            let ms: u64 = v
+                .to_str()
+                .ok()
+                .and_then(|s| s.trim().parse().ok())
+                .ok_or_else(|| {
+                    bad(format!(
+                        "{TIMEOUT_HEADER}: expected milliseconds as an integer"
+                    ))
+                })?;
+            Ok(Some(Instant::now() + Duration::from_millis(ms)))
+        }
+    }
+}
+
+async fn observed(method: &'static str, f: impl std::future::Future<Output = Reply>) -> Reply {
+    let start = Instant::now();
+    let r = f.await;
+    let outcome = if r.status.is_success() {
+        "OK"
+    } else {
+        r.json
+            .pointer("/error/code")
+            .and_then(|c| c.as_str())
+            .map(code_static)
+            .unwrap_or("INTERNAL")
+    };
+    metrics::request("http", method, outcome, start.elapsed().as_secs_f64());
+    r
+}
+
+fn code_static(c: &str) -> &'static str {
+    match c {
+        "INVALID_ARGUMENT" => "INVALID_ARGUMENT",
+        "NOT_FOUND" => "NOT_FOUND",
+        "FAILED_PRECONDITION" => "FAILED_PRECONDITION",
+        "RESOURCE_EXHAUSTED" => "RESOURCE_EXHAUSTED",
+        "DEADLINE_EXCEEDED" => "DEADLINE_EXCEEDED",
+        "UNAVAILABLE" => "UNAVAILABLE",
+        _ => "INTERNAL",
+    }
+}
+
+/// Create a session.
+#[utoipa::path(post, path = "/v1/sessions", request_body(content = CreateSessionBody, content_type = "application/json"),
+    responses((status = 201, body = SessionBody), (status = 400, body = ErrorBody), (status = 415, body = ErrorBody), (status = 429, body = ErrorBody)))]
+async fn create_session(
+    State(st): State<HttpState>,
+    headers: HeaderMap,
+    body: Result<Bytes, BytesRejection>,
+) -> Reply {
+    observed("CreateSession", async {
+        let format = match Format::from_headers(&headers) {
+            Ok(f) => f,
+            Err(e) => return err(Format::Json, &e),
+        };
+        let r = async {
+            let bytes = body_bytes(body)?;
+            let req: CreateSessionBody = match format {
+                Format::Json => parse_json(&bytes)?,
+                Format::Msgpack => {
+                    let v = mpn::from_bytes(&bytes).map_err(|e| bad(e.0))?;
+                    let j = msgpack_to_json(&v)?;
+                    parse_json(&serde_json::to_vec(&j).unwrap_or_default())?
+                }
+            };
+            let mode = match req.mode.as_deref() {
+                None | Some("") => adawam_models::ReasoningMode::Adaptive,
+                Some(m) => m.parse().map_err(bad)?,
+            };
+            st.core
+                .create_session(CreateSession {
+                    task: req.task,
+                    mode,
+                    seed: req.seed,
+                    return_dreams: req.return_dreams,
+                })
+                .await
+        }
+        .await;
+        match r {
+            Ok(v) => ok(StatusCode::CREATED, format, SessionBody::from(v)),
+            Err(e) => err(format, &e),
+        }
+    })
+    .await
+}
+
+/// One step.
+#[utoipa::path(post, path = "/v1/sessions/{id}/act",
+    params(("id" = String, Path, description = "session id"), ("x-timeout-ms" = Option<u64>, Header, description = "deadline in ms")),
+    request_body(content = ActBody, content_type = "application/json"),
+    responses((status = 200, body = ChunkBody), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody),
+              (status = 409, body = ErrorBody), (status = 413, body = ErrorBody), (status = 415, body = ErrorBody),
+              (status = 429, body = ErrorBody), (status = 503, body = ErrorBody), (status = 504, body = ErrorBody)))]
+async fn act(
+    State(st): State<HttpState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    body: Result<Bytes, BytesRejection>,
+) -> Reply {
+    let span = tracing::info_span!("act", api = "http", session_id = %id);
+    observed("Act", async {
+        let format = match Format::from_headers(&headers) {
+            Ok(f) => f,
+            Err(e) => return err(Format::Json, &e),
+        };
+        let r = async {
+            let deadline = deadline(&headers)?;
+            let bytes = body_bytes(body)?;
+            let obs = match format {
+                Format::Json => act_from_json(&bytes)?,
+                Format::Msgpack => act_from_msgpack(&bytes)?,
+            };
+            st.core.act(&id, obs, deadline).await
+        }
+        .await;
+        match r {
+            Ok(c) => {
+                let msgpack = (format == Format::Msgpack).then(|| c.clone());
+                let body = ChunkBody::from(c);
+                let mut reply = ok(StatusCode::OK, format, &body);
+                if let Some(raw) = msgpack {
+                    reply.msgpack = Some(chunk_msgpack(&body, &raw));
+                }
+                reply
+            }
+            Err(e) => err(format, &e),
+        }
+    })
+    .instrument(span)
+    .await
+}
+
+/// The session's state.
+#[utoipa::path(get, path = "/v1/sessions/{id}", params(("id" = String, Path, description = "session id")),
+    responses((status = 200, body = SessionBody), (status = 404, body = ErrorBody)))]
+async fn get_session(
+    State(st): State<HttpState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+) -> Reply {
+    let format = Format::from_accept(&headers);
+    observed("GetSession", async {
+        match st.core.get_session(&id) {
+            Ok(v) => ok(StatusCode::OK, format, SessionBody::from(v)),
+            Err(e) => err(format, &e),
+        }
+    })
+    .await
+}
+
+/// A new episode in the same session.
+#[utoipa::path(post, path = "/v1/sessions/{id}/reset", params(("id" = String, Path, description = "session id")),
+    responses((status = 200, body = SessionBody), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
+async fn reset_session(
+    State(st): State<HttpState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+) -> Reply {
+    let format = Format::from_accept(&headers);
+    observed("ResetSession", async {
+        match st.core.reset_session(&id) {
+            Ok(v) => ok(StatusCode::OK, format, SessionBody::from(v)),
+            Err(e) => err(format, &e),
+        }
+    })
+    .await
+}
+
+/// Close a session.
+#[utoipa::path(delete, path = "/v1/sessions/{id}", params(("id" = String, Path, description = "session id")),
+    responses((status = 204), (status = 404, body = ErrorBody)))]
+async fn close_session(
+    State(st): State<HttpState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+) -> Response {
+    let format = Format::from_accept(&headers);
+    let start = Instant::now();
+    let r = match st.core.close_session(&id) {
+        Ok(()) => {
+            metrics::request("http", "CloseSession", "OK", start.elapsed().as_secs_f64());
+            return StatusCode::NO_CONTENT.into_response();
+        }
+        Err(e) => e,
+    };
+    metrics::request(
+        "http",
+        "CloseSession",
+        r.code_name(),
+        start.elapsed().as_secs_f64(),
+    );
+    err(format, &r).into_response()
+}
+
+/// Model info.
+#[utoipa::path(get, path = "/v1/model", responses((status = 200, body = ModelBody)))]
+async fn model(State(st): State<HttpState>, headers: HeaderMap) -> Reply {
+    let i = st.core.model_info();
+    let c = &i.config;
+    ok(
+        StatusCode::OK,
+        Format::from_accept(&headers),
+        ModelBody {
+            name: c.name.clone(),
+            version: i.version.clone(),
+            origin: i.origin.clone(),
+            cameras: c.observation.cameras.clone(),
+            image_height: c.observation.image_height,
+            image_width: c.observation.image_width,
+            state_dim: c.observation.state_dim,
+            action_dim: c.action.action_dim,
+            chunk_len: c.action.chunk_len,
+            parameters: i.parameters,
+            device: i.device.clone(),
+            dtype: i.dtype.clone(),
+            config: serde_json::to_value(c).unwrap_or_default(),
+        },
+    )
+}
+
+/// Liveness: the process is up.
+#[utoipa::path(get, path = "/healthz", responses((status = 200, description = "alive")))]
+async fn healthz() -> &'static str {
+    "OK\n"
+}
+
+/// Readiness: the model is loaded and warmed up, and the server is not draining.
+#[utoipa::path(get, path = "/readyz", responses((status = 200, description = "ready"), (status = 503, description = "not ready")))]
+async fn readyz(State(st): State<HttpState>) -> (StatusCode, &'static str) {
+    if st.core.is_ready() {
+        (StatusCode::OK, "ready\n")
+    } else {
+        (StatusCode::SERVICE_UNAVAILABLE, "not ready\n")
+    }
+}
+
+/// Prometheus metrics.
+#[utoipa::path(get, path = "/metrics", responses((status = 200, description = "Prometheus text format")))]
+async fn metrics_text(State(st): State<HttpState>) -> Response {
+    metrics::record_gauges(&st.core);
+    let mut r = st.prometheus.render().into_response();
+    r.headers_mut().insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("text/plain; version=0.0.4"),
+    );
+    r
+}
+
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "AdaWAM Serve HTTP API",
+        description = "Adaptive multimodal reasoning policy server. Bodies may also be application/msgpack with numpy arrays (msgpack-numpy)."
+    ),
+    paths(
+        create_session,
+        act,
+        get_session,
+        reset_session,
+        close_session,
+        model,
+        healthz,
+        readyz,
+        metrics_text
+    ),
+    components(schemas(
+        CreateSessionBody,
+        SessionBody,
+        ActBody,
+        JsonImage,
+        RawData,
+        ChunkBody,
+        RouterBody,
+        ComputeBody,
+        DreamBody,
+        ModelBody,
+        ErrorBody,
+        ErrorDetail
+    ))
+)]
+struct ApiDoc;
+
+/// The OpenAPI document.
+pub fn openapi() -> utoipa::openapi::OpenApi {
+    ApiDoc::openapi()
+}
+
+async fn openapi_json() -> Response {
+    let mut r = serde_json::to_string_pretty(&openapi())
+        .unwrap_or_default()
+        .into_response();
+    r.headers_mut().insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("application/json"),
+    );
+    r
+}
+
+async fn not_found() -> Reply {
+    err(
+        Format::Json,
+        &ServeError::InvalidArgument("no such route; see /openapi.json".into()),
+    )
+    .with_status(StatusCode::NOT_FOUND)
+}
+
+impl Reply {
+    fn with_status(mut self, s: StatusCode) -> Self {
+        self.status = s;
+        if let Some(code) = self.json.pointer_mut("/error/code") {
+            *code = serde_json::Value::from("NOT_FOUND");
+        }
+        self
+    }
+}
+
+/// The router with every route, and the body limit.
+pub fn router(state: HttpState, max_body_bytes: usize) -> Router {
+    Router::new()
+        .route("/v1/sessions", post(create_session))
+        .route("/v1/sessions/{id}", get(get_session).delete(close_session))
+        .route("/v1/sessions/{id}/act", post(act))
+        .route("/v1/sessions/{id}/reset", post(reset_session))
+        .route("/v1/model", get(model))
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics_text))
+        .route("/openapi.json", get(openapi_json))
+        .fallback(not_found)
+        .layer(DefaultBodyLimit::max(max_body_bytes))
+        .with_state(state)
+}

@@ -1,0 +1,32 @@
+//! # adawam-server: AdaWAM Serve
+//!
+//! The serving layer: I/O, sessions and scheduling around the model runtime
+//! of `adawam-models`. No tensor math lives here beyond moving tensors.
+//!
+//! ## Layout, in the order a request flows
+//!
+//! | module | role |
+//! |---|---|
+//! | [`grpc`], [`http`] | the front ends: `adawam.v1.PolicyService` (tonic, with health and reflection) and the HTTP API (axum, JSON or msgpack) |
+//! | [`msgpack_numpy`], [`observation`] | wire decoding: numpy arrays in msgpack, PNG/JPEG/raw images, resizing |
+//! | [`core`] | the API-agnostic service both front ends call: one code path |
+//! | [`session`] | per-session state in a dashmap, one step in flight per session, TTL, limits |
+//! | [`scheduler`] | the executor thread that owns the model: bounded queue, cross-session batching, staged visual reasoning |
+//! | [`metrics`] | Prometheus names and recording |
+//! | [`error`] | [`error::ServeError`] and its HTTP / gRPC mapping |
+//! | [`config`], [`serve`] | command-line flags (also `ADAWAM_*` env vars), start-up, warm-up, graceful shutdown |
+//!
+//! The model runs on one thread ([`scheduler::Scheduler`]); API handlers run
+//! on tokio and talk to it through a bounded channel and one-shot replies.
+
+pub mod config;
+pub mod core;
+pub mod error;
+pub mod grpc;
+pub mod http;
+pub mod metrics;
+pub mod msgpack_numpy;
+pub mod observation;
+pub mod scheduler;
+pub mod serve;
+pub mod session;

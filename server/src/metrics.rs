@@ -1,0 +1,100 @@
+//! Prometheus metrics. Every name is prefixed `adawam_`; they are recorded
+//! once per request or per batched module call, never inside the tensor math.
+//!
+//! | name | type | labels |
+//! |---|---|---|
+//! | `adawam_requests_total` | counter | `api` (grpc, http), `method`, `outcome` (OK or the gRPC code name) |
+//! | `adawam_request_duration_seconds` | histogram | `api`, `method` |
+//! | `adawam_queue_seconds` | histogram | |
+//! | `adawam_module_seconds` | histogram, one sample per batched call | `module` (encoder, router, text_reasoner, video_dit, action_dit) |
+//! | `adawam_module_samples_total` | counter of rows processed | `module` |
+//! | `adawam_batch_size` | histogram | `stage` (perceive, imagine, act) |
+//! | `adawam_router_fires_total` | counter | `bit` (text, visual) |
+//! | `adawam_chunks_total` | counter | |
+//! | `adawam_active_sessions` | gauge | |
+//! | `adawam_queue_depth` | gauge | |
+//! | `adawam_ready` | gauge (1 when serving) | |
+
+use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
+
+/// Requests, by API, method and outcome.
+pub const REQUESTS: &str = "adawam_requests_total";
+/// End-to-end request latency.
+pub const REQUEST_DURATION: &str = "adawam_request_duration_seconds";
+/// Time from admission to the start of a request's first stage.
+pub const QUEUE_SECONDS: &str = "adawam_queue_seconds";
+/// Compute time per batched module call.
+pub const MODULE_SECONDS: &str = "adawam_module_seconds";
+/// Rows processed per module.
+pub const MODULE_SAMPLES: &str = "adawam_module_samples_total";
+/// Rows per stage call.
+pub const BATCH_SIZE: &str = "adawam_batch_size";
+/// `<TR>` / `<VR>` fires.
+pub const ROUTER_FIRES: &str = "adawam_router_fires_total";
+/// Chunks produced.
+pub const CHUNKS: &str = "adawam_chunks_total";
+/// Sessions held.
+pub const ACTIVE_SESSIONS: &str = "adawam_active_sessions";
+/// Requests waiting in the scheduler queue.
+pub const QUEUE_DEPTH: &str = "adawam_queue_depth";
+/// 1 when ready.
+pub const READY: &str = "adawam_ready";
+
+const SECONDS_BUCKETS: &[f64] = &[
+    0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5,
+    5.0, 10.0,
+];
+const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0];
+
+/// Installs the global Prometheus recorder and describes every metric.
+pub fn install() -> Result<PrometheusHandle, metrics_exporter_prometheus::BuildError> {
+    let handle = PrometheusBuilder::new()
+        .set_buckets_for_metric(Matcher::Suffix("_seconds".into()), SECONDS_BUCKETS)?
+        .set_buckets_for_metric(Matcher::Full(BATCH_SIZE.into()), BATCH_BUCKETS)?
+        .install_recorder()?;
+    describe();
+    Ok(handle)
+}
+
+fn describe() {
+    use metrics::{describe_counter, describe_gauge, describe_histogram, Unit};
+    describe_counter!(REQUESTS, "Requests by API, method and outcome.");
+    describe_histogram!(
+        REQUEST_DURATION,
+        Unit::Seconds,
+        "End-to-end request latency."
+    );
+    describe_histogram!(
+        QUEUE_SECONDS,
+        Unit::Seconds,
+        "Time from admission to the first stage."
+    );
+    describe_histogram!(
+        MODULE_SECONDS,
+        Unit::Seconds,
+        "Compute time per batched module call."
+    );
+    describe_counter!(MODULE_SAMPLES, "Rows processed per module.");
+    describe_histogram!(BATCH_SIZE, "Rows per stage call (perceive, imagine, act).");
+    describe_counter!(ROUTER_FIRES, "Chunks whose <TR> or <VR> fired.");
+    describe_counter!(CHUNKS, "Action chunks produced.");
+    describe_gauge!(ACTIVE_SESSIONS, "Sessions held.");
+    describe_gauge!(QUEUE_DEPTH, "Requests waiting in the scheduler queue.");
+    describe_gauge!(
+        READY,
+        "1 when the model is loaded, warmed up and not draining."
+    );
+}
+
+/// Records one finished request.
+pub fn request(api: &'static str, method: &'static str, outcome: &'static str, seconds: f64) {
+    metrics::counter!(REQUESTS, "api" => api, "method" => method, "outcome" => outcome)
+        .increment(1);
+    metrics::histogram!(REQUEST_DURATION, "api" => api, "method" => method).record(seconds);
+}
+
+/// Sets the gauges that are read off the core (sessions, queue depth).
+pub fn record_gauges(core: &crate::core::PolicyCore) {
+    metrics::gauge!(ACTIVE_SESSIONS).set(core.sessions().len() as f64);
+    metrics::gauge!(QUEUE_DEPTH).set(core.queue_depth() as f64);
+}

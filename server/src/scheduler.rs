@@ -1,0 +1,490 @@
+//! The scheduler: one executor thread owns the model; requests from every
+//! session meet in one bounded queue and are batched.
+//!
+//! ## Policy
+//!
+//! The executor loops over two kinds of work:
+//!
+//! 1. **Stage 1 + action** (the fast path). It takes up to `max_batch` steps
+//!    from the queue, waiting at most `max_wait` after the first one, and runs
+//!    [`AdaWam::perceive`] on them together (visual encoder, router, text
+//!    reasoner for the `<TR>` rows). The rows whose `<VR>` did not fire go
+//!    straight to [`AdaWam::act`] and are answered; they never wait for a
+//!    VideoDiT pass. The `<VR>` rows join the *visual queue*.
+//! 2. **Visual reasoning.** The visual queue is run as one batch —
+//!    [`AdaWam::imagine`] then [`AdaWam::act`] with foresight — when no new
+//!    request is waiting, when it holds `max_batch` rows, or when its oldest
+//!    row has waited `video_max_wait`. So `<VR>` rows from several stage-1
+//!    batches share one VideoDiT call, action-only rows get priority, and the
+//!    bound keeps visual rows from starving under load.
+//!
+//! Admission is `try_send` on the bounded queue: past `queue_capacity` a
+//! request gets [`ServeError::QueueFull`] at once. A request whose deadline
+//! has passed, or whose client went away (its reply channel is closed), is
+//! dropped before each stage instead of being computed.
+
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use adawam_models::{
+    AdaWam, EpisodeState, Foresight, Perception, PreparedObservation, ReasoningMode, StepOutput,
+    StepRequest,
+};
+use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, TrySendError};
+use tokio::sync::oneshot;
+
+use crate::error::ServeError;
+use crate::metrics as m;
+
+/// Batching limits.
+#[derive(Debug, Clone, Copy)]
+pub struct SchedulerConfig {
+    /// Most rows per stage call.
+    pub max_batch: usize,
+    /// Longest wait for more requests after the first one of a batch.
+    pub max_wait: Duration,
+    /// Requests that may wait in the queue.
+    pub queue_capacity: usize,
+    /// Longest a `<VR>` row waits for its VideoDiT batch while new requests keep arriving.
+    pub video_max_wait: Duration,
+}
+
+/// A finished step.
+#[derive(Debug)]
+pub struct StepResult {
+    /// The chunk and the next episode state.
+    pub output: StepOutput,
+    /// Time from admission to the start of the first stage.
+    pub queue: Duration,
+}
+
+struct StepJob {
+    episode: EpisodeState,
+    observation: PreparedObservation,
+    mode: ReasoningMode,
+    return_dreams: bool,
+    deadline: Option<Instant>,
+    admitted: Instant,
+    reply: oneshot::Sender<Result<StepResult, ServeError>>,
+    span: tracing::Span,
+}
+
+/// A stage-1 row waiting for visual reasoning.
+struct VisualRow {
+    perception: Perception,
+    job: StepMeta,
+}
+
+/// What a job needs after stage 1.
+struct StepMeta {
+    deadline: Option<Instant>,
+    admitted: Instant,
+    queue: Duration,
+    reply: oneshot::Sender<Result<StepResult, ServeError>>,
+    span: tracing::Span,
+}
+
+impl StepMeta {
+    /// Ok if the job should still be computed; otherwise answers it (deadline) or drops it (client gone).
+    fn still_wanted(self) -> Option<Self> {
+        if self.reply.is_closed() {
+            return None;
+        }
+        if let Some(d) = self.deadline {
+            if Instant::now() >= d {
+                let ms = self.admitted.elapsed().as_millis() as u64;
+                let _ = self.reply.send(Err(ServeError::DeadlineExceeded(ms)));
+                return None;
+            }
+        }
+        Some(self)
+    }
+}
+
+enum Job {
+    Step(Box<StepJob>),
+    NewEpisode {
+        task: String,
+        seed: u64,
+        reply: oneshot::Sender<Result<EpisodeState, ServeError>>,
+    },
+    /// Finish what is queued, then exit.
+    Shutdown,
+}
+
+/// The handle that API threads use; cheap to share.
+#[derive(Debug)]
+pub struct Scheduler {
+    tx: Sender<Job>,
+    depth: Arc<AtomicUsize>,
+    capacity: usize,
+}
+
+/// The executor thread; join it after dropping every [`Scheduler`] handle.
+#[derive(Debug)]
+pub struct Executor {
+    thread: Option<JoinHandle<()>>,
+}
+
+impl Executor {
+    /// Waits for the executor to finish its queued work and exit.
+    pub fn join(mut self) {
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Scheduler {
+    /// Starts the executor thread, which takes ownership of `model`.
+    pub fn start(model: AdaWam, cfg: SchedulerConfig) -> std::io::Result<(Scheduler, Executor)> {
+        let (tx, rx) = crossbeam_channel::bounded(cfg.queue_capacity.max(1));
+        let depth = Arc::new(AtomicUsize::new(0));
+        let d = Arc::clone(&depth);
+        let thread = std::thread::Builder::new()
+            .name("adawam-executor".into())
+            .spawn(move || ExecutorLoop::new(model, rx, cfg, d).run())?;
+        Ok((
+            Scheduler {
+                tx,
+                depth,
+                capacity: cfg.queue_capacity,
+            },
+            Executor {
+                thread: Some(thread),
+            },
+        ))
+    }
+
+    /// Requests waiting in the queue.
+    pub fn depth(&self) -> usize {
+        self.depth.load(Ordering::Relaxed)
+    }
+
+    fn submit(&self, job: Job) -> Result<(), ServeError> {
+        self.depth.fetch_add(1, Ordering::Relaxed);
+        match self.tx.try_send(job) {
+            Ok(()) => {
+                metrics::gauge!(m::QUEUE_DEPTH).set(self.depth() as f64);
+                Ok(())
+            }
+            Err(e) => {
+                self.depth.fetch_sub(1, Ordering::Relaxed);
+                Err(match e {
+                    TrySendError::Full(_) => ServeError::QueueFull(self.capacity),
+                    TrySendError::Disconnected(_) => ServeError::ShuttingDown,
+                })
+            }
+        }
+    }
+
+    /// Runs one step. Returns when its chunk is ready, its deadline passes, or
+    /// the queue refuses it. Dropping the future (client gone) drops the work.
+    pub async fn step(
+        &self,
+        episode: EpisodeState,
+        observation: PreparedObservation,
+        mode: ReasoningMode,
+        return_dreams: bool,
+        deadline: Option<Instant>,
+    ) -> Result<StepResult, ServeError> {
+        let (reply, rx) = oneshot::channel();
+        let admitted = Instant::now();
+        self.submit(Job::Step(Box::new(StepJob {
+            episode,
+            observation,
+            mode,
+            return_dreams,
+            deadline,
+            admitted,
+            reply,
+            span: tracing::Span::current(),
+        })))?;
+        let wait = async { rx.await.unwrap_or(Err(ServeError::ShuttingDown)) };
+        match deadline {
+            Some(d) => match tokio::time::timeout_at(d.into(), wait).await {
+                Ok(r) => r,
+                Err(_) => Err(ServeError::DeadlineExceeded(
+                    admitted.elapsed().as_millis() as u64
+                )),
+            },
+            None => wait.await,
+        }
+    }
+
+    /// Asks the executor to finish the queued work and exit.
+    pub fn close(&self) {
+        let _ = self.tx.send_timeout(Job::Shutdown, Duration::from_secs(5));
+    }
+
+    /// Starts an episode (embeds the task on the executor).
+    pub async fn new_episode(&self, task: String, seed: u64) -> Result<EpisodeState, ServeError> {
+        let (reply, rx) = oneshot::channel();
+        self.submit(Job::NewEpisode { task, seed, reply })?;
+        rx.await.unwrap_or(Err(ServeError::ShuttingDown))
+    }
+}
+
+struct ExecutorLoop {
+    model: AdaWam,
+    rx: Receiver<Job>,
+    cfg: SchedulerConfig,
+    depth: Arc<AtomicUsize>,
+    visual: Vec<VisualRow>,
+    visual_since: Option<Instant>,
+    closing: bool,
+}
+
+fn record_stage(stage: &'static str, rows: usize) {
+    metrics::histogram!(m::BATCH_SIZE, "stage" => stage).record(rows as f64);
+}
+
+fn record_module(module: &'static str, d: Duration, rows: usize) {
+    metrics::histogram!(m::MODULE_SECONDS, "module" => module).record(d.as_secs_f64());
+    metrics::counter!(m::MODULE_SAMPLES, "module" => module).increment(rows as u64);
+}
+
+impl ExecutorLoop {
+    fn new(
+        model: AdaWam,
+        rx: Receiver<Job>,
+        cfg: SchedulerConfig,
+        depth: Arc<AtomicUsize>,
+    ) -> Self {
+        ExecutorLoop {
+            model,
+            rx,
+            cfg,
+            depth,
+            visual: Vec::new(),
+            visual_since: None,
+            closing: false,
+        }
+    }
+
+    fn dequeued(&self) {
+        let d = self.depth.fetch_sub(1, Ordering::Relaxed).saturating_sub(1);
+        metrics::gauge!(m::QUEUE_DEPTH).set(d as f64);
+    }
+
+    fn run(mut self) {
+        loop {
+            // Block for work only when no visual rows wait.
+            let first = if self.visual.is_empty() {
+                match self.rx.recv() {
+                    Ok(j) => Some(j),
+                    Err(_) => break, // every handle dropped and the queue drained
+                }
+            } else {
+                self.rx.try_recv().ok()
+            };
+            if let Some(first) = first {
+                self.dequeued();
+                let batch = self.gather(first);
+                self.fast_path(batch);
+            }
+            if self.visual_due() {
+                self.visual_path();
+            }
+            if self.closing {
+                break;
+            }
+        }
+        // Drain: any visual rows left are computed before exiting.
+        while !self.visual.is_empty() {
+            self.visual_path();
+        }
+    }
+
+    /// The first job plus whatever arrives within `max_wait`, up to `max_batch` steps.
+    fn gather(&mut self, first: Job) -> Vec<StepJob> {
+        let mut steps = Vec::with_capacity(self.cfg.max_batch);
+        self.accept(first, &mut steps);
+        let until = Instant::now() + self.cfg.max_wait;
+        while steps.len() < self.cfg.max_batch {
+            let now = Instant::now();
+            if now >= until {
+                match self.rx.try_recv() {
+                    Ok(j) => {
+                        self.dequeued();
+                        self.accept(j, &mut steps);
+                        continue;
+                    }
+                    Err(_) => break,
+                }
+            }
+            match self.rx.recv_timeout(until - now) {
+                Ok(j) => {
+                    self.dequeued();
+                    self.accept(j, &mut steps);
+                }
+                Err(RecvTimeoutError::Timeout) | Err(RecvTimeoutError::Disconnected) => break,
+            }
+        }
+        steps
+    }
+
+    fn accept(&mut self, job: Job, steps: &mut Vec<StepJob>) {
+        match job {
+            Job::Step(s) => steps.push(*s),
+            Job::NewEpisode { task, seed, reply } => {
+                let r = self
+                    .model
+                    .new_episode(&task, seed)
+                    .map_err(ServeError::from);
+                let _ = reply.send(r);
+            }
+            Job::Shutdown => self.closing = true,
+        }
+    }
+
+    fn visual_due(&self) -> bool {
+        match self.visual_since {
+            None => false,
+            Some(since) => {
+                self.rx.is_empty()
+                    || self.visual.len() >= self.cfg.max_batch
+                    || since.elapsed() >= self.cfg.video_max_wait
+            }
+        }
+    }
+
+    fn fast_path(&mut self, jobs: Vec<StepJob>) {
+        let start = Instant::now();
+        let mut live = Vec::with_capacity(jobs.len());
+        let mut inputs = Vec::with_capacity(jobs.len());
+        for j in jobs {
+            let meta = StepMeta {
+                deadline: j.deadline,
+                admitted: j.admitted,
+                queue: start.saturating_duration_since(j.admitted),
+                reply: j.reply,
+                span: j.span,
+            };
+            if let Some(meta) = meta.still_wanted() {
+                live.push(meta);
+                inputs.push((j.episode, j.observation, j.mode, j.return_dreams));
+            }
+        }
+        if live.is_empty() {
+            return;
+        }
+        let requests: Vec<StepRequest<'_>> = inputs
+            .iter()
+            .map(|(e, o, mode, dreams)| StepRequest {
+                episode: e,
+                observation: o,
+                mode: *mode,
+                return_dreams: *dreams,
+            })
+            .collect();
+        record_stage("perceive", requests.len());
+        let perceptions = match self.model.perceive(&requests) {
+            Ok(p) => p,
+            Err(e) => return fail_all(live, e.into()),
+        };
+        drop(requests);
+        if let Some(p) = perceptions.first() {
+            let t = p.timings();
+            record_module("encoder", t.encoder, perceptions.len());
+            record_module("router", t.router, perceptions.len());
+        }
+        let text_rows = perceptions.iter().filter(|p| p.router().text).count();
+        if text_rows > 0 {
+            if let Some(p) = perceptions.iter().find(|p| p.router().text) {
+                record_module("text_reasoner", p.timings().text_reasoner, text_rows);
+            }
+            metrics::counter!(m::ROUTER_FIRES, "bit" => "text").increment(text_rows as u64);
+        }
+        let mut plain = Vec::new();
+        let mut plain_meta = Vec::new();
+        for (p, meta) in perceptions.into_iter().zip(live) {
+            if p.wants_foresight() {
+                self.visual_since.get_or_insert_with(Instant::now);
+                self.visual.push(VisualRow {
+                    perception: p,
+                    job: meta,
+                });
+            } else {
+                plain.push((p, None));
+                plain_meta.push(meta);
+            }
+        }
+        self.act_and_reply(plain, plain_meta);
+    }
+
+    fn visual_path(&mut self) {
+        let take = self.visual.len().min(self.cfg.max_batch);
+        let rows: Vec<VisualRow> = self.visual.drain(..take).collect();
+        self.visual_since = if self.visual.is_empty() {
+            None
+        } else {
+            Some(Instant::now())
+        };
+        let mut perceptions = Vec::with_capacity(rows.len());
+        let mut metas = Vec::with_capacity(rows.len());
+        for r in rows {
+            if let Some(meta) = r.job.still_wanted() {
+                perceptions.push(r.perception);
+                metas.push(meta);
+            }
+        }
+        if perceptions.is_empty() {
+            return;
+        }
+        record_stage("imagine", perceptions.len());
+        metrics::counter!(m::ROUTER_FIRES, "bit" => "visual").increment(perceptions.len() as u64);
+        let foresight: Vec<Foresight> =
+            match self.model.imagine(&perceptions.iter().collect::<Vec<_>>()) {
+                Ok(f) => f,
+                Err(e) => return fail_all(metas, e.into()),
+            };
+        if let Some(f) = foresight.first() {
+            record_module("video_dit", f.time(), foresight.len());
+        }
+        let rows = perceptions
+            .into_iter()
+            .zip(foresight.into_iter().map(Some))
+            .collect();
+        self.act_and_reply(rows, metas);
+    }
+
+    fn act_and_reply(&self, rows: Vec<(Perception, Option<Foresight>)>, metas: Vec<StepMeta>) {
+        if rows.is_empty() {
+            return;
+        }
+        record_stage("act", rows.len());
+        let n = rows.len();
+        let outputs = match self.model.act(rows) {
+            Ok(o) => o,
+            Err(e) => return fail_all(metas, e.into()),
+        };
+        if let Some(o) = outputs.first() {
+            record_module("action_dit", o.chunk.timings.action_dit, n);
+        }
+        metrics::counter!(m::CHUNKS).increment(n as u64);
+        for (output, meta) in outputs.into_iter().zip(metas) {
+            let _enter = meta.span.enter();
+            tracing::debug!(
+                step = output.chunk.step,
+                text = output.chunk.router.text,
+                visual = output.chunk.router.visual,
+                "chunk ready"
+            );
+            metrics::histogram!(m::QUEUE_SECONDS).record(meta.queue.as_secs_f64());
+            let _ = meta.reply.send(Ok(StepResult {
+                output,
+                queue: meta.queue,
+            }));
+        }
+    }
+}
+
+fn fail_all(metas: Vec<StepMeta>, e: ServeError) {
+    tracing::error!(error = %e, rows = metas.len(), "stage failed");
+    for meta in metas {
+        let _ = meta.reply.send(Err(e.clone()));
+    }
+}

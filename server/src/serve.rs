@@ -1,0 +1,249 @@
+//! `adawam serve`: loads the model, starts the scheduler, warms up, serves
+//! gRPC and HTTP, and shuts down gracefully.
+//!
+//! Shutdown on SIGTERM or SIGINT: readiness goes false (HTTP `/readyz` 503,
+//! gRPC health NOT_SERVING), new work gets UNAVAILABLE / 503, in-flight
+//! requests get up to `--shutdown-grace-secs` to finish, then the listeners
+//! close, the executor drains and the process exits.
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use adawam_models::ReasoningMode;
+use adawam_proto::v1::policy_service_server::PolicyServiceServer;
+use anyhow::{Context, Result};
+use tokio::net::TcpListener;
+use tokio::sync::watch;
+
+use crate::config::{LogFormat, ServeArgs};
+use crate::core::{CoreConfig, CreateSession, ModelInfo, PolicyCore};
+use crate::grpc::GrpcPolicy;
+use crate::http::{router, HttpState};
+use crate::observation::{WireImage, WireImageData, WireObservation};
+use crate::scheduler::{Scheduler, SchedulerConfig};
+use crate::session::SessionStore;
+
+/// Sets up logging to stderr.
+pub fn init_logging(format: LogFormat) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    use std::io::IsTerminal;
+    let b = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_ansi(std::io::stderr().is_terminal())
+        .with_writer(std::io::stderr);
+    let _ = match format {
+        LogFormat::Text => b.try_init(),
+        LogFormat::Json => b.json().try_init(),
+    };
+}
+
+/// One synthetic observation of the model's spec, for warm-up.
+fn warmup_observation(info: &ModelInfo) -> WireObservation {
+    let o = &info.config.observation;
+    WireObservation {
+        images: o
+            .cameras
+            .iter()
+            .map(|c| WireImage {
+                camera: c.clone(),
+                data: WireImageData::Raw {
+                    height: o.image_height,
+                    width: o.image_width,
+                    channels: 3,
+                    data: vec![128; o.image_height * o.image_width * 3],
+                },
+            })
+            .collect(),
+        state: vec![0.0; o.state_dim],
+        client_timestamp: None,
+    }
+}
+
+/// Runs each path of the step once (action-only and with both reasoning
+/// modules), so the first client request does not pay libtorch's lazy set-up.
+async fn warm_up(core: &PolicyCore) -> Result<()> {
+    for mode in [
+        ReasoningMode::ActionOnly,
+        ReasoningMode::Forced {
+            text: true,
+            visual: true,
+        },
+    ] {
+        let s = core
+            .create_session(CreateSession {
+                task: "warm up".into(),
+                mode,
+                seed: 0,
+                return_dreams: false,
+            })
+            .await
+            .map_err(|e| anyhow::anyhow!("warm-up session: {e}"))?;
+        core.act(&s.session_id, warmup_observation(core.model_info()), None)
+            .await
+            .map_err(|e| anyhow::anyhow!("warm-up step: {e}"))?;
+        let _ = core.close_session(&s.session_id);
+    }
+    Ok(())
+}
+
+async fn shutdown_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        match signal(SignalKind::terminate()) {
+            Ok(mut term) => {
+                tokio::select! {
+                    _ = term.recv() => {}
+                    _ = tokio::signal::ctrl_c() => {}
+                }
+            }
+            Err(_) => {
+                let _ = tokio::signal::ctrl_c().await;
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+    }
+}
+
+/// Serves until SIGTERM/SIGINT.
+pub async fn serve(args: ServeArgs) -> Result<()> {
+    let model = tokio::task::block_in_place(|| args.model.load())?;
+    let info = ModelInfo {
+        config: model.config().clone(),
+        version: env!("CARGO_PKG_VERSION").to_string(),
+        origin: model.origin().to_string(),
+        parameters: model.parameter_count() as u64,
+        device: format!("{:?}", model.device()),
+        dtype: format!("{:?}", model.kind()),
+    };
+    let prometheus = crate::metrics::install().context("installing the Prometheus recorder")?;
+    let (scheduler, executor) = Scheduler::start(
+        model,
+        SchedulerConfig {
+            max_batch: args.max_batch.max(1),
+            max_wait: Duration::from_micros(args.max_wait_us),
+            queue_capacity: args.queue_capacity.max(1),
+            video_max_wait: Duration::from_micros(args.video_max_wait_us),
+        },
+    )
+    .context("starting the executor thread")?;
+    let core = Arc::new(PolicyCore::new(
+        SessionStore::new(args.max_sessions, args.session_ttl()),
+        scheduler,
+        info,
+        CoreConfig {
+            resize_images: !args.no_resize,
+        },
+    ));
+
+    let http_listener = TcpListener::bind((args.host.as_str(), args.http_port))
+        .await
+        .with_context(|| format!("binding HTTP on {}:{}", args.host, args.http_port))?;
+    let grpc_listener = TcpListener::bind((args.host.as_str(), args.grpc_port))
+        .await
+        .with_context(|| format!("binding gRPC on {}:{}", args.host, args.grpc_port))?;
+    let http_addr: SocketAddr = http_listener.local_addr()?;
+    let grpc_addr: SocketAddr = grpc_listener.local_addr()?;
+
+    let (health_reporter, health_service) = tonic_health::server::health_reporter();
+    health_reporter
+        .set_not_serving::<PolicyServiceServer<GrpcPolicy>>()
+        .await;
+    // Both reflection versions: grpcurl before 1.9 asks for v1alpha.
+    let reflection_builder = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(adawam_proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let reflection = reflection_builder()
+        .build_v1()
+        .context("building gRPC reflection")?;
+    let reflection_alpha = reflection_builder()
+        .build_v1alpha()
+        .context("building gRPC reflection (v1alpha)")?;
+
+    // Listeners stop when `stop` turns true (after the drain).
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let wait_stop = |mut rx: watch::Receiver<bool>| async move {
+        let _ = rx.wait_for(|s| *s).await;
+    };
+    let http = axum::serve(
+        http_listener,
+        router(
+            HttpState {
+                core: Arc::clone(&core),
+                prometheus,
+            },
+            args.max_body_bytes,
+        ),
+    )
+    .with_graceful_shutdown(wait_stop(stop_rx.clone()));
+    let policy = PolicyServiceServer::new(GrpcPolicy::new(Arc::clone(&core)))
+        .max_decoding_message_size(args.max_body_bytes)
+        .max_encoding_message_size(args.max_body_bytes);
+    let grpc = tonic::transport::Server::builder()
+        .add_service(health_service)
+        .add_service(reflection)
+        .add_service(reflection_alpha)
+        .add_service(policy)
+        .serve_with_incoming_shutdown(
+            tokio_stream::wrappers::TcpListenerStream::new(grpc_listener),
+            wait_stop(stop_rx),
+        );
+    let http_task = tokio::spawn(async move { http.await });
+    let grpc_task = tokio::spawn(grpc);
+
+    let reaper_core = Arc::clone(&core);
+    let period =
+        (args.session_ttl() / 4).clamp(Duration::from_millis(100), Duration::from_secs(10));
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(period);
+        loop {
+            tick.tick().await;
+            let n = reaper_core.reap();
+            if n > 0 {
+                tracing::info!(expired = n, "expired idle sessions");
+            }
+        }
+    });
+
+    let t0 = Instant::now();
+    warm_up(&core).await?;
+    core.set_ready(true);
+    health_reporter
+        .set_serving::<PolicyServiceServer<GrpcPolicy>>()
+        .await;
+    tracing::info!(%http_addr, %grpc_addr, warmup_ms = t0.elapsed().as_millis() as u64, "ready");
+    // Tests and scripts read this line to find the ports.
+    println!("adawam: listening http={http_addr} grpc={grpc_addr}");
+
+    shutdown_signal().await;
+    tracing::info!(in_flight = core.in_flight(), "shutting down: draining");
+    core.start_drain();
+    health_reporter
+        .set_not_serving::<PolicyServiceServer<GrpcPolicy>>()
+        .await;
+    let grace = Duration::from_secs(args.shutdown_grace_secs);
+    let deadline = Instant::now() + grace;
+    while core.in_flight() > 0 && Instant::now() < deadline {
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    if core.in_flight() > 0 {
+        tracing::warn!(
+            in_flight = core.in_flight(),
+            "grace period over; closing with requests in flight"
+        );
+    }
+    let _ = stop_tx.send(true);
+    let _ = http_task.await;
+    let _ = grpc_task.await;
+    core.close_scheduler();
+    tokio::task::block_in_place(|| executor.join());
+    tracing::info!("stopped");
+    Ok(())
+}

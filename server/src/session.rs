@@ -1,0 +1,283 @@
+//! Sessions: one per robot or simulated episode stream, kept in a dashmap.
+//!
+//! A session holds its episode state (task and subtask with their
+//! embeddings, the latent history ring, the step counter and seed), its mode
+//! and options, and the time it was last used. At most one step per session
+//! is in flight: [`SessionStore::begin_step`] hands out a [`StepPermit`], and
+//! a second concurrent step gets [`ServeError::Busy`]. The permit commits the
+//! next episode state on success; dropped without commit (error, deadline,
+//! disconnect) it leaves the session exactly as it was.
+
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use adawam_models::{EpisodeState, ReasoningMode};
+use dashmap::DashMap;
+
+use crate::error::ServeError;
+
+/// What a client chose when creating the session.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SessionOptions {
+    /// How `<TR>` / `<VR>` are decided.
+    pub mode: ReasoningMode,
+    /// Decode dreamed foresight to PNG frames in the replies.
+    pub return_dreams: bool,
+}
+
+/// One session.
+#[derive(Debug)]
+pub struct Session {
+    /// Its id.
+    pub id: String,
+    /// Mode and options.
+    pub options: SessionOptions,
+    /// The current episode.
+    pub episode: EpisodeState,
+    /// The episode as created, restored by a reset.
+    pub initial: EpisodeState,
+    /// Last time a request used it.
+    pub last_active: Instant,
+    in_flight: bool,
+}
+
+impl Session {
+    /// A new session at step 0.
+    pub fn new(id: String, options: SessionOptions, episode: EpisodeState) -> Self {
+        Session {
+            id,
+            options,
+            initial: episode.clone(),
+            episode,
+            last_active: Instant::now(),
+            in_flight: false,
+        }
+    }
+
+    /// Whether a step is running for it.
+    pub fn in_flight(&self) -> bool {
+        self.in_flight
+    }
+}
+
+type Entry = Arc<Mutex<Session>>;
+
+fn lock(e: &Entry) -> MutexGuard<'_, Session> {
+    // A panic while holding the lock cannot leave a session half-updated
+    // (updates are single assignments), so a poisoned lock is still usable.
+    e.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// All sessions of this server.
+#[derive(Debug)]
+pub struct SessionStore {
+    map: DashMap<String, Entry>,
+    count: AtomicUsize,
+    max: usize,
+    ttl: Duration,
+}
+
+impl SessionStore {
+    /// A store of at most `max` sessions that expire after `ttl` idle.
+    pub fn new(max: usize, ttl: Duration) -> Self {
+        SessionStore {
+            map: DashMap::new(),
+            count: AtomicUsize::new(0),
+            max,
+            ttl,
+        }
+    }
+
+    /// Sessions held.
+    pub fn len(&self) -> usize {
+        self.count.load(Ordering::Relaxed)
+    }
+
+    /// True when no session is held.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Reserves room for one more session; released by [`Self::insert`] or
+    /// [`Self::release`].
+    pub fn reserve(&self) -> Result<(), ServeError> {
+        let mut cur = self.count.load(Ordering::Relaxed);
+        loop {
+            if cur >= self.max {
+                return Err(ServeError::TooManySessions(self.max));
+            }
+            match self.count.compare_exchange_weak(
+                cur,
+                cur + 1,
+                Ordering::AcqRel,
+                Ordering::Relaxed,
+            ) {
+                Ok(_) => return Ok(()),
+                Err(now) => cur = now,
+            }
+        }
+    }
+
+    /// Gives back a reservation that was not used.
+    pub fn release(&self) {
+        self.count.fetch_sub(1, Ordering::AcqRel);
+    }
+
+    /// Adds a session into a reserved slot.
+    pub fn insert(&self, session: Session) {
+        self.map
+            .insert(session.id.clone(), Arc::new(Mutex::new(session)));
+    }
+
+    fn entry(&self, id: &str) -> Result<Entry, ServeError> {
+        let e = self
+            .map
+            .get(id)
+            .map(|e| Arc::clone(e.value()))
+            .ok_or_else(|| ServeError::SessionNotFound(id.to_string()))?;
+        let expired = {
+            let s = lock(&e);
+            !s.in_flight && s.last_active.elapsed() > self.ttl
+        };
+        if expired {
+            self.remove(id);
+            return Err(ServeError::SessionNotFound(id.to_string()));
+        }
+        Ok(e)
+    }
+
+    /// Runs `f` on the session.
+    pub fn with<T>(&self, id: &str, f: impl FnOnce(&mut Session) -> T) -> Result<T, ServeError> {
+        let e = self.entry(id)?;
+        let mut s = lock(&e);
+        Ok(f(&mut s))
+    }
+
+    /// Removes a session; false if it was not there.
+    pub fn remove(&self, id: &str) -> bool {
+        if self.map.remove(id).is_some() {
+            self.count.fetch_sub(1, Ordering::AcqRel);
+            true
+        } else {
+            false
+        }
+    }
+
+    /// Marks a step in flight and returns the permit with a copy of the episode.
+    pub fn begin_step(
+        &self,
+        id: &str,
+    ) -> Result<(StepPermit, EpisodeState, SessionOptions), ServeError> {
+        let e = self.entry(id)?;
+        let (episode, options) = {
+            let mut s = lock(&e);
+            if s.in_flight {
+                return Err(ServeError::Busy(id.to_string()));
+            }
+            s.in_flight = true;
+            s.last_active = Instant::now();
+            (s.episode.clone(), s.options)
+        };
+        Ok((StepPermit { entry: e }, episode, options))
+    }
+
+    /// Removes sessions idle past the TTL; returns how many.
+    pub fn reap_expired(&self) -> usize {
+        let expired: Vec<String> = self
+            .map
+            .iter()
+            .filter(|kv| {
+                let s = lock(kv.value());
+                !s.in_flight && s.last_active.elapsed() > self.ttl
+            })
+            .map(|kv| kv.key().clone())
+            .collect();
+        expired.iter().filter(|id| self.remove(id)).count()
+    }
+}
+
+/// The right to run one step of a session. Dropping it without
+/// [`commit`](Self::commit) clears the in-flight mark and keeps the state.
+#[derive(Debug)]
+pub struct StepPermit {
+    entry: Entry,
+}
+
+impl StepPermit {
+    /// Stores the episode state the step produced.
+    pub fn commit(self, next: EpisodeState) {
+        let mut s = lock(&self.entry);
+        s.episode = next;
+        s.last_active = Instant::now();
+        // in_flight is cleared by Drop.
+    }
+}
+
+impl Drop for StepPermit {
+    fn drop(&mut self) {
+        let mut s = lock(&self.entry);
+        s.in_flight = false;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use adawam_models::{AdaWam, RuntimeOptions};
+
+    fn episode() -> EpisodeState {
+        let m = AdaWam::load_embedded(&RuntimeOptions::default()).unwrap();
+        m.new_episode("put the red cube in the basket", 1).unwrap()
+    }
+
+    fn opts() -> SessionOptions {
+        SessionOptions {
+            mode: ReasoningMode::Adaptive,
+            return_dreams: false,
+        }
+    }
+
+    #[test]
+    fn one_step_in_flight_and_drop_keeps_state() {
+        let store = SessionStore::new(4, Duration::from_secs(60));
+        store.reserve().unwrap();
+        store.insert(Session::new("a".into(), opts(), episode()));
+        let (permit, ep, _) = store.begin_step("a").unwrap();
+        assert_eq!(
+            store.begin_step("a").unwrap_err(),
+            ServeError::Busy("a".into())
+        );
+        drop(permit);
+        let (permit, _, _) = store.begin_step("a").unwrap();
+        let mut next = ep.clone();
+        next.step = 5;
+        permit.commit(next);
+        assert_eq!(
+            store
+                .with("a", |s| (s.episode.step, s.in_flight()))
+                .unwrap(),
+            (5, false)
+        );
+    }
+
+    #[test]
+    fn limit_ttl_and_removal() {
+        let store = SessionStore::new(1, Duration::from_millis(30));
+        store.reserve().unwrap();
+        assert_eq!(store.reserve().unwrap_err(), ServeError::TooManySessions(1));
+        store.insert(Session::new("a".into(), opts(), episode()));
+        assert_eq!(store.len(), 1);
+        std::thread::sleep(Duration::from_millis(50));
+        assert_eq!(
+            store.begin_step("a").unwrap_err(),
+            ServeError::SessionNotFound("a".into())
+        );
+        assert_eq!(store.len(), 0, "an expired session frees its slot");
+        store.reserve().unwrap();
+        store.insert(Session::new("b".into(), opts(), episode()));
+        assert!(store.remove("b"));
+        assert!(!store.remove("b"));
+        assert!(store.is_empty());
+    }
+}
