@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Runs every check and test of the project: formatting, clippy with
-# -D warnings, the unit tests beside the code, and the end-to-end tests under
-# tests/ against the real `adawam` binary.
+# -D warnings, the unit tests beside the code, the end-to-end tests under
+# tests/ against the real `adawam` binary, and the Python tests that drive it
+# with real clients (the PyPI openpi-client).
 # First run: installs libtorch (torch==2.13.0 into .venv/) and compiles.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -15,3 +16,5 @@ echo "== build (the end-to-end tests run the real binary)"
 cargo build --workspace --bins --quiet
 echo "== tests"
 cargo test --workspace "$@"
+echo "== python tests (real openpi-client against the real server)"
+python -m pytest -q tests/python

@@ -62,6 +62,8 @@ impl Server {
                 "0",
                 "--grpc-port",
                 "0",
+                "--openpi-port",
+                "0",
             ])
             .args(args)
             .env_remove("ADAWAM_MODEL_DIR")

@@ -1113,3 +1113,34 @@ async fn grpcurl_works_through_reflection_without_a_proto_file() {
     assert_eq!(v["mode"], "MODE_ACTION_ONLY");
     assert_eq!(v["task"], TASK);
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn action_only_rows_are_answered_before_the_video_dit_pass() {
+    // A long batching window puts both requests in one stage-1 batch; the
+    // action-only row must then be answered before the <VR> row's VideoDiT pass
+    // ends. This checks an order, not a duration.
+    let s = Server::start(&["--max-wait-us", "200000"]);
+    let h = std::sync::Arc::new(Http::new(&s));
+    for round in 0..3 {
+        let vr = h.create(TASK, "always_visual", round).await;
+        let plain = h.create(TASK, "action_only", round).await;
+        let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
+        for (id, name) in [(vr, "visual"), (plain, "action_only")] {
+            let h = std::sync::Arc::clone(&h);
+            let tx = tx.clone();
+            tokio::spawn(async move {
+                let (st, _) = h
+                    .post(&format!("/v1/sessions/{id}/act"), &act_body(5))
+                    .await;
+                let _ = tx.send((name, st));
+            });
+        }
+        let first = rx.recv().await.unwrap();
+        let second = rx.recv().await.unwrap();
+        assert_eq!((first.1, second.1), (200, 200));
+        assert_eq!(
+            first.0, "action_only",
+            "round {round}: the action-only chunk waited for the VideoDiT"
+        );
+    }
+}

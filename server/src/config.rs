@@ -86,6 +86,18 @@ pub struct ServeArgs {
     /// Most sessions held at once.
     #[arg(long, env = "ADAWAM_MAX_SESSIONS", default_value_t = 10_000)]
     pub max_sessions: usize,
+    /// openpi WebSocket port (0 = any free port).
+    #[arg(long, env = "ADAWAM_OPENPI_PORT", default_value_t = 8000)]
+    pub openpi_port: u16,
+    /// How openpi observation keys map to the model: libero, aloha or droid.
+    #[arg(long, env = "ADAWAM_OPENPI_PRESET", default_value = "libero")]
+    pub openpi_preset: String,
+    /// Reasoning mode of openpi sessions.
+    #[arg(long, env = "ADAWAM_OPENPI_MODE", default_value = "adaptive")]
+    pub openpi_mode: adawam_models::ReasoningMode,
+    /// Task for openpi observations without a "prompt" (e.g. ALOHA).
+    #[arg(long, env = "ADAWAM_OPENPI_DEFAULT_PROMPT")]
+    pub openpi_default_prompt: Option<String>,
     /// Largest HTTP body and gRPC message, in bytes.
     #[arg(long, env = "ADAWAM_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]
     pub max_body_bytes: usize,

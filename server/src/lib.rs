@@ -7,7 +7,7 @@
 //!
 //! | module | role |
 //! |---|---|
-//! | [`grpc`], [`http`] | the front ends: `adawam.v1.PolicyService` (tonic, with health and reflection) and the HTTP API (axum, JSON or msgpack) |
+//! | [`grpc`], [`http`], [`openpi`] | the front ends: `adawam.v1.PolicyService` (tonic, with health and reflection), the HTTP API (axum, JSON or msgpack), and the openpi WebSocket protocol |
 //! | [`msgpack_numpy`], [`observation`] | wire decoding: numpy arrays in msgpack, PNG/JPEG/raw images, resizing |
 //! | [`core`] | the API-agnostic service both front ends call: one code path |
 //! | [`session`] | per-session state in a dashmap, one step in flight per session, TTL, limits |
@@ -27,6 +27,7 @@ pub mod http;
 pub mod metrics;
 pub mod msgpack_numpy;
 pub mod observation;
+pub mod openpi;
 pub mod scheduler;
 pub mod serve;
 pub mod session;

@@ -147,6 +147,20 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
     let grpc_listener = TcpListener::bind((args.host.as_str(), args.grpc_port))
         .await
         .with_context(|| format!("binding gRPC on {}:{}", args.host, args.grpc_port))?;
+    let openpi_listener = TcpListener::bind((args.host.as_str(), args.openpi_port))
+        .await
+        .with_context(|| {
+            format!(
+                "binding the openpi WebSocket on {}:{}",
+                args.host, args.openpi_port
+            )
+        })?;
+    let openpi_keys = crate::openpi::KeyMap::preset(
+        &args.openpi_preset,
+        core.model_info().config.observation.cameras.len(),
+    )
+    .map_err(anyhow::Error::msg)?;
+    let openpi_addr: SocketAddr = openpi_listener.local_addr()?;
     let http_addr: SocketAddr = http_listener.local_addr()?;
     let grpc_addr: SocketAddr = grpc_listener.local_addr()?;
 
@@ -193,9 +207,22 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
         .add_service(policy)
         .serve_with_incoming_shutdown(
             tokio_stream::wrappers::TcpListenerStream::new(grpc_listener),
-            wait_stop(stop_rx),
+            wait_stop(stop_rx.clone()),
         );
+    let openpi = axum::serve(
+        openpi_listener,
+        crate::openpi::router(
+            Arc::clone(&core),
+            crate::openpi::OpenPiConfig {
+                keys: openpi_keys,
+                mode: args.openpi_mode,
+                default_prompt: args.openpi_default_prompt.clone(),
+            },
+        ),
+    )
+    .with_graceful_shutdown(wait_stop(stop_rx.clone()));
     let http_task = tokio::spawn(async move { http.await });
+    let openpi_task = tokio::spawn(async move { openpi.await });
     let grpc_task = tokio::spawn(grpc);
 
     let reaper_core = Arc::clone(&core);
@@ -218,9 +245,9 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
     health_reporter
         .set_serving::<PolicyServiceServer<GrpcPolicy>>()
         .await;
-    tracing::info!(%http_addr, %grpc_addr, warmup_ms = t0.elapsed().as_millis() as u64, "ready");
+    tracing::info!(%http_addr, %grpc_addr, %openpi_addr, warmup_ms = t0.elapsed().as_millis() as u64, "ready");
     // Tests and scripts read this line to find the ports.
-    println!("adawam: listening http={http_addr} grpc={grpc_addr}");
+    println!("adawam: listening http={http_addr} grpc={grpc_addr} openpi={openpi_addr}");
 
     shutdown_signal().await;
     tracing::info!(in_flight = core.in_flight(), "shutting down: draining");
@@ -241,6 +268,7 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
     }
     let _ = stop_tx.send(true);
     let _ = http_task.await;
+    let _ = openpi_task.await;
     let _ = grpc_task.await;
     core.close_scheduler();
     tokio::task::block_in_place(|| executor.join());

@@ -1,0 +1,532 @@
+//! The openpi policy-server WebSocket protocol (`shared/reference/openpi-protocol.md`),
+//! so that `openpi-client` evaluation scripts (LIBERO, ALOHA, DROID) and
+//! DreamZero/RoboArena clients work unchanged.
+//!
+//! - The server speaks first: one binary frame, `msgpack(metadata)`.
+//! - Then lockstep: a binary `msgpack(observation)` in, a binary
+//!   `msgpack({"actions": ndarray[H, A], "server_timing", "policy_timing"})` out.
+//! - An error is a text frame with the message, then close code 1011; only
+//!   that connection is affected.
+//! - `GET /healthz` answers `OK` on the same port.
+//!
+//! Each connection is one session, created from the first observation's
+//! `"prompt"`; a changed prompt starts a new episode. The DreamZero/RoboArena
+//! `"endpoint": "reset" | "infer"` and `"session_id"` keys are honoured.
+//! Observation keys map onto the model's cameras and state through a
+//! [`KeyMap`] (presets: LIBERO, ALOHA with CHW images, DROID). Steps go
+//! through [`PolicyCore::act`], the same path as gRPC and HTTP. The socket is
+//! read by its own task, so pings are answered while inference runs.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
+use axum::extract::State;
+use axum::response::Response;
+use axum::routing::get;
+use axum::Router;
+use futures::{SinkExt, StreamExt};
+use rmpv::Value;
+
+use crate::core::{millis, CreateSession, PolicyCore};
+use crate::error::ServeError;
+use crate::metrics;
+use crate::msgpack_numpy as mpn;
+use crate::observation::{WireImage, WireImageData, WireObservation};
+
+/// Close reason of the reference server after an error frame.
+pub const ERROR_REASON: &str = "Internal server error. Traceback included in previous frame.";
+
+/// Where a model camera's image comes from in an openpi observation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CameraKey {
+    /// Path of keys into the observation map, e.g. `["images", "cam_high"]`.
+    pub path: Vec<String>,
+    /// The array is CHW (ALOHA) rather than HWC.
+    pub chw: bool,
+}
+
+/// How openpi observation keys map onto the model's cameras and state.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KeyMap {
+    /// Preset name.
+    pub name: String,
+    /// One source per model camera, in the model's camera order.
+    pub cameras: Vec<CameraKey>,
+    /// Keys whose values are concatenated into the state vector.
+    pub state: Vec<String>,
+}
+
+impl KeyMap {
+    /// A built-in preset, for a model with `n_cameras` cameras.
+    pub fn preset(name: &str, n_cameras: usize) -> Result<KeyMap, String> {
+        let key = |p: &str, chw: bool| CameraKey {
+            path: p.split('.').map(str::to_string).collect(),
+            chw,
+        };
+        let (cams, state): (Vec<CameraKey>, Vec<&str>) = match name {
+            "libero" => (
+                vec![
+                    key("observation/image", false),
+                    key("observation/wrist_image", false),
+                ],
+                vec!["observation/state"],
+            ),
+            "aloha" => (
+                ["cam_high", "cam_left_wrist", "cam_right_wrist", "cam_low"]
+                    .iter()
+                    .map(|c| key(&format!("images.{c}"), true))
+                    .collect(),
+                vec!["state"],
+            ),
+            "droid" => (
+                vec![
+                    key("observation/exterior_image_1_left", false),
+                    key("observation/wrist_image_left", false),
+                ],
+                vec!["observation/joint_position", "observation/gripper_position"],
+            ),
+            other => {
+                return Err(format!(
+                    "openpi preset `{other}`: expected libero, aloha or droid"
+                ))
+            }
+        };
+        if cams.len() < n_cameras {
+            return Err(format!(
+                "openpi preset `{name}` provides {} cameras, the model has {n_cameras}",
+                cams.len()
+            ));
+        }
+        Ok(KeyMap {
+            name: name.to_string(),
+            cameras: cams.into_iter().take(n_cameras).collect(),
+            state: state.into_iter().map(str::to_string).collect(),
+        })
+    }
+}
+
+/// Settings of the openpi endpoint.
+#[derive(Debug, Clone)]
+pub struct OpenPiConfig {
+    /// Key map.
+    pub keys: KeyMap,
+    /// Mode of the sessions it creates.
+    pub mode: adawam_models::ReasoningMode,
+    /// Task used when an observation has no `"prompt"`.
+    pub default_prompt: Option<String>,
+}
+
+#[derive(Clone)]
+struct WsState {
+    core: Arc<PolicyCore>,
+    cfg: Arc<OpenPiConfig>,
+}
+
+/// The router for the openpi port: the WebSocket at `/` and `/healthz`.
+pub fn router(core: Arc<PolicyCore>, cfg: OpenPiConfig) -> Router {
+    Router::new()
+        .route("/", get(upgrade))
+        .route("/healthz", get(|| async { "OK\n" }))
+        .with_state(WsState {
+            core,
+            cfg: Arc::new(cfg),
+        })
+}
+
+async fn upgrade(ws: WebSocketUpgrade, State(st): State<WsState>) -> Response {
+    ws.max_message_size(usize::MAX)
+        .max_frame_size(usize::MAX)
+        .on_upgrade(move |socket| connection(socket, st))
+}
+
+fn metadata(core: &PolicyCore, cfg: &OpenPiConfig) -> Value {
+    let c = &core.model_info().config;
+    let o = &c.observation;
+    Value::Map(vec![
+        (Value::from("server"), Value::from("adawam-serve")),
+        (Value::from("model"), Value::from(c.name.as_str())),
+        (Value::from("key_map"), Value::from(cfg.keys.name.as_str())),
+        (
+            Value::from("image_resolution"),
+            Value::Array(vec![
+                Value::from(o.image_height as u64),
+                Value::from(o.image_width as u64),
+            ]),
+        ),
+        (
+            Value::from("cameras"),
+            Value::Array(o.cameras.iter().map(|s| Value::from(s.as_str())).collect()),
+        ),
+        (
+            Value::from("needs_wrist_camera"),
+            Value::Boolean(o.cameras.len() > 1),
+        ),
+        (Value::from("n_external_cameras"), Value::from(1u64)),
+        (
+            Value::from("action_dim"),
+            Value::from(c.action.action_dim as u64),
+        ),
+        (
+            Value::from("action_horizon"),
+            Value::from(c.action.chunk_len as u64),
+        ),
+        (Value::from("state_dim"), Value::from(o.state_dim as u64)),
+        (
+            Value::from("action_space"),
+            Value::from("normalized policy actions, de-normalized with the model's statistics"),
+        ),
+    ])
+}
+
+/// The session a connection is driving.
+struct Episode {
+    session_id: String,
+    prompt: String,
+    client_key: Option<String>,
+}
+
+async fn connection(socket: WebSocket, st: WsState) {
+    let (mut sink, mut stream) = socket.split();
+    if sink
+        .send(Message::Binary(
+            mpn::to_bytes(&metadata(&st.core, &st.cfg)).into(),
+        ))
+        .await
+        .is_err()
+    {
+        return;
+    }
+    // Read in a task of its own, so pings are answered during inference.
+    let (tx, mut rx) = tokio::sync::mpsc::channel::<Message>(4);
+    let reader = tokio::spawn(async move {
+        while let Some(Ok(msg)) = stream.next().await {
+            match msg {
+                Message::Binary(_) | Message::Text(_) | Message::Close(_) => {
+                    let close = matches!(msg, Message::Close(_));
+                    if tx.send(msg).await.is_err() || close {
+                        break;
+                    }
+                }
+                Message::Ping(_) | Message::Pong(_) => {}
+            }
+        }
+    });
+    let mut episode: Option<Episode> = None;
+    let mut prev_total: Option<f64> = None;
+    while let Some(msg) = rx.recv().await {
+        let start = Instant::now();
+        let bytes = match msg {
+            Message::Binary(b) => b,
+            Message::Text(_) => {
+                fail(&mut sink, "expected a binary msgpack frame, got text").await;
+                break;
+            }
+            _ => break,
+        };
+        let result = step(&st, &mut episode, &bytes, prev_total).await;
+        let outcome = result
+            .as_ref()
+            .map(|_| "OK")
+            .unwrap_or_else(|e| e.code_name());
+        metrics::request("openpi", "infer", outcome, start.elapsed().as_secs_f64());
+        match result {
+            Ok(reply) => {
+                if sink
+                    .send(Message::Binary(mpn::to_bytes(&reply).into()))
+                    .await
+                    .is_err()
+                {
+                    break;
+                }
+                prev_total = Some(millis(start.elapsed()));
+            }
+            Err(e) => {
+                fail(&mut sink, &e.to_string()).await;
+                break;
+            }
+        }
+    }
+    reader.abort();
+    if let Some(ep) = episode {
+        let _ = st.core.close_session(&ep.session_id);
+    }
+}
+
+async fn fail(sink: &mut futures::stream::SplitSink<WebSocket, Message>, msg: &str) {
+    let _ = sink.send(Message::Text(msg.to_string().into())).await;
+    let _ = sink
+        .send(Message::Close(Some(CloseFrame {
+            code: 1011,
+            reason: ERROR_REASON.into(),
+        })))
+        .await;
+}
+
+fn bad(msg: String) -> ServeError {
+    ServeError::InvalidArgument(msg)
+}
+
+fn string_at(map: &[(Value, Value)], key: &str) -> Option<String> {
+    mpn::get(map, key).and_then(|v| match v {
+        Value::String(s) => s.as_str().map(str::to_string),
+        Value::Binary(b) => String::from_utf8(b.clone()).ok(),
+        _ => None,
+    })
+}
+
+fn lookup<'a>(map: &'a [(Value, Value)], path: &[String]) -> Option<&'a Value> {
+    let (first, rest) = path.split_first()?;
+    let v = mpn::get(map, first)?;
+    if rest.is_empty() {
+        Some(v)
+    } else {
+        lookup(v.as_map()?, rest)
+    }
+}
+
+/// Reads one camera image: a uint8 ndarray (HWC, or CHW for ALOHA) or encoded bytes.
+fn image(field: &str, v: &Value, chw: bool) -> Result<WireImageData, ServeError> {
+    if let Value::Binary(b) = v {
+        return Ok(WireImageData::Encoded(b.clone()));
+    }
+    let a = mpn::decode(field, v).map_err(|e| bad(e.0))?;
+    let shape = a.shape.clone();
+    let data = a.into_u8(field).map_err(|e| bad(e.0))?;
+    match (shape.as_slice(), chw) {
+        ([h, w, c], false) => Ok(WireImageData::Raw {
+            height: *h,
+            width: *w,
+            channels: *c,
+            data,
+        }),
+        ([c, h, w], true) => {
+            let (c, h, w) = (*c, *h, *w);
+            let mut hwc = vec![0u8; data.len()];
+            for ci in 0..c {
+                for y in 0..h {
+                    for x in 0..w {
+                        hwc[(y * w + x) * c + ci] = data[(ci * h + y) * w + x];
+                    }
+                }
+            }
+            Ok(WireImageData::Raw {
+                height: h,
+                width: w,
+                channels: c,
+                data: hwc,
+            })
+        }
+        _ => Err(bad(format!(
+            "{field}: expected a 3-D uint8 image ({}), got shape {shape:?}",
+            if chw { "CHW" } else { "HWC" }
+        ))),
+    }
+}
+
+fn numbers(field: &str, v: &Value) -> Result<Vec<f32>, ServeError> {
+    if mpn::is_ndarray(v) {
+        let a = mpn::decode(field, v).map_err(|e| bad(e.0))?;
+        return a.to_f32(field).map_err(|e| bad(e.0));
+    }
+    match v {
+        Value::Array(items) => items
+            .iter()
+            .enumerate()
+            .map(|(i, x)| {
+                x.as_f64()
+                    .map(|f| f as f32)
+                    .ok_or_else(|| bad(format!("{field}[{i}]: expected a number")))
+            })
+            .collect(),
+        Value::F32(f) => Ok(vec![*f]),
+        Value::F64(f) => Ok(vec![*f as f32]),
+        _ => Err(bad(format!(
+            "{field}: expected a numpy array or a list of numbers"
+        ))),
+    }
+}
+
+/// Converts an openpi observation map with the key map.
+pub fn observation(
+    map: &[(Value, Value)],
+    keys: &KeyMap,
+    cameras: &[String],
+) -> Result<WireObservation, ServeError> {
+    let mut images = Vec::with_capacity(cameras.len());
+    for (cam, src) in cameras.iter().zip(&keys.cameras) {
+        let field = src.path.join(".");
+        let v = lookup(map, &src.path).ok_or_else(|| {
+            bad(format!(
+                "{field}: missing (model camera `{cam}`, key map `{}`)",
+                keys.name
+            ))
+        })?;
+        images.push(WireImage {
+            camera: cam.clone(),
+            data: image(&field, v, src.chw)?,
+        });
+    }
+    let mut state = Vec::new();
+    for k in &keys.state {
+        let v = mpn::get(map, k)
+            .ok_or_else(|| bad(format!("{k}: missing (key map `{}`)", keys.name)))?;
+        state.extend(numbers(k, v)?);
+    }
+    Ok(WireObservation {
+        images,
+        state,
+        client_timestamp: None,
+    })
+}
+
+async fn step(
+    st: &WsState,
+    episode: &mut Option<Episode>,
+    bytes: &[u8],
+    prev_total: Option<f64>,
+) -> Result<Value, ServeError> {
+    let v = mpn::from_bytes(bytes).map_err(|e| bad(e.0))?;
+    let map = v
+        .as_map()
+        .ok_or_else(|| bad("observation: expected a msgpack map".into()))?;
+    let client_key = string_at(map, "session_id");
+    let endpoint = string_at(map, "endpoint").unwrap_or_else(|| "infer".into());
+    if endpoint == "reset" {
+        if let Some(ep) = episode.take() {
+            let _ = st.core.close_session(&ep.session_id);
+        }
+        return Ok(Value::Map(vec![(
+            Value::from("reset"),
+            Value::Boolean(true),
+        )]));
+    }
+    if endpoint != "infer" {
+        return Err(bad(format!(
+            "endpoint: `{endpoint}` is not `infer` or `reset`"
+        )));
+    }
+    let prompt = string_at(map, "prompt")
+        .or_else(|| episode.as_ref().map(|e| e.prompt.clone()))
+        .or_else(|| st.cfg.default_prompt.clone())
+        .ok_or_else(|| {
+            bad("prompt: missing, and the server has no --openpi-default-prompt".into())
+        })?;
+    let stale = match episode {
+        Some(e) => e.prompt != prompt || (client_key.is_some() && e.client_key != client_key),
+        None => true,
+    };
+    if stale {
+        if let Some(old) = episode.take() {
+            let _ = st.core.close_session(&old.session_id);
+        }
+        let s = st
+            .core
+            .create_session(CreateSession {
+                task: prompt.clone(),
+                mode: st.cfg.mode,
+                seed: 0,
+                return_dreams: false,
+            })
+            .await?;
+        *episode = Some(Episode {
+            session_id: s.session_id,
+            prompt,
+            client_key,
+        });
+    }
+    let session_id = episode
+        .as_ref()
+        .map(|e| e.session_id.clone())
+        .unwrap_or_default();
+    let cameras = st.core.model_info().config.observation.cameras.clone();
+    let obs = observation(map, &st.cfg.keys, &cameras)?;
+    let infer_start = Instant::now();
+    let chunk = st.core.act(&session_id, obs, None).await?;
+    let infer_ms = millis(infer_start.elapsed());
+    let mut server_timing = vec![(Value::from("infer_ms"), Value::from(infer_ms))];
+    if let Some(p) = prev_total {
+        server_timing.push((Value::from("prev_total_ms"), Value::from(p)));
+    }
+    Ok(Value::Map(vec![
+        (
+            Value::from("actions"),
+            mpn::encode_f32(&[chunk.horizon, chunk.action_dim], &chunk.actions),
+        ),
+        (Value::from("server_timing"), Value::Map(server_timing)),
+        (
+            Value::from("policy_timing"),
+            Value::Map(vec![(
+                Value::from("infer_ms"),
+                Value::from(millis(chunk.compute.total())),
+            )]),
+        ),
+    ]))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn u8_array(shape: &[usize], data: Vec<u8>) -> Value {
+        Value::Map(vec![
+            (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
+            (Value::Binary(b"data".to_vec()), Value::Binary(data)),
+            (Value::Binary(b"dtype".to_vec()), Value::from("|u1")),
+            (
+                Value::Binary(b"shape".to_vec()),
+                Value::Array(shape.iter().map(|&d| Value::from(d as u64)).collect()),
+            ),
+        ])
+    }
+
+    #[test]
+    fn aloha_chw_images_are_transposed() {
+        // 3 x 1 x 2 CHW: channel planes [1,2], [3,4], [5,6].
+        let v = u8_array(&[3, 1, 2], vec![1, 2, 3, 4, 5, 6]);
+        match image("images.cam_high", &v, true).unwrap() {
+            WireImageData::Raw {
+                height,
+                width,
+                channels,
+                data,
+            } => {
+                assert_eq!((height, width, channels), (1, 2, 3));
+                assert_eq!(data, vec![1, 3, 5, 2, 4, 6]);
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn presets_map_keys_and_name_missing_ones() {
+        let keys = KeyMap::preset("droid", 2).unwrap();
+        let cams = vec!["front".to_string(), "wrist".to_string()];
+        let img = u8_array(&[4, 4, 3], vec![0; 48]);
+        let map = vec![
+            (
+                Value::from("observation/exterior_image_1_left"),
+                img.clone(),
+            ),
+            (Value::from("observation/wrist_image_left"), img),
+            (
+                Value::from("observation/joint_position"),
+                mpn::encode_f32(&[7], &[1.0; 7]),
+            ),
+            (
+                Value::from("observation/gripper_position"),
+                mpn::encode_f32(&[1], &[0.5]),
+            ),
+        ];
+        let o = observation(&map, &keys, &cams).unwrap();
+        assert_eq!(o.state.len(), 8);
+        assert_eq!(o.images[1].camera, "wrist");
+        let e = observation(&map[1..], &keys, &cams).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("observation/exterior_image_1_left: missing"),
+            "{e}"
+        );
+        assert!(KeyMap::preset("robomimic", 2).is_err());
+    }
+}

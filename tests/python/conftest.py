@@ -1,0 +1,60 @@
+"""Fixtures: a real `adawam serve` process on 127.0.0.1 with free ports."""
+
+import os
+import pathlib
+import re
+import subprocess
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+
+
+def adawam_bin() -> pathlib.Path:
+    target = pathlib.Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target"))
+    binary = target / "debug" / "adawam"
+    if not binary.exists():
+        pytest.fail(f"{binary} is missing: build it first (scripts/test.sh does)")
+    return binary
+
+
+class Server:
+    def __init__(self, *args: str):
+        env = dict(os.environ, RUST_LOG="warn")
+        env.pop("ADAWAM_MODEL_DIR", None)
+        self.proc = subprocess.Popen(
+            [str(adawam_bin()), "serve", "--host", "127.0.0.1", "--http-port", "0",
+             "--grpc-port", "0", "--openpi-port", "0", *args],
+            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env,
+        )
+        line = self.proc.stdout.readline()
+        m = re.search(r"http=([\d.]+:\d+) grpc=([\d.]+:\d+) openpi=([\d.]+):(\d+)", line)
+        if not m:
+            self.proc.kill()
+            pytest.fail(f"server did not start: {line!r}")
+        self.http = f"http://{m.group(1)}"
+        self.host = m.group(3)
+        self.openpi_port = int(m.group(4))
+
+    def metrics(self) -> str:
+        import urllib.request
+        with urllib.request.urlopen(f"{self.http}/metrics", timeout=10) as r:
+            return r.read().decode()
+
+    def stop(self):
+        self.proc.terminate()
+        try:
+            self.proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+
+
+@pytest.fixture(scope="module")
+def server():
+    s = Server()
+    yield s
+    s.stop()
+
+
+def metric(text: str, prefix: str) -> float:
+    return sum(float(l.rsplit(" ", 1)[1]) for l in text.splitlines() if l.startswith(prefix))
