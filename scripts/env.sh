@@ -5,9 +5,10 @@
 #
 # What it does, idempotently and inside the project only:
 #   * creates .venv/ with Python 3.11 if it is missing;
-#   * installs torch==2.13.0 (the libtorch that tch 0.26 is built against) and
-#     the Python packages the tests use, but only when .venv/.adawam-deps
-#     records a different requirements hash;
+#   * installs torch==2.13.0 (the libtorch that tch 0.26 is built against),
+#     the Python packages the tests use (scripts/requirements.txt) and the
+#     project's Python client (client-sdk/python, editable), but only when
+#     .venv/.adawam-deps records a different hash of those files;
 #   * exports LIBTORCH_USE_PYTORCH=1 so tch's build script finds that torch,
 #     and puts torch's lib/ folder on LD_LIBRARY_PATH for run time.
 # A second run does nothing but the exports (well under a second).
@@ -22,7 +23,8 @@ adawam_setup_python() {
   local req="$ADAWAM_ROOT/scripts/requirements.txt"
   local stamp="$ADAWAM_VENV/.adawam-deps"
   local want
-  want="$(sha256sum "$req" | cut -d' ' -f1)"
+  local sdk="$ADAWAM_ROOT/client-sdk/python"
+  want="$(cat "$req" "$sdk/pyproject.toml" | sha256sum | cut -d' ' -f1)"
   if [ ! -x "$ADAWAM_VENV/bin/python" ]; then
     echo "adawam: creating $ADAWAM_VENV" >&2
     "$ADAWAM_PYTHON" -m venv "$ADAWAM_VENV" || return 1
@@ -30,7 +32,7 @@ adawam_setup_python() {
   if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     echo "adawam: installing Python requirements (torch 2.13.0 is ~4.7 GB, once)" >&2
     "$ADAWAM_VENV/bin/python" -m pip install --quiet --disable-pip-version-check \
-      -r "$req" || return 1
+      -r "$req" -e "$sdk" || return 1
     "$ADAWAM_VENV/bin/python" -c 'import os, torch; print(os.path.join(os.path.dirname(torch.__file__), "lib"))' \
       > "$ADAWAM_VENV/.adawam-torch-lib" || return 1
     echo "$want" > "$stamp"

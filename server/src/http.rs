@@ -505,34 +505,6 @@ fn bad(msg: String) -> ServeError {
     ServeError::InvalidArgument(msg)
 }
 
-fn numbers(field: &str, v: &Value) -> Result<Vec<f32>, ServeError> {
-    if mpn::is_ndarray(v) {
-        let a = mpn::decode(field, v).map_err(|e| bad(e.0))?;
-        if a.shape.len() != 1 {
-            return Err(bad(format!(
-                "{field}: expected a 1-D array, got shape {:?}",
-                a.shape
-            )));
-        }
-        return a.to_f32(field).map_err(|e| bad(e.0));
-    }
-    match v {
-        Value::Array(a) => a
-            .iter()
-            .enumerate()
-            .map(|(i, x)| match x {
-                Value::F32(f) => Ok(*f),
-                Value::F64(f) => Ok(*f as f32),
-                Value::Integer(n) => Ok(n.as_f64().unwrap_or(f64::NAN) as f32),
-                _ => Err(bad(format!("{field}[{i}]: expected a number"))),
-            })
-            .collect(),
-        _ => Err(bad(format!(
-            "{field}: expected a numpy array or a list of numbers"
-        ))),
-    }
-}
-
 fn act_from_msgpack(bytes: &[u8]) -> Result<WireObservation, ServeError> {
     let v = mpn::from_bytes(bytes).map_err(|e| bad(e.0))?;
     let map = v
@@ -570,10 +542,11 @@ fn act_from_msgpack(bytes: &[u8]) -> Result<WireObservation, ServeError> {
         };
         images.push(WireImage { camera, data });
     }
-    let state = numbers(
+    let state = mpn::numbers(
         "state",
         mpn::get(map, "state").ok_or_else(|| bad("state: missing field".into()))?,
-    )?;
+    )
+    .map_err(|e| bad(e.0))?;
     let client_timestamp = match mpn::get(map, "client_timestamp") {
         None | Some(Value::Nil) => None,
         Some(v) => Some(

@@ -158,6 +158,42 @@ impl NdArray {
     }
 }
 
+/// Numbers as f32 from a 1-D (or 0-D) numpy array, a list of numbers, or a
+/// single number: how both the HTTP msgpack body and openpi frames send
+/// vectors such as the proprio state.
+pub fn numbers(field: &str, v: &Value) -> Result<Vec<f32>, ArrayError> {
+    if is_ndarray(v) {
+        let a = decode(field, v)?;
+        if a.shape.len() > 1 {
+            return Err(ArrayError(format!(
+                "{field}: expected a 1-D array, got shape {:?}",
+                a.shape
+            )));
+        }
+        return a.to_f32(field);
+    }
+    let one = |i: Option<usize>, x: &Value| match x {
+        Value::F32(f) => Ok(*f),
+        Value::F64(f) => Ok(*f as f32),
+        Value::Integer(n) => n
+            .as_f64()
+            .map(|f| f as f32)
+            .ok_or_else(|| ArrayError(format!("{field}: integer out of range"))),
+        _ => Err(ArrayError(match i {
+            Some(i) => format!("{field}[{i}]: expected a number"),
+            None => format!("{field}: expected a numpy array or a list of numbers"),
+        })),
+    };
+    match v {
+        Value::Array(items) => items
+            .iter()
+            .enumerate()
+            .map(|(i, x)| one(Some(i), x))
+            .collect(),
+        other => one(None, other).map(|f| vec![f]),
+    }
+}
+
 fn bin_key(k: &str) -> Value {
     Value::Binary(k.as_bytes().to_vec())
 }

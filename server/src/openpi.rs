@@ -324,29 +324,6 @@ fn image(field: &str, v: &Value, chw: bool) -> Result<WireImageData, ServeError>
     }
 }
 
-fn numbers(field: &str, v: &Value) -> Result<Vec<f32>, ServeError> {
-    if mpn::is_ndarray(v) {
-        let a = mpn::decode(field, v).map_err(|e| bad(e.0))?;
-        return a.to_f32(field).map_err(|e| bad(e.0));
-    }
-    match v {
-        Value::Array(items) => items
-            .iter()
-            .enumerate()
-            .map(|(i, x)| {
-                x.as_f64()
-                    .map(|f| f as f32)
-                    .ok_or_else(|| bad(format!("{field}[{i}]: expected a number")))
-            })
-            .collect(),
-        Value::F32(f) => Ok(vec![*f]),
-        Value::F64(f) => Ok(vec![*f as f32]),
-        _ => Err(bad(format!(
-            "{field}: expected a numpy array or a list of numbers"
-        ))),
-    }
-}
-
 /// Converts an openpi observation map with the key map.
 pub fn observation(
     map: &[(Value, Value)],
@@ -371,7 +348,7 @@ pub fn observation(
     for k in &keys.state {
         let v = mpn::get(map, k)
             .ok_or_else(|| bad(format!("{k}: missing (key map `{}`)", keys.name)))?;
-        state.extend(numbers(k, v)?);
+        state.extend(mpn::numbers(k, v).map_err(|e| bad(e.0))?);
     }
     Ok(WireObservation {
         images,

@@ -33,6 +33,7 @@ class Server:
             self.proc.kill()
             pytest.fail(f"server did not start: {line!r}")
         self.http = f"http://{m.group(1)}"
+        self.grpc = f"http://{m.group(2)}"
         self.host = m.group(3)
         self.openpi_port = int(m.group(4))
 

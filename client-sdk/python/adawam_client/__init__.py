@@ -1,0 +1,29 @@
+"""Python client for AdaWAM Serve.
+
+    from adawam_client import Client, ActionChunkBroker
+    client = Client("http://127.0.0.1:8080")
+    with client.create_session("put the red cube in the basket") as session:
+        chunk = session.act({"front": front_rgb, "wrist": wrist_rgb}, state)
+        chunk.actions  # float32 (H, A)
+"""
+
+from .broker import ActionChunkBroker
+from .client import ActionChunk, Client, Session
+from .errors import (
+    AdaWamError,
+    Busy,
+    ConnectError,
+    DeadlineExceeded,
+    InvalidArgument,
+    NotFound,
+    PayloadTooLarge,
+    ResourceExhausted,
+    ServerError,
+    Unavailable,
+)
+
+__all__ = [
+    "ActionChunk", "ActionChunkBroker", "AdaWamError", "Busy", "Client", "ConnectError",
+    "DeadlineExceeded", "InvalidArgument", "NotFound", "PayloadTooLarge", "ResourceExhausted",
+    "ServerError", "Session", "Unavailable",
+]

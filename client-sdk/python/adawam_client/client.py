@@ -1,0 +1,155 @@
+"""The HTTP client, the session handle and the action chunk."""
+
+import base64
+import dataclasses
+import io
+import time
+from typing import Dict, Mapping, Optional, Union
+
+import numpy as np
+import requests
+
+from . import errors
+
+ImageLike = Union[np.ndarray, bytes]
+
+
+@dataclasses.dataclass
+class ActionChunk:
+    """One chunk: ``actions`` is a float32 array of shape (H, A)."""
+
+    actions: np.ndarray
+    step: int
+    subtask: str
+    text_fired: bool
+    visual_fired: bool
+    text_prob: float
+    visual_prob: float
+    queue_ms: float
+    compute_ms: Dict[str, float]
+    dreams: Dict[str, bytes]
+    client_timestamp: Optional[float] = None
+
+
+def _image(camera: str, img: ImageLike) -> object:
+    if isinstance(img, (bytes, bytearray)):
+        return base64.b64encode(bytes(img)).decode()
+    arr = np.asarray(img)
+    if arr.dtype != np.uint8 or arr.ndim != 3:
+        raise errors.InvalidArgument(
+            f"images.{camera}: expected a uint8 HxWxC array or PNG/JPEG bytes, got {arr.dtype} {arr.shape}"
+        )
+    return {"shape": list(arr.shape), "data": base64.b64encode(np.ascontiguousarray(arr).tobytes()).decode()}
+
+
+class Client:
+    """A client of one AdaWAM Serve HTTP endpoint, e.g. ``Client("http://127.0.0.1:8080")``.
+
+    Only connecting is retried (``retries`` times, doubling ``backoff``); a
+    request that reached the server is never sent twice.
+    """
+
+    def __init__(self, url: str, timeout: float = 30.0, retries: int = 5, backoff: float = 0.1):
+        self.url = url.rstrip("/")
+        self.timeout = timeout
+        self.retries = retries
+        self.backoff = backoff
+        self._http = requests.Session()
+
+    def _request(self, method: str, path: str, body: Optional[dict] = None, timeout_ms: Optional[int] = None):
+        headers = {"x-timeout-ms": str(timeout_ms)} if timeout_ms is not None else {}
+        wait = self.backoff
+        for attempt in range(max(1, self.retries)):
+            try:
+                r = self._http.request(method, self.url + path, json=body, headers=headers, timeout=self.timeout)
+                break
+            except requests.exceptions.ConnectionError as e:
+                if attempt + 1 >= self.retries:
+                    raise errors.ConnectError(f"cannot reach {self.url}: {e}") from e
+                time.sleep(wait)
+                wait *= 2
+        if r.status_code >= 400:
+            raise errors.from_response(r.status_code, r.text, r.headers.get("retry-after"))
+        return r.json() if r.content else None
+
+    def model_info(self) -> dict:
+        """Observation and action specs, config and version."""
+        return self._request("GET", "/v1/model")
+
+    def create_session(self, task: str, mode: str = "adaptive", seed: int = 0, return_dreams: bool = False) -> "Session":
+        """Starts a session. ``mode``: adaptive, always_visual, action_only,
+        no_text_reasoning, no_visual_reasoning or forced:tr=0|1,vr=0|1."""
+        body = {"task": task, "mode": mode, "seed": seed, "return_dreams": return_dreams}
+        info = self._request("POST", "/v1/sessions", body)
+        return Session(self, info["session_id"])
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class Session:
+    """A handle on one server-side session; also a context manager that closes it."""
+
+    def __init__(self, client: Client, session_id: str):
+        self.client = client
+        self.id = session_id
+
+    def act(
+        self,
+        images: Mapping[str, ImageLike],
+        state,
+        client_timestamp: Optional[float] = None,
+        timeout_ms: Optional[int] = None,
+    ) -> ActionChunk:
+        """One step: camera images (uint8 HxWx3 arrays or PNG/JPEG bytes) and the
+        proprio state in, an :class:`ActionChunk` out."""
+        state = np.asarray(state, dtype=np.float64).reshape(-1)
+        if not np.isfinite(state).all():
+            bad = int(np.flatnonzero(~np.isfinite(state))[0])
+            raise errors.InvalidArgument(f"observation.state[{bad}]: value {state[bad]} is not finite")
+        body = {
+            "images": {cam: _image(cam, img) for cam, img in images.items()},
+            "state": state.tolist(),
+            "client_timestamp": client_timestamp,
+        }
+        c = self.client._request("POST", f"/v1/sessions/{self.id}/act", body, timeout_ms)
+        return ActionChunk(
+            actions=np.asarray(c["actions"], dtype=np.float32).reshape(c["horizon"], c["action_dim"]),
+            step=c["step"],
+            subtask=c["subtask"],
+            text_fired=c["router"]["text"],
+            visual_fired=c["router"]["visual"],
+            text_prob=c["router"]["text_prob"],
+            visual_prob=c["router"]["visual_prob"],
+            queue_ms=c["queue_ms"],
+            compute_ms=c["compute_ms"],
+            dreams={f"{d['camera']}+{d['future']}": base64.b64decode(d["png"]) for d in c["dreams"]},
+            client_timestamp=c.get("client_timestamp"),
+        )
+
+    def info(self) -> dict:
+        """The session's state (step, subtask, history frames, …)."""
+        return self.client._request("GET", f"/v1/sessions/{self.id}")
+
+    def reset(self) -> dict:
+        """Starts a new episode in the same session."""
+        return self.client._request("POST", f"/v1/sessions/{self.id}/reset", {})
+
+    def close(self) -> None:
+        """Frees the session on the server."""
+        self.client._request("DELETE", f"/v1/sessions/{self.id}")
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        try:
+            self.close()
+        except errors.NotFound:
+            pass

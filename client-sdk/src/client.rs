@@ -1,0 +1,509 @@
+//! The client over gRPC or HTTP, and the [`Session`] handle.
+
+use std::time::Duration;
+
+use adawam_proto::v1 as pb;
+use adawam_proto::v1::policy_service_client::PolicyServiceClient;
+use base64::Engine;
+use serde_json::json;
+use tonic::transport::Channel;
+
+use crate::error::{from_http, ClientError};
+
+/// One camera image.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Image {
+    /// PNG or JPEG file bytes.
+    Encoded(Vec<u8>),
+    /// uint8 pixels, row-major HWC.
+    Raw {
+        /// Rows.
+        height: usize,
+        /// Columns.
+        width: usize,
+        /// Channels (3).
+        channels: usize,
+        /// Pixels.
+        data: Vec<u8>,
+    },
+}
+
+/// One observation.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Observation {
+    /// `(camera, image)` pairs.
+    pub images: Vec<(String, Image)>,
+    /// Proprio state.
+    pub state: Vec<f32>,
+    /// Echoed back in the chunk.
+    pub client_timestamp: Option<f64>,
+}
+
+/// The router's decision for a chunk.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Router {
+    /// σ(`<TR>`).
+    pub text_prob: f32,
+    /// σ(`<VR>`).
+    pub visual_prob: f32,
+    /// The text reasoner ran.
+    pub text: bool,
+    /// The VideoDiT ran.
+    pub visual: bool,
+}
+
+/// One action chunk.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct ActionChunk {
+    /// Step index in the episode.
+    pub step: u64,
+    /// H.
+    pub horizon: usize,
+    /// A.
+    pub action_dim: usize,
+    /// H x A, row-major.
+    pub actions: Vec<f32>,
+    /// Router output.
+    pub router: Router,
+    /// Subtask in force.
+    pub subtask: String,
+    /// Server queue time, ms.
+    pub queue_ms: f64,
+    /// Echo of the observation's timestamp.
+    pub client_timestamp: Option<f64>,
+}
+
+impl ActionChunk {
+    /// Action `i` of the chunk.
+    pub fn action(&self, i: usize) -> &[f32] {
+        &self.actions[i * self.action_dim..(i + 1) * self.action_dim]
+    }
+}
+
+/// Parameters of a new session.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SessionConfig {
+    /// Task instruction.
+    pub task: String,
+    /// `adaptive`, `always_visual`, `action_only`, `no_text_reasoning`,
+    /// `no_visual_reasoning` or `forced:tr=B,vr=B`.
+    pub mode: String,
+    /// Episode seed.
+    pub seed: u64,
+}
+
+impl SessionConfig {
+    /// An adaptive session for `task` with seed 0.
+    pub fn new(task: impl Into<String>) -> Self {
+        SessionConfig {
+            task: task.into(),
+            mode: "adaptive".into(),
+            seed: 0,
+        }
+    }
+}
+
+/// Connection retry policy: only connecting is retried (nothing was sent).
+#[derive(Debug, Clone, Copy)]
+pub struct Retry {
+    /// Attempts in all.
+    pub attempts: u32,
+    /// Wait before the second attempt; doubles after each.
+    pub backoff: Duration,
+}
+
+impl Default for Retry {
+    fn default() -> Self {
+        Retry {
+            attempts: 5,
+            backoff: Duration::from_millis(100),
+        }
+    }
+}
+
+async fn with_retry<T, F, Fut>(retry: Retry, mut f: F) -> Result<T, ClientError>
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Result<T, ClientError>>,
+{
+    let mut wait = retry.backoff;
+    let mut last = ClientError::Connect("no attempt made".into());
+    for attempt in 0..retry.attempts.max(1) {
+        match f().await {
+            Err(e) if e.is_retryable() && attempt + 1 < retry.attempts => {
+                last = e;
+                tokio::time::sleep(wait).await;
+                wait *= 2;
+            }
+            other => return other,
+        }
+    }
+    Err(last)
+}
+
+#[derive(Debug, Clone)]
+enum Transport {
+    Grpc(PolicyServiceClient<Channel>),
+    Http { http: reqwest::Client, base: String },
+}
+
+/// A client of one AdaWAM Serve endpoint, over gRPC or HTTP. Cheap to clone.
+#[derive(Debug, Clone)]
+pub struct Client {
+    transport: Transport,
+    retry: Retry,
+}
+
+fn mode_to_pb(mode: &str) -> Result<(pb::Mode, Option<pb::ForcedBits>), ClientError> {
+    Ok(match mode {
+        "" | "adaptive" => (pb::Mode::Adaptive, None),
+        "always_visual" => (pb::Mode::AlwaysVisual, None),
+        "action_only" => (pb::Mode::ActionOnly, None),
+        "no_text_reasoning" => (pb::Mode::NoTextReasoning, None),
+        "no_visual_reasoning" => (pb::Mode::NoVisualReasoning, None),
+        forced => {
+            let bits = forced.strip_prefix("forced:").ok_or_else(|| {
+                ClientError::InvalidArgument(format!("mode `{mode}` is not a known mode"))
+            })?;
+            let bit = |k: &str| {
+                bits.split(',')
+                    .any(|p| p == format!("{k}=1") || p == format!("{k}=true"))
+            };
+            (
+                pb::Mode::Forced,
+                Some(pb::ForcedBits {
+                    text: bit("tr"),
+                    visual: bit("vr"),
+                }),
+            )
+        }
+    })
+}
+
+fn chunk_from_pb(c: pb::ActionChunk) -> ActionChunk {
+    let r = c.router.unwrap_or_default();
+    ActionChunk {
+        step: c.step,
+        horizon: c.horizon as usize,
+        action_dim: c.action_dim as usize,
+        actions: c.actions,
+        router: Router {
+            text_prob: r.text_prob,
+            visual_prob: r.visual_prob,
+            text: r.text,
+            visual: r.visual,
+        },
+        subtask: c.subtask,
+        queue_ms: c.queue_ms,
+        client_timestamp: c.client_timestamp,
+    }
+}
+
+fn chunk_from_json(v: &serde_json::Value) -> Result<ActionChunk, ClientError> {
+    let bad = || ClientError::Protocol(format!("not an action chunk: {v}"));
+    let num = |p: &str| v.pointer(p).and_then(|x| x.as_f64());
+    let actions: Vec<f32> = v["actions"]
+        .as_array()
+        .ok_or_else(bad)?
+        .iter()
+        .flat_map(|row| row.as_array().into_iter().flatten())
+        .map(|x| x.as_f64().map(|f| f as f32).ok_or_else(bad))
+        .collect::<Result<_, _>>()?;
+    Ok(ActionChunk {
+        step: v["step"].as_u64().ok_or_else(bad)?,
+        horizon: v["horizon"].as_u64().ok_or_else(bad)? as usize,
+        action_dim: v["action_dim"].as_u64().ok_or_else(bad)? as usize,
+        actions,
+        router: Router {
+            text_prob: num("/router/text_prob").unwrap_or(0.0) as f32,
+            visual_prob: num("/router/visual_prob").unwrap_or(0.0) as f32,
+            text: v["router"]["text"].as_bool().unwrap_or(false),
+            visual: v["router"]["visual"].as_bool().unwrap_or(false),
+        },
+        subtask: v["subtask"].as_str().unwrap_or_default().to_string(),
+        queue_ms: num("/queue_ms").unwrap_or(0.0),
+        client_timestamp: num("/client_timestamp"),
+    })
+}
+
+impl Client {
+    /// Connects to the gRPC endpoint `url` (e.g. `http://127.0.0.1:50051`),
+    /// retrying the connection.
+    pub async fn grpc(url: impl Into<String>) -> Result<Client, ClientError> {
+        let url = url.into();
+        let retry = Retry::default();
+        let channel = with_retry(retry, || {
+            let url = url.clone();
+            async move {
+                Channel::from_shared(url.clone())
+                    .map_err(|e| ClientError::InvalidArgument(format!("url `{url}`: {e}")))?
+                    .connect()
+                    .await
+                    .map_err(|e| ClientError::Connect(e.to_string()))
+            }
+        })
+        .await?;
+        Ok(Client {
+            transport: Transport::Grpc(PolicyServiceClient::new(channel)),
+            retry,
+        })
+    }
+
+    /// A client of the HTTP endpoint `base` (e.g. `http://127.0.0.1:8080`).
+    pub fn http(base: impl Into<String>) -> Client {
+        Client {
+            transport: Transport::Http {
+                http: reqwest::Client::new(),
+                base: base.into().trim_end_matches('/').to_string(),
+            },
+            retry: Retry::default(),
+        }
+    }
+
+    /// Changes the connection retry policy.
+    pub fn with_retry(mut self, retry: Retry) -> Self {
+        self.retry = retry;
+        self
+    }
+
+    async fn post(
+        &self,
+        path: &str,
+        body: serde_json::Value,
+    ) -> Result<serde_json::Value, ClientError> {
+        let Transport::Http { http, base } = &self.transport else {
+            return Err(ClientError::Protocol("not an HTTP client".into()));
+        };
+        let url = format!("{base}{path}");
+        let resp = with_retry(self.retry, || async {
+            http.post(&url).json(&body).send().await.map_err(|e| {
+                if e.is_connect() {
+                    ClientError::Connect(e.to_string())
+                } else {
+                    ClientError::Unavailable(e.to_string())
+                }
+            })
+        })
+        .await?;
+        let status = resp.status().as_u16();
+        let retry_after = resp
+            .headers()
+            .get("retry-after")
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.parse().ok());
+        let text = resp
+            .text()
+            .await
+            .map_err(|e| ClientError::Protocol(e.to_string()))?;
+        if !(200..300).contains(&status) {
+            return Err(from_http(status, retry_after, &text));
+        }
+        if text.is_empty() {
+            return Ok(serde_json::Value::Null);
+        }
+        serde_json::from_str(&text).map_err(|e| ClientError::Protocol(format!("{e}: {text}")))
+    }
+
+    /// Starts a session.
+    pub async fn create_session(&self, cfg: SessionConfig) -> Result<Session, ClientError> {
+        let id = match &self.transport {
+            Transport::Grpc(c) => {
+                let (mode, forced) = mode_to_pb(&cfg.mode)?;
+                c.clone()
+                    .create_session(pb::CreateSessionRequest {
+                        task: cfg.task,
+                        mode: mode as i32,
+                        forced,
+                        seed: cfg.seed,
+                        options: None,
+                    })
+                    .await?
+                    .into_inner()
+                    .session_id
+            }
+            Transport::Http { .. } => {
+                let v = self
+                    .post(
+                        "/v1/sessions",
+                        json!({"task": cfg.task, "mode": cfg.mode, "seed": cfg.seed}),
+                    )
+                    .await?;
+                v["session_id"]
+                    .as_str()
+                    .ok_or_else(|| ClientError::Protocol(format!("no session_id in {v}")))?
+                    .to_string()
+            }
+        };
+        Ok(Session {
+            client: self.clone(),
+            id,
+        })
+    }
+}
+
+/// A handle on one server-side session.
+#[derive(Debug, Clone)]
+pub struct Session {
+    client: Client,
+    id: String,
+}
+
+impl Session {
+    /// The session id.
+    pub fn id(&self) -> &str {
+        &self.id
+    }
+
+    /// One step: an observation in, an action chunk out.
+    pub async fn act(&self, obs: &Observation) -> Result<ActionChunk, ClientError> {
+        match &self.client.transport {
+            Transport::Grpc(c) => {
+                let images = obs
+                    .images
+                    .iter()
+                    .map(|(cam, img)| pb::Image {
+                        camera: cam.clone(),
+                        data: Some(match img {
+                            Image::Encoded(b) => pb::image::Data::Encoded(b.clone()),
+                            Image::Raw {
+                                height,
+                                width,
+                                channels,
+                                data,
+                            } => pb::image::Data::Raw(pb::RawImage {
+                                height: *height as u32,
+                                width: *width as u32,
+                                channels: *channels as u32,
+                                data: data.clone(),
+                            }),
+                        }),
+                    })
+                    .collect();
+                let req = pb::ActRequest {
+                    session_id: self.id.clone(),
+                    observation: Some(pb::Observation {
+                        images,
+                        state: obs.state.clone(),
+                        client_timestamp: obs.client_timestamp,
+                    }),
+                };
+                Ok(chunk_from_pb(c.clone().act(req).await?.into_inner()))
+            }
+            Transport::Http { .. } => {
+                let b64 = |d: &[u8]| base64::engine::general_purpose::STANDARD.encode(d);
+                let mut images = serde_json::Map::new();
+                for (cam, img) in &obs.images {
+                    let v = match img {
+                        Image::Encoded(b) => json!(b64(b)),
+                        Image::Raw {
+                            height,
+                            width,
+                            channels,
+                            data,
+                        } => json!({"shape": [height, width, channels], "data": b64(data)}),
+                    };
+                    images.insert(cam.clone(), v);
+                }
+                let body = json!({"images": images, "state": obs.state, "client_timestamp": obs.client_timestamp});
+                chunk_from_json(
+                    &self
+                        .client
+                        .post(&format!("/v1/sessions/{}/act", self.id), body)
+                        .await?,
+                )
+            }
+        }
+    }
+
+    /// Starts a new episode in the same session.
+    pub async fn reset(&self) -> Result<(), ClientError> {
+        match &self.client.transport {
+            Transport::Grpc(c) => {
+                c.clone()
+                    .reset_session(pb::ResetSessionRequest {
+                        session_id: self.id.clone(),
+                    })
+                    .await?;
+            }
+            Transport::Http { .. } => {
+                self.client
+                    .post(&format!("/v1/sessions/{}/reset", self.id), json!({}))
+                    .await?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Closes the session.
+    pub async fn close(self) -> Result<(), ClientError> {
+        match &self.client.transport {
+            Transport::Grpc(c) => {
+                c.clone()
+                    .close_session(pb::CloseSessionRequest {
+                        session_id: self.id.clone(),
+                    })
+                    .await?;
+            }
+            Transport::Http { http, base } => {
+                let r = http
+                    .delete(format!("{base}/v1/sessions/{}", self.id))
+                    .send()
+                    .await
+                    .map_err(|e| ClientError::Unavailable(e.to_string()))?;
+                let status = r.status().as_u16();
+                if status != 204 {
+                    let text = r.text().await.unwrap_or_default();
+                    return Err(from_http(status, None, &text));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn modes_translate_to_protobuf() {
+        assert_eq!(mode_to_pb("adaptive").unwrap().0, pb::Mode::Adaptive);
+        let (m, bits) = mode_to_pb("forced:tr=1,vr=0").unwrap();
+        assert_eq!(m, pb::Mode::Forced);
+        assert_eq!(
+            bits,
+            Some(pb::ForcedBits {
+                text: true,
+                visual: false
+            })
+        );
+        assert!(mode_to_pb("sometimes").is_err());
+    }
+
+    #[tokio::test]
+    async fn connecting_to_nothing_retries_then_fails() {
+        let retry = Retry {
+            attempts: 3,
+            backoff: Duration::from_millis(1),
+        };
+        let mut calls = 0;
+        let r: Result<(), _> = with_retry(retry, || {
+            calls += 1;
+            async { Err(ClientError::Connect("refused".into())) }
+        })
+        .await;
+        assert_eq!(calls, 3);
+        assert!(matches!(r, Err(ClientError::Connect(_))));
+        let mut calls = 0;
+        let r: Result<(), _> = with_retry(retry, || {
+            calls += 1;
+            async { Err(ClientError::Busy("in flight".into())) }
+        })
+        .await;
+        assert_eq!(
+            calls, 1,
+            "a request that reached the server is never retried"
+        );
+        assert!(r.is_err());
+    }
+}

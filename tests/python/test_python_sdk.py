@@ -1,0 +1,75 @@
+"""The project's Python client (client-sdk/python) against a real server."""
+
+import numpy as np
+import pytest
+
+import adawam_client
+from adawam_client import ActionChunkBroker, Client
+
+TASK = "put both the red cube and the blue cylinder in the basket"
+
+
+def frames(rng, size=64):
+    return {
+        "front": rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
+        "wrist": rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
+    }
+
+
+def test_session_lifecycle_and_chunks_as_numpy(server):
+    client = Client(server.http)
+    info = client.model_info()
+    assert info["cameras"] == ["front", "wrist"]
+    rng = np.random.default_rng(0)
+    with client.create_session(TASK, mode="forced:tr=1,vr=1", seed=3, return_dreams=True) as s:
+        c = s.act(frames(rng), np.zeros(8), client_timestamp=2.5)
+        assert c.actions.shape == (16, 7) and c.actions.dtype == np.float32
+        assert np.isfinite(c.actions).all()
+        assert c.step == 0 and c.visual_fired and c.text_fired and c.client_timestamp == 2.5
+        assert c.compute_ms["video_dit"] > 0
+        assert len(c.dreams) == 4 and all(png.startswith(b"\x89PNG") for png in c.dreams.values())
+        assert s.info()["step"] == 1
+        s.reset()
+        assert s.info()["step"] == 0
+        session_id = s.id
+    with pytest.raises(adawam_client.NotFound):
+        adawam_client.Session(client, session_id).act(frames(rng), np.zeros(8))
+
+
+def test_typed_errors_name_the_field(server):
+    client = Client(server.http)
+    rng = np.random.default_rng(1)
+    s = client.create_session(TASK)
+    with pytest.raises(adawam_client.InvalidArgument, match=r"observation.state: has 3 values"):
+        s.act(frames(rng), np.zeros(3))
+    with pytest.raises(adawam_client.InvalidArgument, match=r"observation.state\[1\]"):
+        s.act(frames(rng), [0.0, float("nan")] + [0.0] * 6)
+    with pytest.raises(adawam_client.InvalidArgument, match="missing camera `wrist`"):
+        s.act({"front": frames(rng)["front"]}, np.zeros(8))
+    with pytest.raises(adawam_client.InvalidArgument, match="mode"):
+        client.create_session(TASK, mode="sometimes")
+    with pytest.raises(adawam_client.InvalidArgument, match="task: must not be empty"):
+        client.create_session("   ")
+    # Images of another resolution are resized by the server.
+    assert s.act(frames(rng, size=100), np.zeros(8)).actions.shape == (16, 7)
+    s.close()
+    with pytest.raises(adawam_client.ConnectError):
+        Client("http://127.0.0.1:9", retries=2, backoff=0.01).model_info()
+
+
+@pytest.mark.parametrize("merge", ["latest", "average"])
+def test_libero_style_evaluation_loop_with_the_broker(server, merge):
+    # A LIBERO-style loop: one action per control tick for a fixed budget,
+    # reset between episodes; the broker refills early at 4 actions left.
+    client = Client(server.http)
+    rng = np.random.default_rng(2)
+    session = client.create_session(TASK, mode="adaptive", seed=7)
+    broker = ActionChunkBroker(session, threshold=4, merge=merge)
+    for episode in range(2):
+        for _ in range(30):
+            action = broker.act(frames(rng), rng.standard_normal(8))
+            assert action.shape == (7,) and np.isfinite(action).all()
+        broker.reset()
+    broker.close()
+    assert 4 <= broker.requests <= 10, broker.requests
+    session.close()
