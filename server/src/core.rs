@@ -216,14 +216,8 @@ impl PolicyCore {
     /// Starts a session.
     pub async fn create_session(&self, req: CreateSession) -> Result<SessionView, ServeError> {
         let _g = self.admit()?;
-        self.sessions.reserve()?;
-        let episode = match self.scheduler.new_episode(req.task, req.seed).await {
-            Ok(e) => e,
-            Err(e) => {
-                self.sessions.release();
-                return Err(e);
-            }
-        };
+        let slot = self.sessions.reserve()?;
+        let episode = self.scheduler.new_episode(req.task, req.seed).await?;
         let id = uuid::Uuid::new_v4().simple().to_string();
         let session = Session::new(
             id,
@@ -234,7 +228,7 @@ impl PolicyCore {
             episode,
         );
         let view = Self::view(&session);
-        self.sessions.insert(session);
+        slot.insert(session);
         metrics::gauge!(m::ACTIVE_SESSIONS).set(self.sessions.len() as f64);
         tracing::info!(session_id = %view.session_id, mode = %view.mode, "session created");
         Ok(view)

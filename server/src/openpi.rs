@@ -199,7 +199,7 @@ async fn connection(socket: WebSocket, st: WsState) {
     }
     // Read in a task of its own, so pings are answered during inference.
     let (tx, mut rx) = tokio::sync::mpsc::channel::<Message>(4);
-    let reader = tokio::spawn(async move {
+    let mut reader = tokio::spawn(async move {
         while let Some(Ok(msg)) = stream.next().await {
             match msg {
                 Message::Binary(_) | Message::Text(_) | Message::Close(_) => {
@@ -224,7 +224,12 @@ async fn connection(socket: WebSocket, st: WsState) {
             }
             _ => break,
         };
-        let result = step(&st, &mut episode, &bytes, prev_total).await;
+        // If the client hangs up mid-step, the reader ends: drop the step, which
+        // drops its queued work (the scheduler skips a job whose reply closed).
+        let result = tokio::select! {
+            r = step(&st, &mut episode, &bytes, prev_total) => r,
+            _ = &mut reader => break,
+        };
         let outcome = result
             .as_ref()
             .map(|_| "OK")

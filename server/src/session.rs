@@ -99,9 +99,11 @@ impl SessionStore {
         self.len() == 0
     }
 
-    /// Reserves room for one more session; released by [`Self::insert`] or
-    /// [`Self::release`].
-    pub fn reserve(&self) -> Result<(), ServeError> {
+    /// Reserves room for one more session. The slot is given back when the
+    /// [`Reservation`] is dropped, unless it is filled with
+    /// [`Reservation::insert`], so a creation that fails or is cancelled (the
+    /// client went away mid-request) never leaks a slot.
+    pub fn reserve(&self) -> Result<Reservation<'_>, ServeError> {
         let mut cur = self.count.load(Ordering::Relaxed);
         loop {
             if cur >= self.max {
@@ -113,21 +115,15 @@ impl SessionStore {
                 Ordering::AcqRel,
                 Ordering::Relaxed,
             ) {
-                Ok(_) => return Ok(()),
+                Ok(_) => {
+                    return Ok(Reservation {
+                        store: self,
+                        filled: false,
+                    })
+                }
                 Err(now) => cur = now,
             }
         }
-    }
-
-    /// Gives back a reservation that was not used.
-    pub fn release(&self) {
-        self.count.fetch_sub(1, Ordering::AcqRel);
-    }
-
-    /// Adds a session into a reserved slot.
-    pub fn insert(&self, session: Session) {
-        self.map
-            .insert(session.id.clone(), Arc::new(Mutex::new(session)));
     }
 
     fn entry(&self, id: &str) -> Result<Entry, ServeError> {
@@ -197,6 +193,31 @@ impl SessionStore {
     }
 }
 
+/// A reserved session slot (see [`SessionStore::reserve`]).
+#[derive(Debug)]
+pub struct Reservation<'a> {
+    store: &'a SessionStore,
+    filled: bool,
+}
+
+impl Reservation<'_> {
+    /// Fills the slot with `session`.
+    pub fn insert(mut self, session: Session) {
+        self.store
+            .map
+            .insert(session.id.clone(), Arc::new(Mutex::new(session)));
+        self.filled = true;
+    }
+}
+
+impl Drop for Reservation<'_> {
+    fn drop(&mut self) {
+        if !self.filled {
+            self.store.count.fetch_sub(1, Ordering::AcqRel);
+        }
+    }
+}
+
 /// The right to run one step of a session. Dropping it without
 /// [`commit`](Self::commit) clears the in-flight mark and keeps the state.
 #[derive(Debug)]
@@ -241,8 +262,10 @@ mod tests {
     #[test]
     fn one_step_in_flight_and_drop_keeps_state() {
         let store = SessionStore::new(4, Duration::from_secs(60));
-        store.reserve().unwrap();
-        store.insert(Session::new("a".into(), opts(), episode()));
+        store
+            .reserve()
+            .unwrap()
+            .insert(Session::new("a".into(), opts(), episode()));
         let (permit, ep, _) = store.begin_step("a").unwrap();
         assert_eq!(
             store.begin_step("a").unwrap_err(),
@@ -264,9 +287,14 @@ mod tests {
     #[test]
     fn limit_ttl_and_removal() {
         let store = SessionStore::new(1, Duration::from_millis(30));
-        store.reserve().unwrap();
+        let r = store.reserve().unwrap();
         assert_eq!(store.reserve().unwrap_err(), ServeError::TooManySessions(1));
-        store.insert(Session::new("a".into(), opts(), episode()));
+        drop(r);
+        assert_eq!(store.len(), 0, "an unused reservation gives its slot back");
+        store
+            .reserve()
+            .unwrap()
+            .insert(Session::new("a".into(), opts(), episode()));
         assert_eq!(store.len(), 1);
         std::thread::sleep(Duration::from_millis(50));
         assert_eq!(
@@ -274,8 +302,10 @@ mod tests {
             ServeError::SessionNotFound("a".into())
         );
         assert_eq!(store.len(), 0, "an expired session frees its slot");
-        store.reserve().unwrap();
-        store.insert(Session::new("b".into(), opts(), episode()));
+        store
+            .reserve()
+            .unwrap()
+            .insert(Session::new("b".into(), opts(), episode()));
         assert!(store.remove("b"));
         assert!(!store.remove("b"));
         assert!(store.is_empty());

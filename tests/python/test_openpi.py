@@ -152,3 +152,23 @@ def test_reply_bytes_use_binary_keys_like_the_reference(server):
     arr = raw["actions"]
     assert arr[b"__ndarray__"] is True and arr[b"dtype"] == "<f4" and arr[b"shape"] == [16, 7]
     conn.close()
+
+
+def test_a_client_that_vanishes_mid_step_leaks_no_session(server):
+    import time
+
+    def active(text):
+        return metric(text, "adawam_active_sessions")
+
+    before = active(server.metrics())
+    for i in range(3):
+        conn = raw_connection(server)
+        conn.send(msgpack_numpy.packb(libero_obs(np.random.default_rng(10 + i))))
+        conn.close()  # gone before the reply
+    deadline = time.time() + 10
+    while time.time() < deadline and active(server.metrics()) != before:
+        time.sleep(0.1)
+    assert active(server.metrics()) == before
+    # The server goes on serving.
+    policy = websocket_client_policy.WebsocketClientPolicy(host=server.host, port=server.openpi_port)
+    assert policy.infer(libero_obs(np.random.default_rng(0)))["actions"].shape == (16, 7)
