@@ -92,6 +92,10 @@ pub struct ServeArgs {
     /// How openpi observation keys map to the model: libero, aloha or droid.
     #[arg(long, env = "ADAWAM_OPENPI_PRESET", default_value = "libero")]
     pub openpi_preset: String,
+    /// Custom openpi key map, overriding the preset:
+    /// CAMERA=KEY.PATH[:chw],…,state=KEY[+KEY…].
+    #[arg(long, env = "ADAWAM_OPENPI_KEY_MAP")]
+    pub openpi_key_map: Option<String>,
     /// Reasoning mode of openpi sessions.
     #[arg(long, env = "ADAWAM_OPENPI_MODE", default_value = "adaptive")]
     pub openpi_mode: adawam_models::ReasoningMode,

@@ -106,6 +106,57 @@ impl KeyMap {
     }
 }
 
+impl KeyMap {
+    /// Parses a custom key map for the model's `cameras`:
+    /// `CAMERA=PATH[:chw],…,state=KEY[+KEY…]`, where PATH is a dotted key path
+    /// into the observation (e.g. `images.cam_high`), `:chw` marks CHW arrays,
+    /// and the state keys are concatenated in order. Every model camera and
+    /// the state must be given.
+    pub fn parse(spec: &str, cameras: &[String]) -> Result<KeyMap, String> {
+        let mut map: Vec<(String, CameraKey)> = Vec::new();
+        let mut state: Option<Vec<String>> = None;
+        for part in spec.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+            let (name, src) = part
+                .split_once('=')
+                .ok_or_else(|| format!("openpi key map: `{part}` is not NAME=KEY"))?;
+            if name == "state" {
+                state = Some(src.split('+').map(str::to_string).collect());
+                continue;
+            }
+            if !cameras.iter().any(|c| c == name) {
+                return Err(format!(
+                    "openpi key map: `{name}` is not a camera of the model {cameras:?}"
+                ));
+            }
+            let (path, chw) = match src.strip_suffix(":chw") {
+                Some(p) => (p, true),
+                None => (src, false),
+            };
+            map.push((
+                name.to_string(),
+                CameraKey {
+                    path: path.split('.').map(str::to_string).collect(),
+                    chw,
+                },
+            ));
+        }
+        let cams = cameras
+            .iter()
+            .map(|c| {
+                map.iter()
+                    .find(|(n, _)| n == c)
+                    .map(|(_, k)| k.clone())
+                    .ok_or_else(|| format!("openpi key map: camera `{c}` is not mapped"))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(KeyMap {
+            name: "custom".into(),
+            cameras: cams,
+            state: state.ok_or("openpi key map: `state=KEY[+KEY…]` is missing")?,
+        })
+    }
+}
+
 /// Settings of the openpi endpoint.
 #[derive(Debug, Clone)]
 pub struct OpenPiConfig {
@@ -510,5 +561,30 @@ mod tests {
             "{e}"
         );
         assert!(KeyMap::preset("robomimic", 2).is_err());
+    }
+
+    #[test]
+    fn custom_key_maps_parse_and_name_their_mistakes() {
+        let cams = vec!["front".to_string(), "wrist".to_string()];
+        let k = KeyMap::parse(
+            "front=images.cam_high:chw, wrist=obs/wrist, state=joints+gripper",
+            &cams,
+        )
+        .unwrap();
+        assert_eq!(k.cameras[0].path, vec!["images", "cam_high"]);
+        assert!(k.cameras[0].chw && !k.cameras[1].chw);
+        assert_eq!(k.state, vec!["joints", "gripper"]);
+        assert!(KeyMap::parse("front=a,state=s", &cams)
+            .unwrap_err()
+            .contains("`wrist` is not mapped"));
+        assert!(KeyMap::parse("front=a,wrist=b", &cams)
+            .unwrap_err()
+            .contains("state"));
+        assert!(KeyMap::parse("side=a,front=a,wrist=b,state=s", &cams)
+            .unwrap_err()
+            .contains("`side`"));
+        assert!(KeyMap::parse("front", &cams)
+            .unwrap_err()
+            .contains("NAME=KEY"));
     }
 }

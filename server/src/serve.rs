@@ -155,10 +155,11 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
                 args.host, args.openpi_port
             )
         })?;
-    let openpi_keys = crate::openpi::KeyMap::preset(
-        &args.openpi_preset,
-        core.model_info().config.observation.cameras.len(),
-    )
+    let cameras = core.model_info().config.observation.cameras.clone();
+    let openpi_keys = match &args.openpi_key_map {
+        Some(spec) => crate::openpi::KeyMap::parse(spec, &cameras),
+        None => crate::openpi::KeyMap::preset(&args.openpi_preset, cameras.len()),
+    }
     .map_err(anyhow::Error::msg)?;
     let openpi_addr: SocketAddr = openpi_listener.local_addr()?;
     let http_addr: SocketAddr = http_listener.local_addr()?;

@@ -172,3 +172,25 @@ def test_a_client_that_vanishes_mid_step_leaks_no_session(server):
     # The server goes on serving.
     policy = websocket_client_policy.WebsocketClientPolicy(host=server.host, port=server.openpi_port)
     assert policy.infer(libero_obs(np.random.default_rng(0)))["actions"].shape == (16, 7)
+
+
+def test_a_custom_key_map_with_aloha_style_chw_images():
+    from conftest import Server
+
+    s = Server("--openpi-key-map", "front=images.cam_high:chw,wrist=images.cam_left_wrist:chw,state=state",
+               "--openpi-default-prompt", "fold the towel")
+    try:
+        policy = websocket_client_policy.WebsocketClientPolicy(host=s.host, port=s.openpi_port)
+        assert policy.get_server_metadata()["key_map"] == "custom"
+        rng = np.random.default_rng(4)
+        obs = {  # ALOHA convention: CHW uint8 images, no prompt
+            "images": {
+                "cam_high": rng.integers(0, 256, (3, 120, 160), dtype=np.uint8),
+                "cam_left_wrist": rng.integers(0, 256, (3, 120, 160), dtype=np.uint8),
+            },
+            "state": np.zeros(8, dtype=np.float32),
+        }
+        out = policy.infer(obs)
+        assert out["actions"].shape == (16, 7) and np.isfinite(out["actions"]).all()
+    finally:
+        s.stop()
