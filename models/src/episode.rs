@@ -124,6 +124,21 @@ impl Clone for EpisodeState {
 }
 
 impl EpisodeState {
+    /// A fresh episode with the same task and seed: step 0, history cleared,
+    /// the subtask back to the task. Needs no model: the embeddings are kept.
+    pub fn restart(&self) -> EpisodeState {
+        EpisodeState {
+            task: self.task.clone(),
+            subtask: self.task.clone(),
+            step: 0,
+            seed: self.seed,
+            task_ids: self.task_ids.clone(),
+            task_embedding: self.task_embedding.shallow_clone(),
+            subtask_embedding: self.task_embedding.shallow_clone(),
+            history: LatentHistory::new(self.history.capacity()),
+        }
+    }
+
     /// The latent history ring.
     pub fn history(&self) -> &LatentHistory {
         &self.history

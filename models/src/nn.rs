@@ -26,14 +26,6 @@ impl KeyValue {
             v: Tensor::cat(&[&self.v, &other.v], 2),
         }
     }
-
-    /// Keeps the batch rows in `index` (an int64 tensor).
-    pub fn index_batch(&self, index: &Tensor) -> KeyValue {
-        KeyValue {
-            k: self.k.index_select(0, index),
-            v: self.v.index_select(0, index),
-        }
-    }
 }
 
 /// Expands a boolean key mask `[B, Lk]` to the `[B, 1, 1, Lk]` form that

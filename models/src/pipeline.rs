@@ -309,18 +309,9 @@ impl AdaWam {
         })
     }
 
-    /// A fresh episode with the same task and seed (history cleared, step 0).
+    /// A fresh episode with the same task and seed (see [`EpisodeState::restart`]).
     pub fn reset_episode(&self, episode: &EpisodeState) -> EpisodeState {
-        EpisodeState {
-            task: episode.task.clone(),
-            subtask: episode.task.clone(),
-            step: 0,
-            seed: episode.seed,
-            task_ids: episode.task_ids.clone(),
-            task_embedding: episode.task_embedding.shallow_clone(),
-            subtask_embedding: episode.task_embedding.shallow_clone(),
-            history: LatentHistory::new(self.config.video_dit.history_frames),
-        }
+        episode.restart()
     }
 
     /// Validates an observation against this model's spec.

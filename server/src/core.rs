@@ -297,7 +297,7 @@ impl PolicyCore {
             if s.in_flight() {
                 return Err(ServeError::Busy(s.id.clone()));
             }
-            s.episode = s.initial.clone();
+            s.episode = s.episode.restart();
             s.last_active = Instant::now();
             Ok(Self::view(s))
         })?

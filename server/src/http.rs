@@ -322,6 +322,8 @@ struct Reply {
     json: serde_json::Value,
     msgpack: Option<Value>,
     retry_after: Option<u64>,
+    /// `OK` or the gRPC code name: the `outcome` label of the request metrics.
+    outcome: &'static str,
 }
 
 impl IntoResponse for Reply {
@@ -353,6 +355,7 @@ fn ok<T: Serialize>(status: StatusCode, format: Format, body: T) -> Reply {
         json: serde_json::to_value(body).unwrap_or_default(),
         msgpack: None,
         retry_after: None,
+        outcome: "OK",
     }
 }
 
@@ -363,6 +366,7 @@ fn err(format: Format, e: &ServeError) -> Reply {
         json: serde_json::json!({"error": {"code": e.code_name(), "message": e.to_string()}}),
         msgpack: None,
         retry_after: e.retry_after_secs(),
+        outcome: e.code_name(),
     }
 }
 
@@ -610,29 +614,8 @@ fn deadline(h: &HeaderMap) -> Result<Option<Instant>, ServeError> {
 async fn observed(method: &'static str, f: impl std::future::Future<Output = Reply>) -> Reply {
     let start = Instant::now();
     let r = f.await;
-    let outcome = if r.status.is_success() {
-        "OK"
-    } else {
-        r.json
-            .pointer("/error/code")
-            .and_then(|c| c.as_str())
-            .map(code_static)
-            .unwrap_or("INTERNAL")
-    };
-    metrics::request("http", method, outcome, start.elapsed().as_secs_f64());
+    metrics::request("http", method, r.outcome, start.elapsed().as_secs_f64());
     r
-}
-
-fn code_static(c: &str) -> &'static str {
-    match c {
-        "INVALID_ARGUMENT" => "INVALID_ARGUMENT",
-        "NOT_FOUND" => "NOT_FOUND",
-        "FAILED_PRECONDITION" => "FAILED_PRECONDITION",
-        "RESOURCE_EXHAUSTED" => "RESOURCE_EXHAUSTED",
-        "DEADLINE_EXCEEDED" => "DEADLINE_EXCEEDED",
-        "UNAVAILABLE" => "UNAVAILABLE",
-        _ => "INTERNAL",
-    }
 }
 
 /// Create a session.
@@ -893,20 +876,13 @@ async fn openapi_json() -> Response {
 }
 
 async fn not_found() -> Reply {
-    err(
-        Format::Json,
-        &ServeError::InvalidArgument("no such route; see /openapi.json".into()),
-    )
-    .with_status(StatusCode::NOT_FOUND)
-}
-
-impl Reply {
-    fn with_status(mut self, s: StatusCode) -> Self {
-        self.status = s;
-        if let Some(code) = self.json.pointer_mut("/error/code") {
-            *code = serde_json::Value::from("NOT_FOUND");
-        }
-        self
+    Reply {
+        status: StatusCode::NOT_FOUND,
+        format: Format::Json,
+        json: serde_json::json!({"error": {"code": "NOT_FOUND", "message": "no such route; see /openapi.json"}}),
+        msgpack: None,
+        retry_after: None,
+        outcome: "NOT_FOUND",
     }
 }
 

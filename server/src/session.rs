@@ -35,8 +35,6 @@ pub struct Session {
     pub options: SessionOptions,
     /// The current episode.
     pub episode: EpisodeState,
-    /// The episode as created, restored by a reset.
-    pub initial: EpisodeState,
     /// Last time a request used it.
     pub last_active: Instant,
     in_flight: bool,
@@ -48,7 +46,6 @@ impl Session {
         Session {
             id,
             options,
-            initial: episode.clone(),
             episode,
             last_active: Instant::now(),
             in_flight: false,
