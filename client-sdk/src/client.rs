@@ -269,6 +269,7 @@ impl Client {
     async fn post(
         &self,
         path: &str,
+        session: Option<&str>,
         body: serde_json::Value,
     ) -> Result<serde_json::Value, ClientError> {
         let Transport::Http { http, base } = &self.transport else {
@@ -276,7 +277,11 @@ impl Client {
         };
         let url = format!("{base}{path}");
         let resp = with_retry(self.retry, || async {
-            http.post(&url).json(&body).send().await.map_err(|e| {
+            let mut req = http.post(&url).json(&body);
+            if let Some(id) = session {
+                req = req.header(SESSION_HEADER, id);
+            }
+            req.send().await.map_err(|e| {
                 if e.is_connect() {
                     ClientError::Connect(e.to_string())
                 } else {
@@ -304,6 +309,16 @@ impl Client {
         serde_json::from_str(&text).map_err(|e| ClientError::Protocol(format!("{e}: {text}")))
     }
 
+    /// A handle on an existing session, by id: for a robot that reconnects,
+    /// possibly through another replica (the session must still exist on
+    /// the server, or in its shared store).
+    pub fn session(&self, id: impl Into<String>) -> Session {
+        Session {
+            client: self.clone(),
+            id: id.into(),
+        }
+    }
+
     /// Starts a session.
     pub async fn create_session(&self, cfg: SessionConfig) -> Result<Session, ClientError> {
         let id = match &self.transport {
@@ -325,6 +340,7 @@ impl Client {
                 let v = self
                     .post(
                         "/v1/sessions",
+                        None,
                         json!({"task": cfg.task, "mode": cfg.mode, "seed": cfg.seed}),
                     )
                     .await?;
@@ -339,6 +355,20 @@ impl Client {
             id,
         })
     }
+}
+
+/// The header (HTTP) and metadata key (gRPC) that carries the session id on
+/// every session-scoped request, so that a front proxy can route all of a
+/// session's requests to one replica (`deploy/envoy/envoy.yaml` hashes on it).
+pub const SESSION_HEADER: &str = "x-session-id";
+
+/// A gRPC request with the session id in its metadata (see [`SESSION_HEADER`]).
+fn with_session<T>(msg: T, id: &str) -> tonic::Request<T> {
+    let mut req = tonic::Request::new(msg);
+    if let Ok(v) = id.parse() {
+        req.metadata_mut().insert(SESSION_HEADER, v);
+    }
+    req
 }
 
 /// A handle on one server-side session.
@@ -387,7 +417,12 @@ impl Session {
                         client_timestamp: obs.client_timestamp,
                     }),
                 };
-                Ok(chunk_from_pb(c.clone().act(req).await?.into_inner()))
+                Ok(chunk_from_pb(
+                    c.clone()
+                        .act(with_session(req, &self.id))
+                        .await?
+                        .into_inner(),
+                ))
             }
             Transport::Http { .. } => {
                 let b64 = |d: &[u8]| base64::engine::general_purpose::STANDARD.encode(d);
@@ -408,7 +443,11 @@ impl Session {
                 chunk_from_json(
                     &self
                         .client
-                        .post(&format!("/v1/sessions/{}/act", self.id), body)
+                        .post(
+                            &format!("/v1/sessions/{}/act", self.id),
+                            Some(&self.id),
+                            body,
+                        )
                         .await?,
                 )
             }
@@ -420,14 +459,21 @@ impl Session {
         match &self.client.transport {
             Transport::Grpc(c) => {
                 c.clone()
-                    .reset_session(pb::ResetSessionRequest {
-                        session_id: self.id.clone(),
-                    })
+                    .reset_session(with_session(
+                        pb::ResetSessionRequest {
+                            session_id: self.id.clone(),
+                        },
+                        &self.id,
+                    ))
                     .await?;
             }
             Transport::Http { .. } => {
                 self.client
-                    .post(&format!("/v1/sessions/{}/reset", self.id), json!({}))
+                    .post(
+                        &format!("/v1/sessions/{}/reset", self.id),
+                        Some(&self.id),
+                        json!({}),
+                    )
                     .await?;
             }
         }
@@ -439,14 +485,18 @@ impl Session {
         match &self.client.transport {
             Transport::Grpc(c) => {
                 c.clone()
-                    .close_session(pb::CloseSessionRequest {
-                        session_id: self.id.clone(),
-                    })
+                    .close_session(with_session(
+                        pb::CloseSessionRequest {
+                            session_id: self.id.clone(),
+                        },
+                        &self.id,
+                    ))
                     .await?;
             }
             Transport::Http { http, base } => {
                 let r = http
                     .delete(format!("{base}/v1/sessions/{}", self.id))
+                    .header(SESSION_HEADER, &self.id)
                     .send()
                     .await
                     .map_err(|e| ClientError::Unavailable(e.to_string()))?;

@@ -14,6 +14,11 @@ pub enum ClientError {
     /// 409 / FAILED_PRECONDITION: a step is already in flight for the session.
     #[error("busy: {0}")]
     Busy(String),
+    /// 409 / ABORTED: another replica changed the session while this step
+    /// ran (shared session store); the step was not applied, so resending
+    /// the same observation is safe.
+    #[error("conflict: {0}")]
+    Conflict(String),
     /// 429 / RESOURCE_EXHAUSTED: queue full or session limit; retry after the hint.
     #[error("resource exhausted: {message}")]
     ResourceExhausted {
@@ -57,6 +62,7 @@ impl From<tonic::Status> for ClientError {
             tonic::Code::InvalidArgument => ClientError::InvalidArgument(m),
             tonic::Code::NotFound => ClientError::NotFound(m),
             tonic::Code::FailedPrecondition => ClientError::Busy(m),
+            tonic::Code::Aborted => ClientError::Conflict(m),
             tonic::Code::ResourceExhausted => ClientError::ResourceExhausted {
                 message: m,
                 retry_after_secs: s
@@ -75,17 +81,19 @@ impl From<tonic::Status> for ClientError {
 
 /// Maps an HTTP error answer (`{"error": {"code", "message"}}`).
 pub(crate) fn from_http(status: u16, retry_after: Option<u64>, body: &str) -> ClientError {
-    let message = serde_json::from_str::<serde_json::Value>(body)
-        .ok()
-        .and_then(|v| {
-            v.pointer("/error/message")
-                .and_then(|m| m.as_str())
-                .map(str::to_string)
-        })
-        .unwrap_or_else(|| body.to_string());
+    let parsed = serde_json::from_str::<serde_json::Value>(body).ok();
+    let field = |name: &str| {
+        parsed
+            .as_ref()
+            .and_then(|v| v.pointer(name))
+            .and_then(|m| m.as_str())
+            .map(str::to_string)
+    };
+    let message = field("/error/message").unwrap_or_else(|| body.to_string());
     match status {
         400 | 415 => ClientError::InvalidArgument(message),
         404 => ClientError::NotFound(message),
+        409 if field("/error/code").as_deref() == Some("ABORTED") => ClientError::Conflict(message),
         409 => ClientError::Busy(message),
         413 => ClientError::PayloadTooLarge(message),
         429 => ClientError::ResourceExhausted {
@@ -128,6 +136,18 @@ mod tests {
             from_http(400, None, "plain"),
             ClientError::InvalidArgument("plain".into())
         );
+        assert_eq!(
+            from_http(
+                409,
+                None,
+                r#"{"error": {"code": "ABORTED", "message": "raced"}}"#
+            ),
+            ClientError::Conflict("raced".into())
+        );
+        assert!(matches!(
+            ClientError::from(tonic::Status::aborted("x")),
+            ClientError::Conflict(_)
+        ));
         assert!(ClientError::Connect("refused".into()).is_retryable());
         assert!(!ClientError::Unavailable("draining".into()).is_retryable());
     }

@@ -309,6 +309,18 @@ impl AdaWam {
         })
     }
 
+    /// An episode from a snapshot written by [`EpisodeState::to_snapshot`],
+    /// on this model's device and dtype; refused if its shapes are not this
+    /// model's.
+    pub fn restore_episode(&self, snapshot: &[u8]) -> Result<EpisodeState, ModelError> {
+        EpisodeState::from_snapshot(
+            snapshot,
+            &self.config.snapshot_shape(),
+            self.device,
+            self.kind,
+        )
+    }
+
     /// A fresh episode with the same task and seed (see [`EpisodeState::restart`]).
     pub fn reset_episode(&self, episode: &EpisodeState) -> EpisodeState {
         episode.restart()

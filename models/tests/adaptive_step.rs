@@ -601,3 +601,53 @@ fn staged_execution_across_batches_equals_the_step() {
         assert_eq!(s.episode.step, 1);
     }
 }
+
+#[test]
+fn an_episode_restored_from_its_snapshot_continues_bit_for_bit() {
+    let m = model();
+    let mode = [ReasoningMode::Forced {
+        text: true,
+        visual: true,
+    }];
+    let mut ep = m.new_episode(TASKS[1], 42).unwrap();
+    for v in 0..3 {
+        ep = run(&m, &[ep], &[observation(&m, v)], &mode, false)
+            .remove(0)
+            .episode;
+    }
+    let bytes = ep.to_snapshot().unwrap();
+    let restored = m.restore_episode(&bytes).unwrap();
+    assert_eq!(
+        (
+            &restored.task,
+            &restored.subtask,
+            restored.step,
+            restored.seed
+        ),
+        (&ep.task, &ep.subtask, ep.step, ep.seed)
+    );
+    assert_eq!(restored.history().len(), ep.history().len());
+    assert_eq!(
+        restored.to_snapshot().unwrap(),
+        bytes,
+        "a snapshot round-trips byte for byte"
+    );
+    let a = run(&m, &[ep], &[observation(&m, 7)], &mode, false).remove(0);
+    let b = run(&m, &[restored], &[observation(&m, 7)], &mode, false).remove(0);
+    assert_eq!(a.chunk.actions, b.chunk.actions);
+    assert_eq!(a.chunk.subtask, b.chunk.subtask);
+
+    // Damaged or foreign snapshots are refused with the field named.
+    let err = m.restore_episode(&bytes[..bytes.len() / 2]).unwrap_err();
+    assert!(err.to_string().starts_with("episode snapshot:"), "{err}");
+    let mut shape = m.config().snapshot_shape();
+    shape.history_frames += 1;
+    let err = adawam_models::EpisodeState::from_snapshot(&bytes, &shape, m.device(), m.kind())
+        .unwrap_err();
+    assert!(err.to_string().contains("history_capacity"), "{err}");
+    let mut shape = m.config().snapshot_shape();
+    shape.text_dim += 1;
+    let err = adawam_models::EpisodeState::from_snapshot(&bytes, &shape, m.device(), m.kind())
+        .unwrap_err();
+    assert!(err.to_string().contains("task_embedding.tokens"), "{err}");
+}

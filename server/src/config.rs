@@ -114,6 +114,17 @@ pub struct ServeArgs {
     /// Log format.
     #[arg(long, env = "ADAWAM_LOG_FORMAT", value_enum, default_value = "text")]
     pub log_format: LogFormat,
+    /// Shared session store: redis://HOST:PORT[/DB] (rediss:// for TLS).
+    /// Each session is written there after every step, so another replica
+    /// can continue it. Unset: sessions live only in this process.
+    #[arg(long, env = "ADAWAM_REDIS_URL")]
+    pub redis_url: Option<String>,
+    /// Prefix of the session store's keys (several deployments can share one Redis).
+    #[arg(long, env = "ADAWAM_REDIS_KEY_PREFIX", default_value = "adawam:")]
+    pub redis_key_prefix: String,
+    /// Limit on each session-store call (connect and reply), in milliseconds.
+    #[arg(long, env = "ADAWAM_REDIS_TIMEOUT_MS", default_value_t = 1000)]
+    pub redis_timeout_ms: u64,
 }
 
 impl ServeArgs {

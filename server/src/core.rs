@@ -2,18 +2,25 @@
 //! get, reset and close sessions, and describe the model. The gRPC and HTTP
 //! front ends (and later the openpi WebSocket) translate to and from these
 //! calls, so every API shares one path through sessions and the scheduler.
+//!
+//! With a shared store ([`crate::store`]) the core also keeps each session's
+//! snapshot current in Redis: it writes one after every create, step and
+//! reset, compare-and-set on the version the step started from, and before
+//! a step it loads the session from the store when this replica lacks it or
+//! holds an older version. So a session continues on any replica.
 
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use adawam_models::{ModelConfig, ModuleTimings, ReasoningMode, RouterDecision};
+use adawam_models::{EpisodeState, ModelConfig, ModuleTimings, ReasoningMode, RouterDecision};
 
 use crate::error::ServeError;
 use crate::metrics as m;
 use crate::observation::{encode_png, to_model, WireObservation};
 use crate::scheduler::Scheduler;
-use crate::session::{Session, SessionOptions, SessionStore};
+use crate::session::{Session, SessionOptions, SessionStore, StepStart};
+use crate::store::{RedisStore, SessionSnapshot};
 
 /// A duration in milliseconds, as the APIs report times.
 pub fn millis(d: Duration) -> f64 {
@@ -122,6 +129,7 @@ pub struct CoreConfig {
 #[derive(Debug)]
 pub struct PolicyCore {
     sessions: SessionStore,
+    store: Option<RedisStore>,
     scheduler: Scheduler,
     info: ModelInfo,
     cfg: CoreConfig,
@@ -140,15 +148,17 @@ impl Drop for InFlight {
 }
 
 impl PolicyCore {
-    /// A core over a started scheduler.
+    /// A core over a started scheduler, with a shared store or without.
     pub fn new(
         sessions: SessionStore,
+        store: Option<RedisStore>,
         scheduler: Scheduler,
         info: ModelInfo,
         cfg: CoreConfig,
     ) -> Self {
         PolicyCore {
             sessions,
+            store,
             scheduler,
             info,
             cfg,
@@ -213,29 +223,143 @@ impl PolicyCore {
         }
     }
 
+    fn set_sessions_gauge(&self) {
+        metrics::gauge!(m::ACTIVE_SESSIONS).set(self.sessions.len() as f64);
+    }
+
+    /// The episode snapshot to persist, when a shared store is configured.
+    /// (Encoded before any await: an episode's tensors are not `Sync`.)
+    fn snapshot_of(&self, episode: &EpisodeState) -> Result<Option<Vec<u8>>, ServeError> {
+        match &self.store {
+            Some(_) => Ok(Some(episode.to_snapshot()?)),
+            None => Ok(None),
+        }
+    }
+
+    /// Writes a session's next state to the shared store, compare-and-set
+    /// on `from` (`None`: a new session). Without a store it does nothing.
+    /// On a conflict this replica's copy is dropped, so the retry loads the
+    /// stored one.
+    async fn persist(
+        &self,
+        session_id: &str,
+        from: Option<u64>,
+        options: SessionOptions,
+        episode: Option<Vec<u8>>,
+    ) -> Result<(), ServeError> {
+        let (Some(store), Some(episode)) = (&self.store, episode) else {
+            return Ok(());
+        };
+        let snap = SessionSnapshot {
+            version: from.map_or(1, |v| v + 1),
+            options,
+            episode,
+        };
+        let r = store.put(session_id, from, &snap).await;
+        if let Err(ServeError::Conflict { .. }) = &r {
+            tracing::warn!(
+                session_id,
+                "session changed by another replica; dropping the local copy"
+            );
+            if from.is_some() && self.sessions.remove(session_id) {
+                self.set_sessions_gauge();
+            }
+        }
+        r
+    }
+
+    /// Loads a session from the shared store into this replica.
+    async fn adopt(&self, store: &RedisStore, session_id: &str) -> Result<(), ServeError> {
+        let snap = store
+            .load(session_id)
+            .await?
+            .ok_or_else(|| ServeError::SessionNotFound(session_id.to_string()))?;
+        let episode = self.scheduler.restore_episode(snap.episode).await?;
+        self.sessions.adopt(Session::restored(
+            session_id.to_string(),
+            snap.options,
+            episode,
+            snap.version,
+        ))?;
+        metrics::counter!(m::SESSION_RESTORES, "reason" => "missing").increment(1);
+        self.set_sessions_gauge();
+        tracing::info!(
+            session_id,
+            version = snap.version,
+            "session loaded from the store"
+        );
+        Ok(())
+    }
+
+    /// Marks a step (or reset) in flight and returns the current state: the
+    /// local copy, or with a shared store the stored version when this
+    /// replica lacks the session or holds an older one.
+    async fn checkout(&self, session_id: &str) -> Result<StepStart, ServeError> {
+        let Some(store) = &self.store else {
+            return self.sessions.begin_step(session_id);
+        };
+        let start = match self.sessions.begin_step(session_id) {
+            Err(ServeError::SessionNotFound(_)) => {
+                self.adopt(store, session_id).await?;
+                self.sessions.begin_step(session_id)?
+            }
+            r => r?,
+        };
+        match store.version(session_id).await? {
+            Some(v) if v == start.version => Ok(start),
+            None => {
+                drop(start);
+                if self.sessions.remove(session_id) {
+                    self.set_sessions_gauge();
+                }
+                Err(ServeError::SessionNotFound(session_id.to_string()))
+            }
+            Some(_) => {
+                let snap = store
+                    .load(session_id)
+                    .await?
+                    .ok_or_else(|| ServeError::SessionNotFound(session_id.to_string()))?;
+                let episode = self.scheduler.restore_episode(snap.episode).await?;
+                metrics::counter!(m::SESSION_RESTORES, "reason" => "stale").increment(1);
+                tracing::info!(
+                    session_id,
+                    local = start.version,
+                    stored = snap.version,
+                    "newer session version in the store"
+                );
+                Ok(StepStart {
+                    episode,
+                    options: snap.options,
+                    version: snap.version,
+                    ..start
+                })
+            }
+        }
+    }
+
     /// Starts a session.
     pub async fn create_session(&self, req: CreateSession) -> Result<SessionView, ServeError> {
         let _g = self.admit()?;
         let slot = self.sessions.reserve()?;
         let episode = self.scheduler.new_episode(req.task, req.seed).await?;
         let id = uuid::Uuid::new_v4().simple().to_string();
-        let session = Session::new(
-            id,
-            SessionOptions {
-                mode: req.mode,
-                return_dreams: req.return_dreams,
-            },
-            episode,
-        );
+        let options = SessionOptions {
+            mode: req.mode,
+            return_dreams: req.return_dreams,
+        };
+        let snapshot = self.snapshot_of(&episode)?;
+        self.persist(&id, None, options, snapshot).await?;
+        let session = Session::new(id, options, episode);
         let view = Self::view(&session);
         slot.insert(session);
-        metrics::gauge!(m::ACTIVE_SESSIONS).set(self.sessions.len() as f64);
+        self.set_sessions_gauge();
         tracing::info!(session_id = %view.session_id, mode = %view.mode, "session created");
         Ok(view)
     }
 
     /// One step: validates the observation, runs it through the scheduler and
-    /// commits the session's next state. On any error the session is unchanged.
+    /// commits the session's next state (to the shared store first, when one
+    /// is configured). On any error the session is unchanged.
     pub async fn act(
         &self,
         session_id: &str,
@@ -243,7 +367,7 @@ impl PolicyCore {
         deadline: Option<Instant>,
     ) -> Result<ChunkView, ServeError> {
         let _g = self.admit()?;
-        let (permit, episode, options) = self.sessions.begin_step(session_id)?;
+        let start = self.checkout(session_id).await?;
         let client_timestamp = obs.client_timestamp;
         let observation = to_model(obs, &self.info.config.observation, self.cfg.resize_images)?;
         let prepared = adawam_models::observation::prepare(&self.info.config, &observation)
@@ -251,15 +375,19 @@ impl PolicyCore {
         let result = self
             .scheduler
             .step(
-                episode,
+                start.episode,
                 prepared,
-                options.mode,
-                options.return_dreams,
+                start.options.mode,
+                start.options.return_dreams,
                 deadline,
             )
             .await?;
         let chunk = result.output.chunk;
-        permit.commit(result.output.episode);
+        let next = result.output.episode;
+        let snapshot = self.snapshot_of(&next)?;
+        self.persist(session_id, Some(start.version), start.options, snapshot)
+            .await?;
+        start.permit.commit(next, start.options, start.version + 1);
         let dreams = chunk
             .dreams
             .iter()
@@ -286,29 +414,61 @@ impl PolicyCore {
         })
     }
 
-    /// The session's state.
-    pub fn get_session(&self, session_id: &str) -> Result<SessionView, ServeError> {
-        self.sessions.with(session_id, |s| Self::view(s))
+    /// The session's state (with a shared store: the stored version, when
+    /// this replica's copy is missing or older).
+    pub async fn get_session(&self, session_id: &str) -> Result<SessionView, ServeError> {
+        let Some(store) = &self.store else {
+            return self.sessions.with(session_id, |s| Self::view(s));
+        };
+        let local = self
+            .sessions
+            .with(session_id, |s| (s.version, Self::view(s)))
+            .ok();
+        let stored = store.version(session_id).await?;
+        match (local, stored) {
+            (Some((v, view)), Some(sv)) if v == sv => Ok(view),
+            (_, None) => {
+                if self.sessions.remove(session_id) {
+                    self.set_sessions_gauge();
+                }
+                Err(ServeError::SessionNotFound(session_id.to_string()))
+            }
+            (_, Some(_)) => {
+                // Load (or refresh) through a checkout, so that a step in
+                // flight here is not overwritten, and keep what it loaded.
+                let start = self.checkout(session_id).await?;
+                start
+                    .permit
+                    .commit(start.episode, start.options, start.version);
+                let view = self.sessions.with(session_id, |s| Self::view(s))?;
+                Ok(view)
+            }
+        }
     }
 
     /// A new episode: step 0, history cleared, subtask back to the task.
-    pub fn reset_session(&self, session_id: &str) -> Result<SessionView, ServeError> {
-        self.sessions.with(session_id, |s| {
-            if s.in_flight() {
-                return Err(ServeError::Busy(s.id.clone()));
-            }
-            s.episode = s.episode.restart();
-            s.last_active = Instant::now();
-            Ok(Self::view(s))
-        })?
+    pub async fn reset_session(&self, session_id: &str) -> Result<SessionView, ServeError> {
+        let _g = self.admit()?;
+        let start = self.checkout(session_id).await?;
+        let next = start.episode.restart();
+        let snapshot = self.snapshot_of(&next)?;
+        self.persist(session_id, Some(start.version), start.options, snapshot)
+            .await?;
+        start.permit.commit(next, start.options, start.version + 1);
+        self.sessions.with(session_id, |s| Self::view(s))
     }
 
-    /// Frees a session.
-    pub fn close_session(&self, session_id: &str) -> Result<(), ServeError> {
-        if !self.sessions.remove(session_id) {
+    /// Frees a session (here and in the shared store).
+    pub async fn close_session(&self, session_id: &str) -> Result<(), ServeError> {
+        let stored = match &self.store {
+            Some(store) => store.delete(session_id).await?,
+            None => false,
+        };
+        let local = self.sessions.remove(session_id);
+        if !local && !stored {
             return Err(ServeError::SessionNotFound(session_id.to_string()));
         }
-        metrics::gauge!(m::ACTIVE_SESSIONS).set(self.sessions.len() as f64);
+        self.set_sessions_gauge();
         Ok(())
     }
 

@@ -36,9 +36,27 @@ pub enum ServeError {
     /// The body's content type is not JSON or msgpack.
     #[error("unsupported content type `{0}`: send application/json or application/msgpack")]
     UnsupportedMediaType(String),
+    /// The shared session store holds another version of the session than
+    /// the one this step started from: another replica changed it meanwhile.
+    #[error("session `{session}` was changed by another replica (the store holds version {}, this replica started from {}); this replica's copy is discarded: retry the request", fmt_version(.stored), fmt_version(.expected))]
+    Conflict {
+        /// The session.
+        session: String,
+        /// Version in the store (`None`: absent).
+        stored: Option<u64>,
+        /// Version this replica wrote from (`None`: a new session).
+        expected: Option<u64>,
+    },
+    /// The shared session store (Redis) cannot be reached or failed.
+    #[error("the session store is unavailable ({0}); the session is unchanged: retry later")]
+    StoreUnavailable(String),
     /// A failure inside the server (never the client's fault).
     #[error("internal error: {0}")]
     Internal(String),
+}
+
+fn fmt_version(v: &Option<u64>) -> String {
+    v.map_or_else(|| "none".to_string(), |v| v.to_string())
 }
 
 impl ServeError {
@@ -55,6 +73,8 @@ impl ServeError {
             ServeError::ShuttingDown => StatusCode::SERVICE_UNAVAILABLE,
             ServeError::PayloadTooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             ServeError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            ServeError::Conflict { .. } => StatusCode::CONFLICT,
+            ServeError::StoreUnavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
             ServeError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -71,7 +91,8 @@ impl ServeError {
             | ServeError::QueueFull(_)
             | ServeError::PayloadTooLarge(_) => tonic::Code::ResourceExhausted,
             ServeError::DeadlineExceeded(_) => tonic::Code::DeadlineExceeded,
-            ServeError::ShuttingDown => tonic::Code::Unavailable,
+            ServeError::ShuttingDown | ServeError::StoreUnavailable(_) => tonic::Code::Unavailable,
+            ServeError::Conflict { .. } => tonic::Code::Aborted,
             ServeError::Internal(_) => tonic::Code::Internal,
         }
     }
@@ -86,6 +107,7 @@ impl ServeError {
             tonic::Code::ResourceExhausted => "RESOURCE_EXHAUSTED",
             tonic::Code::DeadlineExceeded => "DEADLINE_EXCEEDED",
             tonic::Code::Unavailable => "UNAVAILABLE",
+            tonic::Code::Aborted => "ABORTED",
             _ => "INTERNAL",
         }
     }
@@ -93,7 +115,9 @@ impl ServeError {
     /// Seconds a client should wait before retrying, for 429 / 503 answers.
     pub fn retry_after_secs(&self) -> Option<u64> {
         match self {
-            ServeError::QueueFull(_) | ServeError::TooManySessions(_) => Some(1),
+            ServeError::QueueFull(_)
+            | ServeError::TooManySessions(_)
+            | ServeError::StoreUnavailable(_) => Some(1),
             ServeError::ShuttingDown => Some(5),
             _ => None,
         }
@@ -171,6 +195,20 @@ mod tests {
                 ServeError::UnsupportedMediaType("t".into()),
                 415,
                 tonic::Code::InvalidArgument,
+            ),
+            (
+                ServeError::Conflict {
+                    session: "s".into(),
+                    stored: Some(4),
+                    expected: Some(3),
+                },
+                409,
+                tonic::Code::Aborted,
+            ),
+            (
+                ServeError::StoreUnavailable("down".into()),
+                503,
+                tonic::Code::Unavailable,
             ),
             (ServeError::Internal("i".into()), 500, tonic::Code::Internal),
         ];

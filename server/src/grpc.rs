@@ -278,7 +278,7 @@ impl PolicyService for GrpcPolicy {
     ) -> Result<Response<pb::Session>, Status> {
         let id = req.into_inner().session_id;
         observed("GetSession", async {
-            self.core.get_session(&id).map(session_to_pb)
+            self.core.get_session(&id).await.map(session_to_pb)
         })
         .await
     }
@@ -289,7 +289,7 @@ impl PolicyService for GrpcPolicy {
     ) -> Result<Response<pb::Session>, Status> {
         let id = req.into_inner().session_id;
         observed("ResetSession", async {
-            self.core.reset_session(&id).map(session_to_pb)
+            self.core.reset_session(&id).await.map(session_to_pb)
         })
         .await
     }
@@ -300,7 +300,7 @@ impl PolicyService for GrpcPolicy {
     ) -> Result<Response<pb::CloseSessionResponse>, Status> {
         let id = req.into_inner().session_id;
         observed("CloseSession", async {
-            self.core.close_session(&id)?;
+            self.core.close_session(&id).await?;
             Ok(pb::CloseSessionResponse {})
         })
         .await

@@ -719,7 +719,7 @@ async fn get_session(
 ) -> Reply {
     let format = Format::from_accept(&headers);
     observed("GetSession", async {
-        match st.core.get_session(&id) {
+        match st.core.get_session(&id).await {
             Ok(v) => ok(StatusCode::OK, format, SessionBody::from(v)),
             Err(e) => err(format, &e),
         }
@@ -737,7 +737,7 @@ async fn reset_session(
 ) -> Reply {
     let format = Format::from_accept(&headers);
     observed("ResetSession", async {
-        match st.core.reset_session(&id) {
+        match st.core.reset_session(&id).await {
             Ok(v) => ok(StatusCode::OK, format, SessionBody::from(v)),
             Err(e) => err(format, &e),
         }
@@ -755,7 +755,7 @@ async fn close_session(
 ) -> Response {
     let format = Format::from_accept(&headers);
     let start = Instant::now();
-    let r = match st.core.close_session(&id) {
+    let r = match st.core.close_session(&id).await {
         Ok(()) => {
             metrics::request("http", "CloseSession", "OK", start.elapsed().as_secs_f64());
             return StatusCode::NO_CONTENT.into_response();

@@ -11,6 +11,7 @@
 //! | [`msgpack_numpy`], [`observation`] | wire decoding: numpy arrays in msgpack, PNG/JPEG/raw images, resizing |
 //! | [`core`] | the API-agnostic service both front ends call: one code path |
 //! | [`session`] | per-session state in a dashmap, one step in flight per session, TTL, limits |
+//! | [`store`] | the optional shared session store: versioned snapshots in Redis, compare-and-set, for failover across replicas |
 //! | [`scheduler`] | the executor thread that owns the model: bounded queue, cross-session batching, staged visual reasoning |
 //! | [`metrics`] | Prometheus names and recording |
 //! | [`error`] | [`error::ServeError`] and its HTTP / gRPC mapping |
@@ -31,3 +32,4 @@ pub mod openpi;
 pub mod scheduler;
 pub mod serve;
 pub mod session;
+pub mod store;

@@ -14,6 +14,9 @@
 //! | `adawam_active_sessions` | gauge | |
 //! | `adawam_queue_depth` | gauge | |
 //! | `adawam_ready` | gauge (1 when serving) | |
+//! | `adawam_store_ops_total` | counter of session-store (Redis) calls | `op` (version, load, put, delete), `outcome` (ok, conflict, error) |
+//! | `adawam_store_seconds` | histogram of session-store call latency | `op` |
+//! | `adawam_session_restores_total` | counter of sessions loaded from the store | `reason` (missing, stale) |
 
 use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
 
@@ -39,6 +42,12 @@ pub const ACTIVE_SESSIONS: &str = "adawam_active_sessions";
 pub const QUEUE_DEPTH: &str = "adawam_queue_depth";
 /// 1 when ready.
 pub const READY: &str = "adawam_ready";
+/// Session-store calls, by op and outcome.
+pub const STORE_OPS: &str = "adawam_store_ops_total";
+/// Session-store call latency, by op.
+pub const STORE_SECONDS: &str = "adawam_store_seconds";
+/// Sessions loaded from the store because this replica lacked them or held an old version.
+pub const SESSION_RESTORES: &str = "adawam_session_restores_total";
 
 const SECONDS_BUCKETS: &[f64] = &[
     0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5,
@@ -80,6 +89,16 @@ fn describe() {
     describe_counter!(CHUNKS, "Action chunks produced.");
     describe_gauge!(ACTIVE_SESSIONS, "Sessions held.");
     describe_gauge!(QUEUE_DEPTH, "Requests waiting in the scheduler queue.");
+    describe_counter!(STORE_OPS, "Session-store (Redis) calls by op and outcome.");
+    describe_histogram!(
+        STORE_SECONDS,
+        Unit::Seconds,
+        "Session-store (Redis) call latency."
+    );
+    describe_counter!(
+        SESSION_RESTORES,
+        "Sessions loaded from the store (missing here, or a newer version there)."
+    );
     describe_gauge!(
         READY,
         "1 when the model is loaded, warmed up and not draining."

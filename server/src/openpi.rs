@@ -305,7 +305,7 @@ async fn connection(socket: WebSocket, st: WsState) {
     }
     reader.abort();
     if let Some(ep) = episode {
-        let _ = st.core.close_session(&ep.session_id);
+        let _ = st.core.close_session(&ep.session_id).await;
     }
 }
 
@@ -427,7 +427,7 @@ async fn step(
     let endpoint = string_at(map, "endpoint").unwrap_or_else(|| "infer".into());
     if endpoint == "reset" {
         if let Some(ep) = episode.take() {
-            let _ = st.core.close_session(&ep.session_id);
+            let _ = st.core.close_session(&ep.session_id).await;
         }
         return Ok(Value::Map(vec![(
             Value::from("reset"),
@@ -451,7 +451,7 @@ async fn step(
     };
     if stale {
         if let Some(old) = episode.take() {
-            let _ = st.core.close_session(&old.session_id);
+            let _ = st.core.close_session(&old.session_id).await;
         }
         let s = st
             .core

@@ -110,6 +110,10 @@ enum Job {
         seed: u64,
         reply: oneshot::Sender<Result<EpisodeState, ServeError>>,
     },
+    RestoreEpisode {
+        snapshot: Vec<u8>,
+        reply: oneshot::Sender<Result<EpisodeState, ServeError>>,
+    },
     /// Finish what is queued, then exit.
     Shutdown,
 }
@@ -225,6 +229,13 @@ impl Scheduler {
         self.submit(Job::NewEpisode { task, seed, reply })?;
         rx.await.unwrap_or(Err(ServeError::ShuttingDown))
     }
+
+    /// Restores an episode from its snapshot onto the model's device.
+    pub async fn restore_episode(&self, snapshot: Vec<u8>) -> Result<EpisodeState, ServeError> {
+        let (reply, rx) = oneshot::channel();
+        self.submit(Job::RestoreEpisode { snapshot, reply })?;
+        rx.await.unwrap_or(Err(ServeError::ShuttingDown))
+    }
 }
 
 struct ExecutorLoop {
@@ -334,6 +345,15 @@ impl ExecutorLoop {
                     .model
                     .new_episode(&task, seed)
                     .map_err(ServeError::from);
+                let _ = reply.send(r);
+            }
+            Job::RestoreEpisode { snapshot, reply } => {
+                // A snapshot this model cannot continue is a deployment
+                // problem (another model version wrote it), not the client's.
+                let r = self
+                    .model
+                    .restore_episode(&snapshot)
+                    .map_err(|e| ServeError::Internal(format!("restoring a stored session: {e}")));
                 let _ = reply.send(r);
             }
             Job::Shutdown => self.closing = true,

@@ -23,6 +23,7 @@ use crate::http::{router, HttpState};
 use crate::observation::{WireImage, WireImageData, WireObservation};
 use crate::scheduler::{Scheduler, SchedulerConfig};
 use crate::session::SessionStore;
+use crate::store::{RedisStore, StoreConfig};
 
 /// Sets up logging to stderr.
 pub fn init_logging(format: LogFormat) {
@@ -83,7 +84,7 @@ async fn warm_up(core: &PolicyCore) -> Result<()> {
         core.act(&s.session_id, warmup_observation(core.model_info()), None)
             .await
             .map_err(|e| anyhow::anyhow!("warm-up step: {e}"))?;
-        let _ = core.close_session(&s.session_id);
+        let _ = core.close_session(&s.session_id).await;
     }
     Ok(())
 }
@@ -132,8 +133,24 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
         },
     )
     .context("starting the executor thread")?;
+    let store = match &args.redis_url {
+        Some(url) => {
+            let store = RedisStore::connect(StoreConfig {
+                url: url.clone(),
+                prefix: args.redis_key_prefix.clone(),
+                ttl: args.session_ttl(),
+                timeout: Duration::from_millis(args.redis_timeout_ms.max(1)),
+            })
+            .await
+            .map_err(|e| anyhow::anyhow!("connecting to the session store: {e}"))?;
+            tracing::info!(prefix = %args.redis_key_prefix, "sessions are shared through Redis");
+            Some(store)
+        }
+        None => None,
+    };
     let core = Arc::new(PolicyCore::new(
         SessionStore::new(args.max_sessions, args.session_ttl()),
+        store,
         scheduler,
         info,
         CoreConfig {

@@ -7,6 +7,10 @@
 //! a second concurrent step gets [`ServeError::Busy`]. The permit commits the
 //! next episode state on success; dropped without commit (error, deadline,
 //! disconnect) it leaves the session exactly as it was.
+//!
+//! Each session carries a version: 1 at creation, +1 on every committed
+//! step or reset. With a shared store ([`crate::store`]) the version is the
+//! one the store holds, and tells a replica whether its copy is current.
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -37,17 +41,30 @@ pub struct Session {
     pub episode: EpisodeState,
     /// Last time a request used it.
     pub last_active: Instant,
+    /// Write counter: 1 at creation, +1 on every committed step or reset.
+    pub version: u64,
     in_flight: bool,
 }
 
 impl Session {
-    /// A new session at step 0.
+    /// A new session at step 0, version 1.
     pub fn new(id: String, options: SessionOptions, episode: EpisodeState) -> Self {
+        Self::restored(id, options, episode, 1)
+    }
+
+    /// A session at a given version (loaded from the shared store).
+    pub fn restored(
+        id: String,
+        options: SessionOptions,
+        episode: EpisodeState,
+        version: u64,
+    ) -> Self {
         Session {
             id,
             options,
             episode,
             last_active: Instant::now(),
+            version,
             in_flight: false,
         }
     }
@@ -157,22 +174,42 @@ impl SessionStore {
         }
     }
 
-    /// Marks a step in flight and returns the permit with a copy of the episode.
-    pub fn begin_step(
-        &self,
-        id: &str,
-    ) -> Result<(StepPermit, EpisodeState, SessionOptions), ServeError> {
+    /// Inserts a session loaded from the shared store, unless one with its
+    /// id is already held (then that one is kept).
+    pub fn adopt(&self, session: Session) -> Result<(), ServeError> {
+        if self.map.contains_key(&session.id) {
+            return Ok(());
+        }
+        let slot = self.reserve()?;
+        match self.map.entry(session.id.clone()) {
+            dashmap::mapref::entry::Entry::Occupied(_) => Ok(()),
+            dashmap::mapref::entry::Entry::Vacant(v) => {
+                v.insert(Arc::new(Mutex::new(session)));
+                slot.fill();
+                Ok(())
+            }
+        }
+    }
+
+    /// Marks a step in flight and returns the permit with a copy of the
+    /// episode, the options and the version.
+    pub fn begin_step(&self, id: &str) -> Result<StepStart, ServeError> {
         let e = self.entry(id)?;
-        let (episode, options) = {
+        let (episode, options, version) = {
             let mut s = lock(&e);
             if s.in_flight {
                 return Err(ServeError::Busy(id.to_string()));
             }
             s.in_flight = true;
             s.last_active = Instant::now();
-            (s.episode.clone(), s.options)
+            (s.episode.clone(), s.options, s.version)
         };
-        Ok((StepPermit { entry: e }, episode, options))
+        Ok(StepStart {
+            permit: StepPermit { entry: e },
+            episode,
+            options,
+            version,
+        })
     }
 
     /// Removes sessions idle past the TTL; returns how many.
@@ -199,10 +236,14 @@ pub struct Reservation<'a> {
 
 impl Reservation<'_> {
     /// Fills the slot with `session`.
-    pub fn insert(mut self, session: Session) {
+    pub fn insert(self, session: Session) {
         self.store
             .map
             .insert(session.id.clone(), Arc::new(Mutex::new(session)));
+        self.fill();
+    }
+
+    fn fill(mut self) {
         self.filled = true;
     }
 }
@@ -215,6 +256,20 @@ impl Drop for Reservation<'_> {
     }
 }
 
+/// What [`SessionStore::begin_step`] hands out: the permit and the state
+/// the step starts from.
+#[derive(Debug)]
+pub struct StepStart {
+    /// The right to commit.
+    pub permit: StepPermit,
+    /// The episode the step starts from.
+    pub episode: EpisodeState,
+    /// The session's options.
+    pub options: SessionOptions,
+    /// The version the step starts from.
+    pub version: u64,
+}
+
 /// The right to run one step of a session. Dropping it without
 /// [`commit`](Self::commit) clears the in-flight mark and keeps the state.
 #[derive(Debug)]
@@ -223,10 +278,13 @@ pub struct StepPermit {
 }
 
 impl StepPermit {
-    /// Stores the episode state the step produced.
-    pub fn commit(self, next: EpisodeState) {
+    /// Stores the episode state the step produced, with its options and
+    /// version.
+    pub fn commit(self, next: EpisodeState, options: SessionOptions, version: u64) {
         let mut s = lock(&self.entry);
         s.episode = next;
+        s.options = options;
+        s.version = version;
         s.last_active = Instant::now();
         // in_flight is cleared by Drop.
     }
@@ -263,21 +321,35 @@ mod tests {
             .reserve()
             .unwrap()
             .insert(Session::new("a".into(), opts(), episode()));
-        let (permit, ep, _) = store.begin_step("a").unwrap();
+        let first = store.begin_step("a").unwrap();
+        assert_eq!(first.version, 1);
         assert_eq!(
             store.begin_step("a").unwrap_err(),
             ServeError::Busy("a".into())
         );
-        drop(permit);
-        let (permit, _, _) = store.begin_step("a").unwrap();
+        let ep = first.episode.clone();
+        drop(first);
+        let again = store.begin_step("a").unwrap();
         let mut next = ep.clone();
         next.step = 5;
-        permit.commit(next);
+        again.permit.commit(next, opts(), again.version + 1);
         assert_eq!(
             store
-                .with("a", |s| (s.episode.step, s.in_flight()))
+                .with("a", |s| (s.episode.step, s.version, s.in_flight()))
                 .unwrap(),
-            (5, false)
+            (5, 2, false)
+        );
+        // Adopting a session already held keeps the held one.
+        store
+            .adopt(Session::restored("a".into(), opts(), ep.clone(), 9))
+            .unwrap();
+        assert_eq!(store.with("a", |s| s.version).unwrap(), 2);
+        store
+            .adopt(Session::restored("b".into(), opts(), ep, 9))
+            .unwrap();
+        assert_eq!(
+            (store.len(), store.with("b", |s| s.version).unwrap()),
+            (2, 9)
         );
     }
 

@@ -12,6 +12,7 @@ from .client import ActionChunk, Client, Session
 from .errors import (
     AdaWamError,
     Busy,
+    Conflict,
     ConnectError,
     DeadlineExceeded,
     InvalidArgument,
@@ -23,7 +24,7 @@ from .errors import (
 )
 
 __all__ = [
-    "ActionChunk", "ActionChunkBroker", "AdaWamError", "Busy", "Client", "ConnectError",
+    "ActionChunk", "ActionChunkBroker", "AdaWamError", "Busy", "Client", "Conflict", "ConnectError",
     "DeadlineExceeded", "InvalidArgument", "NotFound", "PayloadTooLarge", "ResourceExhausted",
     "ServerError", "Session", "Unavailable",
 ]

@@ -31,6 +31,11 @@ class ActionChunk:
     client_timestamp: Optional[float] = None
 
 
+#: Header carrying the session id on every session-scoped request, so a
+#: front proxy can route a session's requests to one replica.
+SESSION_HEADER = "x-session-id"
+
+
 def _image(camera: str, img: ImageLike) -> object:
     if isinstance(img, (bytes, bytearray)):
         return base64.b64encode(bytes(img)).decode()
@@ -56,8 +61,18 @@ class Client:
         self.backoff = backoff
         self._http = requests.Session()
 
-    def _request(self, method: str, path: str, body: Optional[dict] = None, timeout_ms: Optional[int] = None):
+    def _request(
+        self,
+        method: str,
+        path: str,
+        body: Optional[dict] = None,
+        timeout_ms: Optional[int] = None,
+        session_id: Optional[str] = None,
+    ):
         headers = {"x-timeout-ms": str(timeout_ms)} if timeout_ms is not None else {}
+        if session_id is not None:
+            # Lets a front proxy keep a session on one replica (deploy/envoy).
+            headers[SESSION_HEADER] = session_id
         wait = self.backoff
         for attempt in range(max(1, self.retries)):
             try:
@@ -82,6 +97,11 @@ class Client:
         body = {"task": task, "mode": mode, "seed": seed, "return_dreams": return_dreams}
         info = self._request("POST", "/v1/sessions", body)
         return Session(self, info["session_id"])
+
+    def session(self, session_id: str) -> "Session":
+        """A handle on an existing session by id (for example after a
+        reconnect through another replica)."""
+        return Session(self, session_id)
 
     def close(self) -> None:
         self._http.close()
@@ -118,7 +138,7 @@ class Session:
             "state": state.tolist(),
             "client_timestamp": client_timestamp,
         }
-        c = self.client._request("POST", f"/v1/sessions/{self.id}/act", body, timeout_ms)
+        c = self.client._request("POST", f"/v1/sessions/{self.id}/act", body, timeout_ms, self.id)
         return ActionChunk(
             actions=np.asarray(c["actions"], dtype=np.float32).reshape(c["horizon"], c["action_dim"]),
             step=c["step"],
@@ -135,15 +155,15 @@ class Session:
 
     def info(self) -> dict:
         """The session's state (step, subtask, history frames, …)."""
-        return self.client._request("GET", f"/v1/sessions/{self.id}")
+        return self.client._request("GET", f"/v1/sessions/{self.id}", session_id=self.id)
 
     def reset(self) -> dict:
         """Starts a new episode in the same session."""
-        return self.client._request("POST", f"/v1/sessions/{self.id}/reset", {})
+        return self.client._request("POST", f"/v1/sessions/{self.id}/reset", {}, session_id=self.id)
 
     def close(self) -> None:
         """Frees the session on the server."""
-        self.client._request("DELETE", f"/v1/sessions/{self.id}")
+        self.client._request("DELETE", f"/v1/sessions/{self.id}", session_id=self.id)
 
     def __enter__(self):
         return self

@@ -26,6 +26,11 @@ class Busy(AdaWamError):
     """409: a step is already in flight for this session."""
 
 
+class Conflict(AdaWamError):
+    """409 ABORTED: another replica changed the session while this step ran
+    (shared session store). The step was not applied; resending is safe."""
+
+
 class PayloadTooLarge(AdaWamError):
     """413: the body is over the server's limit."""
 
@@ -72,6 +77,12 @@ def from_response(status: int, body: str, retry_after: Optional[str]) -> AdaWamE
         message = json.loads(body)["error"]["message"]
     except (ValueError, KeyError, TypeError):
         message = body
+    if status == 409:
+        try:
+            if json.loads(body)["error"]["code"] == "ABORTED":
+                return Conflict(message, status)
+        except (ValueError, KeyError, TypeError):
+            pass
     if status == 429:
         return ResourceExhausted(message, status, float(retry_after) if retry_after else None)
     return _BY_STATUS.get(status, ServerError)(message, status)

@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# System packages the tests need, from Debian's archive, installed once:
+#   redis-server  the shared session store of the failover tests;
+#   promtool      (package prometheus) checks deploy/monitoring.
+# kubectl (for `kubectl kustomize`) comes with this project's machine image.
+# Idempotent: installs only what is missing. Needs root (or sudo) for apt-get.
+set -euo pipefail
+missing=()
+command -v redis-server >/dev/null 2>&1 || missing+=(redis-server)
+command -v promtool >/dev/null 2>&1 || missing+=(prometheus)
+if [ ${#missing[@]} -gt 0 ]; then
+  sudo=""
+  if [ "$(id -u)" -ne 0 ]; then
+    command -v sudo >/dev/null 2>&1 || {
+      echo "system-deps: need ${missing[*]}; run as root or install them: apt-get install ${missing[*]}" >&2
+      exit 1
+    }
+    sudo="sudo"
+  fi
+  echo "system-deps: installing ${missing[*]} (apt-get)" >&2
+  $sudo apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+fi
+command -v kubectl >/dev/null 2>&1 || {
+  echo "system-deps: kubectl is missing (it renders deploy/k8s with its built-in kustomize)" >&2
+  exit 1
+}

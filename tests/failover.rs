@@ -1,0 +1,333 @@
+//! Failover through the shared session store, against real processes: a
+//! real `redis-server` on 127.0.0.1 started by the test, and `adawam serve`
+//! replicas sharing it.
+//!
+//! - 20 sessions run part of their episode on replica A, A is killed with
+//!   SIGKILL, and every session continues on replica B. Each session's
+//!   actions equal an undisturbed run of the same seed on a server without
+//!   Redis, and none is lost.
+//! - A session that moves back and forth between two live replicas stays
+//!   one episode (a replica with an old copy loads the newer version).
+//! - A write from an out-of-date version is rejected by the store.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use std::io::{Read, Write};
+use std::net::TcpStream;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use adawam_client::{ActionChunk, Client, Image, Observation, SessionConfig};
+use adawam_models::ReasoningMode;
+use adawam_server::error::ServeError;
+use adawam_server::session::SessionOptions;
+use adawam_server::store::{RedisStore, SessionSnapshot, StoreConfig};
+use common::Server;
+
+/// A redis-server of its own on a free 127.0.0.1 port, without persistence;
+/// killed on drop.
+struct Redis {
+    child: Child,
+    port: u16,
+    _dir: tempfile::TempDir,
+}
+
+impl Redis {
+    fn start() -> Redis {
+        let dir = tempfile::tempdir().unwrap();
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let child = Command::new("redis-server")
+            .args(["--bind", "127.0.0.1", "--port", &port.to_string()])
+            .args(["--save", "", "--appendonly", "no", "--protected-mode", "yes"])
+            .arg("--dir")
+            .arg(dir.path())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("redis-server not found on PATH: scripts/test.sh installs it (scripts/system-deps.sh)");
+        let deadline = Instant::now() + Duration::from_secs(20);
+        loop {
+            if let Ok(mut s) = TcpStream::connect(("127.0.0.1", port)) {
+                let mut buf = [0u8; 7];
+                if s.write_all(b"PING\r\n").is_ok() && s.read_exact(&mut buf).is_ok() {
+                    assert_eq!(&buf, b"+PONG\r\n");
+                    break;
+                }
+            }
+            assert!(Instant::now() < deadline, "redis-server did not start");
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        Redis {
+            child,
+            port,
+            _dir: dir,
+        }
+    }
+
+    fn url(&self) -> String {
+        format!("redis://127.0.0.1:{}", self.port)
+    }
+}
+
+impl Drop for Redis {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+const SESSIONS: usize = 20;
+const STEPS: u64 = 8;
+const TASKS: [&str; 3] = [
+    "put the red cube in the basket",
+    "put both the red cube and the blue cylinder in the basket",
+    "open the drawer and put the bowl inside",
+];
+/// Modes that exercise the text reasoner (subtask) and the VideoDiT
+/// (foresight) as well as the adaptive router.
+const MODES: [&str; 3] = ["adaptive", "forced:tr=1,vr=1", "forced:tr=1,vr=0"];
+
+fn config(i: usize) -> SessionConfig {
+    SessionConfig {
+        task: TASKS[i % TASKS.len()].into(),
+        mode: MODES[i % MODES.len()].into(),
+        seed: 1000 + i as u64,
+    }
+}
+
+/// The observation session `i` sends at step `t`: differs per session and step.
+fn obs(i: usize, t: u64) -> Observation {
+    let frame = |cam: usize| {
+        let mut data = Vec::with_capacity(64 * 64 * 3);
+        for r in 0..64usize {
+            for c in 0..64usize {
+                let v = (r * 5 + c * 3 + i * 29 + t as usize * 17 + cam * 61) % 256;
+                data.extend_from_slice(&[v as u8, (v * 7 % 256) as u8, ((r + c) % 256) as u8]);
+            }
+        }
+        Image::Raw {
+            height: 64,
+            width: 64,
+            channels: 3,
+            data,
+        }
+    };
+    Observation {
+        images: vec![("front".into(), frame(0)), ("wrist".into(), frame(1))],
+        state: (0..8)
+            .map(|d| (d as f32 - t as f32) * 0.05 + i as f32 * 0.01)
+            .collect(),
+        client_timestamp: None,
+    }
+}
+
+fn assert_same(a: &ActionChunk, b: &ActionChunk, what: &str) {
+    assert_eq!(a.step, b.step, "{what}: step");
+    assert_eq!(a.subtask, b.subtask, "{what}: subtask");
+    assert_eq!(
+        (a.router.text, a.router.visual),
+        (b.router.text, b.router.visual),
+        "{what}: router bits"
+    );
+    let d = a
+        .actions
+        .iter()
+        .zip(&b.actions)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max);
+    assert!(d <= 1e-4, "{what}: actions differ by {d}");
+}
+
+/// The undisturbed run of every session, on a server without Redis.
+async fn reference_runs() -> Vec<Vec<ActionChunk>> {
+    let s = Server::start(&[]);
+    let c = Client::grpc(s.grpc.clone()).await.unwrap();
+    let runs = (0..SESSIONS).map(|i| {
+        let c = c.clone();
+        async move {
+            let sess = c.create_session(config(i)).await.unwrap();
+            let mut out = Vec::new();
+            for t in 0..STEPS {
+                out.push(sess.act(&obs(i, t)).await.unwrap());
+            }
+            sess.close().await.unwrap();
+            out
+        }
+    });
+    futures::future::join_all(runs).await
+}
+
+/// The sum of a metric's samples whose line starts with `name`.
+fn metric(http: &str, name: &str) -> f64 {
+    // A blocking GET on a thread of its own (the tests run on tokio).
+    let url = format!("{http}/metrics");
+    let body = std::thread::spawn(move || {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(async { reqwest::get(&url).await.unwrap().text().await.unwrap() })
+    })
+    .join()
+    .unwrap();
+    body.lines()
+        .filter(|l| l.starts_with(name))
+        .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
+        .sum()
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn sessions_survive_a_sigkilled_replica() {
+    let redis = Redis::start();
+    let reference = reference_runs().await;
+
+    let mut a = Server::start(&["--redis-url", &redis.url()]);
+    let b = Server::start(&["--redis-url", &redis.url()]);
+    let on_a = Client::grpc(a.grpc.clone()).await.unwrap();
+    // B is reached over HTTP: the stored state does not depend on the API.
+    let on_b = Client::http(b.http.clone());
+
+    // Part of each episode on A: session i stops after 1 + i % (STEPS - 1)
+    // steps, so A dies with sessions at every stage of their episodes.
+    let split = |i: usize| 1 + (i as u64 % (STEPS - 1));
+    let first_halves = (0..SESSIONS).map(|i| {
+        let c = on_a.clone();
+        let reference = &reference[i];
+        async move {
+            let sess = c.create_session(config(i)).await.unwrap();
+            for t in 0..split(i) {
+                let chunk = sess.act(&obs(i, t)).await.unwrap();
+                assert_same(
+                    &chunk,
+                    &reference[t as usize],
+                    &format!("session {i} step {t} on A"),
+                );
+            }
+            sess.id().to_string()
+        }
+    });
+    let ids = futures::future::join_all(first_halves).await;
+
+    a.child.kill().unwrap(); // SIGKILL: no drain, no goodbye.
+    a.child.wait().unwrap();
+
+    let second_halves = ids.iter().enumerate().map(|(i, id)| {
+        let sess = on_b.session(id.clone());
+        let reference = &reference[i];
+        async move {
+            for t in split(i)..STEPS {
+                let chunk = sess
+                    .act(&obs(i, t))
+                    .await
+                    .unwrap_or_else(|e| panic!("session {i} step {t} on B after A died: {e}"));
+                assert_same(
+                    &chunk,
+                    &reference[t as usize],
+                    &format!("session {i} step {t} on B"),
+                );
+            }
+        }
+    });
+    futures::future::join_all(second_halves).await;
+
+    assert_eq!(
+        metric(&b.http, "adawam_session_restores_total{reason=\"missing\"}"),
+        SESSIONS as f64,
+        "B loaded every session from Redis exactly once"
+    );
+    for id in &ids {
+        on_b.session(id.clone()).close().await.unwrap();
+    }
+    let gone = on_b.session(ids[0].clone()).act(&obs(0, 0)).await;
+    assert!(
+        matches!(gone, Err(adawam_client::ClientError::NotFound(_))),
+        "a closed session is gone from the store too: {gone:?}"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_session_moving_between_live_replicas_stays_one_episode() {
+    let redis = Redis::start();
+    let reference = reference_runs().await;
+    let a = Server::start(&["--redis-url", &redis.url()]);
+    let b = Server::start(&["--redis-url", &redis.url()]);
+    let ca = Client::http(a.http.clone());
+    let cb = Client::grpc(b.grpc.clone()).await.unwrap();
+    let i = 1; // both reasoning modules fire every chunk
+    let id = ca.create_session(config(i)).await.unwrap().id().to_string();
+    // A, B, A, B, …: each replica's copy is one version old when it is next used.
+    for t in 0..STEPS {
+        let c = if t % 2 == 0 { &ca } else { &cb };
+        let chunk = c.session(id.clone()).act(&obs(i, t)).await.unwrap();
+        assert_same(&chunk, &reference[i][t as usize], &format!("step {t}"));
+    }
+    assert!(
+        metric(&a.http, "adawam_session_restores_total{reason=\"stale\"}") >= 1.0,
+        "A noticed its copy was old and loaded the newer version"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn the_store_rejects_writes_from_an_out_of_date_version() {
+    let redis = Redis::start();
+    let store = RedisStore::connect(StoreConfig {
+        url: redis.url(),
+        prefix: "test:".into(),
+        ttl: Duration::from_secs(60),
+        timeout: Duration::from_secs(2),
+    })
+    .await
+    .unwrap();
+    let snap = |version: u64, episode: &[u8]| SessionSnapshot {
+        version,
+        options: SessionOptions {
+            mode: ReasoningMode::Adaptive,
+            return_dreams: true,
+        },
+        episode: episode.to_vec(),
+    };
+    store.put("s", None, &snap(1, b"one")).await.unwrap();
+    assert!(
+        matches!(
+            store.put("s", None, &snap(1, b"again")).await,
+            Err(ServeError::Conflict {
+                stored: Some(1),
+                expected: None,
+                ..
+            })
+        ),
+        "creating a session twice is refused"
+    );
+    store.put("s", Some(1), &snap(2, b"two")).await.unwrap();
+    // A replica that still holds version 1 tries to write its step.
+    let stale = store.put("s", Some(1), &snap(2, b"forked")).await;
+    assert!(
+        matches!(
+            stale,
+            Err(ServeError::Conflict {
+                stored: Some(2),
+                expected: Some(1),
+                ..
+            })
+        ),
+        "{stale:?}"
+    );
+    let now = store.load("s").await.unwrap().unwrap();
+    assert_eq!(now, snap(2, b"two"), "the stored session was not forked");
+    assert_eq!(store.version("s").await.unwrap(), Some(2));
+    assert!(store.delete("s").await.unwrap());
+    assert_eq!(store.load("s").await.unwrap(), None);
+    assert!(
+        matches!(
+            store.put("s", Some(2), &snap(3, b"x")).await,
+            Err(ServeError::Conflict { stored: None, .. })
+        ),
+        "a deleted session is not written back by a late step"
+    );
+}
