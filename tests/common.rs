@@ -42,6 +42,8 @@ pub struct Server {
     pub http: String,
     /// `http://127.0.0.1:PORT` for tonic.
     pub grpc: String,
+    /// `ws://127.0.0.1:PORT`, the openpi WebSocket.
+    pub openpi: String,
     /// stderr log file.
     pub log: PathBuf,
     _dir: tempfile::TempDir,
@@ -100,6 +102,7 @@ impl Server {
         Server {
             http: format!("http://{}", addr("http=")),
             grpc: format!("http://{}", addr("grpc=")),
+            openpi: format!("ws://{}", addr("openpi=")),
             child,
             log,
             _dir: dir,

@@ -331,3 +331,49 @@ async fn the_store_rejects_writes_from_an_out_of_date_version() {
         "a deleted session is not written back by a late step"
     );
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn replicas_racing_on_one_session_never_fork_it() {
+    let redis = Redis::start();
+    let a = Server::start(&["--redis-url", &redis.url()]);
+    let b = Server::start(&["--redis-url", &redis.url()]);
+    let ca = Client::grpc(a.grpc.clone()).await.unwrap();
+    let cb = Client::grpc(b.grpc.clone()).await.unwrap();
+    let id = ca.create_session(config(1)).await.unwrap().id().to_string();
+    let (sa, sb) = (ca.session(id.clone()), cb.session(id.clone()));
+    let mut steps = Vec::new();
+    let mut refused = 0;
+    for t in 0..12u64 {
+        // The same session stepped on both replicas at once.
+        let o = obs(1, t);
+        let (ra, rb) = tokio::join!(sa.act(&o), sb.act(&o));
+        for r in [ra, rb] {
+            match r {
+                Ok(chunk) => steps.push(chunk.step),
+                Err(adawam_client::ClientError::Conflict(_)) => refused += 1,
+                Err(e) => panic!("unexpected error: {e}"),
+            }
+        }
+    }
+    let mut sorted = steps.clone();
+    sorted.sort_unstable();
+    sorted.dedup();
+    assert_eq!(
+        sorted.len(),
+        steps.len(),
+        "two replies claimed the same step: the session forked ({steps:?})"
+    );
+    assert_eq!(
+        sorted,
+        (0..steps.len() as u64).collect::<Vec<_>>(),
+        "the applied steps are one unbroken episode"
+    );
+    assert_eq!(steps.len() + refused, 24);
+    // Both replicas agree on where the episode is.
+    let next_a = sa.act(&obs(1, 99)).await.unwrap().step;
+    let next_b = sb.act(&obs(1, 100)).await.unwrap().step;
+    assert_eq!(
+        (next_a, next_b),
+        (steps.len() as u64, steps.len() as u64 + 1)
+    );
+}

@@ -69,6 +69,9 @@ pub struct ActionChunk {
     pub subtask: String,
     /// Server queue time, ms.
     pub queue_ms: f64,
+    /// Compute time of the chunk on the server, summed over the modules
+    /// that ran for it (each is the wall time of the batched call it joined).
+    pub compute_ms: f64,
     /// Echo of the observation's timestamp.
     pub client_timestamp: Option<f64>,
 }
@@ -162,20 +165,31 @@ fn mode_to_pb(mode: &str) -> Result<(pb::Mode, Option<pb::ForcedBits>), ClientEr
         "no_text_reasoning" => (pb::Mode::NoTextReasoning, None),
         "no_visual_reasoning" => (pb::Mode::NoVisualReasoning, None),
         forced => {
-            let bits = forced.strip_prefix("forced:").ok_or_else(|| {
-                ClientError::InvalidArgument(format!("mode `{mode}` is not a known mode"))
-            })?;
-            let bit = |k: &str| {
-                bits.split(',')
-                    .any(|p| p == format!("{k}=1") || p == format!("{k}=true"))
+            let bad = || {
+                ClientError::InvalidArgument(format!(
+                    "mode `{mode}`: expected adaptive, always_visual, action_only, \
+                     no_text_reasoning, no_visual_reasoning or forced:tr=0|1,vr=0|1"
+                ))
             };
-            (
-                pb::Mode::Forced,
-                Some(pb::ForcedBits {
-                    text: bit("tr"),
-                    visual: bit("vr"),
-                }),
-            )
+            let bits = forced.strip_prefix("forced:").ok_or_else(bad)?;
+            let (mut text, mut visual) = (None, None);
+            for part in bits.split(',') {
+                let (k, v) = part.split_once('=').ok_or_else(bad)?;
+                let v = match v {
+                    "0" | "false" => false,
+                    "1" | "true" => true,
+                    _ => return Err(bad()),
+                };
+                match k {
+                    "tr" => text = Some(v),
+                    "vr" => visual = Some(v),
+                    _ => return Err(bad()),
+                }
+            }
+            let (Some(text), Some(visual)) = (text, visual) else {
+                return Err(bad());
+            };
+            (pb::Mode::Forced, Some(pb::ForcedBits { text, visual }))
         }
     })
 }
@@ -195,6 +209,9 @@ fn chunk_from_pb(c: pb::ActionChunk) -> ActionChunk {
         },
         subtask: c.subtask,
         queue_ms: c.queue_ms,
+        compute_ms: c.compute.map_or(0.0, |t| {
+            t.encoder_ms + t.router_ms + t.text_reasoner_ms + t.video_dit_ms + t.action_dit_ms
+        }),
         client_timestamp: c.client_timestamp,
     }
 }
@@ -222,6 +239,9 @@ fn chunk_from_json(v: &serde_json::Value) -> Result<ActionChunk, ClientError> {
         },
         subtask: v["subtask"].as_str().unwrap_or_default().to_string(),
         queue_ms: num("/queue_ms").unwrap_or(0.0),
+        compute_ms: v["compute_ms"]
+            .as_object()
+            .map_or(0.0, |m| m.values().filter_map(|x| x.as_f64()).sum()),
         client_timestamp: num("/client_timestamp"),
     })
 }

@@ -16,7 +16,7 @@
 
 use std::cell::Cell;
 
-use adawam_models::{AdaWam, ImageU8, Observation, ReasoningMode, RuntimeOptions, StepRequest};
+use adawam_models::{AdaWam, Observation, ReasoningMode, RuntimeOptions, StepRequest};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 
 const BATCHES: [usize; 4] = [1, 4, 16, 32];
@@ -32,21 +32,8 @@ fn bench(c: &mut Criterion) {
     let spec = model.config().observation.clone();
     let obs: Vec<_> = (0..32)
         .map(|v| {
-            let images = spec
-                .cameras
-                .iter()
-                .map(|cam| {
-                    let img = ImageU8::from_fn(spec.image_height, spec.image_width, |r, c| {
-                        [((r * 3 + v) % 256) as u8, ((c * 5 + v) % 256) as u8, 90]
-                    });
-                    (cam.clone(), img)
-                })
-                .collect();
             model
-                .prepare(&Observation {
-                    images,
-                    state: vec![0.1 * v as f32; spec.state_dim],
-                })
+                .prepare(&Observation::synthetic(&spec, v))
                 .expect("observation")
         })
         .collect();

@@ -50,6 +50,32 @@ pub struct Observation {
     pub state: Vec<f32>,
 }
 
+impl Observation {
+    /// A deterministic synthetic observation of the spec, different for each
+    /// `variant`: the input of the benchmarks and of the load generator's
+    /// in-process reference.
+    pub fn synthetic(spec: &crate::config::ObservationSpec, variant: usize) -> Observation {
+        let images = spec
+            .cameras
+            .iter()
+            .map(|cam| {
+                let img = ImageU8::from_fn(spec.image_height, spec.image_width, |r, c| {
+                    [
+                        ((r * 3 + variant) % 256) as u8,
+                        ((c * 5 + variant) % 256) as u8,
+                        90,
+                    ]
+                });
+                (cam.clone(), img)
+            })
+            .collect();
+        Observation {
+            images,
+            state: vec![0.1 * variant as f32; spec.state_dim],
+        }
+    }
+}
+
 /// A validated observation: images `[cameras, 3, H, W]` in [-1, 1] (spec
 /// order) and the normalized state `[S]`, both f32 on the CPU.
 #[derive(Debug)]

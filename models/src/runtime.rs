@@ -13,6 +13,11 @@ pub fn set_threads(n: i32) {
     tch::set_num_threads(n);
 }
 
+/// libtorch's intra-op thread count.
+pub fn threads() -> i32 {
+    tch::get_num_threads()
+}
+
 /// Floating-point precision of weights and activations.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum DType {

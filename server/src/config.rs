@@ -21,17 +21,29 @@ pub struct ModelArgs {
     /// f32, bf16 or f16.
     #[arg(long, env = "ADAWAM_DTYPE", default_value = "f32")]
     pub dtype: DType,
-    /// libtorch intra-op threads (0 = libtorch's default, one per core).
+    /// libtorch intra-op threads (0 = auto: half the cores, at least one,
+    /// leaving the rest to the I/O threads; see docs/performance.md).
     #[arg(long, env = "ADAWAM_TORCH_THREADS", default_value_t = 0)]
     pub torch_threads: i32,
+}
+
+/// The intra-op thread count `--torch-threads 0` picks on a machine with
+/// `cores` cores: half of them, at least one. On the 2-core VM a second
+/// libtorch thread made a served step 2-5x slower (docs/performance.md):
+/// the OpenMP team and the tokio I/O threads contend for the cores.
+pub fn auto_torch_threads(cores: usize) -> i32 {
+    (cores / 2).max(1) as i32
 }
 
 impl ModelArgs {
     /// Loads the model.
     pub fn load(&self) -> anyhow::Result<AdaWam> {
-        if self.torch_threads > 0 {
-            adawam_models::runtime::set_threads(self.torch_threads);
-        }
+        let threads = if self.torch_threads > 0 {
+            self.torch_threads
+        } else {
+            auto_torch_threads(std::thread::available_parallelism().map_or(1, |n| n.get()))
+        };
+        adawam_models::runtime::set_threads(threads);
         let opts = RuntimeOptions {
             device: self.device,
             dtype: self.dtype,
@@ -114,7 +126,7 @@ pub struct ServeArgs {
     /// Log format.
     #[arg(long, env = "ADAWAM_LOG_FORMAT", value_enum, default_value = "text")]
     pub log_format: LogFormat,
-    /// Shared session store: redis://HOST:PORT[/DB] (rediss:// for TLS).
+    /// Shared session store: redis://[:PASSWORD@]HOST:PORT[/DB] (no TLS to Redis yet).
     /// Each session is written there after every step, so another replica
     /// can continue it. Unset: sessions live only in this process.
     #[arg(long, env = "ADAWAM_REDIS_URL")]
@@ -131,5 +143,15 @@ impl ServeArgs {
     /// The TTL.
     pub fn session_ttl(&self) -> Duration {
         Duration::from_secs(self.session_ttl_secs)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn auto_threads_leave_room_for_io() {
+        assert_eq!(super::auto_torch_threads(1), 1);
+        assert_eq!(super::auto_torch_threads(2), 1);
+        assert_eq!(super::auto_torch_threads(16), 8);
     }
 }

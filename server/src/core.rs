@@ -255,17 +255,29 @@ impl PolicyCore {
             options,
             episode,
         };
-        let r = store.put(session_id, from, &snap).await;
-        if let Err(ServeError::Conflict { .. }) = &r {
-            tracing::warn!(
-                session_id,
-                "session changed by another replica; dropping the local copy"
-            );
-            if from.is_some() && self.sessions.remove(session_id) {
-                self.set_sessions_gauge();
+        match store.put(session_id, from, &snap).await {
+            Err(ServeError::Conflict { stored, .. }) if from.is_some() => {
+                if self.sessions.remove(session_id) {
+                    self.set_sessions_gauge();
+                }
+                match stored {
+                    // Closed (or expired) elsewhere while this step ran.
+                    None => Err(ServeError::SessionNotFound(session_id.to_string())),
+                    Some(_) => {
+                        tracing::warn!(
+                            session_id,
+                            "session changed by another replica; dropping the local copy"
+                        );
+                        Err(ServeError::Conflict {
+                            session: session_id.to_string(),
+                            stored,
+                            expected: from,
+                        })
+                    }
+                }
             }
+            r => r,
         }
-        r
     }
 
     /// Loads a session from the shared store into this replica.

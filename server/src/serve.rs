@@ -13,8 +13,10 @@ use std::time::{Duration, Instant};
 use adawam_models::ReasoningMode;
 use adawam_proto::v1::policy_service_server::PolicyServiceServer;
 use anyhow::{Context, Result};
+use axum::serve::ListenerExt;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
+use tokio_stream::StreamExt;
 
 use crate::config::{LogFormat, ServeArgs};
 use crate::core::{CoreConfig, CreateSession, ModelInfo, PolicyCore};
@@ -204,8 +206,13 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
     let wait_stop = |mut rx: watch::Receiver<bool>| async move {
         let _ = rx.wait_for(|s| *s).await;
     };
+    // TCP_NODELAY on every connection: replies are small writes that Nagle's
+    // algorithm would hold back for the client's delayed ACK (~40 ms).
+    let nodelay = |tcp: &mut tokio::net::TcpStream| {
+        let _ = tcp.set_nodelay(true);
+    };
     let http = axum::serve(
-        http_listener,
+        http_listener.tap_io(nodelay),
         router(
             HttpState {
                 core: Arc::clone(&core),
@@ -224,11 +231,15 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
         .add_service(reflection_alpha)
         .add_service(policy)
         .serve_with_incoming_shutdown(
-            tokio_stream::wrappers::TcpListenerStream::new(grpc_listener),
+            tokio_stream::wrappers::TcpListenerStream::new(grpc_listener).map(|conn| {
+                conn.inspect(|tcp| {
+                    let _ = tcp.set_nodelay(true);
+                })
+            }),
             wait_stop(stop_rx.clone()),
         );
     let openpi = axum::serve(
-        openpi_listener,
+        openpi_listener.tap_io(nodelay),
         crate::openpi::router(
             Arc::clone(&core),
             crate::openpi::OpenPiConfig {

@@ -68,7 +68,7 @@ return {1, ARGV[2]}
 /// Connection settings of the store.
 #[derive(Debug, Clone)]
 pub struct StoreConfig {
-    /// `redis://host:port/db` (or `rediss://` for TLS).
+    /// `redis://[:PASSWORD@]host:port/db` (TLS to Redis is not built in).
     pub url: String,
     /// Prefix of every key.
     pub prefix: String,

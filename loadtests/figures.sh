@@ -1,0 +1,84 @@
+#!/usr/bin/env bash
+# Every figure of docs/performance.md, in one run, on one machine:
+#
+#   bash loadtests/figures.sh            # results under target/perf/<time>/
+#   THREADS=2 bash loadtests/figures.sh  # libtorch threads of server and in-process runs
+#
+# Starts release servers on free 127.0.0.1 ports, runs bounded loads
+# (each at most DURATION seconds), and prints the figures table
+# (loadtests/figures.py). Takes about 10 minutes on the 2-core VM.
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+# shellcheck source=scripts/env.sh
+. scripts/env.sh
+cargo build --release -q -p adawam-server --bin adawam -p adawam-loadtests --bin adawam-load
+# The server's own default (--torch-threads 0): half the cores, at least one.
+THREADS="${THREADS:-$(( $(nproc) / 2 > 0 ? $(nproc) / 2 : 1 ))}"
+DURATION="${DURATION:-15}"
+OUT="${OUT:-target/perf/$(date -u +%Y%m%dT%H%M%SZ)}"
+mkdir -p "$OUT"
+LOAD=target/release/adawam-load
+SERVER_PID=""
+
+start_server() { # extra serve flags...
+  local log="$OUT/server.stdout"
+  target/release/adawam serve --host 127.0.0.1 --http-port 0 --grpc-port 0 --openpi-port 0 \
+    --torch-threads "$THREADS" "$@" > "$log" 2> "$OUT/server.stderr" &
+  SERVER_PID=$!
+  for _ in $(seq 1 600); do
+    if grep -q "listening" "$log" 2>/dev/null; then break; fi
+    sleep 0.1
+  done
+  local line; line="$(grep listening "$log")"
+  HTTP="http://$(sed -E 's/.*http=([^ ]+).*/\1/' <<<"$line")"
+  GRPC="http://$(sed -E 's/.*grpc=([^ ]+).*/\1/' <<<"$line")"
+  OPENPI="ws://$(sed -E 's/.*openpi=([^ ]+).*/\1/' <<<"$line")"
+}
+stop_server() { kill "$SERVER_PID" 2>/dev/null || true; wait "$SERVER_PID" 2>/dev/null || true; }
+trap stop_server EXIT
+
+load() { # label, then run flags
+  local label="$1"; shift
+  echo "== $label" >&2
+  "$LOAD" run --quiet --label "$label" --metrics-url "$HTTP" --duration-secs "$DURATION" \
+    --max-requests 100000 --out "$OUT/$label" "$@" >&2
+}
+
+echo "== in-process references (threads=$THREADS)" >&2
+for b in 1 16 32; do
+  "$LOAD" in-process --batch "$b" --seconds "$DURATION" --torch-threads "$THREADS" --out "$OUT/inproc_b$b.json" >&2
+done
+for f in 0.1 0.25 1.0; do
+  "$LOAD" in-process --batch 32 --vr-fraction "$f" --seconds "$DURATION" --torch-threads "$THREADS" \
+    --out "$OUT/inproc_b32_vr$f.json" >&2
+done
+
+start_server
+# Batching gain and serving overhead: saturating closed loops, action-only.
+for n in 1 16 32; do
+  load "sat_grpc_$n" --target grpc --url "$GRPC" --sessions "$n" --mode action_only
+done
+load sat_http_32 --target http --url "$HTTP" --sessions 32 --mode action_only
+load sat_openpi_32 --target openpi --url "$OPENPI" --sessions 32
+# Added latency: one robot at 10 Hz (one action per request), low load.
+load low_grpc --target grpc --url "$GRPC" --sessions 1 --control-hz 10 --execute-actions 1 --mode action_only
+load low_http --target http --url "$HTTP" --sessions 1 --control-hz 10 --execute-actions 1 --mode action_only
+# Adaptive saving: compute per chunk at <VR> fractions, 32 saturating robots.
+load vr_0.1 --target grpc --url "$GRPC" --sessions 40 --mode action_only@36 --mode forced:tr=0,vr=1@4
+load vr_0.25 --target grpc --url "$GRPC" --sessions 32 --mode action_only@24 --mode forced:tr=0,vr=1@8
+load vr_1.0 --target grpc --url "$GRPC" --sessions 32 --mode forced:tr=0,vr=1
+# Isolation: the same offered load (Poisson, 60% of the action-only
+# saturation throughput), all action-only vs 25% of sessions dreaming.
+RATE="$(python3 -c "import json;print(round(0.6*json.load(open('$OUT/sat_grpc_32/summary.json'))['throughput'],1))")"
+load iso_action_only --target grpc --url "$GRPC" --pattern open --rate "$RATE" --sessions 64 --mode action_only
+load iso_mixed --target grpc --url "$GRPC" --pattern open --rate "$RATE" --sessions 64 \
+  --mode action_only@48 --mode forced:tr=0,vr=1@16
+stop_server
+
+# Memory: RSS per active session and for 10,000 idle ones.
+start_server --max-sessions 20000
+echo "== memory" >&2
+"$LOAD" memory --url "$HTTP" --pid "$SERVER_PID" --active 200 --idle 10000 --out "$OUT/memory.json" >&2
+stop_server
+
+python3 loadtests/figures.py "$OUT"

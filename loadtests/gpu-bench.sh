@@ -1,0 +1,44 @@
+#!/usr/bin/env bash
+# The same measurements on a GPU machine (CUDA libtorch from the torch wheel):
+#
+#   bash loadtests/gpu-bench.sh              # cuda:0, bf16
+#   DEVICE=cuda:1 DTYPE=f32 bash loadtests/gpu-bench.sh
+#
+# In-process batched step at B = 1, 8, 32 and <VR> fractions 0, 0.25, 1.0,
+# then a server on the GPU under saturating gRPC loads. Results go to
+# target/perf-gpu/<time>/ as JSON (and the load runs' PNGs); the last lines
+# print them. Compare with `python3 loadtests/cost_model.py`, which predicts
+# the real-scale model, not this tiny one.
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+# shellcheck source=scripts/env.sh
+. scripts/env.sh
+DEVICE="${DEVICE:-cuda}"
+DTYPE="${DTYPE:-bf16}"
+DURATION="${DURATION:-10}"
+OUT="${OUT:-target/perf-gpu/$(date -u +%Y%m%dT%H%M%SZ)}"
+mkdir -p "$OUT"
+python -c 'import torch; assert torch.cuda.is_available(), "torch sees no CUDA device"; print(torch.cuda.get_device_name(0))' | tee "$OUT/device.txt"
+cargo build --release -q -p adawam-server --bin adawam -p adawam-loadtests --bin adawam-load
+LOAD=target/release/adawam-load
+for b in 1 8 32; do
+  for f in 0 0.25 1.0; do
+    "$LOAD" in-process --device "$DEVICE" --dtype "$DTYPE" --batch "$b" --vr-fraction "$f" \
+      --seconds "$DURATION" --out "$OUT/inproc_b${b}_vr$f.json"
+  done
+done
+target/release/adawam serve --device "$DEVICE" --dtype "$DTYPE" --http-port 0 --grpc-port 0 \
+  --openpi-port 0 > "$OUT/server.stdout" 2> "$OUT/server.stderr" &
+PID=$!
+trap 'kill $PID 2>/dev/null || true' EXIT
+for _ in $(seq 1 600); do grep -q listening "$OUT/server.stdout" 2>/dev/null && break; sleep 0.1; done
+line="$(grep listening "$OUT/server.stdout")"
+HTTP="http://$(sed -E 's/.*http=([^ ]+).*/\1/' <<<"$line")"
+GRPC="http://$(sed -E 's/.*grpc=([^ ]+).*/\1/' <<<"$line")"
+for n in 1 32; do
+  "$LOAD" run --quiet --target grpc --url "$GRPC" --metrics-url "$HTTP" --sessions "$n" \
+    --mode action_only --duration-secs "$DURATION" --label "sat_$n" --out "$OUT/sat_$n"
+done
+"$LOAD" run --quiet --target grpc --url "$GRPC" --metrics-url "$HTTP" --sessions 32 \
+  --mode action_only@24 --mode forced:tr=0,vr=1@8 --duration-secs "$DURATION" --label vr_0.25 --out "$OUT/vr_0.25"
+for f in "$OUT"/inproc_*.json "$OUT"/*/summary.json; do echo "$f: $(tr -d '\n ' < "$f" | cut -c1-300)"; done
