@@ -220,3 +220,31 @@ fn every_serve_flag_and_variable_is_documented() {
         "parsed only {seen} flags and variables from --help"
     );
 }
+
+#[test]
+fn an_unreachable_session_store_stops_start_up_without_leaking_its_password() {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port(); // nothing listens there once the listener is dropped
+    let url = format!("redis://:hunter2@127.0.0.1:{port}");
+    let out = adawam(&[
+        "serve",
+        "--http-port",
+        "0",
+        "--grpc-port",
+        "0",
+        "--openpi-port",
+        "0",
+        "--redis-url",
+        &url,
+    ]);
+    assert!(!out.status.success());
+    let err = stderr(&out);
+    assert!(
+        err.contains(&format!("cannot reach Redis at 127.0.0.1:{port}")),
+        "{err}"
+    );
+    assert!(!err.contains("hunter2"), "the password leaked: {err}");
+}

@@ -144,7 +144,7 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
                 timeout: Duration::from_millis(args.redis_timeout_ms.max(1)),
             })
             .await
-            .map_err(|e| anyhow::anyhow!("connecting to the session store: {e}"))?;
+            .map_err(|e| anyhow::anyhow!("the session store (--redis-url): {e}"))?;
             tracing::info!(prefix = %args.redis_key_prefix, "sessions are shared through Redis");
             Some(store)
         }

@@ -78,6 +78,11 @@ pub struct StoreConfig {
     pub timeout: Duration,
 }
 
+/// Why the store could not be set up at start-up.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{0}")]
+pub struct StoreConnectError(pub String);
+
 /// The Redis session store.
 #[derive(Clone)]
 pub struct RedisStore {
@@ -105,21 +110,23 @@ fn record(op: &'static str, outcome: &'static str, started: Instant) {
 }
 
 impl RedisStore {
-    /// Connects (and checks the connection with a PING).
-    pub async fn connect(cfg: StoreConfig) -> Result<Self, ServeError> {
+    /// Connects (and checks the connection with a PING). The error names
+    /// the address, never the URL's password.
+    pub async fn connect(cfg: StoreConfig) -> Result<Self, StoreConnectError> {
         let client = redis::Client::open(cfg.url.as_str())
-            .map_err(|e| ServeError::InvalidArgument(format!("--redis-url: {e}")))?;
+            .map_err(|e| StoreConnectError(format!("--redis-url is not a Redis URL: {e}")))?;
+        let addr = client.get_connection_info().addr().to_string();
         let mcfg = redis::aio::ConnectionManagerConfig::new()
             .set_connection_timeout(Some(cfg.timeout))
             .set_response_timeout(Some(cfg.timeout))
             .set_number_of_retries(2);
         let mut con = ConnectionManager::new_with_config(client, mcfg)
             .await
-            .map_err(|e| unavailable("connect", e))?;
+            .map_err(|e| StoreConnectError(format!("cannot reach Redis at {addr}: {e}")))?;
         let _: String = redis::cmd("PING")
             .query_async(&mut con)
             .await
-            .map_err(|e| unavailable("PING", e))?;
+            .map_err(|e| StoreConnectError(format!("Redis at {addr} did not answer PING: {e}")))?;
         Ok(RedisStore {
             con,
             cfg,
