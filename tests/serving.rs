@@ -1144,3 +1144,48 @@ async fn action_only_rows_are_answered_before_the_video_dit_pass() {
         );
     }
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn action_only_requests_run_between_the_flow_steps_of_a_long_video_dit_pass() {
+    // A model whose VideoDiT takes 400 flow steps (the embedded weights, a
+    // longer sampler), so one pass is long. An action-only request sent while
+    // it runs must be answered before the pass ends: the scheduler preempts
+    // the pass between flow steps. This checks an order, not a duration.
+    let dir = tempfile::tempdir().unwrap();
+    let src = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/default");
+    for f in ["model.safetensors", "tokenizer.json"] {
+        std::fs::copy(format!("{src}/{f}"), dir.path().join(f)).unwrap();
+    }
+    let mut cfg: Json =
+        serde_json::from_str(&std::fs::read_to_string(format!("{src}/config.json")).unwrap())
+            .unwrap();
+    cfg["video_dit"]["flow"]["steps"] = json!(400);
+    std::fs::write(dir.path().join("config.json"), cfg.to_string()).unwrap();
+    let s = Server::start(&["--model-dir", dir.path().to_str().unwrap()]);
+    let h = std::sync::Arc::new(Http::new(&s));
+    let vr = h.create(TASK, "always_visual", 1).await;
+    let plain = h.create(TASK, "action_only", 1).await;
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
+    let spawn = |id: String, name: &'static str| {
+        let h = std::sync::Arc::clone(&h);
+        let tx = tx.clone();
+        tokio::spawn(async move {
+            let (st, _) = h
+                .post(&format!("/v1/sessions/{id}/act"), &act_body(5))
+                .await;
+            let _ = tx.send((name, st));
+        })
+    };
+    spawn(vr, "visual");
+    // Let the VideoDiT pass start (its perceive stage is a few ms).
+    tokio::time::sleep(Duration::from_millis(150)).await;
+    spawn(plain, "action_only");
+    let first = rx.recv().await.unwrap();
+    let second = rx.recv().await.unwrap();
+    assert_eq!((first.1, second.1), (200, 200));
+    assert_eq!(
+        first.0, "action_only",
+        "the action-only chunk waited for the whole VideoDiT pass"
+    );
+    assert!(metric(&h.metrics().await, "adawam_video_dit_preemptions_total") >= 1.0);
+}

@@ -53,11 +53,24 @@ impl FlowSampler {
     ) -> Tensor {
         let ts = self.schedule();
         let mut x = noise;
-        for w in ts.windows(2) {
-            let v = velocity(&x, w[0]);
-            x += v * (w[1] - w[0]);
+        for i in 0..self.steps {
+            Self::euler_step(&ts, i, &mut x, &mut velocity);
         }
         x
+    }
+
+    /// Euler step `i` of the schedule `ts`: `x += v(x, τ_i) (τ_{i+1} − τ_i)`.
+    /// [`sample`](Self::sample) is these steps in order; a caller that needs
+    /// to pause between steps (the scheduler, to let other work in) runs them
+    /// one by one and gets the same result.
+    pub fn euler_step(
+        ts: &[f64],
+        i: usize,
+        x: &mut Tensor,
+        mut velocity: impl FnMut(&Tensor, f64) -> Tensor,
+    ) {
+        let v = velocity(x, ts[i]);
+        *x += v * (ts[i + 1] - ts[i]);
     }
 }
 

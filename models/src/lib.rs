@@ -64,7 +64,7 @@ pub use error::{ConfigError, ModelError, ObservationError, TextError, WeightErro
 pub use model::{AdaWam, ModelSource};
 pub use observation::{ImageU8, Observation, PreparedObservation};
 pub use pipeline::{
-    ActionChunk, DreamFrame, Foresight, ModuleTimings, Perception, ReasoningMode, RouterDecision,
-    StepOutput, StepRequest,
+    ActionChunk, DreamFrame, Foresight, Imagining, ModuleTimings, Perception, ReasoningMode,
+    RouterDecision, StepOutput, StepRequest,
 };
 pub use runtime::{DType, RuntimeOptions};

@@ -22,7 +22,7 @@ use tch::{Device, Kind, Tensor};
 use crate::action_dit::ActionConditioning;
 use crate::episode::{EpisodeState, LatentHistory};
 use crate::error::ModelError;
-use crate::flow::{seeded_noise, NoiseStream};
+use crate::flow::{seeded_noise, FlowSampler, NoiseStream};
 use crate::model::{AdaWam, Module};
 use crate::observation::{prepare, ImageU8, Observation, PreparedObservation};
 use crate::router;
@@ -273,6 +273,35 @@ pub struct Foresight {
     time: Duration,
 }
 
+/// A VideoDiT pass in progress (see [`AdaWam::imagine_begin`]).
+#[derive(Debug)]
+pub struct Imagining {
+    rows: usize,
+    ctx: crate::video_dit::VideoContext,
+    x: Tensor,
+    schedule: Vec<f64>,
+    next: usize,
+    steps: usize,
+    time: Duration,
+}
+
+impl Imagining {
+    /// Every flow step has run.
+    pub fn done(&self) -> bool {
+        self.next >= self.steps
+    }
+
+    /// Flow steps still to run.
+    pub fn steps_left(&self) -> usize {
+        self.steps - self.next.min(self.steps)
+    }
+
+    /// Rows in the pass.
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+}
+
 fn stopwatch(device: Device) -> impl Fn(Instant) -> Duration {
     move |start| {
         if let Device::Cuda(i) = device {
@@ -371,7 +400,90 @@ impl AdaWam {
         if rows.is_empty() {
             return Ok(Vec::new());
         }
-        guarded(|| self.imagine_inner(rows))
+        let mut pass = self.imagine_begin(rows)?;
+        self.imagine_advance(&mut pass, usize::MAX)?;
+        self.imagine_finish(pass, rows)
+    }
+
+    /// Stage 2 in pieces, so a caller can pause a VideoDiT pass between flow
+    /// steps and run other work (the scheduler answers action-only rows that
+    /// arrive meanwhile): the VideoDiT prefill and the seeded noise of
+    /// `rows`. Then [`imagine_advance`](Self::imagine_advance) until
+    /// [`Imagining::done`], then [`imagine_finish`](Self::imagine_finish)
+    /// with the same rows. The result equals [`imagine`](Self::imagine)'s.
+    pub fn imagine_begin(&self, rows: &[&Perception]) -> Result<Imagining, ModelError> {
+        guarded(|| {
+            let cfg = &self.config;
+            let elapsed = stopwatch(self.device);
+            let t0 = Instant::now();
+            let (n, c) = (
+                cfg.tokens_per_frame() as i64,
+                cfg.visual_encoder.latent_channels as i64,
+            );
+            let k = cfg.video_dit.future_frames as i64;
+            let history = Tensor::stack(&rows.iter().map(|p| &p.history).collect::<Vec<_>>(), 0);
+            let history_mask =
+                Tensor::stack(&rows.iter().map(|p| &p.history_mask).collect::<Vec<_>>(), 0);
+            let subtask = TextEmbedding::stack(
+                &rows
+                    .iter()
+                    .map(|p| &p.subtask_embedding)
+                    .collect::<Vec<_>>(),
+            );
+            let ctx = self.video_dit.prefill(&history, &history_mask, &subtask);
+            let x = self.batch_noise(
+                rows.iter().map(|p| &p.episode),
+                NoiseStream::Video,
+                &[k * n, c],
+            );
+            Ok(Imagining {
+                rows: rows.len(),
+                ctx,
+                x,
+                schedule: self.video_sampler.schedule(),
+                next: 0,
+                steps: self.video_sampler.steps,
+                time: elapsed(t0),
+            })
+        })
+    }
+
+    /// Runs up to `steps` more flow steps of a VideoDiT pass.
+    pub fn imagine_advance(&self, pass: &mut Imagining, steps: usize) -> Result<(), ModelError> {
+        guarded(|| {
+            let elapsed = stopwatch(self.device);
+            let t0 = Instant::now();
+            let end = pass.steps.min(pass.next.saturating_add(steps));
+            while pass.next < end {
+                let ctx = &pass.ctx;
+                FlowSampler::euler_step(&pass.schedule, pass.next, &mut pass.x, |x, tau| {
+                    self.video_dit.velocity_at(ctx, x, tau)
+                });
+                pass.next += 1;
+            }
+            pass.time += elapsed(t0);
+            Ok(())
+        })
+    }
+
+    /// Ends a VideoDiT pass: the foresight of each row of `rows` (the rows
+    /// given to [`imagine_begin`](Self::imagine_begin)), with decoded dream
+    /// frames for the rows that asked for them.
+    pub fn imagine_finish(
+        &self,
+        pass: Imagining,
+        rows: &[&Perception],
+    ) -> Result<Vec<Foresight>, ModelError> {
+        if !pass.done() || pass.rows != rows.len() {
+            return Err(ModelError::InvalidRequest(format!(
+                "imagine_finish: the pass has {} of {} flow steps done for {} rows; given {} rows",
+                pass.next,
+                pass.steps,
+                pass.rows,
+                rows.len()
+            )));
+        }
+        guarded(|| self.imagine_inner(pass, rows))
     }
 
     /// Stage 3: the ActionDiT over every row, one call for the rows without
@@ -587,7 +699,11 @@ impl AdaWam {
         Ok(out)
     }
 
-    fn imagine_inner(&self, rows: &[&Perception]) -> Result<Vec<Foresight>, ModelError> {
+    fn imagine_inner(
+        &self,
+        pass: Imagining,
+        rows: &[&Perception],
+    ) -> Result<Vec<Foresight>, ModelError> {
         let cfg = &self.config;
         let dev = self.device;
         let elapsed = stopwatch(dev);
@@ -598,22 +714,7 @@ impl AdaWam {
         );
         let k = cfg.video_dit.future_frames as i64;
         let b = rows.len();
-        let history = Tensor::stack(&rows.iter().map(|p| &p.history).collect::<Vec<_>>(), 0);
-        let history_mask =
-            Tensor::stack(&rows.iter().map(|p| &p.history_mask).collect::<Vec<_>>(), 0);
-        let subtask = TextEmbedding::stack(
-            &rows
-                .iter()
-                .map(|p| &p.subtask_embedding)
-                .collect::<Vec<_>>(),
-        );
-        let ctx = self.video_dit.prefill(&history, &history_mask, &subtask);
-        let noise = self.batch_noise(
-            rows.iter().map(|p| &p.episode),
-            NoiseStream::Video,
-            &[k * n, c],
-        );
-        let future = self.video_dit.sample(&ctx, noise, &self.video_sampler); // [b, K, N, C]
+        let future = self.video_dit.unflatten(pass.x); // [b, K, N, C]
         self.invocations.record(Module::VideoDit, b);
 
         let mut dreams: Vec<Vec<DreamFrame>> = vec![Vec::new(); b];
@@ -653,7 +754,7 @@ impl AdaWam {
             }
         }
         let future = future.reshape([b as i64, k * n, c]);
-        let took = elapsed(t0);
+        let took = pass.time + elapsed(t0);
         Ok(dreams
             .into_iter()
             .enumerate()

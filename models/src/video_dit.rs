@@ -158,12 +158,19 @@ impl VideoDit {
 
     /// Dreams the future: integrates from `noise` `[B, K·N, C]`; returns `[B, K, N, C]`.
     pub fn sample(&self, ctx: &VideoContext, noise: Tensor, sampler: &FlowSampler) -> Tensor {
-        let b = noise.size()[0];
-        let device = noise.device();
-        let out = sampler.sample(noise, |x, tau| {
-            let t = Tensor::full([b], tau, (Kind::Float, device));
-            self.velocity(ctx, x, &t)
-        });
-        out.view([b, self.future, self.tokens, self.channels])
+        let out = sampler.sample(noise, |x, tau| self.velocity_at(ctx, x, tau));
+        self.unflatten(out)
+    }
+
+    /// The velocity at one flow time `tau` for the whole batch.
+    pub fn velocity_at(&self, ctx: &VideoContext, x: &Tensor, tau: f64) -> Tensor {
+        let t = Tensor::full([x.size()[0]], tau, (Kind::Float, x.device()));
+        self.velocity(ctx, x, &t)
+    }
+
+    /// `[B, K·N, C]` → `[B, K, N, C]`.
+    pub fn unflatten(&self, x: Tensor) -> Tensor {
+        let b = x.size()[0];
+        x.view([b, self.future, self.tokens, self.channels])
     }
 }

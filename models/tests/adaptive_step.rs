@@ -651,3 +651,57 @@ fn an_episode_restored_from_its_snapshot_continues_bit_for_bit() {
         .unwrap_err();
     assert!(err.to_string().contains("task_embedding.tokens"), "{err}");
 }
+
+#[test]
+fn a_video_dit_pass_run_one_flow_step_at_a_time_equals_one_pass() {
+    let m = model();
+    let eps: Vec<_> = (0..3)
+        .map(|i| m.new_episode(TASKS[i], 70 + i as u64).unwrap())
+        .collect();
+    let obs: Vec<_> = (0..3).map(|i| observation(&m, i)).collect();
+    let perceive = || {
+        let reqs: Vec<StepRequest<'_>> = (0..3)
+            .map(|i| StepRequest {
+                episode: &eps[i],
+                observation: &obs[i],
+                mode: ReasoningMode::Forced {
+                    text: false,
+                    visual: true,
+                },
+                return_dreams: true,
+            })
+            .collect();
+        m.perceive(&reqs).unwrap()
+    };
+    let act = |p: Vec<adawam_models::Perception>, f: Vec<adawam_models::Foresight>| {
+        m.act(p.into_iter().zip(f.into_iter().map(Some)).collect())
+            .unwrap()
+    };
+
+    let p1 = perceive();
+    let whole = m.imagine(&p1.iter().collect::<Vec<_>>()).unwrap();
+    let out1 = act(p1, whole);
+
+    let p2 = perceive();
+    let refs: Vec<_> = p2.iter().collect();
+    let early = m.imagine_begin(&refs).unwrap();
+    assert!(!early.done());
+    assert!(
+        m.imagine_finish(early, &refs).is_err(),
+        "an unfinished pass is refused"
+    );
+    let mut pass = m.imagine_begin(&refs).unwrap();
+    let mut steps = 0;
+    while !pass.done() {
+        m.imagine_advance(&mut pass, 1).unwrap();
+        steps += 1;
+    }
+    assert_eq!(steps, m.config().video_dit.flow.steps);
+    let stepped = m.imagine_finish(pass, &refs).unwrap();
+    drop(refs);
+    let out2 = act(p2, stepped);
+    for (a, b) in out1.iter().zip(&out2) {
+        assert_eq!(a.chunk.actions, b.chunk.actions, "bit for bit");
+        assert_eq!(a.chunk.dreams, b.chunk.dreams);
+    }
+}

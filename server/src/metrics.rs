@@ -14,6 +14,7 @@
 //! | `adawam_active_sessions` | gauge | |
 //! | `adawam_queue_depth` | gauge | |
 //! | `adawam_ready` | gauge (1 when serving) | |
+//! | `adawam_video_dit_preemptions_total` | counter of fast-path batches run between the flow steps of a VideoDiT pass | |
 //! | `adawam_store_ops_total` | counter of session-store (Redis) calls | `op` (version, load, put, delete), `outcome` (ok, conflict, error) |
 //! | `adawam_store_seconds` | histogram of session-store call latency | `op` |
 //! | `adawam_session_restores_total` | counter of sessions loaded from the store | `reason` (missing, stale) |
@@ -42,6 +43,8 @@ pub const ACTIVE_SESSIONS: &str = "adawam_active_sessions";
 pub const QUEUE_DEPTH: &str = "adawam_queue_depth";
 /// 1 when ready.
 pub const READY: &str = "adawam_ready";
+/// Fast-path batches run between the flow steps of a VideoDiT pass.
+pub const PREEMPTIONS: &str = "adawam_video_dit_preemptions_total";
 /// Session-store calls, by op and outcome.
 pub const STORE_OPS: &str = "adawam_store_ops_total";
 /// Session-store call latency, by op.
@@ -89,6 +92,10 @@ fn describe() {
     describe_counter!(CHUNKS, "Action chunks produced.");
     describe_gauge!(ACTIVE_SESSIONS, "Sessions held.");
     describe_gauge!(QUEUE_DEPTH, "Requests waiting in the scheduler queue.");
+    describe_counter!(
+        PREEMPTIONS,
+        "Fast-path batches run between the flow steps of a VideoDiT pass."
+    );
     describe_counter!(STORE_OPS, "Session-store (Redis) calls by op and outcome.");
     describe_histogram!(
         STORE_SECONDS,

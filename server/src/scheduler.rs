@@ -11,12 +11,20 @@
 //!    reasoner for the `<TR>` rows). The rows whose `<VR>` did not fire go
 //!    straight to [`AdaWam::act`] and are answered; they never wait for a
 //!    VideoDiT pass. The `<VR>` rows join the *visual queue*.
-//! 2. **Visual reasoning.** The visual queue is run as one batch —
-//!    [`AdaWam::imagine`] then [`AdaWam::act`] with foresight — when no new
+//! 2. **Visual reasoning.** The visual queue is run as one batch — the
+//!    VideoDiT pass, then [`AdaWam::act`] with foresight — when no new
 //!    request is waiting, when it holds `max_batch` rows, or when its oldest
 //!    row has waited `video_max_wait`. So `<VR>` rows from several stage-1
 //!    batches share one VideoDiT call, action-only rows get priority, and the
 //!    bound keeps visual rows from starving under load.
+//! 3. **Preemption.** The VideoDiT pass runs one flow step at a time
+//!    ([`AdaWam::imagine_begin`], [`AdaWam::imagine_advance`],
+//!    [`AdaWam::imagine_finish`]). Between two steps, requests that arrived
+//!    meanwhile go through the fast path (1.), one batch per step, so an
+//!    action-only request waits about one flow step for another robot's
+//!    dream, not the whole pass. The pass yields only while the time given
+//!    to such batches is below its own compute time, so a dream finishes in
+//!    at most about twice its compute time however many requests arrive.
 //!
 //! Admission is `try_send` on the bounded queue: past `queue_capacity` a
 //! request gets [`ServeError::QueueFull`] at once. A request whose deadline
@@ -456,11 +464,10 @@ impl ExecutorLoop {
         }
         record_stage("imagine", perceptions.len());
         metrics::counter!(m::ROUTER_FIRES, "bit" => "visual").increment(perceptions.len() as u64);
-        let foresight: Vec<Foresight> =
-            match self.model.imagine(&perceptions.iter().collect::<Vec<_>>()) {
-                Ok(f) => f,
-                Err(e) => return fail_all(metas, e.into()),
-            };
+        let foresight: Vec<Foresight> = match self.imagine_preemptibly(&perceptions) {
+            Ok(f) => f,
+            Err(e) => return fail_all(metas, e.into()),
+        };
         if let Some(f) = foresight.first() {
             record_module("video_dit", f.time(), foresight.len());
         }
@@ -469,6 +476,42 @@ impl ExecutorLoop {
             .zip(foresight.into_iter().map(Some))
             .collect();
         self.act_and_reply(rows, metas);
+    }
+
+    /// The VideoDiT pass over `rows`, one flow step at a time. Between two
+    /// steps, if requests arrived meanwhile, one batch of them goes through
+    /// the fast path, so action-only rows are answered without waiting for
+    /// the whole pass (their `<VR>` rows join the visual queue for a later
+    /// pass). Fair share: the pass yields only while the time spent on such
+    /// batches is below the time the pass itself has computed, so under a
+    /// steady stream of action-only requests a dream takes at most about
+    /// twice its compute time and never starves. The foresight equals one
+    /// uninterrupted pass.
+    fn imagine_preemptibly(
+        &mut self,
+        rows: &[Perception],
+    ) -> Result<Vec<Foresight>, adawam_models::ModelError> {
+        let refs: Vec<&Perception> = rows.iter().collect();
+        let mut pass = self.model.imagine_begin(&refs)?;
+        let (mut dreaming, mut yielded) = (Duration::ZERO, Duration::ZERO);
+        while !pass.done() {
+            let t = Instant::now();
+            self.model.imagine_advance(&mut pass, 1)?;
+            dreaming += t.elapsed();
+            // After a shutdown job, the queue is left for the drain.
+            if pass.done() || self.closing || yielded >= dreaming {
+                continue;
+            }
+            if let Ok(job) = self.rx.try_recv() {
+                let t = Instant::now();
+                self.dequeued();
+                let batch = self.gather(job);
+                self.fast_path(batch);
+                yielded += t.elapsed();
+                metrics::counter!(m::PREEMPTIONS).increment(1);
+            }
+        }
+        self.model.imagine_finish(pass, &refs)
     }
 
     fn act_and_reply(&self, rows: Vec<(Perception, Option<Foresight>)>, metas: Vec<StepMeta>) {
