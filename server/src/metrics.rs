@@ -124,3 +124,35 @@ pub fn record_gauges(core: &crate::core::PolicyCore) {
     metrics::gauge!(ACTIVE_SESSIONS).set(core.sessions().len() as f64);
     metrics::gauge!(QUEUE_DEPTH).set(core.queue_depth() as f64);
 }
+
+/// Every metric name the server exports.
+pub const ALL: &[&str] = &[
+    REQUESTS,
+    REQUEST_DURATION,
+    QUEUE_SECONDS,
+    MODULE_SECONDS,
+    MODULE_SAMPLES,
+    BATCH_SIZE,
+    ROUTER_FIRES,
+    CHUNKS,
+    ACTIVE_SESSIONS,
+    QUEUE_DEPTH,
+    READY,
+    PREEMPTIONS,
+    STORE_OPS,
+    STORE_SECONDS,
+    SESSION_RESTORES,
+];
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_dashboard_and_the_api_doc_cover_every_metric() {
+        let dashboard = include_str!("../../deploy/monitoring/grafana/adawam-dashboard.json");
+        let api = include_str!("../../docs/api.md");
+        for name in super::ALL {
+            assert!(dashboard.contains(name), "no Grafana panel for {name}");
+            assert!(api.contains(name), "docs/api.md does not list {name}");
+        }
+    }
+}
