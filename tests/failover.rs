@@ -164,18 +164,13 @@ async fn reference_runs() -> Vec<Vec<ActionChunk>> {
 }
 
 /// The sum of a metric's samples whose line starts with `name`.
-fn metric(http: &str, name: &str) -> f64 {
-    // A blocking GET on a thread of its own (the tests run on tokio).
-    let url = format!("{http}/metrics");
-    let body = std::thread::spawn(move || {
-        let rt = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()
-            .unwrap();
-        rt.block_on(async { reqwest::get(&url).await.unwrap().text().await.unwrap() })
-    })
-    .join()
-    .unwrap();
+async fn metric(http: &str, name: &str) -> f64 {
+    let body = reqwest::get(format!("{http}/metrics"))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
     body.lines()
         .filter(|l| l.starts_with(name))
         .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
@@ -237,7 +232,7 @@ async fn sessions_survive_a_sigkilled_replica() {
     futures::future::join_all(second_halves).await;
 
     assert_eq!(
-        metric(&b.http, "adawam_session_restores_total{reason=\"missing\"}"),
+        metric(&b.http, "adawam_session_restores_total{reason=\"missing\"}").await,
         SESSIONS as f64,
         "B loaded every session from Redis exactly once"
     );
@@ -268,7 +263,7 @@ async fn a_session_moving_between_live_replicas_stays_one_episode() {
         assert_same(&chunk, &reference[i][t as usize], &format!("step {t}"));
     }
     assert!(
-        metric(&a.http, "adawam_session_restores_total{reason=\"stale\"}") >= 1.0,
+        metric(&a.http, "adawam_session_restores_total{reason=\"stale\"}").await >= 1.0,
         "A noticed its copy was old and loaded the newer version"
     );
 }

@@ -997,6 +997,14 @@ async fn expired_sessions_deadlines_and_full_queues() {
     );
 
     // Many sessions at once against a queue of one: some are refused with Retry-After.
+    // (Creating a session also takes a queue slot, which the dropped step
+    // above may still hold for a moment: wait for it to drain first.)
+    for _ in 0..500 {
+        if metric(&h.metrics().await, "adawam_queue_depth") == 0.0 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
     let mut ids = Vec::new();
     for i in 0..24 {
         ids.push(h.create(TASK, "always_visual", i).await);

@@ -131,17 +131,13 @@ pub fn run(args: &InProcessArgs) -> anyhow::Result<InProcess> {
         steps: times.len(),
         median_step_ms: times[times.len() / 2] * 1e3,
         chunks_per_s: (times.len() * b) as f64 / total,
-        torch_threads: tch_threads(),
+        torch_threads: adawam_models::runtime::threads(),
         device: format!("{:?}", args.device),
     };
     if let Some(p) = &args.out {
         std::fs::write(p, serde_json::to_string_pretty(&r)?)?;
     }
     Ok(r)
-}
-
-fn tch_threads() -> i32 {
-    adawam_models::runtime::threads()
 }
 
 #[cfg(test)]

@@ -210,12 +210,14 @@ async fn connect(
 }
 
 struct Shared {
-    start: Mutex<Option<Instant>>,
+    /// When the measured part of the run started.
+    start: Instant,
+    /// When it must stop at the latest.
+    deadline: Instant,
     issued: AtomicUsize,
     stop: AtomicBool,
     records: Mutex<Vec<Record>>,
     max_requests: usize,
-    deadline: Mutex<Option<Instant>>,
 }
 
 impl Shared {
@@ -224,25 +226,13 @@ impl Shared {
         if self.stop.load(Ordering::Acquire) {
             return false;
         }
-        if let Ok(d) = self.deadline.lock() {
-            if d.is_some_and(|d| Instant::now() >= d) {
-                self.stop.store(true, Ordering::Release);
-                return false;
-            }
-        }
-        if self.issued.fetch_add(1, Ordering::AcqRel) >= self.max_requests {
+        if Instant::now() >= self.deadline
+            || self.issued.fetch_add(1, Ordering::AcqRel) >= self.max_requests
+        {
             self.stop.store(true, Ordering::Release);
             return false;
         }
         true
-    }
-
-    fn t0(&self) -> Instant {
-        self.start
-            .lock()
-            .ok()
-            .and_then(|s| *s)
-            .unwrap_or_else(Instant::now)
     }
 
     fn record(&self, r: Record) {
@@ -337,14 +327,12 @@ pub async fn run(args: RunArgs) -> anyhow::Result<report::Summary> {
         None => None,
     };
     let shared = Arc::new(Shared {
-        start: Mutex::new(Some(Instant::now())),
+        start: Instant::now(),
+        deadline: Instant::now() + Duration::from_secs_f64(args.duration_secs),
         issued: AtomicUsize::new(0),
         stop: AtomicBool::new(false),
         records: Mutex::new(Vec::new()),
         max_requests: args.max_requests,
-        deadline: Mutex::new(Some(
-            Instant::now() + Duration::from_secs_f64(args.duration_secs),
-        )),
     });
     let bar = if args.quiet {
         indicatif::ProgressBar::hidden()
@@ -370,7 +358,7 @@ pub async fn run(args: RunArgs) -> anyhow::Result<report::Summary> {
                     .map(|v| (v.len(), v.iter().filter(|r| r.outcome != "OK").count()))
                     .unwrap_or((0, 0));
                 bar.set_position(n as u64);
-                let el = shared.t0().elapsed().as_secs_f64();
+                let el = shared.start.elapsed().as_secs_f64();
                 bar.set_message(format!("{el:.0}/{limit:.0} s, {errs} errors"));
                 tokio::time::sleep(Duration::from_millis(250)).await;
             }
@@ -399,7 +387,7 @@ pub async fn run(args: RunArgs) -> anyhow::Result<report::Summary> {
                         )?;
                         let at = Instant::now();
                         let r = robot.step(&obs, timeout).await;
-                        shared.record(record_of(at, shared.t0(), mode, r));
+                        shared.record(record_of(at, shared.start, mode, r));
                         t += 1;
                         if let Some(p) = period {
                             tokio::time::sleep(p).await;
@@ -443,7 +431,7 @@ pub async fn run(args: RunArgs) -> anyhow::Result<report::Summary> {
                 let Some((j, mut guard)) = taken else {
                     shared.record(record_of(
                         Instant::now(),
-                        shared.t0(),
+                        shared.start,
                         0,
                         Err("NO_IDLE_SESSION".into()),
                     ));
@@ -456,7 +444,7 @@ pub async fn run(args: RunArgs) -> anyhow::Result<report::Summary> {
                     let at = Instant::now();
                     let r = guard.0.step(&obs, timeout).await;
                     guard.1 += 1;
-                    shared2.record(record_of(at, shared2.t0(), mode, r));
+                    shared2.record(record_of(at, shared2.start, mode, r));
                 }));
                 inflight.retain(|h| !h.is_finished());
             }
