@@ -52,6 +52,13 @@ pub struct Server {
 impl Server {
     /// Starts `adawam serve` with `args` and waits until it is ready.
     pub fn start(args: &[&str]) -> Server {
+        Self::start_with(args, &[])
+    }
+
+    /// Starts `adawam serve` with `args` and environment variables `envs`
+    /// (`RUST_LOG` defaults to `warn`). With TLS on, the URLs are `https://`
+    /// and `wss://`.
+    pub fn start_with(args: &[&str], envs: &[(&str, &str)]) -> Server {
         use std::io::BufRead;
         let dir = tempfile::tempdir().unwrap();
         let log = dir.path().join("server.log");
@@ -70,6 +77,8 @@ impl Server {
             .args(args)
             .env_remove("ADAWAM_MODEL_DIR")
             .env("RUST_LOG", "warn")
+            .env_remove("ADAWAM_API_KEYS")
+            .envs(envs.iter().copied())
             .stdout(std::process::Stdio::piped())
             .stderr(std::fs::File::create(&log).unwrap())
             .spawn()
@@ -99,10 +108,16 @@ impl Server {
                 .unwrap_or_else(|| panic!("no {key} in {line:?}"))
                 .to_string()
         };
+        let tls = line.split_whitespace().any(|w| w == "tls");
+        let (http, ws) = if tls {
+            ("https", "wss")
+        } else {
+            ("http", "ws")
+        };
         Server {
-            http: format!("http://{}", addr("http=")),
-            grpc: format!("http://{}", addr("grpc=")),
-            openpi: format!("ws://{}", addr("openpi=")),
+            http: format!("{http}://{}", addr("http=")),
+            grpc: format!("{http}://{}", addr("grpc=")),
+            openpi: format!("{ws}://{}", addr("openpi=")),
             child,
             log,
             _dir: dir,
@@ -127,4 +142,45 @@ impl Drop for Server {
         let _ = self.child.kill();
         let _ = self.child.wait();
     }
+}
+
+/// A model directory with the embedded weights and `edit` applied to its
+/// config (e.g. a VideoDiT sampler of 400 flow steps, so one `<VR>` pass is
+/// long enough to observe requests arriving during it).
+pub fn model_dir_with(edit: impl FnOnce(&mut serde_json::Value)) -> tempfile::TempDir {
+    let dir = tempfile::tempdir().unwrap();
+    let src = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/default");
+    for f in ["model.safetensors", "tokenizer.json"] {
+        std::fs::copy(format!("{src}/{f}"), dir.path().join(f)).unwrap();
+    }
+    let mut cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(format!("{src}/config.json")).unwrap())
+            .unwrap();
+    edit(&mut cfg);
+    std::fs::write(dir.path().join("config.json"), cfg.to_string()).unwrap();
+    dir
+}
+
+/// [`model_dir_with`] a VideoDiT of `steps` flow steps.
+pub fn slow_video_model(steps: u64) -> tempfile::TempDir {
+    model_dir_with(|cfg| cfg["video_dit"]["flow"]["steps"] = serde_json::json!(steps))
+}
+
+/// The server process's resident memory, in KiB (Linux).
+pub fn rss_kib(pid: u32) -> u64 {
+    std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .unwrap_or_default()
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.split_whitespace().next()?.parse().ok())
+        .unwrap_or(0)
+}
+
+/// Sum of the samples of a metric whose line starts with `prefix`, in
+/// Prometheus text.
+pub fn metric(text: &str, prefix: &str) -> f64 {
+    text.lines()
+        .filter(|l| l.starts_with(prefix))
+        .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
+        .sum()
 }

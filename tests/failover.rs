@@ -282,6 +282,7 @@ async fn the_store_rejects_writes_from_an_out_of_date_version() {
     let snap = |version: u64, episode: &[u8]| SessionSnapshot {
         version,
         options: SessionOptions {
+            owner: adawam_server::auth::Tenant::anonymous(),
             mode: ReasoningMode::Adaptive,
             return_dreams: true,
         },

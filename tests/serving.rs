@@ -11,7 +11,7 @@ use adawam_proto::v1 as pb;
 use adawam_proto::v1::policy_service_client::PolicyServiceClient;
 use adawam_server::msgpack_numpy as mpn;
 use base64::Engine;
-use common::Server;
+use common::{metric, Server};
 use rmpv::Value;
 use serde_json::{json, Value as Json};
 
@@ -126,14 +126,6 @@ impl Http {
             .await
             .unwrap()
     }
-}
-
-/// Sum of the samples of a metric whose line starts with `prefix`.
-fn metric(text: &str, prefix: &str) -> f64 {
-    text.lines()
-        .filter(|l| l.starts_with(prefix))
-        .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
-        .sum()
 }
 
 fn actions(b: &Json) -> Vec<f32> {
@@ -1038,49 +1030,6 @@ async fn expired_sessions_deadlines_and_full_queues() {
 }
 
 #[tokio::test(flavor = "multi_thread")]
-async fn sigterm_lets_in_flight_requests_finish() {
-    let mut s = Server::start(&["--max-batch", "2"]);
-    let h = std::sync::Arc::new(Http::new(&s));
-    let mut ids = Vec::new();
-    for i in 0..8 {
-        ids.push(h.create(TASK, "always_visual", i).await);
-    }
-    let mut tasks = Vec::new();
-    for id in ids {
-        let h = std::sync::Arc::clone(&h);
-        tasks.push(tokio::spawn(async move {
-            h.post(&format!("/v1/sessions/{id}/act"), &act_body(1))
-                .await
-        }));
-    }
-    tokio::time::sleep(Duration::from_millis(30)).await;
-    s.terminate();
-    for t in tasks {
-        let (st, b) = t.await.unwrap();
-        assert_eq!(st, 200, "an in-flight request was cut: {b}");
-    }
-    let status = tokio::task::spawn_blocking(move || {
-        let st = s.child.wait().unwrap();
-        (st, s.log())
-    })
-    .await
-    .unwrap();
-    assert!(
-        status.0.success(),
-        "exit {:?}; log:\n{}",
-        status.0,
-        status.1
-    );
-    // New work is refused: the server is gone.
-    assert!(reqwest::Client::new()
-        .get(format!("{}/healthz", h.base))
-        .timeout(Duration::from_secs(2))
-        .send()
-        .await
-        .is_err());
-}
-
-#[tokio::test(flavor = "multi_thread")]
 async fn grpcurl_works_through_reflection_without_a_proto_file() {
     let s = Server::start(&[]);
     let addr = s.grpc.trim_start_matches("http://").to_string();
@@ -1159,16 +1108,7 @@ async fn action_only_requests_run_between_the_flow_steps_of_a_long_video_dit_pas
     // longer sampler), so one pass is long. An action-only request sent while
     // it runs must be answered before the pass ends: the scheduler preempts
     // the pass between flow steps. This checks an order, not a duration.
-    let dir = tempfile::tempdir().unwrap();
-    let src = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/default");
-    for f in ["model.safetensors", "tokenizer.json"] {
-        std::fs::copy(format!("{src}/{f}"), dir.path().join(f)).unwrap();
-    }
-    let mut cfg: Json =
-        serde_json::from_str(&std::fs::read_to_string(format!("{src}/config.json")).unwrap())
-            .unwrap();
-    cfg["video_dit"]["flow"]["steps"] = json!(400);
-    std::fs::write(dir.path().join("config.json"), cfg.to_string()).unwrap();
+    let dir = common::slow_video_model(400);
     let s = Server::start(&["--model-dir", dir.path().to_str().unwrap()]);
     let h = std::sync::Arc::new(Http::new(&s));
     let vr = h.create(TASK, "always_visual", 1).await;

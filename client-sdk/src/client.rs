@@ -6,7 +6,8 @@ use adawam_proto::v1 as pb;
 use adawam_proto::v1::policy_service_client::PolicyServiceClient;
 use base64::Engine;
 use serde_json::json;
-use tonic::transport::Channel;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::{Certificate, Channel, ClientTlsConfig};
 
 use crate::error::{from_http, ClientError};
 
@@ -144,9 +145,77 @@ where
     Err(last)
 }
 
+/// How to reach a server that requires an API key, TLS, or both.
+#[derive(Clone, Default)]
+pub struct ConnectOptions {
+    /// Sent as `Authorization: Bearer <key>` on every call.
+    pub api_key: Option<String>,
+    /// PEM of a certificate authority to trust for `https://` URLs, besides
+    /// the Mozilla roots (webpki-roots): for a private or self-signed
+    /// server certificate.
+    pub ca_pem: Option<Vec<u8>>,
+}
+
+impl std::fmt::Debug for ConnectOptions {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        // Never print the key.
+        f.debug_struct("ConnectOptions")
+            .field("api_key", &self.api_key.as_ref().map(|_| "<redacted>"))
+            .field("ca_pem", &self.ca_pem.as_ref().map(Vec::len))
+            .finish()
+    }
+}
+
+impl ConnectOptions {
+    /// With an API key.
+    pub fn api_key(mut self, key: impl Into<String>) -> Self {
+        self.api_key = Some(key.into());
+        self
+    }
+
+    /// Trusting the CA certificate `pem` for TLS.
+    pub fn ca_pem(mut self, pem: impl Into<Vec<u8>>) -> Self {
+        self.ca_pem = Some(pem.into());
+        self
+    }
+
+    fn authorization(&self) -> Result<Option<String>, ClientError> {
+        match &self.api_key {
+            None => Ok(None),
+            Some(k) if k.is_empty() || k.chars().any(|c| c.is_whitespace() || c.is_control()) => {
+                Err(ClientError::InvalidArgument(
+                    "api_key: must be non-empty, without whitespace".into(),
+                ))
+            }
+            Some(k) => Ok(Some(format!("Bearer {k}"))),
+        }
+    }
+}
+
+/// Adds the `authorization` metadata to every gRPC call.
+#[derive(Clone)]
+struct Auth(Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>);
+
+impl std::fmt::Debug for Auth {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Auth(<redacted>)")
+    }
+}
+
+impl tonic::service::Interceptor for Auth {
+    fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(v) = &self.0 {
+            req.metadata_mut().insert("authorization", v.clone());
+        }
+        Ok(req)
+    }
+}
+
+type GrpcStub = PolicyServiceClient<InterceptedService<Channel, Auth>>;
+
 #[derive(Debug, Clone)]
 enum Transport {
-    Grpc(PolicyServiceClient<Channel>),
+    Grpc(GrpcStub),
     Http { http: reqwest::Client, base: String },
 }
 
@@ -250,21 +319,52 @@ impl Client {
     /// Connects to the gRPC endpoint `url` (e.g. `http://127.0.0.1:50051`),
     /// retrying the connection.
     pub async fn grpc(url: impl Into<String>) -> Result<Client, ClientError> {
+        Self::grpc_with(url, ConnectOptions::default()).await
+    }
+
+    /// Connects to the gRPC endpoint `url` with an API key and/or TLS
+    /// (`https://…` with [`ConnectOptions::ca_pem`]).
+    pub async fn grpc_with(
+        url: impl Into<String>,
+        opts: ConnectOptions,
+    ) -> Result<Client, ClientError> {
         let url = url.into();
         let retry = Retry::default();
+        let auth = match opts.authorization()? {
+            Some(v) => Some(v.parse().map_err(|_| {
+                ClientError::InvalidArgument("api_key: not valid in a header".into())
+            })?),
+            None => None,
+        };
+        let mut endpoint = Channel::from_shared(url.clone())
+            .map_err(|e| ClientError::InvalidArgument(format!("url `{url}`: {e}")))?;
+        if url.starts_with("https://") {
+            let mut tls = ClientTlsConfig::new().with_webpki_roots();
+            if let Some(ca) = &opts.ca_pem {
+                tls = tls.ca_certificate(Certificate::from_pem(ca));
+            }
+            endpoint = endpoint
+                .tls_config(tls)
+                .map_err(|e| ClientError::InvalidArgument(format!("TLS settings: {e}")))?;
+        }
         let channel = with_retry(retry, || {
-            let url = url.clone();
+            let endpoint = endpoint.clone();
             async move {
-                Channel::from_shared(url.clone())
-                    .map_err(|e| ClientError::InvalidArgument(format!("url `{url}`: {e}")))?
-                    .connect()
-                    .await
-                    .map_err(|e| ClientError::Connect(e.to_string()))
+                endpoint.connect().await.map_err(|e| {
+                    // Show the cause (e.g. a certificate the CA does not sign).
+                    let mut msg = e.to_string();
+                    let mut src = std::error::Error::source(&e);
+                    while let Some(s) = src {
+                        msg = format!("{msg}: {s}");
+                        src = s.source();
+                    }
+                    ClientError::Connect(msg)
+                })
             }
         })
         .await?;
         Ok(Client {
-            transport: Transport::Grpc(PolicyServiceClient::new(channel)),
+            transport: Transport::Grpc(PolicyServiceClient::with_interceptor(channel, Auth(auth))),
             retry,
         })
     }
@@ -278,6 +378,36 @@ impl Client {
             },
             retry: Retry::default(),
         }
+    }
+
+    /// A client of the HTTP endpoint `base` with an API key and/or TLS
+    /// (`https://…` with [`ConnectOptions::ca_pem`]).
+    pub fn http_with(base: impl Into<String>, opts: ConnectOptions) -> Result<Client, ClientError> {
+        let mut b = reqwest::Client::builder();
+        if let Some(v) = opts.authorization()? {
+            let mut v = reqwest::header::HeaderValue::from_str(&v).map_err(|_| {
+                ClientError::InvalidArgument("api_key: not valid in a header".into())
+            })?;
+            v.set_sensitive(true);
+            let mut h = reqwest::header::HeaderMap::new();
+            h.insert(reqwest::header::AUTHORIZATION, v);
+            b = b.default_headers(h);
+        }
+        if let Some(ca) = &opts.ca_pem {
+            let cert = reqwest::Certificate::from_pem(ca)
+                .map_err(|e| ClientError::InvalidArgument(format!("ca_pem: {e}")))?;
+            b = b.add_root_certificate(cert);
+        }
+        let http = b
+            .build()
+            .map_err(|e| ClientError::InvalidArgument(format!("HTTP client settings: {e}")))?;
+        Ok(Client {
+            transport: Transport::Http {
+                http,
+                base: base.into().trim_end_matches('/').to_string(),
+            },
+            retry: Retry::default(),
+        })
     }
 
     /// Changes the connection retry policy.

@@ -33,6 +33,9 @@ pub enum ClientError {
     /// 503 / UNAVAILABLE: the server is draining or unreachable.
     #[error("unavailable: {0}")]
     Unavailable(String),
+    /// 401 / UNAUTHENTICATED: no API key, or one the server does not know.
+    #[error("unauthenticated: {0}")]
+    Unauthenticated(String),
     /// 413: the body is too large.
     #[error("payload too large: {0}")]
     PayloadTooLarge(String),
@@ -48,6 +51,25 @@ pub enum ClientError {
 }
 
 impl ClientError {
+    /// The server's code name for the error (`NOT_FOUND`, …), or `CONNECT`
+    /// and `PROTOCOL` for failures on the client's side.
+    pub fn code(&self) -> &'static str {
+        match self {
+            ClientError::InvalidArgument(_) => "INVALID_ARGUMENT",
+            ClientError::NotFound(_) => "NOT_FOUND",
+            ClientError::Busy(_) => "FAILED_PRECONDITION",
+            ClientError::Conflict(_) => "ABORTED",
+            ClientError::ResourceExhausted { .. } => "RESOURCE_EXHAUSTED",
+            ClientError::DeadlineExceeded(_) => "DEADLINE_EXCEEDED",
+            ClientError::Unavailable(_) => "UNAVAILABLE",
+            ClientError::Unauthenticated(_) => "UNAUTHENTICATED",
+            ClientError::PayloadTooLarge(_) => "PAYLOAD_TOO_LARGE",
+            ClientError::Internal(_) => "INTERNAL",
+            ClientError::Connect(_) => "CONNECT",
+            ClientError::Protocol(_) => "PROTOCOL",
+        }
+    }
+
     /// Whether retrying the same request is safe and may succeed: only when
     /// nothing reached the server (a failed connect).
     pub fn is_retryable(&self) -> bool {
@@ -73,6 +95,7 @@ impl From<tonic::Status> for ClientError {
             },
             tonic::Code::DeadlineExceeded => ClientError::DeadlineExceeded(m),
             tonic::Code::Unavailable => ClientError::Unavailable(m),
+            tonic::Code::Unauthenticated => ClientError::Unauthenticated(m),
             tonic::Code::OutOfRange => ClientError::PayloadTooLarge(m),
             _ => ClientError::Internal(format!("{:?}: {m}", s.code())),
         }
@@ -92,6 +115,7 @@ pub(crate) fn from_http(status: u16, retry_after: Option<u64>, body: &str) -> Cl
     let message = field("/error/message").unwrap_or_else(|| body.to_string());
     match status {
         400 | 415 => ClientError::InvalidArgument(message),
+        401 => ClientError::Unauthenticated(message),
         404 => ClientError::NotFound(message),
         409 if field("/error/code").as_deref() == Some("ABORTED") => ClientError::Conflict(message),
         409 => ClientError::Busy(message),
@@ -147,6 +171,18 @@ mod tests {
         assert!(matches!(
             ClientError::from(tonic::Status::aborted("x")),
             ClientError::Conflict(_)
+        ));
+        assert!(matches!(
+            from_http(
+                401,
+                None,
+                r#"{"error": {"code": "UNAUTHENTICATED", "message": "k"}}"#
+            ),
+            ClientError::Unauthenticated(_)
+        ));
+        assert!(matches!(
+            ClientError::from(tonic::Status::unauthenticated("x")),
+            ClientError::Unauthenticated(_)
         ));
         assert!(ClientError::Connect("refused".into()).is_retryable());
         assert!(!ClientError::Unavailable("draining".into()).is_retryable());

@@ -32,5 +32,7 @@ pub mod client;
 pub mod error;
 
 pub use broker::{ActionChunkBroker, BrokeredSession, Merge};
-pub use client::{ActionChunk, Client, Image, Observation, Retry, Router, Session, SessionConfig};
+pub use client::{
+    ActionChunk, Client, ConnectOptions, Image, Observation, Retry, Router, Session, SessionConfig,
+};
 pub use error::ClientError;

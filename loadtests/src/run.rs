@@ -126,20 +126,7 @@ struct Reply {
 }
 
 fn code(e: &ClientError) -> String {
-    match e {
-        ClientError::InvalidArgument(_) => "INVALID_ARGUMENT",
-        ClientError::NotFound(_) => "NOT_FOUND",
-        ClientError::Busy(_) => "FAILED_PRECONDITION",
-        ClientError::Conflict(_) => "ABORTED",
-        ClientError::ResourceExhausted { .. } => "RESOURCE_EXHAUSTED",
-        ClientError::DeadlineExceeded(_) => "DEADLINE_EXCEEDED",
-        ClientError::Unavailable(_) => "UNAVAILABLE",
-        ClientError::PayloadTooLarge(_) => "PAYLOAD_TOO_LARGE",
-        ClientError::Internal(_) => "INTERNAL",
-        ClientError::Connect(_) => "CONNECT",
-        ClientError::Protocol(_) => "PROTOCOL",
-    }
-    .to_string()
+    e.code().to_string()
 }
 
 impl Robot {

@@ -117,6 +117,36 @@ pub struct ServeArgs {
     /// Largest HTTP body and gRPC message, in bytes.
     #[arg(long, env = "ADAWAM_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]
     pub max_body_bytes: usize,
+    /// Longest image side accepted, in pixels; checked from the image header
+    /// before decoding, and for raw pixel arrays.
+    #[arg(long, env = "ADAWAM_MAX_IMAGE_DIM", default_value_t = crate::observation::DEFAULT_MAX_IMAGE_DIM)]
+    pub max_image_dim: u32,
+    /// Longest task instruction (openpi `prompt`) accepted, in characters.
+    #[arg(long, env = "ADAWAM_MAX_PROMPT_CHARS", default_value_t = crate::core::DEFAULT_MAX_PROMPT_CHARS)]
+    pub max_prompt_chars: usize,
+    /// API keys, one `NAME:KEY` (or bare `KEY`) per line. With keys (here or
+    /// in the ADAWAM_API_KEYS environment variable, comma-separated) every
+    /// API call needs `Authorization: Bearer <key>` or `Api-Key <key>`.
+    #[arg(long, env = "ADAWAM_API_KEYS_FILE")]
+    pub api_keys_file: Option<PathBuf>,
+    /// Most sessions one API key may hold on this server (0 = no limit).
+    #[arg(long, env = "ADAWAM_MAX_SESSIONS_PER_KEY", default_value_t = 1000)]
+    pub max_sessions_per_key: usize,
+    /// Requests per second allowed per API key, on average (0 = no limit).
+    /// Over it: 429 / RESOURCE_EXHAUSTED with Retry-After.
+    #[arg(long, env = "ADAWAM_KEY_RATE_LIMIT", default_value_t = 0.0)]
+    pub key_rate_limit: f64,
+    /// Requests one API key may send at once above its average rate
+    /// (0 = twice the rate, at least 1).
+    #[arg(long, env = "ADAWAM_KEY_RATE_BURST", default_value_t = 0)]
+    pub key_rate_burst: u32,
+    /// TLS certificate chain (PEM). With --tls-key, gRPC, HTTP and the openpi
+    /// WebSocket are served over TLS (rustls) only.
+    #[arg(long, env = "ADAWAM_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// TLS private key (PEM: PKCS#8, PKCS#1 or SEC1).
+    #[arg(long, env = "ADAWAM_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
     /// Reject images whose resolution differs from the model's instead of resizing them.
     #[arg(long, env = "ADAWAM_NO_RESIZE")]
     pub no_resize: bool,
@@ -143,6 +173,33 @@ impl ServeArgs {
     /// The TTL.
     pub fn session_ttl(&self) -> Duration {
         Duration::from_secs(self.session_ttl_secs)
+    }
+
+    /// The API keys of `--api-keys-file` and of `api_keys_env` (the value of
+    /// `ADAWAM_API_KEYS`), together.
+    pub fn api_keys(&self, api_keys_env: Option<&str>) -> anyhow::Result<crate::auth::ApiKeys> {
+        use crate::auth::ApiKeys;
+        let file = match &self.api_keys_file {
+            Some(path) => ApiKeys::from_file(path).context("--api-keys-file")?,
+            None => ApiKeys::none(),
+        };
+        let env = match api_keys_env {
+            Some(v) => ApiKeys::from_env_value(v).context("ADAWAM_API_KEYS")?,
+            None => ApiKeys::none(),
+        };
+        Ok(file.merge(env)?)
+    }
+
+    /// The per-key rate: requests a second and the burst.
+    pub fn key_rate(&self) -> (f64, u32) {
+        let burst = if self.key_rate_burst > 0 {
+            self.key_rate_burst
+        } else {
+            (self.key_rate_limit * 2.0)
+                .ceil()
+                .clamp(1.0, f64::from(u32::MAX)) as u32
+        };
+        (self.key_rate_limit, burst)
     }
 }
 

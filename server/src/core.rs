@@ -15,11 +15,12 @@ use std::time::{Duration, Instant};
 
 use adawam_models::{EpisodeState, ModelConfig, ModuleTimings, ReasoningMode, RouterDecision};
 
+use crate::auth::{ApiKeys, RateLimit, Tenant};
 use crate::error::ServeError;
 use crate::metrics as m;
 use crate::observation::{encode_png, to_model, WireObservation};
 use crate::scheduler::Scheduler;
-use crate::session::{Session, SessionOptions, SessionStore, StepStart};
+use crate::session::{Session, SessionOptions, SessionStore, StepPermit, StepStart};
 use crate::store::{RedisStore, SessionSnapshot};
 
 /// A duration in milliseconds, as the APIs report times.
@@ -119,11 +120,34 @@ pub struct ModelInfo {
 }
 
 /// Limits and switches of the core.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct CoreConfig {
     /// Resize images of another resolution (else reject them).
     pub resize_images: bool,
+    /// Longest image side accepted, in pixels (checked before decoding).
+    pub max_image_dim: u32,
+    /// Longest task instruction accepted, in characters.
+    pub max_prompt_chars: usize,
+    /// API keys (empty: no authentication).
+    pub keys: ApiKeys,
+    /// Requests per second per key (0: no limit) and the burst allowed.
+    pub key_rate: (f64, u32),
 }
+
+impl Default for CoreConfig {
+    fn default() -> Self {
+        CoreConfig {
+            resize_images: true,
+            max_image_dim: crate::observation::DEFAULT_MAX_IMAGE_DIM,
+            max_prompt_chars: DEFAULT_MAX_PROMPT_CHARS,
+            keys: ApiKeys::none(),
+            key_rate: (0.0, 0),
+        }
+    }
+}
+
+/// Default of `--max-prompt-chars`.
+pub const DEFAULT_MAX_PROMPT_CHARS: usize = 2000;
 
 /// The service.
 #[derive(Debug)]
@@ -133,6 +157,7 @@ pub struct PolicyCore {
     scheduler: Scheduler,
     info: ModelInfo,
     cfg: CoreConfig,
+    rate: Option<RateLimit>,
     ready: AtomicBool,
     draining: AtomicBool,
     in_flight: Arc<AtomicUsize>,
@@ -161,6 +186,7 @@ impl PolicyCore {
             store,
             scheduler,
             info,
+            rate: RateLimit::new(cfg.key_rate.0, cfg.key_rate.1),
             cfg,
             ready: AtomicBool::new(false),
             draining: AtomicBool::new(false),
@@ -198,6 +224,41 @@ impl PolicyCore {
     /// The session store.
     pub fn sessions(&self) -> &SessionStore {
         &self.sessions
+    }
+
+    /// Whether API keys are required.
+    pub fn auth_enabled(&self) -> bool {
+        self.cfg.keys.enabled()
+    }
+
+    /// The caller of a request with this `Authorization` header value: its
+    /// key is checked and one request is counted against its rate limit.
+    /// Every session call starts here.
+    pub fn authorize(&self, authorization: Option<&str>) -> Result<Tenant, ServeError> {
+        let tenant = self.cfg.keys.authenticate(authorization)?;
+        self.rate_limit(&tenant)?;
+        Ok(tenant)
+    }
+
+    /// Counts one more request of an authorized caller against its rate
+    /// limit (the openpi endpoint: one per message on a connection).
+    pub fn rate_limit(&self, tenant: &Tenant) -> Result<(), ServeError> {
+        match &self.rate {
+            Some(rl) => rl.check(tenant),
+            None => Ok(()),
+        }
+    }
+
+    /// Checks a task instruction against the prompt limit; `field` names it.
+    pub fn check_prompt(&self, field: &str, prompt: &str) -> Result<(), ServeError> {
+        let n = prompt.chars().count();
+        if n > self.cfg.max_prompt_chars {
+            return Err(ServeError::InvalidArgument(format!(
+                "{field}: {n} characters, longer than the limit of {} (--max-prompt-chars)",
+                self.cfg.max_prompt_chars
+            )));
+        }
+        Ok(())
     }
 
     fn admit(&self) -> Result<InFlight, ServeError> {
@@ -281,10 +342,16 @@ impl PolicyCore {
     }
 
     /// Loads a session from the shared store into this replica.
-    async fn adopt(&self, store: &RedisStore, session_id: &str) -> Result<(), ServeError> {
+    async fn adopt(
+        &self,
+        store: &RedisStore,
+        session_id: &str,
+        caller: &Tenant,
+    ) -> Result<(), ServeError> {
         let snap = store
             .load(session_id)
             .await?
+            .filter(|s| s.options.owner == *caller)
             .ok_or_else(|| ServeError::SessionNotFound(session_id.to_string()))?;
         let episode = self.scheduler.restore_episode(snap.episode).await?;
         self.sessions.adopt(Session::restored(
@@ -306,14 +373,14 @@ impl PolicyCore {
     /// Marks a step (or reset) in flight and returns the current state: the
     /// local copy, or with a shared store the stored version when this
     /// replica lacks the session or holds an older one.
-    async fn checkout(&self, session_id: &str) -> Result<StepStart, ServeError> {
+    async fn checkout(&self, session_id: &str, caller: &Tenant) -> Result<StepStart, ServeError> {
         let Some(store) = &self.store else {
-            return self.sessions.begin_step(session_id);
+            return self.sessions.begin_step(session_id, caller);
         };
-        let start = match self.sessions.begin_step(session_id) {
+        let start = match self.sessions.begin_step(session_id, caller) {
             Err(ServeError::SessionNotFound(_)) => {
-                self.adopt(store, session_id).await?;
-                self.sessions.begin_step(session_id)?
+                self.adopt(store, session_id, caller).await?;
+                self.sessions.begin_step(session_id, caller)?
             }
             r => r?,
         };
@@ -330,6 +397,7 @@ impl PolicyCore {
                 let snap = store
                     .load(session_id)
                     .await?
+                    .filter(|s| s.options.owner == *caller)
                     .ok_or_else(|| ServeError::SessionNotFound(session_id.to_string()))?;
                 let episode = self.scheduler.restore_episode(snap.episode).await?;
                 metrics::counter!(m::SESSION_RESTORES, "reason" => "stale").increment(1);
@@ -349,23 +417,47 @@ impl PolicyCore {
         }
     }
 
-    /// Starts a session.
-    pub async fn create_session(&self, req: CreateSession) -> Result<SessionView, ServeError> {
+    /// Commits a step's (or reset's) next episode state: to the shared store
+    /// first, compare-and-set on the version the step started from, then
+    /// here, at version + 1.
+    async fn commit(
+        &self,
+        session_id: &str,
+        permit: StepPermit,
+        options: SessionOptions,
+        version: u64,
+        next: EpisodeState,
+    ) -> Result<(), ServeError> {
+        let snapshot = self.snapshot_of(&next)?;
+        self.persist(session_id, Some(version), options.clone(), snapshot)
+            .await?;
+        permit.commit(next, options, version + 1);
+        Ok(())
+    }
+
+    /// Starts a session owned by `caller`.
+    pub async fn create_session(
+        &self,
+        caller: &Tenant,
+        req: CreateSession,
+    ) -> Result<SessionView, ServeError> {
         let _g = self.admit()?;
-        let slot = self.sessions.reserve()?;
+        self.check_prompt("task", &req.task)?;
+        let slot = self.sessions.reserve(caller)?;
         let episode = self.scheduler.new_episode(req.task, req.seed).await?;
         let id = uuid::Uuid::new_v4().simple().to_string();
         let options = SessionOptions {
+            owner: caller.clone(),
             mode: req.mode,
             return_dreams: req.return_dreams,
         };
         let snapshot = self.snapshot_of(&episode)?;
-        self.persist(&id, None, options, snapshot).await?;
+        self.persist(&id, None, options.clone(), snapshot).await?;
         let session = Session::new(id, options, episode);
         let view = Self::view(&session);
         slot.insert(session);
         self.set_sessions_gauge();
-        tracing::info!(session_id = %view.session_id, mode = %view.mode, "session created");
+        tracing::info!(session_id = %view.session_id, tenant = %caller, mode = %view.mode, "session created");
         Ok(view)
     }
 
@@ -374,14 +466,21 @@ impl PolicyCore {
     /// is configured). On any error the session is unchanged.
     pub async fn act(
         &self,
+        caller: &Tenant,
         session_id: &str,
         obs: WireObservation,
         deadline: Option<Instant>,
     ) -> Result<ChunkView, ServeError> {
         let _g = self.admit()?;
-        let start = self.checkout(session_id).await?;
+        self.scheduler.check_room()?;
+        let start = self.checkout(session_id, caller).await?;
         let client_timestamp = obs.client_timestamp;
-        let observation = to_model(obs, &self.info.config.observation, self.cfg.resize_images)?;
+        let observation = to_model(
+            obs,
+            &self.info.config.observation,
+            self.cfg.resize_images,
+            self.cfg.max_image_dim,
+        )?;
         let prepared = adawam_models::observation::prepare(&self.info.config, &observation)
             .map_err(|e| ServeError::InvalidArgument(e.to_string()))?;
         let result = self
@@ -395,11 +494,14 @@ impl PolicyCore {
             )
             .await?;
         let chunk = result.output.chunk;
-        let next = result.output.episode;
-        let snapshot = self.snapshot_of(&next)?;
-        self.persist(session_id, Some(start.version), start.options, snapshot)
-            .await?;
-        start.permit.commit(next, start.options, start.version + 1);
+        self.commit(
+            session_id,
+            start.permit,
+            start.options,
+            start.version,
+            result.output.episode,
+        )
+        .await?;
         let dreams = chunk
             .dreams
             .iter()
@@ -428,19 +530,23 @@ impl PolicyCore {
 
     /// The session's state (with a shared store: the stored version, when
     /// this replica's copy is missing or older).
-    pub async fn get_session(&self, session_id: &str) -> Result<SessionView, ServeError> {
+    pub async fn get_session(
+        &self,
+        caller: &Tenant,
+        session_id: &str,
+    ) -> Result<SessionView, ServeError> {
         let Some(store) = &self.store else {
-            return self.sessions.with(session_id, |s| Self::view(s));
+            return self.sessions.with(session_id, caller, |s| Self::view(s));
         };
         let local = self
             .sessions
-            .with(session_id, |s| (s.version, Self::view(s)))
+            .with(session_id, caller, |s| (s.version, Self::view(s)))
             .ok();
         let stored = store.version(session_id).await?;
         match (local, stored) {
             (Some((v, view)), Some(sv)) if v == sv => Ok(view),
-            (_, None) => {
-                if self.sessions.remove(session_id) {
+            (local, None) => {
+                if local.is_some() && self.sessions.remove(session_id) {
                     self.set_sessions_gauge();
                 }
                 Err(ServeError::SessionNotFound(session_id.to_string()))
@@ -448,35 +554,44 @@ impl PolicyCore {
             (_, Some(_)) => {
                 // Load (or refresh) through a checkout, so that a step in
                 // flight here is not overwritten, and keep what it loaded.
-                let start = self.checkout(session_id).await?;
+                let start = self.checkout(session_id, caller).await?;
                 start
                     .permit
                     .commit(start.episode, start.options, start.version);
-                let view = self.sessions.with(session_id, |s| Self::view(s))?;
+                let view = self.sessions.with(session_id, caller, |s| Self::view(s))?;
                 Ok(view)
             }
         }
     }
 
     /// A new episode: step 0, history cleared, subtask back to the task.
-    pub async fn reset_session(&self, session_id: &str) -> Result<SessionView, ServeError> {
+    pub async fn reset_session(
+        &self,
+        caller: &Tenant,
+        session_id: &str,
+    ) -> Result<SessionView, ServeError> {
         let _g = self.admit()?;
-        let start = self.checkout(session_id).await?;
+        let start = self.checkout(session_id, caller).await?;
         let next = start.episode.restart();
-        let snapshot = self.snapshot_of(&next)?;
-        self.persist(session_id, Some(start.version), start.options, snapshot)
+        self.commit(session_id, start.permit, start.options, start.version, next)
             .await?;
-        start.permit.commit(next, start.options, start.version + 1);
-        self.sessions.with(session_id, |s| Self::view(s))
+        self.sessions.with(session_id, caller, |s| Self::view(s))
     }
 
-    /// Frees a session (here and in the shared store).
-    pub async fn close_session(&self, session_id: &str) -> Result<(), ServeError> {
+    /// Frees `caller`'s session (here and in the shared store).
+    pub async fn close_session(&self, caller: &Tenant, session_id: &str) -> Result<(), ServeError> {
+        let local = self.sessions.with(session_id, caller, |_| ()).is_ok();
         let stored = match &self.store {
-            Some(store) => store.delete(session_id).await?,
+            Some(store) => {
+                // Another tenant's stored session is not found, like a missing one.
+                if !local && store.owner(session_id).await?.as_ref() != Some(caller) {
+                    return Err(ServeError::SessionNotFound(session_id.to_string()));
+                }
+                store.delete(session_id).await?
+            }
             None => false,
         };
-        let local = self.sessions.remove(session_id);
+        let local = local && self.sessions.remove(session_id);
         if !local && !stored {
             return Err(ServeError::SessionNotFound(session_id.to_string()));
         }
@@ -486,6 +601,9 @@ impl PolicyCore {
 
     /// Expires idle sessions; returns how many.
     pub fn reap(&self) -> usize {
+        if let Some(rl) = &self.rate {
+            rl.shrink();
+        }
         let n = self.sessions.reap_expired();
         if n > 0 {
             metrics::gauge!(m::ACTIVE_SESSIONS).set(self.sessions.len() as f64);

@@ -21,6 +21,25 @@ pub enum ServeError {
     /// The session limit is reached.
     #[error("the server holds its maximum of {0} sessions; close idle ones or retry later")]
     TooManySessions(usize),
+    /// The API key's session limit is reached.
+    #[error("the API key `{tenant}` holds its maximum of {max} sessions on this server; close idle ones or retry later")]
+    TooManySessionsForKey {
+        /// The key's name.
+        tenant: String,
+        /// Its limit.
+        max: usize,
+    },
+    /// The API key sent requests faster than its rate limit.
+    #[error("the API key `{tenant}` is over its request rate limit; retry in {} ms", .retry_after.as_millis())]
+    RateLimited {
+        /// The key's name.
+        tenant: String,
+        /// When the next request would be admitted.
+        retry_after: std::time::Duration,
+    },
+    /// No valid API key (when keys are configured).
+    #[error("unauthenticated: {0}")]
+    Unauthenticated(String),
     /// The scheduler queue is full.
     #[error("the scheduler queue is full ({0} requests waiting); retry later")]
     QueueFull(usize),
@@ -66,9 +85,11 @@ impl ServeError {
             ServeError::InvalidArgument(_) => StatusCode::BAD_REQUEST,
             ServeError::SessionNotFound(_) => StatusCode::NOT_FOUND,
             ServeError::Busy(_) => StatusCode::CONFLICT,
-            ServeError::TooManySessions(_) | ServeError::QueueFull(_) => {
-                StatusCode::TOO_MANY_REQUESTS
-            }
+            ServeError::TooManySessions(_)
+            | ServeError::TooManySessionsForKey { .. }
+            | ServeError::RateLimited { .. }
+            | ServeError::QueueFull(_) => StatusCode::TOO_MANY_REQUESTS,
+            ServeError::Unauthenticated(_) => StatusCode::UNAUTHORIZED,
             ServeError::DeadlineExceeded(_) => StatusCode::GATEWAY_TIMEOUT,
             ServeError::ShuttingDown => StatusCode::SERVICE_UNAVAILABLE,
             ServeError::PayloadTooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
@@ -88,8 +109,11 @@ impl ServeError {
             ServeError::SessionNotFound(_) => tonic::Code::NotFound,
             ServeError::Busy(_) => tonic::Code::FailedPrecondition,
             ServeError::TooManySessions(_)
+            | ServeError::TooManySessionsForKey { .. }
+            | ServeError::RateLimited { .. }
             | ServeError::QueueFull(_)
             | ServeError::PayloadTooLarge(_) => tonic::Code::ResourceExhausted,
+            ServeError::Unauthenticated(_) => tonic::Code::Unauthenticated,
             ServeError::DeadlineExceeded(_) => tonic::Code::DeadlineExceeded,
             ServeError::ShuttingDown | ServeError::StoreUnavailable(_) => tonic::Code::Unavailable,
             ServeError::Conflict { .. } => tonic::Code::Aborted,
@@ -108,6 +132,7 @@ impl ServeError {
             tonic::Code::DeadlineExceeded => "DEADLINE_EXCEEDED",
             tonic::Code::Unavailable => "UNAVAILABLE",
             tonic::Code::Aborted => "ABORTED",
+            tonic::Code::Unauthenticated => "UNAUTHENTICATED",
             _ => "INTERNAL",
         }
     }
@@ -117,7 +142,12 @@ impl ServeError {
         match self {
             ServeError::QueueFull(_)
             | ServeError::TooManySessions(_)
+            | ServeError::TooManySessionsForKey { .. }
             | ServeError::StoreUnavailable(_) => Some(1),
+            ServeError::RateLimited { retry_after, .. } => {
+                Some(retry_after.as_secs() + u64::from(retry_after.subsec_nanos() > 0))
+                    .map(|s| s.max(1))
+            }
             ServeError::ShuttingDown => Some(5),
             _ => None,
         }
@@ -211,12 +241,43 @@ mod tests {
                 tonic::Code::Unavailable,
             ),
             (ServeError::Internal("i".into()), 500, tonic::Code::Internal),
+            (
+                ServeError::Unauthenticated("k".into()),
+                401,
+                tonic::Code::Unauthenticated,
+            ),
+            (
+                ServeError::TooManySessionsForKey {
+                    tenant: "a".into(),
+                    max: 2,
+                },
+                429,
+                tonic::Code::ResourceExhausted,
+            ),
+            (
+                ServeError::RateLimited {
+                    tenant: "a".into(),
+                    retry_after: std::time::Duration::from_millis(1500),
+                },
+                429,
+                tonic::Code::ResourceExhausted,
+            ),
         ];
         for (e, http, grpc) in cases {
             assert_eq!(e.http_status().as_u16(), http, "{e}");
             assert_eq!(e.grpc_code(), grpc, "{e}");
         }
         assert_eq!(ServeError::QueueFull(1).retry_after_secs(), Some(1));
+        let limited = |ms| ServeError::RateLimited {
+            tenant: "a".into(),
+            retry_after: std::time::Duration::from_millis(ms),
+        };
+        assert_eq!(limited(1500).retry_after_secs(), Some(2));
+        assert_eq!(limited(3).retry_after_secs(), Some(1));
+        assert_eq!(
+            ServeError::Unauthenticated("k".into()).code_name(),
+            "UNAUTHENTICATED"
+        );
         let s: tonic::Status = ServeError::QueueFull(1).into();
         assert_eq!(
             s.metadata()

@@ -1,5 +1,10 @@
 //! gRPC front end: `adawam.v1.PolicyService` on tonic, plus
 //! `grpc.health.v1` and server reflection (so grpcurl needs no proto file).
+//!
+//! With API keys configured, [`authorize`] (a tonic interceptor) checks the
+//! `authorization` metadata of every PolicyService call (`Bearer <key>` or
+//! `Api-Key <key>`) and answers UNAUTHENTICATED without it; health and
+//! reflection stay open.
 
 use std::pin::Pin;
 use std::sync::Arc;
@@ -13,6 +18,7 @@ use tokio_stream::StreamExt;
 use tonic::{Request, Response, Status, Streaming};
 use tracing::Instrument;
 
+use crate::auth::Tenant;
 use crate::core::{millis as ms, ChunkView, CreateSession, PolicyCore, SessionView};
 use crate::error::ServeError;
 use crate::metrics;
@@ -31,8 +37,50 @@ impl GrpcPolicy {
     }
 }
 
+/// The interceptor in front of PolicyService: checks the API key (and the
+/// key's rate limit) and puts the caller's [`Tenant`] into the request's
+/// extensions.
+pub fn authorize(
+    core: Arc<PolicyCore>,
+) -> impl FnMut(Request<()>) -> Result<Request<()>, Status> + Clone {
+    move |mut req: Request<()>| {
+        let start = Instant::now();
+        // Metadata that is not visible ASCII cannot hold a valid key.
+        let header = req
+            .metadata()
+            .get("authorization")
+            .map(|v| v.to_str().unwrap_or(""));
+        match core.authorize(header) {
+            Ok(tenant) => {
+                req.extensions_mut().insert(tenant);
+                Ok(req)
+            }
+            Err(e) => {
+                metrics::request(
+                    "grpc",
+                    "authorize",
+                    e.code_name(),
+                    start.elapsed().as_secs_f64(),
+                );
+                Err(Status::from(e))
+            }
+        }
+    }
+}
+
+/// The caller the interceptor authorized.
+fn caller<T>(req: &Request<T>) -> Result<Tenant, Status> {
+    req.extensions()
+        .get::<Tenant>()
+        .cloned()
+        .ok_or_else(|| Status::internal("the request was not authorized"))
+}
+
 /// Parses the `grpc-timeout` header (`<digits><H|M|S|m|u|n>`).
 pub fn parse_grpc_timeout(v: &str) -> Option<Duration> {
+    if !v.is_ascii() {
+        return None;
+    }
     let (num, unit) = v.split_at(v.len().checked_sub(1)?);
     let n: u64 = num.parse().ok()?;
     Some(match unit {
@@ -193,17 +241,21 @@ impl PolicyService for GrpcPolicy {
         &self,
         req: Request<pb::CreateSessionRequest>,
     ) -> Result<Response<pb::Session>, Status> {
+        let caller = caller(&req)?;
         let r = req.into_inner();
         observed("CreateSession", async {
             let mode = mode_from_pb(r.mode, r.forced)?;
             let v = self
                 .core
-                .create_session(CreateSession {
-                    task: r.task,
-                    mode,
-                    seed: r.seed,
-                    return_dreams: r.options.map(|o| o.return_dreams).unwrap_or(false),
-                })
+                .create_session(
+                    &caller,
+                    CreateSession {
+                        task: r.task,
+                        mode,
+                        seed: r.seed,
+                        return_dreams: r.options.map(|o| o.return_dreams).unwrap_or(false),
+                    },
+                )
                 .await?;
             Ok(session_to_pb(v))
         })
@@ -211,13 +263,15 @@ impl PolicyService for GrpcPolicy {
     }
 
     async fn act(&self, req: Request<pb::ActRequest>) -> Result<Response<pb::ActionChunk>, Status> {
+        let caller = caller(&req)?;
         let deadline = deadline(&req);
         let r = req.into_inner();
-        let span = tracing::info_span!("act", api = "grpc", session_id = %r.session_id);
+        let span =
+            tracing::info_span!("act", api = "grpc", session_id = %r.session_id, tenant = %caller);
         observed("Act", async {
             let obs = observation_from_pb(r.observation)?;
             Ok(chunk_to_pb(
-                self.core.act(&r.session_id, obs, deadline).await?,
+                self.core.act(&caller, &r.session_id, obs, deadline).await?,
             ))
         })
         .instrument(span)
@@ -230,6 +284,7 @@ impl PolicyService for GrpcPolicy {
         &self,
         req: Request<Streaming<pb::ActRequest>>,
     ) -> Result<Response<ChunkStream>, Status> {
+        let caller = caller(&req)?;
         let mut inbound = req.into_inner();
         let core = Arc::clone(&self.core);
         let (tx, rx) = tokio::sync::mpsc::channel(4);
@@ -238,10 +293,15 @@ impl PolicyService for GrpcPolicy {
                 let reply = match msg {
                     Ok(r) => {
                         let start = Instant::now();
-                        let span = tracing::info_span!("act", api = "grpc-stream", session_id = %r.session_id);
+                        let span = tracing::info_span!("act", api = "grpc-stream", session_id = %r.session_id, tenant = %caller);
                         let work = async {
+                            // The stream was authorized once; each message
+                            // still counts against the key's rate.
+                            core.rate_limit(&caller)?;
                             let obs = observation_from_pb(r.observation)?;
-                            core.act(&r.session_id, obs, None).await.map(chunk_to_pb)
+                            core.act(&caller, &r.session_id, obs, None)
+                                .await
+                                .map(chunk_to_pb)
                         }
                         .instrument(span);
                         // A client that hangs up drops its queued work (the
@@ -276,9 +336,10 @@ impl PolicyService for GrpcPolicy {
         &self,
         req: Request<pb::GetSessionRequest>,
     ) -> Result<Response<pb::Session>, Status> {
+        let caller = caller(&req)?;
         let id = req.into_inner().session_id;
         observed("GetSession", async {
-            self.core.get_session(&id).await.map(session_to_pb)
+            self.core.get_session(&caller, &id).await.map(session_to_pb)
         })
         .await
     }
@@ -287,9 +348,13 @@ impl PolicyService for GrpcPolicy {
         &self,
         req: Request<pb::ResetSessionRequest>,
     ) -> Result<Response<pb::Session>, Status> {
+        let caller = caller(&req)?;
         let id = req.into_inner().session_id;
         observed("ResetSession", async {
-            self.core.reset_session(&id).await.map(session_to_pb)
+            self.core
+                .reset_session(&caller, &id)
+                .await
+                .map(session_to_pb)
         })
         .await
     }
@@ -298,9 +363,10 @@ impl PolicyService for GrpcPolicy {
         &self,
         req: Request<pb::CloseSessionRequest>,
     ) -> Result<Response<pb::CloseSessionResponse>, Status> {
+        let caller = caller(&req)?;
         let id = req.into_inner().session_id;
         observed("CloseSession", async {
-            self.core.close_session(&id).await?;
+            self.core.close_session(&caller, &id).await?;
             Ok(pb::CloseSessionResponse {})
         })
         .await

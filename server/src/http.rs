@@ -15,6 +15,11 @@
 //! form. Errors are `{"error": {"code", "message"}}` with the status of
 //! [`ServeError::http_status`]; 429 and 503 carry `Retry-After`. A request may
 //! carry a deadline in `X-Timeout-Ms`.
+//!
+//! With API keys configured, every `/v1` route needs `Authorization: Bearer
+//! <key>` (or `Api-Key <key>`); without it the answer is 401 with
+//! `WWW-Authenticate`. The operations routes stay open for probes and
+//! Prometheus.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -22,7 +27,7 @@ use std::time::{Duration, Instant};
 
 use axum::body::Bytes;
 use axum::extract::rejection::BytesRejection;
-use axum::extract::{DefaultBodyLimit, Path, State};
+use axum::extract::{DefaultBodyLimit, Extension, Path, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
@@ -35,6 +40,7 @@ use serde::{Deserialize, Serialize};
 use tracing::Instrument;
 use utoipa::{OpenApi, ToSchema};
 
+use crate::auth::Tenant;
 use crate::core::{millis as ms, ChunkView, CreateSession, PolicyCore, SessionView};
 use crate::error::ServeError;
 use crate::metrics;
@@ -344,6 +350,12 @@ impl IntoResponse for Reply {
                 r.headers_mut().insert(header::RETRY_AFTER, v);
             }
         }
+        if self.status == StatusCode::UNAUTHORIZED {
+            r.headers_mut().insert(
+                header::WWW_AUTHENTICATE,
+                HeaderValue::from_static("Bearer realm=\"adawam\""),
+            );
+        }
         r
     }
 }
@@ -479,7 +491,8 @@ fn raw_image(camera: &str, shape: &[usize], data: Vec<u8>) -> Result<WireImageDa
     }
 }
 
-fn act_from_json(bytes: &[u8]) -> Result<WireObservation, ServeError> {
+/// Decodes a JSON act body (untrusted input: fuzzed by `fuzz/`).
+pub fn act_from_json(bytes: &[u8]) -> Result<WireObservation, ServeError> {
     let body: ActBody = parse_json(bytes)?;
     let mut images = Vec::with_capacity(body.images.len());
     for (camera, img) in body.images {
@@ -509,7 +522,8 @@ fn bad(msg: String) -> ServeError {
     ServeError::InvalidArgument(msg)
 }
 
-fn act_from_msgpack(bytes: &[u8]) -> Result<WireObservation, ServeError> {
+/// Decodes a msgpack act body (untrusted input: fuzzed by `fuzz/`).
+pub fn act_from_msgpack(bytes: &[u8]) -> Result<WireObservation, ServeError> {
     let v = mpn::from_bytes(bytes).map_err(|e| bad(e.0))?;
     let map = v
         .as_map()
@@ -620,9 +634,11 @@ async fn observed(method: &'static str, f: impl std::future::Future<Output = Rep
 
 /// Create a session.
 #[utoipa::path(post, path = "/v1/sessions", request_body(content = CreateSessionBody, content_type = "application/json"),
-    responses((status = 201, body = SessionBody), (status = 400, body = ErrorBody), (status = 415, body = ErrorBody), (status = 429, body = ErrorBody)))]
+    security(("api_key" = [])),
+    responses((status = 201, body = SessionBody), (status = 400, body = ErrorBody), (status = 413, body = ErrorBody), (status = 415, body = ErrorBody), (status = 401, body = ErrorBody, description = "missing or unknown API key (when keys are configured)", headers(("www-authenticate" = String))), (status = 429, body = ErrorBody, description = "a limit: queue, sessions, the key's session count or its request rate", headers(("retry-after" = u64))), (status = 503, body = ErrorBody, description = "draining for shutdown, or the session store is unavailable", headers(("retry-after" = u64)))))]
 async fn create_session(
     State(st): State<HttpState>,
+    Extension(caller): Extension<Tenant>,
     headers: HeaderMap,
     body: Result<Bytes, BytesRejection>,
 ) -> Reply {
@@ -633,26 +649,8 @@ async fn create_session(
         };
         let r = async {
             let bytes = body_bytes(body)?;
-            let req: CreateSessionBody = match format {
-                Format::Json => parse_json(&bytes)?,
-                Format::Msgpack => {
-                    let v = mpn::from_bytes(&bytes).map_err(|e| bad(e.0))?;
-                    let j = msgpack_to_json(&v)?;
-                    parse_json(&serde_json::to_vec(&j).unwrap_or_default())?
-                }
-            };
-            let mode = match req.mode.as_deref() {
-                None | Some("") => adawam_models::ReasoningMode::Adaptive,
-                Some(m) => m.parse().map_err(bad)?,
-            };
-            st.core
-                .create_session(CreateSession {
-                    task: req.task,
-                    mode,
-                    seed: req.seed,
-                    return_dreams: req.return_dreams,
-                })
-                .await
+            let req = create_from_body(format, &bytes)?;
+            st.core.create_session(&caller, req).await
         }
         .await;
         match r {
@@ -663,20 +661,45 @@ async fn create_session(
     .await
 }
 
+/// Decodes a create-session body in either format (untrusted input:
+/// fuzzed by `fuzz/`).
+pub fn create_from_body(format: Format, bytes: &[u8]) -> Result<CreateSession, ServeError> {
+    let req: CreateSessionBody = match format {
+        Format::Json => parse_json(bytes)?,
+        Format::Msgpack => {
+            let v = mpn::from_bytes(bytes).map_err(|e| bad(e.0))?;
+            let j = msgpack_to_json(&v)?;
+            parse_json(&serde_json::to_vec(&j).unwrap_or_default())?
+        }
+    };
+    let mode = match req.mode.as_deref() {
+        None | Some("") => adawam_models::ReasoningMode::Adaptive,
+        Some(m) => m.parse().map_err(bad)?,
+    };
+    Ok(CreateSession {
+        task: req.task,
+        mode,
+        seed: req.seed,
+        return_dreams: req.return_dreams,
+    })
+}
+
 /// One step.
 #[utoipa::path(post, path = "/v1/sessions/{id}/act",
     params(("id" = String, Path, description = "session id"), ("x-timeout-ms" = Option<u64>, Header, description = "deadline in ms")),
     request_body(content = ActBody, content_type = "application/json"),
     responses((status = 200, body = ChunkBody), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody),
               (status = 409, body = ErrorBody), (status = 413, body = ErrorBody), (status = 415, body = ErrorBody),
-              (status = 429, body = ErrorBody), (status = 503, body = ErrorBody), (status = 504, body = ErrorBody)))]
+              (status = 401, body = ErrorBody, description = "missing or unknown API key (when keys are configured)", headers(("www-authenticate" = String))), (status = 429, body = ErrorBody, description = "a limit: queue, sessions, the key's session count or its request rate", headers(("retry-after" = u64))), (status = 503, body = ErrorBody, description = "draining for shutdown, or the session store is unavailable", headers(("retry-after" = u64))), (status = 504, body = ErrorBody)),
+    security(("api_key" = [])))]
 async fn act(
     State(st): State<HttpState>,
+    Extension(caller): Extension<Tenant>,
     Path(id): Path<String>,
     headers: HeaderMap,
     body: Result<Bytes, BytesRejection>,
 ) -> Reply {
-    let span = tracing::info_span!("act", api = "http", session_id = %id);
+    let span = tracing::info_span!("act", api = "http", session_id = %id, tenant = %caller);
     observed("Act", async {
         let format = match Format::from_headers(&headers) {
             Ok(f) => f,
@@ -689,7 +712,7 @@ async fn act(
                 Format::Json => act_from_json(&bytes)?,
                 Format::Msgpack => act_from_msgpack(&bytes)?,
             };
-            st.core.act(&id, obs, deadline).await
+            st.core.act(&caller, &id, obs, deadline).await
         }
         .await;
         match r {
@@ -711,15 +734,17 @@ async fn act(
 
 /// The session's state.
 #[utoipa::path(get, path = "/v1/sessions/{id}", params(("id" = String, Path, description = "session id")),
-    responses((status = 200, body = SessionBody), (status = 404, body = ErrorBody)))]
+    security(("api_key" = [])),
+    responses((status = 200, body = SessionBody), (status = 404, body = ErrorBody), (status = 401, body = ErrorBody, description = "missing or unknown API key (when keys are configured)", headers(("www-authenticate" = String))), (status = 429, body = ErrorBody, description = "a limit: queue, sessions, the key's session count or its request rate", headers(("retry-after" = u64))), (status = 503, body = ErrorBody, description = "draining for shutdown, or the session store is unavailable", headers(("retry-after" = u64)))))]
 async fn get_session(
     State(st): State<HttpState>,
+    Extension(caller): Extension<Tenant>,
     Path(id): Path<String>,
     headers: HeaderMap,
 ) -> Reply {
     let format = Format::from_accept(&headers);
     observed("GetSession", async {
-        match st.core.get_session(&id).await {
+        match st.core.get_session(&caller, &id).await {
             Ok(v) => ok(StatusCode::OK, format, SessionBody::from(v)),
             Err(e) => err(format, &e),
         }
@@ -729,15 +754,17 @@ async fn get_session(
 
 /// A new episode in the same session.
 #[utoipa::path(post, path = "/v1/sessions/{id}/reset", params(("id" = String, Path, description = "session id")),
-    responses((status = 200, body = SessionBody), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
+    security(("api_key" = [])),
+    responses((status = 200, body = SessionBody), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody), (status = 401, body = ErrorBody, description = "missing or unknown API key (when keys are configured)", headers(("www-authenticate" = String))), (status = 429, body = ErrorBody, description = "a limit: queue, sessions, the key's session count or its request rate", headers(("retry-after" = u64))), (status = 503, body = ErrorBody, description = "draining for shutdown, or the session store is unavailable", headers(("retry-after" = u64)))))]
 async fn reset_session(
     State(st): State<HttpState>,
+    Extension(caller): Extension<Tenant>,
     Path(id): Path<String>,
     headers: HeaderMap,
 ) -> Reply {
     let format = Format::from_accept(&headers);
     observed("ResetSession", async {
-        match st.core.reset_session(&id).await {
+        match st.core.reset_session(&caller, &id).await {
             Ok(v) => ok(StatusCode::OK, format, SessionBody::from(v)),
             Err(e) => err(format, &e),
         }
@@ -747,15 +774,17 @@ async fn reset_session(
 
 /// Close a session.
 #[utoipa::path(delete, path = "/v1/sessions/{id}", params(("id" = String, Path, description = "session id")),
-    responses((status = 204), (status = 404, body = ErrorBody)))]
+    security(("api_key" = [])),
+    responses((status = 204), (status = 404, body = ErrorBody), (status = 401, body = ErrorBody, description = "missing or unknown API key (when keys are configured)", headers(("www-authenticate" = String))), (status = 429, body = ErrorBody, description = "a limit: queue, sessions, the key's session count or its request rate", headers(("retry-after" = u64))), (status = 503, body = ErrorBody, description = "draining for shutdown, or the session store is unavailable", headers(("retry-after" = u64)))))]
 async fn close_session(
     State(st): State<HttpState>,
+    Extension(caller): Extension<Tenant>,
     Path(id): Path<String>,
     headers: HeaderMap,
 ) -> Response {
     let format = Format::from_accept(&headers);
     let start = Instant::now();
-    let r = match st.core.close_session(&id).await {
+    let r = match st.core.close_session(&caller, &id).await {
         Ok(()) => {
             metrics::request("http", "CloseSession", "OK", start.elapsed().as_secs_f64());
             return StatusCode::NO_CONTENT.into_response();
@@ -772,7 +801,8 @@ async fn close_session(
 }
 
 /// Model info.
-#[utoipa::path(get, path = "/v1/model", responses((status = 200, body = ModelBody)))]
+#[utoipa::path(get, path = "/v1/model", security(("api_key" = [])),
+    responses((status = 200, body = ModelBody), (status = 401, body = ErrorBody, description = "missing or unknown API key (when keys are configured)", headers(("www-authenticate" = String))), (status = 429, body = ErrorBody, description = "a limit: queue, sessions, the key's session count or its request rate", headers(("retry-after" = u64))), (status = 503, body = ErrorBody, description = "draining for shutdown, or the session store is unavailable", headers(("retry-after" = u64)))))]
 async fn model(State(st): State<HttpState>, headers: HeaderMap) -> Reply {
     let i = st.core.model_info();
     let c = &i.config;
@@ -814,7 +844,7 @@ async fn readyz(State(st): State<HttpState>) -> (StatusCode, &'static str) {
 }
 
 /// Prometheus metrics.
-#[utoipa::path(get, path = "/metrics", responses((status = 200, description = "Prometheus text format")))]
+#[utoipa::path(get, path = "/metrics", responses((status = 200, description = "Prometheus text format", content_type = "text/plain")))]
 async fn metrics_text(State(st): State<HttpState>) -> Response {
     metrics::record_gauges(&st.core);
     let mut r = st.prometheus.render().into_response();
@@ -825,8 +855,27 @@ async fn metrics_text(State(st): State<HttpState>) -> Response {
     r
 }
 
+/// Declares the API-key scheme the `/v1` operations name.
+struct ApiKeyScheme;
+
+impl utoipa::Modify for ApiKeyScheme {
+    fn modify(&self, doc: &mut utoipa::openapi::OpenApi) {
+        use utoipa::openapi::security::{Http, HttpAuthScheme, SecurityScheme};
+        let mut scheme = Http::new(HttpAuthScheme::Bearer);
+        scheme.description = Some(
+            "An API key from --api-keys-file or ADAWAM_API_KEYS, as `Authorization: Bearer <key>` \
+             (or `Api-Key <key>`). Required only when the server has keys configured."
+                .into(),
+        );
+        doc.components
+            .get_or_insert_with(Default::default)
+            .add_security_scheme("api_key", SecurityScheme::Http(scheme));
+    }
+}
+
 #[derive(OpenApi)]
 #[openapi(
+    modifiers(&ApiKeyScheme),
     info(
         title = "AdaWAM Serve HTTP API",
         description = "Adaptive multimodal reasoning policy server. Bodies may also be application/msgpack with numpy arrays (msgpack-numpy)."
@@ -886,14 +935,51 @@ async fn not_found() -> Reply {
     }
 }
 
+/// Checks the API key of a `/v1` request (and counts it against the key's
+/// rate limit); the caller's [`Tenant`] goes into the request's extensions
+/// for the handler. Refusals are answered here, in the format of `Accept`.
+async fn authorize(
+    State(st): State<HttpState>,
+    mut req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    let start = Instant::now();
+    // A header that is not visible ASCII cannot hold a valid key.
+    let header = req
+        .headers()
+        .get(header::AUTHORIZATION)
+        .map(|v| v.to_str().unwrap_or(""));
+    match st.core.authorize(header) {
+        Ok(tenant) => {
+            req.extensions_mut().insert(tenant);
+            next.run(req).await
+        }
+        Err(e) => {
+            metrics::request(
+                "http",
+                "authorize",
+                e.code_name(),
+                start.elapsed().as_secs_f64(),
+            );
+            err(Format::from_accept(req.headers()), &e).into_response()
+        }
+    }
+}
+
 /// The router with every route, and the body limit.
 pub fn router(state: HttpState, max_body_bytes: usize) -> Router {
-    Router::new()
+    let api = Router::new()
         .route("/v1/sessions", post(create_session))
         .route("/v1/sessions/{id}", get(get_session).delete(close_session))
         .route("/v1/sessions/{id}/act", post(act))
         .route("/v1/sessions/{id}/reset", post(reset_session))
         .route("/v1/model", get(model))
+        .route_layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            authorize,
+        ));
+    Router::new()
+        .merge(api)
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics_text))

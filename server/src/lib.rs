@@ -9,8 +9,9 @@
 //! |---|---|
 //! | [`grpc`], [`http`], [`openpi`] | the front ends: `adawam.v1.PolicyService` (tonic, with health and reflection), the HTTP API (axum, JSON or msgpack), and the openpi WebSocket protocol |
 //! | [`msgpack_numpy`], [`observation`] | wire decoding: numpy arrays in msgpack, PNG/JPEG/raw images, resizing |
+//! | [`auth`], [`tls`] | API keys (who a request acts for), the per-key rate limit, and rustls for every listener |
 //! | [`core`] | the API-agnostic service both front ends call: one code path |
-//! | [`session`] | per-session state in a dashmap, one step in flight per session, TTL, limits |
+//! | [`session`] | per-session state in a dashmap, one step in flight per session, TTL, limits, ownership by API key |
 //! | [`store`] | the optional shared session store: versioned snapshots in Redis, compare-and-set, for failover across replicas |
 //! | [`scheduler`] | the executor thread that owns the model: bounded queue, cross-session batching, staged visual reasoning |
 //! | [`metrics`] | Prometheus names and recording |
@@ -20,6 +21,7 @@
 //! The model runs on one thread ([`scheduler::Scheduler`]); API handlers run
 //! on tokio and talk to it through a bounded channel and one-shot replies.
 
+pub mod auth;
 pub mod config;
 pub mod core;
 pub mod error;
@@ -33,3 +35,4 @@ pub mod scheduler;
 pub mod serve;
 pub mod session;
 pub mod store;
+pub mod tls;

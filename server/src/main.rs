@@ -34,7 +34,7 @@ struct Cli {
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Serve the model over gRPC and HTTP.
-    Serve(adawam_server::config::ServeArgs),
+    Serve(Box<adawam_server::config::ServeArgs>),
     /// Load a model, run the adaptive step on an observation, print the chunk.
     Run(RunArgs),
     /// Write a model directory with weights drawn from a fixed seed.
@@ -112,7 +112,7 @@ fn main() -> Result<()> {
             .thread_name("adawam-io")
             .build()
             .context("starting the tokio runtime")?;
-        return rt.block_on(adawam_server::serve::serve(args));
+        return rt.block_on(adawam_server::serve::serve(*args));
     }
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())

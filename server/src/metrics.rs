@@ -18,6 +18,7 @@
 //! | `adawam_store_ops_total` | counter of session-store (Redis) calls | `op` (version, load, put, delete), `outcome` (ok, conflict, error) |
 //! | `adawam_store_seconds` | histogram of session-store call latency | `op` |
 //! | `adawam_session_restores_total` | counter of sessions loaded from the store | `reason` (missing, stale) |
+//! | `adawam_steps_abandoned_total` | counter of queued steps dropped uncomputed because their client went away | |
 
 use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
 
@@ -51,6 +52,8 @@ pub const STORE_OPS: &str = "adawam_store_ops_total";
 pub const STORE_SECONDS: &str = "adawam_store_seconds";
 /// Sessions loaded from the store because this replica lacked them or held an old version.
 pub const SESSION_RESTORES: &str = "adawam_session_restores_total";
+/// Queued steps dropped before their next stage because the client went away.
+pub const ABANDONED: &str = "adawam_steps_abandoned_total";
 
 const SECONDS_BUCKETS: &[f64] = &[
     0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5,
@@ -106,6 +109,10 @@ fn describe() {
         SESSION_RESTORES,
         "Sessions loaded from the store (missing here, or a newer version there)."
     );
+    describe_counter!(
+        ABANDONED,
+        "Queued steps dropped uncomputed because their client went away."
+    );
     describe_gauge!(
         READY,
         "1 when the model is loaded, warmed up and not draining."
@@ -142,6 +149,7 @@ pub const ALL: &[&str] = &[
     STORE_OPS,
     STORE_SECONDS,
     SESSION_RESTORES,
+    ABANDONED,
 ];
 
 #[cfg(test)]

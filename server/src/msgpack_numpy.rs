@@ -45,6 +45,13 @@ pub fn is_ndarray(v: &Value) -> bool {
 
 fn element_size(dtype: &str) -> Result<usize, ArrayError> {
     let kind = dtype.trim_start_matches(['<', '>', '|', '=']);
+    // Checked before slicing: a byte offset into a non-ASCII string may fall
+    // inside a character (found by the msgpack_numpy fuzz target).
+    if !kind.is_ascii() {
+        return Err(ArrayError(format!(
+            "dtype `{dtype}` is not a numeric numpy dtype"
+        )));
+    }
     let (k, n) = kind.split_at(1.min(kind.len()));
     if matches!(k, "V" | "O" | "c" | "U" | "S" | "M" | "m") {
         return Err(ArrayError(format!("dtype `{dtype}` is not supported")));
@@ -303,5 +310,22 @@ mod tests {
             data: vec![0; 8],
         };
         assert!(u8s.into_u8("img").unwrap_err().0.contains("uint8"));
+    }
+
+    #[test]
+    fn a_non_ascii_dtype_is_an_error_not_a_panic() {
+        // fuzz/regressions/msgpack_numpy/crash-5e5f…: dtype "đ2" made the
+        // kind/size split land inside a character.
+        let v = Value::Map(vec![
+            (bin_key("__ndarray__"), Value::Boolean(true)),
+            (bin_key("data"), Value::Binary(vec![0; 12])),
+            (bin_key("dtype"), Value::from("\u{111}2")),
+            (
+                bin_key("shape"),
+                Value::Array(vec![Value::from(2u64), Value::from(3u64)]),
+            ),
+        ]);
+        let e = decode("state", &v).unwrap_err();
+        assert!(e.0.contains("not a numeric numpy dtype"), "{e}");
     }
 }

@@ -11,8 +11,8 @@ use adawam_models::{ImageU8, Observation};
 
 use crate::error::ServeError;
 
-/// Largest image accepted, in pixels, checked from the header before decoding.
-pub const MAX_IMAGE_PIXELS: u64 = 4096 * 4096;
+/// Default of `--max-image-dim`: the longest image side accepted, in pixels.
+pub const DEFAULT_MAX_IMAGE_DIM: u32 = 4096;
 
 /// The pixels of one camera image, as sent.
 #[derive(Debug, Clone, PartialEq)]
@@ -52,25 +52,57 @@ pub struct WireObservation {
     pub client_timestamp: Option<f64>,
 }
 
-fn decode(camera: &str, bytes: &[u8]) -> Result<image::RgbImage, ServeError> {
+fn too_large(camera: &str, h: u64, w: u64, max_dim: u32) -> ServeError {
+    ServeError::InvalidArgument(format!(
+        "observation.images.{camera}: image is {h}x{w}, larger than the limit of {max_dim} pixels a side (--max-image-dim)"
+    ))
+}
+
+/// Decodes a PNG or JPEG file. Its dimensions are read from the header and
+/// checked against `max_dim` before any pixel is decoded, and the decoder
+/// runs under the same limits (and a matching allocation cap), so a small
+/// file that claims a huge image (a decompression bomb) is refused cheaply.
+pub fn decode_image(
+    camera: &str,
+    bytes: &[u8],
+    max_dim: u32,
+) -> Result<image::RgbImage, ServeError> {
     let bad =
         |what: String| ServeError::InvalidArgument(format!("observation.images.{camera}: {what}"));
-    let reader = image::ImageReader::new(Cursor::new(bytes))
-        .with_guessed_format()
-        .map_err(|e| bad(format!("cannot read image: {e}")))?;
-    if reader.format().is_none() {
-        return Err(bad("cannot decode image: not a PNG or JPEG file".into()));
+    let open = |size_limits: bool| {
+        let mut reader = image::ImageReader::new(Cursor::new(bytes))
+            .with_guessed_format()
+            .map_err(|e| bad(format!("cannot read image: {e}")))?;
+        match reader.format() {
+            Some(image::ImageFormat::Png | image::ImageFormat::Jpeg) => {}
+            _ => return Err(bad("cannot decode image: not a PNG or JPEG file".into())),
+        }
+        let mut limits = image::Limits::default();
+        if size_limits {
+            limits.max_image_width = Some(max_dim);
+            limits.max_image_height = Some(max_dim);
+        }
+        // RGBA16 of the largest image allowed, plus room for the decoder.
+        limits.max_alloc = Some(u64::from(max_dim) * u64::from(max_dim) * 8 + (64 << 20));
+        reader.limits(limits);
+        Ok(reader)
+    };
+    // The header alone (no pixel buffer), to name the size in the error.
+    let (w, h) = open(false)?.into_dimensions().map_err(|e| match e {
+        image::ImageError::Limits(_) => bad(format!(
+            "image is larger than the limit of {max_dim} pixels a side (--max-image-dim)"
+        )),
+        e => bad(format!("cannot decode image: {e}")),
+    })?;
+    if w > max_dim || h > max_dim {
+        return Err(too_large(camera, h.into(), w.into(), max_dim));
     }
-    let (w, h) = reader
-        .into_dimensions()
-        .map_err(|e| bad(format!("cannot decode image: {e}")))?;
-    if u64::from(w) * u64::from(h) > MAX_IMAGE_PIXELS {
-        return Err(bad(format!(
-            "image is {h}x{w}, larger than the limit of {MAX_IMAGE_PIXELS} pixels"
-        )));
-    }
-    let img =
-        image::load_from_memory(bytes).map_err(|e| bad(format!("cannot decode image: {e}")))?;
+    let img = open(true)?.decode().map_err(|e| match e {
+        image::ImageError::Limits(_) => bad(format!(
+            "image is {h}x{w}: decoding it would exceed the memory limit for images of {max_dim} pixels a side"
+        )),
+        e => bad(format!("cannot decode image: {e}")),
+    })?;
     Ok(img.to_rgb8())
 }
 
@@ -95,18 +127,19 @@ fn resize(img: image::RgbImage, h: usize, w: usize) -> ImageU8 {
 
 /// Converts to the model's observation. With `resize`, images of another
 /// resolution are resized to the spec's; without, they pass through and the
-/// model rejects them by size.
+/// model rejects them by size. No image side may exceed `max_dim` pixels.
 pub fn to_model(
     wire: WireObservation,
     spec: &ObservationSpec,
     resize_images: bool,
+    max_dim: u32,
 ) -> Result<Observation, ServeError> {
     let (h, w) = (spec.image_height, spec.image_width);
     let mut images = Vec::with_capacity(wire.images.len());
     for img in wire.images {
         let converted = match img.data {
             WireImageData::Encoded(bytes) => {
-                let rgb = decode(&img.camera, &bytes)?;
+                let rgb = decode_image(&img.camera, &bytes, max_dim)?;
                 if resize_images {
                     resize(rgb, h, w)
                 } else {
@@ -126,11 +159,8 @@ pub fn to_model(
                 data,
             } => {
                 let needs_resize = (height, width) != (h, w);
-                if (height as u64) * (width as u64) > MAX_IMAGE_PIXELS {
-                    return Err(ServeError::InvalidArgument(format!(
-                        "observation.images.{}: image is {height}x{width}, larger than the limit of {MAX_IMAGE_PIXELS} pixels",
-                        img.camera
-                    )));
+                if height > max_dim as usize || width > max_dim as usize {
+                    return Err(too_large(&img.camera, height as u64, width as u64, max_dim));
                 }
                 if resize_images
                     && needs_resize
@@ -203,9 +233,21 @@ mod tests {
 
     #[test]
     fn encoded_images_decode_and_resize() {
-        let o = to_model(wire(WireImageData::Encoded(png(100, 50))), &spec(), true).unwrap();
+        let o = to_model(
+            wire(WireImageData::Encoded(png(100, 50))),
+            &spec(),
+            true,
+            DEFAULT_MAX_IMAGE_DIM,
+        )
+        .unwrap();
         assert_eq!((o.images[0].1.height, o.images[0].1.width), (64, 64));
-        let o = to_model(wire(WireImageData::Encoded(png(100, 50))), &spec(), false).unwrap();
+        let o = to_model(
+            wire(WireImageData::Encoded(png(100, 50))),
+            &spec(),
+            false,
+            DEFAULT_MAX_IMAGE_DIM,
+        )
+        .unwrap();
         assert_eq!(
             (o.images[0].1.height, o.images[0].1.width),
             (50, 100),
@@ -221,12 +263,13 @@ mod tests {
             channels: 3,
             data: vec![7; 32 * 32 * 3],
         };
-        let o = to_model(wire(raw), &spec(), true).unwrap();
+        let o = to_model(wire(raw), &spec(), true, DEFAULT_MAX_IMAGE_DIM).unwrap();
         assert_eq!(o.images[0].1.data.len(), 64 * 64 * 3);
         let e = to_model(
             wire(WireImageData::Encoded(b"GIF89a nope".to_vec())),
             &spec(),
             true,
+            DEFAULT_MAX_IMAGE_DIM,
         )
         .unwrap_err();
         assert!(e.to_string().contains("observation.images.front"), "{e}");
@@ -234,6 +277,7 @@ mod tests {
             wire(WireImageData::Encoded(vec![0x89, b'P', b'N', b'G', 0, 0])),
             &spec(),
             true,
+            DEFAULT_MAX_IMAGE_DIM,
         )
         .unwrap_err();
         assert!(
@@ -249,5 +293,32 @@ mod tests {
         let bytes = encode_png(&img).unwrap();
         let back = image::load_from_memory(&bytes).unwrap().to_rgb8();
         assert_eq!(back.into_raw(), img.data);
+    }
+
+    #[test]
+    fn oversized_images_are_refused_before_decoding() {
+        // A valid PNG header that claims 100000 x 100000 pixels: refused from
+        // the header, with no attempt to allocate 30 GB.
+        let mut bomb = png(8, 8);
+        bomb[16..20].copy_from_slice(&100_000u32.to_be_bytes());
+        bomb[20..24].copy_from_slice(&100_000u32.to_be_bytes());
+        let crc = crc32fast::hash(&bomb[12..29]);
+        bomb[29..33].copy_from_slice(&crc.to_be_bytes());
+        let e = to_model(wire(WireImageData::Encoded(bomb)), &spec(), true, 4096).unwrap_err();
+        assert!(
+            e.to_string().contains("observation.images.front")
+                && e.to_string().contains("4096 pixels a side"),
+            "{e}"
+        );
+        let e = to_model(wire(WireImageData::Encoded(png(65, 10))), &spec(), true, 64).unwrap_err();
+        assert!(e.to_string().contains("10x65"), "{e}");
+        let raw = WireImageData::Raw {
+            height: 70,
+            width: 10,
+            channels: 3,
+            data: vec![0; 2100],
+        };
+        let e = to_model(wire(raw), &spec(), true, 64).unwrap_err();
+        assert!(e.to_string().contains("70x10"), "{e}");
     }
 }

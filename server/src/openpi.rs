@@ -22,12 +22,13 @@ use std::time::Instant;
 
 use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
 use axum::extract::State;
-use axum::response::Response;
+use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::Router;
 use futures::{SinkExt, StreamExt};
 use rmpv::Value;
 
+use crate::auth::Tenant;
 use crate::core::{millis, CreateSession, PolicyCore};
 use crate::error::ServeError;
 use crate::metrics;
@@ -162,6 +163,8 @@ impl KeyMap {
 pub struct OpenPiConfig {
     /// Key map.
     pub keys: KeyMap,
+    /// Largest WebSocket message accepted, in bytes.
+    pub max_message_bytes: usize,
     /// Mode of the sessions it creates.
     pub mode: adawam_models::ReasoningMode,
     /// Task used when an observation has no `"prompt"`.
@@ -185,10 +188,43 @@ pub fn router(core: Arc<PolicyCore>, cfg: OpenPiConfig) -> Router {
         })
 }
 
-async fn upgrade(ws: WebSocketUpgrade, State(st): State<WsState>) -> Response {
-    ws.max_message_size(usize::MAX)
-        .max_frame_size(usize::MAX)
-        .on_upgrade(move |socket| connection(socket, st))
+/// The handshake: with API keys configured, the upgrade request must carry
+/// `Authorization: Api-Key <key>` (what openpi-client sends) or `Bearer
+/// <key>`; otherwise it is answered 401 and no WebSocket is opened.
+async fn upgrade(
+    ws: WebSocketUpgrade,
+    headers: axum::http::HeaderMap,
+    State(st): State<WsState>,
+) -> Response {
+    let header = headers
+        .get(axum::http::header::AUTHORIZATION)
+        .map(|v| v.to_str().unwrap_or(""));
+    let tenant = match st.core.authorize(header) {
+        Ok(t) => t,
+        Err(e) => {
+            metrics::request("openpi", "connect", e.code_name(), 0.0);
+            let mut r = (e.http_status(), format!("{e}\n")).into_response();
+            if e.http_status() == axum::http::StatusCode::UNAUTHORIZED {
+                r.headers_mut().insert(
+                    axum::http::header::WWW_AUTHENTICATE,
+                    axum::http::HeaderValue::from_static("Api-Key realm=\"adawam\""),
+                );
+            }
+            if let Some(secs) = e.retry_after_secs() {
+                if let Ok(v) = axum::http::HeaderValue::from_str(&secs.to_string()) {
+                    r.headers_mut().insert(axum::http::header::RETRY_AFTER, v);
+                }
+            }
+            return r;
+        }
+    };
+    // The WebSocket layer drops a connection past twice the limit (memory
+    // stays bounded); up to there, an oversized message gets a clear error
+    // and close code 1009 from `connection`.
+    let hard = st.cfg.max_message_bytes.saturating_mul(2);
+    ws.max_message_size(hard)
+        .max_frame_size(hard)
+        .on_upgrade(move |socket| connection(socket, st, tenant))
 }
 
 fn metadata(core: &PolicyCore, cfg: &OpenPiConfig) -> Value {
@@ -237,7 +273,7 @@ struct Episode {
     client_key: Option<String>,
 }
 
-async fn connection(socket: WebSocket, st: WsState) {
+async fn connection(socket: WebSocket, st: WsState, tenant: Tenant) {
     let (mut sink, mut stream) = socket.split();
     if sink
         .send(Message::Binary(
@@ -270,15 +306,25 @@ async fn connection(socket: WebSocket, st: WsState) {
         let bytes = match msg {
             Message::Binary(b) => b,
             Message::Text(_) => {
-                fail(&mut sink, "expected a binary msgpack frame, got text").await;
+                fail(&mut sink, "expected a binary msgpack frame, got text", 1011).await;
                 break;
             }
             _ => break,
         };
+        if bytes.len() > st.cfg.max_message_bytes {
+            let e = ServeError::PayloadTooLarge(format!(
+                "message of {} bytes, over the limit of {} (--max-body-bytes)",
+                bytes.len(),
+                st.cfg.max_message_bytes
+            ));
+            metrics::request("openpi", "infer", e.code_name(), 0.0);
+            fail(&mut sink, &e.to_string(), 1009).await;
+            break;
+        }
         // If the client hangs up mid-step, the reader ends: drop the step, which
         // drops its queued work (the scheduler skips a job whose reply closed).
         let result = tokio::select! {
-            r = step(&st, &mut episode, &bytes, prev_total) => r,
+            r = step(&st, &tenant, &mut episode, &bytes, prev_total) => r,
             _ = &mut reader => break,
         };
         let outcome = result
@@ -298,23 +344,31 @@ async fn connection(socket: WebSocket, st: WsState) {
                 prev_total = Some(millis(start.elapsed()));
             }
             Err(e) => {
-                fail(&mut sink, &e.to_string()).await;
+                fail(&mut sink, &e.to_string(), 1011).await;
                 break;
             }
         }
     }
     reader.abort();
     if let Some(ep) = episode {
-        let _ = st.core.close_session(&ep.session_id).await;
+        let _ = st.core.close_session(&tenant, &ep.session_id).await;
     }
 }
 
-async fn fail(sink: &mut futures::stream::SplitSink<WebSocket, Message>, msg: &str) {
+/// Sends the error text (openpi-client raises it) and closes with `code`:
+/// 1011 (internal error, what the reference server sends) or 1009 (message
+/// too big).
+async fn fail(sink: &mut futures::stream::SplitSink<WebSocket, Message>, msg: &str, code: u16) {
     let _ = sink.send(Message::Text(msg.to_string().into())).await;
+    let reason = if code == 1009 {
+        "message too big"
+    } else {
+        ERROR_REASON
+    };
     let _ = sink
         .send(Message::Close(Some(CloseFrame {
-            code: 1011,
-            reason: ERROR_REASON.into(),
+            code,
+            reason: reason.into(),
         })))
         .await;
 }
@@ -415,10 +469,12 @@ pub fn observation(
 
 async fn step(
     st: &WsState,
+    tenant: &Tenant,
     episode: &mut Option<Episode>,
     bytes: &[u8],
     prev_total: Option<f64>,
 ) -> Result<Value, ServeError> {
+    st.core.rate_limit(tenant)?;
     let v = mpn::from_bytes(bytes).map_err(|e| bad(e.0))?;
     let map = v
         .as_map()
@@ -427,7 +483,7 @@ async fn step(
     let endpoint = string_at(map, "endpoint").unwrap_or_else(|| "infer".into());
     if endpoint == "reset" {
         if let Some(ep) = episode.take() {
-            let _ = st.core.close_session(&ep.session_id).await;
+            let _ = st.core.close_session(tenant, &ep.session_id).await;
         }
         return Ok(Value::Map(vec![(
             Value::from("reset"),
@@ -445,22 +501,26 @@ async fn step(
         .ok_or_else(|| {
             bad("prompt: missing, and the server has no --openpi-default-prompt".into())
         })?;
+    st.core.check_prompt("prompt", &prompt)?;
     let stale = match episode {
         Some(e) => e.prompt != prompt || (client_key.is_some() && e.client_key != client_key),
         None => true,
     };
     if stale {
         if let Some(old) = episode.take() {
-            let _ = st.core.close_session(&old.session_id).await;
+            let _ = st.core.close_session(tenant, &old.session_id).await;
         }
         let s = st
             .core
-            .create_session(CreateSession {
-                task: prompt.clone(),
-                mode: st.cfg.mode,
-                seed: 0,
-                return_dreams: false,
-            })
+            .create_session(
+                tenant,
+                CreateSession {
+                    task: prompt.clone(),
+                    mode: st.cfg.mode,
+                    seed: 0,
+                    return_dreams: false,
+                },
+            )
             .await?;
         *episode = Some(Episode {
             session_id: s.session_id,
@@ -475,7 +535,7 @@ async fn step(
     let cameras = st.core.model_info().config.observation.cameras.clone();
     let obs = observation(map, &st.cfg.keys, &cameras)?;
     let infer_start = Instant::now();
-    let chunk = st.core.act(&session_id, obs, None).await?;
+    let chunk = st.core.act(tenant, &session_id, obs, None).await?;
     let infer_ms = millis(infer_start.elapsed());
     let mut server_timing = vec![(Value::from("infer_ms"), Value::from(infer_ms))];
     if let Some(p) = prev_total {

@@ -98,6 +98,7 @@ impl StepMeta {
     /// Ok if the job should still be computed; otherwise answers it (deadline) or drops it (client gone).
     fn still_wanted(self) -> Option<Self> {
         if self.reply.is_closed() {
+            metrics::counter!(m::ABANDONED).increment(1);
             return None;
         }
         if let Some(d) = self.deadline {
@@ -173,6 +174,17 @@ impl Scheduler {
     /// Requests waiting in the queue.
     pub fn depth(&self) -> usize {
         self.depth.load(Ordering::Relaxed)
+    }
+
+    /// Refuses at once when the queue is full, so that a request that would
+    /// be refused costs no decoding: under overload, refusals stay cheap
+    /// and the admitted requests keep the CPU. (Advisory: the queue itself
+    /// is the bound; a request admitted here may still be refused there.)
+    pub fn check_room(&self) -> Result<(), ServeError> {
+        if self.tx.is_full() {
+            return Err(ServeError::QueueFull(self.capacity));
+        }
+        Ok(())
     }
 
     fn submit(&self, job: Job) -> Result<(), ServeError> {

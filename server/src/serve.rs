@@ -13,7 +13,8 @@ use std::time::{Duration, Instant};
 use adawam_models::ReasoningMode;
 use adawam_proto::v1::policy_service_server::PolicyServiceServer;
 use anyhow::{Context, Result};
-use axum::serve::ListenerExt;
+use axum_server::accept::NoDelayAcceptor;
+use axum_server::tls_rustls::{RustlsAcceptor, RustlsConfig};
 use tokio::net::TcpListener;
 use tokio::sync::watch;
 use tokio_stream::StreamExt;
@@ -26,6 +27,7 @@ use crate::observation::{WireImage, WireImageData, WireObservation};
 use crate::scheduler::{Scheduler, SchedulerConfig};
 use crate::session::SessionStore;
 use crate::store::{RedisStore, StoreConfig};
+use crate::tls::{TlsIdentity, HANDSHAKE_TIMEOUT};
 
 /// Sets up logging to stderr.
 pub fn init_logging(format: LogFormat) {
@@ -74,19 +76,28 @@ async fn warm_up(core: &PolicyCore) -> Result<()> {
             visual: true,
         },
     ] {
+        let warm = crate::auth::Tenant::named("warm-up");
         let s = core
-            .create_session(CreateSession {
-                task: "warm up".into(),
-                mode,
-                seed: 0,
-                return_dreams: false,
-            })
+            .create_session(
+                &warm,
+                CreateSession {
+                    task: "warm up".into(),
+                    mode,
+                    seed: 0,
+                    return_dreams: false,
+                },
+            )
             .await
             .map_err(|e| anyhow::anyhow!("warm-up session: {e}"))?;
-        core.act(&s.session_id, warmup_observation(core.model_info()), None)
-            .await
-            .map_err(|e| anyhow::anyhow!("warm-up step: {e}"))?;
-        let _ = core.close_session(&s.session_id).await;
+        core.act(
+            &warm,
+            &s.session_id,
+            warmup_observation(core.model_info()),
+            None,
+        )
+        .await
+        .map_err(|e| anyhow::anyhow!("warm-up step: {e}"))?;
+        let _ = core.close_session(&warm, &s.session_id).await;
     }
     Ok(())
 }
@@ -113,8 +124,42 @@ async fn shutdown_signal() {
     }
 }
 
+/// Serves an axum app on `listener` with axum-server: TCP_NODELAY on every
+/// connection (replies are small writes that Nagle's algorithm would hold
+/// back for the client's delayed ACK, ~40 ms), and TLS when `tls` is set,
+/// with handshakes run concurrently under [`HANDSHAKE_TIMEOUT`].
+async fn serve_axum(
+    listener: TcpListener,
+    app: axum::Router,
+    tls: Option<RustlsConfig>,
+    handle: axum_server::Handle<SocketAddr>,
+) -> std::io::Result<()> {
+    let server = axum_server::from_tcp(listener.into_std()?)?.handle(handle);
+    let app = app.into_make_service();
+    match tls {
+        Some(cfg) => {
+            server
+                .acceptor(
+                    RustlsAcceptor::new(cfg)
+                        .handshake_timeout(HANDSHAKE_TIMEOUT)
+                        .acceptor(NoDelayAcceptor::new()),
+                )
+                .serve(app)
+                .await
+        }
+        None => server.acceptor(NoDelayAcceptor::new()).serve(app).await,
+    }
+}
+
 /// Serves until SIGTERM/SIGINT.
 pub async fn serve(args: ServeArgs) -> Result<()> {
+    let keys = args.api_keys(std::env::var("ADAWAM_API_KEYS").ok().as_deref())?;
+    let tls = TlsIdentity::from_flags(&args.tls_cert, &args.tls_key)?;
+    if keys.enabled() {
+        tracing::info!(keys = keys.len(), "API keys required");
+    } else if args.host != "127.0.0.1" && args.host != "localhost" && args.host != "::1" {
+        tracing::warn!(host = %args.host, "serving beyond localhost without API keys: anyone who can reach this port can drive the robot (see docs/security.md)");
+    }
     let model = tokio::task::block_in_place(|| args.model.load())?;
     let info = ModelInfo {
         config: model.config().clone(),
@@ -151,12 +196,17 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
         None => None,
     };
     let core = Arc::new(PolicyCore::new(
-        SessionStore::new(args.max_sessions, args.session_ttl()),
+        SessionStore::new(args.max_sessions, args.session_ttl())
+            .with_tenant_limit(args.max_sessions_per_key),
         store,
         scheduler,
         info,
         CoreConfig {
             resize_images: !args.no_resize,
+            max_image_dim: args.max_image_dim.max(1),
+            max_prompt_chars: args.max_prompt_chars,
+            keys,
+            key_rate: args.key_rate(),
         },
     ));
 
@@ -206,13 +256,9 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
     let wait_stop = |mut rx: watch::Receiver<bool>| async move {
         let _ = rx.wait_for(|s| *s).await;
     };
-    // TCP_NODELAY on every connection: replies are small writes that Nagle's
-    // algorithm would hold back for the client's delayed ACK (~40 ms).
-    let nodelay = |tcp: &mut tokio::net::TcpStream| {
-        let _ = tcp.set_nodelay(true);
-    };
-    let http = axum::serve(
-        http_listener.tap_io(nodelay),
+    let http_handle = axum_server::Handle::new();
+    let http = serve_axum(
+        http_listener,
         router(
             HttpState {
                 core: Arc::clone(&core),
@@ -220,12 +266,22 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
             },
             args.max_body_bytes,
         ),
-    )
-    .with_graceful_shutdown(wait_stop(stop_rx.clone()));
-    let policy = PolicyServiceServer::new(GrpcPolicy::new(Arc::clone(&core)))
-        .max_decoding_message_size(args.max_body_bytes)
-        .max_encoding_message_size(args.max_body_bytes);
-    let grpc = tonic::transport::Server::builder()
+        tls.as_ref().map(TlsIdentity::http).transpose()?,
+        http_handle.clone(),
+    );
+    let policy = tonic::service::interceptor::InterceptedService::new(
+        PolicyServiceServer::new(GrpcPolicy::new(Arc::clone(&core)))
+            .max_decoding_message_size(args.max_body_bytes)
+            .max_encoding_message_size(args.max_body_bytes),
+        crate::grpc::authorize(Arc::clone(&core)),
+    );
+    let mut grpc_builder = tonic::transport::Server::builder();
+    if let Some(id) = &tls {
+        grpc_builder = grpc_builder
+            .tls_config(id.grpc())
+            .context("configuring TLS for gRPC")?;
+    }
+    let grpc = grpc_builder
         .add_service(health_service)
         .add_service(reflection)
         .add_service(reflection_alpha)
@@ -238,20 +294,23 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
             }),
             wait_stop(stop_rx.clone()),
         );
-    let openpi = axum::serve(
-        openpi_listener.tap_io(nodelay),
+    let openpi_handle = axum_server::Handle::new();
+    let openpi = serve_axum(
+        openpi_listener,
         crate::openpi::router(
             Arc::clone(&core),
             crate::openpi::OpenPiConfig {
                 keys: openpi_keys,
+                max_message_bytes: args.max_body_bytes,
                 mode: args.openpi_mode,
                 default_prompt: args.openpi_default_prompt.clone(),
             },
         ),
-    )
-    .with_graceful_shutdown(wait_stop(stop_rx.clone()));
-    let http_task = tokio::spawn(async move { http.await });
-    let openpi_task = tokio::spawn(async move { openpi.await });
+        tls.as_ref().map(TlsIdentity::websocket).transpose()?,
+        openpi_handle.clone(),
+    );
+    let http_task = tokio::spawn(http);
+    let openpi_task = tokio::spawn(openpi);
     let grpc_task = tokio::spawn(grpc);
 
     let reaper_core = Arc::clone(&core);
@@ -276,7 +335,8 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
         .await;
     tracing::info!(%http_addr, %grpc_addr, %openpi_addr, warmup_ms = t0.elapsed().as_millis() as u64, "ready");
     // Tests and scripts read this line to find the ports.
-    println!("adawam: listening http={http_addr} grpc={grpc_addr} openpi={openpi_addr}");
+    let scheme = if tls.is_some() { " tls" } else { "" };
+    println!("adawam: listening http={http_addr} grpc={grpc_addr} openpi={openpi_addr}{scheme}");
 
     shutdown_signal().await;
     tracing::info!(in_flight = core.in_flight(), "shutting down: draining");
@@ -296,6 +356,10 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
         );
     }
     let _ = stop_tx.send(true);
+    // Keep-alive connections close now; WebSockets get a second to see the
+    // drain's refusals before they are cut.
+    http_handle.graceful_shutdown(Some(Duration::from_secs(1)));
+    openpi_handle.graceful_shutdown(Some(Duration::from_secs(1)));
     let _ = http_task.await;
     let _ = openpi_task.await;
     let _ = grpc_task.await;

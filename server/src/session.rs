@@ -8,6 +8,12 @@
 //! next episode state on success; dropped without commit (error, deadline,
 //! disconnect) it leaves the session exactly as it was.
 //!
+//! A session belongs to the API key ([`Tenant`]) that created it: every
+//! lookup names the caller, and another tenant's session answers
+//! [`ServeError::SessionNotFound`], exactly like one that does not exist,
+//! so ids cannot be probed. Besides the server-wide session limit, each
+//! tenant may hold at most `max_per_tenant` sessions.
+//!
 //! Each session carries a version: 1 at creation, +1 on every committed
 //! step or reset. With a shared store ([`crate::store`]) the version is the
 //! one the store holds, and tells a replica whether its copy is current.
@@ -19,11 +25,14 @@ use std::time::{Duration, Instant};
 use adawam_models::{EpisodeState, ReasoningMode};
 use dashmap::DashMap;
 
+use crate::auth::Tenant;
 use crate::error::ServeError;
 
-/// What a client chose when creating the session.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// What a client chose when creating the session, and who it was.
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct SessionOptions {
+    /// The API key that created it; only that key may use it.
+    pub owner: Tenant,
     /// How `<TR>` / `<VR>` are decided.
     pub mode: ReasoningMode,
     /// Decode dreamed foresight to PNG frames in the replies.
@@ -88,7 +97,9 @@ fn lock(e: &Entry) -> MutexGuard<'_, Session> {
 pub struct SessionStore {
     map: DashMap<String, Entry>,
     count: AtomicUsize,
+    per_tenant: DashMap<Tenant, usize>,
     max: usize,
+    max_per_tenant: usize,
     ttl: Duration,
 }
 
@@ -98,8 +109,32 @@ impl SessionStore {
         SessionStore {
             map: DashMap::new(),
             count: AtomicUsize::new(0),
+            per_tenant: DashMap::new(),
             max,
+            max_per_tenant: usize::MAX,
             ttl,
+        }
+    }
+
+    /// Also limits each tenant to `max` sessions (0: no per-tenant limit).
+    pub fn with_tenant_limit(mut self, max: usize) -> Self {
+        self.max_per_tenant = if max == 0 { usize::MAX } else { max };
+        self
+    }
+
+    /// Sessions `tenant` holds here.
+    pub fn tenant_len(&self, tenant: &Tenant) -> usize {
+        self.per_tenant.get(tenant).map_or(0, |n| *n)
+    }
+
+    fn release_tenant(&self, tenant: &Tenant) {
+        if let dashmap::mapref::entry::Entry::Occupied(mut e) =
+            self.per_tenant.entry(tenant.clone())
+        {
+            *e.get_mut() -= 1;
+            if *e.get() == 0 {
+                e.remove();
+            }
         }
     }
 
@@ -117,10 +152,21 @@ impl SessionStore {
     /// [`Reservation`] is dropped, unless it is filled with
     /// [`Reservation::insert`], so a creation that fails or is cancelled (the
     /// client went away mid-request) never leaks a slot.
-    pub fn reserve(&self) -> Result<Reservation<'_>, ServeError> {
+    pub fn reserve(&self, owner: &Tenant) -> Result<Reservation<'_>, ServeError> {
+        {
+            let mut n = self.per_tenant.entry(owner.clone()).or_insert(0);
+            if *n >= self.max_per_tenant {
+                return Err(ServeError::TooManySessionsForKey {
+                    tenant: owner.to_string(),
+                    max: self.max_per_tenant,
+                });
+            }
+            *n += 1;
+        }
         let mut cur = self.count.load(Ordering::Relaxed);
         loop {
             if cur >= self.max {
+                self.release_tenant(owner);
                 return Err(ServeError::TooManySessions(self.max));
             }
             match self.count.compare_exchange_weak(
@@ -132,6 +178,7 @@ impl SessionStore {
                 Ok(_) => {
                     return Ok(Reservation {
                         store: self,
+                        owner: owner.clone(),
                         filled: false,
                     })
                 }
@@ -140,16 +187,22 @@ impl SessionStore {
         }
     }
 
-    fn entry(&self, id: &str) -> Result<Entry, ServeError> {
+    fn entry(&self, id: &str, caller: &Tenant) -> Result<Entry, ServeError> {
         let e = self
             .map
             .get(id)
             .map(|e| Arc::clone(e.value()))
             .ok_or_else(|| ServeError::SessionNotFound(id.to_string()))?;
-        let expired = {
+        let (expired, foreign) = {
             let s = lock(&e);
-            !s.in_flight && s.last_active.elapsed() > self.ttl
+            (
+                !s.in_flight && s.last_active.elapsed() > self.ttl,
+                s.options.owner != *caller,
+            )
         };
+        if foreign {
+            return Err(ServeError::SessionNotFound(id.to_string()));
+        }
         if expired {
             self.remove(id);
             return Err(ServeError::SessionNotFound(id.to_string()));
@@ -157,20 +210,29 @@ impl SessionStore {
         Ok(e)
     }
 
-    /// Runs `f` on the session.
-    pub fn with<T>(&self, id: &str, f: impl FnOnce(&mut Session) -> T) -> Result<T, ServeError> {
-        let e = self.entry(id)?;
+    /// Runs `f` on `caller`'s session `id`.
+    pub fn with<T>(
+        &self,
+        id: &str,
+        caller: &Tenant,
+        f: impl FnOnce(&mut Session) -> T,
+    ) -> Result<T, ServeError> {
+        let e = self.entry(id, caller)?;
         let mut s = lock(&e);
         Ok(f(&mut s))
     }
 
-    /// Removes a session; false if it was not there.
+    /// Removes a session, whoever owns it; false if it was not there.
+    /// (Callers check ownership first, with [`with`](Self::with).)
     pub fn remove(&self, id: &str) -> bool {
-        if self.map.remove(id).is_some() {
-            self.count.fetch_sub(1, Ordering::AcqRel);
-            true
-        } else {
-            false
+        match self.map.remove(id) {
+            Some((_, e)) => {
+                self.count.fetch_sub(1, Ordering::AcqRel);
+                let owner = lock(&e).options.owner.clone();
+                self.release_tenant(&owner);
+                true
+            }
+            None => false,
         }
     }
 
@@ -180,7 +242,7 @@ impl SessionStore {
         if self.map.contains_key(&session.id) {
             return Ok(());
         }
-        let slot = self.reserve()?;
+        let slot = self.reserve(&session.options.owner)?;
         match self.map.entry(session.id.clone()) {
             dashmap::mapref::entry::Entry::Occupied(_) => Ok(()),
             dashmap::mapref::entry::Entry::Vacant(v) => {
@@ -193,8 +255,8 @@ impl SessionStore {
 
     /// Marks a step in flight and returns the permit with a copy of the
     /// episode, the options and the version.
-    pub fn begin_step(&self, id: &str) -> Result<StepStart, ServeError> {
-        let e = self.entry(id)?;
+    pub fn begin_step(&self, id: &str, caller: &Tenant) -> Result<StepStart, ServeError> {
+        let e = self.entry(id, caller)?;
         let (episode, options, version) = {
             let mut s = lock(&e);
             if s.in_flight {
@@ -202,7 +264,7 @@ impl SessionStore {
             }
             s.in_flight = true;
             s.last_active = Instant::now();
-            (s.episode.clone(), s.options, s.version)
+            (s.episode.clone(), s.options.clone(), s.version)
         };
         Ok(StepStart {
             permit: StepPermit { entry: e },
@@ -231,6 +293,7 @@ impl SessionStore {
 #[derive(Debug)]
 pub struct Reservation<'a> {
     store: &'a SessionStore,
+    owner: Tenant,
     filled: bool,
 }
 
@@ -252,6 +315,7 @@ impl Drop for Reservation<'_> {
     fn drop(&mut self) {
         if !self.filled {
             self.store.count.fetch_sub(1, Ordering::AcqRel);
+            self.store.release_tenant(&self.owner);
         }
     }
 }
@@ -307,8 +371,13 @@ mod tests {
         m.new_episode("put the red cube in the basket", 1).unwrap()
     }
 
+    fn anon() -> Tenant {
+        Tenant::anonymous()
+    }
+
     fn opts() -> SessionOptions {
         SessionOptions {
+            owner: anon(),
             mode: ReasoningMode::Adaptive,
             return_dreams: false,
         }
@@ -318,24 +387,24 @@ mod tests {
     fn one_step_in_flight_and_drop_keeps_state() {
         let store = SessionStore::new(4, Duration::from_secs(60));
         store
-            .reserve()
+            .reserve(&anon())
             .unwrap()
             .insert(Session::new("a".into(), opts(), episode()));
-        let first = store.begin_step("a").unwrap();
+        let first = store.begin_step("a", &anon()).unwrap();
         assert_eq!(first.version, 1);
         assert_eq!(
-            store.begin_step("a").unwrap_err(),
+            store.begin_step("a", &anon()).unwrap_err(),
             ServeError::Busy("a".into())
         );
         let ep = first.episode.clone();
         drop(first);
-        let again = store.begin_step("a").unwrap();
+        let again = store.begin_step("a", &anon()).unwrap();
         let mut next = ep.clone();
         next.step = 5;
         again.permit.commit(next, opts(), again.version + 1);
         assert_eq!(
             store
-                .with("a", |s| (s.episode.step, s.version, s.in_flight()))
+                .with("a", &anon(), |s| (s.episode.step, s.version, s.in_flight()))
                 .unwrap(),
             (5, 2, false)
         );
@@ -343,12 +412,15 @@ mod tests {
         store
             .adopt(Session::restored("a".into(), opts(), ep.clone(), 9))
             .unwrap();
-        assert_eq!(store.with("a", |s| s.version).unwrap(), 2);
+        assert_eq!(store.with("a", &anon(), |s| s.version).unwrap(), 2);
         store
             .adopt(Session::restored("b".into(), opts(), ep, 9))
             .unwrap();
         assert_eq!(
-            (store.len(), store.with("b", |s| s.version).unwrap()),
+            (
+                store.len(),
+                store.with("b", &anon(), |s| s.version).unwrap()
+            ),
             (2, 9)
         );
     }
@@ -356,27 +428,80 @@ mod tests {
     #[test]
     fn limit_ttl_and_removal() {
         let store = SessionStore::new(1, Duration::from_millis(30));
-        let r = store.reserve().unwrap();
-        assert_eq!(store.reserve().unwrap_err(), ServeError::TooManySessions(1));
+        let r = store.reserve(&anon()).unwrap();
+        assert_eq!(
+            store.reserve(&anon()).unwrap_err(),
+            ServeError::TooManySessions(1)
+        );
         drop(r);
         assert_eq!(store.len(), 0, "an unused reservation gives its slot back");
         store
-            .reserve()
+            .reserve(&anon())
             .unwrap()
             .insert(Session::new("a".into(), opts(), episode()));
         assert_eq!(store.len(), 1);
         std::thread::sleep(Duration::from_millis(50));
         assert_eq!(
-            store.begin_step("a").unwrap_err(),
+            store.begin_step("a", &anon()).unwrap_err(),
             ServeError::SessionNotFound("a".into())
         );
         assert_eq!(store.len(), 0, "an expired session frees its slot");
         store
-            .reserve()
+            .reserve(&anon())
             .unwrap()
             .insert(Session::new("b".into(), opts(), episode()));
         assert!(store.remove("b"));
         assert!(!store.remove("b"));
         assert!(store.is_empty());
+    }
+
+    #[test]
+    fn sessions_are_private_to_their_tenant_and_counted_per_tenant() {
+        let (a, b) = (Tenant::named("a"), Tenant::named("b"));
+        let store = SessionStore::new(10, Duration::from_secs(60)).with_tenant_limit(2);
+        let owned = |owner: &Tenant| SessionOptions {
+            owner: owner.clone(),
+            ..opts()
+        };
+        for id in ["a1", "a2"] {
+            store
+                .reserve(&a)
+                .unwrap()
+                .insert(Session::new(id.into(), owned(&a), episode()));
+        }
+        assert_eq!(
+            store.reserve(&a).unwrap_err(),
+            ServeError::TooManySessionsForKey {
+                tenant: "a".into(),
+                max: 2
+            }
+        );
+        assert_eq!(
+            store.tenant_len(&a),
+            2,
+            "a refused reservation takes nothing"
+        );
+        // Another tenant sees a's sessions as absent, and has its own quota.
+        assert_eq!(
+            store.begin_step("a1", &b).unwrap_err(),
+            ServeError::SessionNotFound("a1".into())
+        );
+        assert!(store.with("a1", &b, |_| ()).is_err());
+        assert!(store.with("a1", &a, |_| ()).is_ok());
+        store
+            .reserve(&b)
+            .unwrap()
+            .insert(Session::new("b1".into(), owned(&b), episode()));
+        assert!(store.remove("a1"));
+        assert_eq!(
+            (store.tenant_len(&a), store.tenant_len(&b), store.len()),
+            (1, 1, 2)
+        );
+        drop(store.reserve(&a).unwrap());
+        assert_eq!(
+            store.tenant_len(&a),
+            1,
+            "an unused reservation gives its slot back"
+        );
     }
 }

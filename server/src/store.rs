@@ -8,7 +8,7 @@
 //! | field | value |
 //! |---|---|
 //! | `version` | 1 at creation, +1 on every write |
-//! | `options` | JSON: `{"mode": "...", "return_dreams": bool}` |
+//! | `options` | JSON: `{"mode": "...", "return_dreams": bool, "owner": "<API key name>"}` |
 //! | `episode` | the episode snapshot ([`adawam_models::EpisodeState::to_snapshot`]): task, subtask, step, seed, RNG position, token ids, text embeddings, latent history |
 //!
 //! Writes are compare-and-set in one Lua script: a write names the version
@@ -25,6 +25,7 @@ use redis::aio::ConnectionManager;
 use redis::Script;
 use serde::{Deserialize, Serialize};
 
+use crate::auth::Tenant;
 use crate::error::ServeError;
 use crate::metrics as m;
 use crate::session::SessionOptions;
@@ -45,6 +46,13 @@ pub struct SessionSnapshot {
 struct StoredOptions {
     mode: String,
     return_dreams: bool,
+    /// The API key name that owns the session (never the key).
+    #[serde(default = "anonymous")]
+    owner: String,
+}
+
+fn anonymous() -> String {
+    Tenant::anonymous().to_string()
 }
 
 /// `version`, `options` and `episode` as HMGET answers them.
@@ -151,6 +159,25 @@ impl RedisStore {
         r.map_err(|e| unavailable("HGET version", e))
     }
 
+    /// The tenant that owns a stored session; `None` if Redis does not hold it.
+    pub async fn owner(&self, id: &str) -> Result<Option<Tenant>, ServeError> {
+        let t = Instant::now();
+        let mut con = self.con.clone();
+        let r: Result<Option<String>, _> = redis::cmd("HGET")
+            .arg(self.key(id))
+            .arg("options")
+            .query_async(&mut con)
+            .await;
+        record("owner", if r.is_ok() { "ok" } else { "error" }, t);
+        let Some(options) = r.map_err(|e| unavailable("HGET options", e))? else {
+            return Ok(None);
+        };
+        let o: StoredOptions = serde_json::from_str(&options).map_err(|e| {
+            ServeError::Internal(format!("session `{id}` in the store: options: {e}"))
+        })?;
+        Ok(Some(Tenant::named(&o.owner)))
+    }
+
     /// The whole stored session; `None` if Redis does not hold it.
     pub async fn load(&self, id: &str) -> Result<Option<SessionSnapshot>, ServeError> {
         let t = Instant::now();
@@ -178,6 +205,7 @@ impl RedisStore {
         Ok(Some(SessionSnapshot {
             version,
             options: SessionOptions {
+                owner: Tenant::named(&o.owner),
                 mode,
                 return_dreams: o.return_dreams,
             },
@@ -198,6 +226,7 @@ impl RedisStore {
         let options = serde_json::to_string(&StoredOptions {
             mode: snap.options.mode.to_string(),
             return_dreams: snap.options.return_dreams,
+            owner: snap.options.owner.to_string(),
         })
         .map_err(|e| ServeError::Internal(format!("encoding session options: {e}")))?;
         let mut con = self.con.clone();

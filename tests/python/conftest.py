@@ -19,9 +19,12 @@ def adawam_bin() -> pathlib.Path:
 
 
 class Server:
-    def __init__(self, *args: str):
+    def __init__(self, *args: str, env: dict = None):
+        extra = env or {}
         env = dict(os.environ, RUST_LOG="warn")
         env.pop("ADAWAM_MODEL_DIR", None)
+        env.pop("ADAWAM_API_KEYS", None)
+        env.update(extra)
         self.proc = subprocess.Popen(
             [str(adawam_bin()), "serve", "--host", "127.0.0.1", "--http-port", "0",
              "--grpc-port", "0", "--openpi-port", "0", *args],
@@ -32,8 +35,10 @@ class Server:
         if not m:
             self.proc.kill()
             pytest.fail(f"server did not start: {line!r}")
-        self.http = f"http://{m.group(1)}"
-        self.grpc = f"http://{m.group(2)}"
+        self.tls = line.rstrip().endswith(" tls")
+        scheme = "https" if self.tls else "http"
+        self.http = f"{scheme}://{m.group(1)}"
+        self.grpc = f"{scheme}://{m.group(2)}"
         self.host = m.group(3)
         self.openpi_port = int(m.group(4))
 

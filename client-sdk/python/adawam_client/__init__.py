@@ -20,11 +20,12 @@ from .errors import (
     PayloadTooLarge,
     ResourceExhausted,
     ServerError,
+    Unauthenticated,
     Unavailable,
 )
 
 __all__ = [
     "ActionChunk", "ActionChunkBroker", "AdaWamError", "Busy", "Client", "Conflict", "ConnectError",
     "DeadlineExceeded", "InvalidArgument", "NotFound", "PayloadTooLarge", "ResourceExhausted",
-    "ServerError", "Session", "Unavailable",
+    "ServerError", "Session", "Unauthenticated", "Unavailable",
 ]

@@ -52,14 +52,38 @@ class Client:
 
     Only connecting is retried (``retries`` times, doubling ``backoff``); a
     request that reached the server is never sent twice.
+
+    ``api_key`` is sent as ``Authorization: Bearer <key>`` (servers started
+    with API keys refuse calls without one). For ``https://`` URLs,
+    ``ca_cert`` is the path of a PEM CA bundle to trust (a private or
+    self-signed server certificate); by default the system's roots are used.
     """
 
-    def __init__(self, url: str, timeout: float = 30.0, retries: int = 5, backoff: float = 0.1):
+    def __init__(
+        self,
+        url: str,
+        timeout: float = 30.0,
+        retries: int = 5,
+        backoff: float = 0.1,
+        api_key: Optional[str] = None,
+        ca_cert: Optional[str] = None,
+    ):
         self.url = url.rstrip("/")
         self.timeout = timeout
         self.retries = retries
         self.backoff = backoff
         self._http = requests.Session()
+        if api_key is not None:
+            if not api_key or any(c.isspace() for c in api_key):
+                raise errors.InvalidArgument("api_key: must be non-empty, without whitespace")
+            self._http.headers["Authorization"] = f"Bearer {api_key}"
+        # Passed on every request: requests lets REQUESTS_CA_BUNDLE override
+        # a session-wide setting.
+        self._verify = ca_cert if ca_cert is not None else True
+
+    def __repr__(self) -> str:
+        # Never shows the key.
+        return f"Client({self.url!r})"
 
     def _request(
         self,
@@ -76,7 +100,9 @@ class Client:
         wait = self.backoff
         for attempt in range(max(1, self.retries)):
             try:
-                r = self._http.request(method, self.url + path, json=body, headers=headers, timeout=self.timeout)
+                r = self._http.request(
+                    method, self.url + path, json=body, headers=headers, timeout=self.timeout, verify=self._verify
+                )
                 break
             except requests.exceptions.ConnectionError as e:
                 if attempt + 1 >= self.retries:

@@ -55,12 +55,17 @@ class ServerError(AdaWamError):
     """500 or any other unexpected status."""
 
 
+class Unauthenticated(AdaWamError):
+    """401: no API key, or one the server does not know."""
+
+
 class ConnectError(AdaWamError):
     """The server could not be reached (nothing was sent)."""
 
 
 _BY_STATUS = {
     400: InvalidArgument,
+    401: Unauthenticated,
     404: NotFound,
     409: Busy,
     413: PayloadTooLarge,

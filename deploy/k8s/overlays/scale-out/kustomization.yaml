@@ -11,6 +11,7 @@ components:
   - ../../components/redis
   - ../../components/envoy
   - ../../components/autoscaling
+  - ../../components/api-keys
 patches:
   - target:
       kind: Deployment

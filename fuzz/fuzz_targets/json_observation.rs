@@ -1,0 +1,4 @@
+//! cargo-fuzz target: [`adawam_fuzz_harness::json_observation`] (see its docs).
+#![no_main]
+
+libfuzzer_sys::fuzz_target!(|data: &[u8]| adawam_fuzz_harness::json_observation(data));
