@@ -33,10 +33,19 @@ use crate::error::ServeError;
 #[derive(Clone, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub struct Tenant(Arc<str>);
 
+/// Names no key may take: the tenants of keyless requests and of the
+/// server's warm-up, so a key cannot inherit their sessions.
+const RESERVED_NAMES: [&str; 2] = ["anonymous", "warm-up"];
+
 impl Tenant {
     /// The tenant of every request when no keys are configured.
     pub fn anonymous() -> Tenant {
-        Tenant(Arc::from("anonymous"))
+        Tenant(Arc::from(RESERVED_NAMES[0]))
+    }
+
+    /// The tenant of the start-up warm-up's sessions.
+    pub fn warm_up() -> Tenant {
+        Tenant(Arc::from(RESERVED_NAMES[1]))
     }
 
     /// A tenant by name (as the session store records it).
@@ -156,6 +165,11 @@ impl ApiKeys {
             if key.chars().any(|c| c.is_whitespace() || c.is_control()) {
                 return Err(KeysError::Invalid(format!(
                     "{at} (`{name}`): the key holds whitespace or control characters"
+                )));
+            }
+            if RESERVED_NAMES.contains(&name.as_str()) {
+                return Err(KeysError::Invalid(format!(
+                    "{at}: `{name}` is reserved for the server's own sessions; name the key otherwise"
                 )));
             }
             if !names.insert(name.clone()) {

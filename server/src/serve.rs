@@ -76,7 +76,7 @@ async fn warm_up(core: &PolicyCore) -> Result<()> {
             visual: true,
         },
     ] {
-        let warm = crate::auth::Tenant::named("warm-up");
+        let warm = crate::auth::Tenant::warm_up();
         let s = core
             .create_session(
                 &warm,
