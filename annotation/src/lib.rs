@@ -24,6 +24,8 @@
 //!
 //! [`score`] compares the labels with the world's ground-truth phases.
 
+pub mod dataset;
+
 use std::ops::Range;
 
 use adawam_world::render::{render, View};
@@ -385,9 +387,12 @@ pub struct Score {
     pub boundary_error: f64,
 }
 
-/// Scores labels against the ground truth of `truth` (per frame: the
-/// world's phase) with a `<TR>` tolerance of `tolerance` frames.
-pub fn score(runs: &[(Vec<FrameLabel>, Vec<adawam_world::Phase>)], tolerance: usize) -> Score {
+/// One episode's labels beside its per-frame ground truth.
+pub type Labelled = (Vec<FrameLabel>, Vec<adawam_world::Phase>);
+
+/// Scores labels against the ground truth (per frame: the world's phase)
+/// with a `<TR>` tolerance of `tolerance` frames.
+pub fn score(runs: &[Labelled], tolerance: usize) -> Score {
     let (mut frames, mut same) = (0usize, 0usize);
     let (mut tp_t, mut fp_t, mut fn_t) = (0usize, 0usize, 0usize);
     let (mut tp_v, mut fp_v, mut fn_v) = (0usize, 0usize, 0usize);
