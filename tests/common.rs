@@ -184,3 +184,20 @@ pub fn metric(text: &str, prefix: &str) -> f64 {
         .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
         .sum()
 }
+
+/// The `adawam-load` binary beside `adawam`.
+pub fn load_bin() -> PathBuf {
+    let bin = adawam_bin().with_file_name("adawam-load");
+    assert!(
+        bin.exists(),
+        "{} is missing: build it first (`cargo build --workspace --bins`), as scripts/test.sh does",
+        bin.display()
+    );
+    bin
+}
+
+/// A raw `h` x `w` x `c` image of `fill` in the HTTP API's JSON form.
+pub fn raw_image(h: usize, w: usize, c: usize, fill: u8) -> serde_json::Value {
+    use base64::Engine;
+    serde_json::json!({"shape": [h, w, c], "data": base64::engine::general_purpose::STANDARD.encode(vec![fill; h * w * c])})
+}

@@ -171,10 +171,7 @@ async fn metric(http: &str, name: &str) -> f64 {
         .text()
         .await
         .unwrap();
-    body.lines()
-        .filter(|l| l.starts_with(name))
-        .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
-        .sum()
+    common::metric(&body, name)
 }
 
 #[tokio::test(flavor = "multi_thread")]

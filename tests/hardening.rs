@@ -12,7 +12,7 @@ use std::time::Duration;
 
 use adawam_client::{Client, ClientError, ConnectOptions, Image, Observation, SessionConfig};
 use base64::Engine;
-use common::{metric, Server};
+use common::{metric, raw_image, Server};
 use serde_json::{json, Value as Json};
 
 const KEY_A: &str = "k3y-of-lab-a-0123456789abcdef";
@@ -105,12 +105,8 @@ fn bearer(key: &str) -> String {
     format!("Bearer {key}")
 }
 
-fn raw_image(h: usize, w: usize, fill: u8) -> Json {
-    json!({"shape": [h, w, 3], "data": base64::engine::general_purpose::STANDARD.encode(vec![fill; h * w * 3])})
-}
-
 fn act_body(fill: u8) -> Json {
-    json!({"images": {"front": raw_image(64, 64, fill), "wrist": raw_image(64, 64, fill)},
+    json!({"images": {"front": raw_image(64, 64, 3, fill), "wrist": raw_image(64, 64, 3, fill)},
            "state": vec![0.1f32; 8]})
 }
 
@@ -382,7 +378,7 @@ async fn size_prompt_and_image_limits_name_the_field_and_keep_the_session() {
     let created = api.create(anon, TASK, "adaptive").await;
     let id = created.body["session_id"].as_str().unwrap().to_string();
     let b64 = |b: Vec<u8>| base64::engine::general_purpose::STANDARD.encode(b);
-    let with_front = |front: Json| json!({"images": {"front": front, "wrist": raw_image(64, 64, 1)}, "state": vec![0.0f32; 8]});
+    let with_front = |front: Json| json!({"images": {"front": front, "wrist": raw_image(64, 64, 3, 1)}, "state": vec![0.0f32; 8]});
     // A decompression bomb's header: a ~70-byte PNG claiming 100000 x 100000
     // pixels; refused from the header, before any pixel is decoded.
     for (front, want) in [
@@ -391,7 +387,7 @@ async fn size_prompt_and_image_limits_name_the_field_and_keep_the_session() {
             "128 pixels a side",
         ),
         (json!(b64(png_claiming(129, 64))), "64x129"),
-        (raw_image(64, 200, 0), "64x200"),
+        (raw_image(64, 200, 3, 0), "64x200"),
     ] {
         let r = api.act(anon, &id, &with_front(front)).await;
         assert_eq!(
@@ -407,7 +403,7 @@ async fn size_prompt_and_image_limits_name_the_field_and_keep_the_session() {
         );
     }
     // A body over the limit: 413, over gRPC RESOURCE_EXHAUSTED.
-    let big = with_front(raw_image(400, 400, 0));
+    let big = with_front(raw_image(400, 400, 3, 0));
     let r = api.act(anon, &id, &big).await;
     assert_eq!(r.status, 413, "{}", r.body);
     let grpc = Client::grpc(&s.grpc).await.unwrap();

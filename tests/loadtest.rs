@@ -6,21 +6,9 @@
 
 mod common;
 
-use std::path::PathBuf;
 use std::process::Command;
 
-use common::Server;
-
-fn load_bin() -> PathBuf {
-    let adawam = common::adawam_bin();
-    let bin = adawam.with_file_name("adawam-load");
-    assert!(
-        bin.exists(),
-        "{} is missing: build it first (`cargo build --workspace --bins`), as scripts/test.sh does",
-        bin.display()
-    );
-    bin
-}
+use common::{load_bin, Server};
 
 fn load(args: &[&str]) -> serde_json::Value {
     let out = Command::new(load_bin()).args(args).output().unwrap();

@@ -9,23 +9,11 @@
 
 mod common;
 
-use std::path::PathBuf;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use base64::Engine;
-use common::{metric, rss_kib, Server};
+use common::{load_bin, metric, raw_image, rss_kib, Server};
 use serde_json::{json, Value as Json};
-
-fn load_bin() -> PathBuf {
-    let bin = common::adawam_bin().with_file_name("adawam-load");
-    assert!(
-        bin.exists(),
-        "{} is missing: build it first (`cargo build --workspace --bins`)",
-        bin.display()
-    );
-    bin
-}
 
 /// Runs adawam-load and returns its summary.json (`args` hold `--out`).
 fn load(args: &[String]) -> Json {
@@ -48,8 +36,7 @@ fn args(list: &[&str]) -> Vec<String> {
 }
 
 fn act_body() -> Json {
-    let img = json!({"shape": [64, 64, 3],
-        "data": base64::engine::general_purpose::STANDARD.encode(vec![7u8; 64 * 64 * 3])});
+    let img = raw_image(64, 64, 3, 7);
     json!({"images": {"front": img.clone(), "wrist": img}, "state": vec![0.0f32; 8]})
 }
 

@@ -11,15 +11,11 @@ use adawam_proto::v1 as pb;
 use adawam_proto::v1::policy_service_client::PolicyServiceClient;
 use adawam_server::msgpack_numpy as mpn;
 use base64::Engine;
-use common::{metric, Server};
+use common::{metric, raw_image, Server};
 use rmpv::Value;
 use serde_json::{json, Value as Json};
 
 const TASK: &str = "put the red cube in the basket";
-
-fn raw_image(h: usize, w: usize, c: usize, fill: u8) -> Json {
-    json!({"shape": [h, w, c], "data": base64::engine::general_purpose::STANDARD.encode(vec![fill; h * w * c])})
-}
 
 fn act_body(fill: u8) -> Json {
     json!({"images": {"front": raw_image(64, 64, 3, fill), "wrist": raw_image(64, 64, 3, fill / 2)}, "state": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8]})
@@ -126,6 +122,23 @@ impl Http {
             .await
             .unwrap()
     }
+}
+
+/// Sends one step of session `id` in a task of its own, and reports
+/// `(name, status)` on `tx` when it is answered: for tests of answer order.
+fn spawn_act(
+    h: &std::sync::Arc<Http>,
+    id: String,
+    name: &'static str,
+    tx: &tokio::sync::mpsc::UnboundedSender<(&'static str, u16)>,
+) {
+    let (h, tx) = (std::sync::Arc::clone(h), tx.clone());
+    tokio::spawn(async move {
+        let (st, _) = h
+            .post(&format!("/v1/sessions/{id}/act"), &act_body(5))
+            .await;
+        let _ = tx.send((name, st));
+    });
 }
 
 fn actions(b: &Json) -> Vec<f32> {
@@ -1083,14 +1096,7 @@ async fn action_only_rows_are_answered_before_the_video_dit_pass() {
         let plain = h.create(TASK, "action_only", round).await;
         let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
         for (id, name) in [(vr, "visual"), (plain, "action_only")] {
-            let h = std::sync::Arc::clone(&h);
-            let tx = tx.clone();
-            tokio::spawn(async move {
-                let (st, _) = h
-                    .post(&format!("/v1/sessions/{id}/act"), &act_body(5))
-                    .await;
-                let _ = tx.send((name, st));
-            });
+            spawn_act(&h, id, name, &tx);
         }
         let first = rx.recv().await.unwrap();
         let second = rx.recv().await.unwrap();
@@ -1114,20 +1120,10 @@ async fn action_only_requests_run_between_the_flow_steps_of_a_long_video_dit_pas
     let vr = h.create(TASK, "always_visual", 1).await;
     let plain = h.create(TASK, "action_only", 1).await;
     let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
-    let spawn = |id: String, name: &'static str| {
-        let h = std::sync::Arc::clone(&h);
-        let tx = tx.clone();
-        tokio::spawn(async move {
-            let (st, _) = h
-                .post(&format!("/v1/sessions/{id}/act"), &act_body(5))
-                .await;
-            let _ = tx.send((name, st));
-        })
-    };
-    spawn(vr, "visual");
+    spawn_act(&h, vr, "visual", &tx);
     // Let the VideoDiT pass start (its perceive stage is a few ms).
     tokio::time::sleep(Duration::from_millis(150)).await;
-    spawn(plain, "action_only");
+    spawn_act(&h, plain, "action_only", &tx);
     let first = rx.recv().await.unwrap();
     let second = rx.recv().await.unwrap();
     assert_eq!((first.1, second.1), (200, 200));

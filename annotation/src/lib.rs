@@ -28,8 +28,8 @@ pub mod dataset;
 
 use std::ops::Range;
 
-use adawam_world::render::{render, View};
-use adawam_world::scene::{Color, ReceptacleKind, Scene};
+use adawam_world::render::{receptacle_colors, render, View};
+use adawam_world::scene::{Color, Scene};
 use adawam_world::task::Subtask;
 use adawam_world::World;
 use serde::{Deserialize, Serialize};
@@ -166,13 +166,6 @@ pub struct RenderVerifier {
     pub size: usize,
 }
 
-fn receptacle_floor(kind: ReceptacleKind) -> [u8; 3] {
-    match kind {
-        ReceptacleKind::Basket => [160, 110, 60],
-        ReceptacleKind::Bowl => [170, 170, 200],
-    }
-}
-
 /// Pixels of `rgb` in an HWC image, as `(row, col)`.
 fn pixels_of(img: &[u8], size: usize, rgb: [u8; 3]) -> Vec<(usize, usize)> {
     (0..size * size)
@@ -183,16 +176,17 @@ fn pixels_of(img: &[u8], size: usize, rgb: [u8; 3]) -> Vec<(usize, usize)> {
 
 impl RenderVerifier {
     fn complete_at(&self, q: &SubtaskQuery<'_>, t: usize) -> bool {
-        let scene = &q.demo.scenes[t];
         let state = &q.demo.states[t];
-        let img = render(scene, View::front(), self.size);
         let color = |o: usize| -> [u8; 3] { Color::rgb(q.demo.world.scene.objects[o].color) };
         let holding = state[4] > 0.5;
+        // The state rules a frame out first; only then is it rendered.
+        let img = || render(&q.demo.scenes[t], View::front(), self.size);
         match q.subtask {
             Subtask::Pick(o) => {
                 if !holding || state[2] < 0.12 {
                     return false;
                 }
+                let img = img();
                 let g = (
                     (state[1] * self.size as f32) as isize,
                     (state[0] * self.size as f32) as isize,
@@ -206,8 +200,9 @@ impl RenderVerifier {
                 if holding {
                     return false;
                 }
+                let img = img();
                 let kind = q.demo.world.scene.receptacles[r].kind;
-                let floor = pixels_of(&img, self.size, receptacle_floor(kind));
+                let floor = pixels_of(&img, self.size, receptacle_colors(kind).1);
                 if floor.is_empty() {
                     return false;
                 }
@@ -232,9 +227,20 @@ impl RenderVerifier {
 
 impl Verifier for RenderVerifier {
     fn completion(&self, q: &SubtaskQuery<'_>) -> Option<usize> {
-        let end = q.window.end.min(q.demo.len());
-        (q.window.start..end)
-            .find(|&t| (t..(t + q.stable).min(q.demo.len())).all(|u| self.complete_at(q, u)))
+        let n = q.demo.len();
+        let end = q.window.end.min(n);
+        // Each frame is checked once; a completion at t needs the frames
+        // t..t+stable (cut at the demonstration's end) complete.
+        let last = (end + q.stable.saturating_sub(1))
+            .min(n)
+            .max(q.window.start);
+        let done: Vec<bool> = (q.window.start..last)
+            .map(|t| self.complete_at(q, t))
+            .collect();
+        (q.window.start..end).find(|&t| {
+            let i = t - q.window.start;
+            done[i..(i + q.stable).min(done.len())].iter().all(|&d| d)
+        })
     }
 }
 
@@ -244,8 +250,9 @@ pub fn boundaries(demo: &Demonstration, verifier: &dyn Verifier, s: &Settings) -
     let n = demo.len();
     let cues = cues(demo);
     let mut out: Vec<usize> = Vec::new();
-    let mut from = 0usize;
     for (i, &sub) in demo.world.subtasks.iter().enumerate() {
+        // Cues after the previous boundary; a boundary min_segment past it.
+        let from = out.last().map_or(0, |b| b + 1);
         let after = out.last().map_or(0, |b| b + s.min_segment);
         // The first matching cue at or after the previous boundary.
         let cue = cues.iter().copied().find_map(|c| match (sub, c) {
@@ -268,7 +275,6 @@ pub fn boundaries(demo: &Demonstration, verifier: &dyn Verifier, s: &Settings) -
             .max(after)
             .min(n.saturating_sub(1));
         out.push(b);
-        from = b + 1;
     }
     out
 }
@@ -277,15 +283,15 @@ pub fn boundaries(demo: &Demonstration, verifier: &dyn Verifier, s: &Settings) -
 pub fn fine_phases(demo: &Demonstration, s: &Settings) -> Vec<bool> {
     let st = &demo.states;
     let n = st.len();
-    let speed = |t: usize| -> f32 {
-        if t == 0 {
-            return 0.0;
-        }
-        (0..3)
-            .map(|k| (st[t][k] - st[t - 1][k]).powi(2))
-            .sum::<f32>()
-            .sqrt()
-    };
+    let speed: Vec<f32> = (0..n)
+        .map(|t| match t {
+            0 => 0.0,
+            _ => (0..3)
+                .map(|k| (st[t][k] - st[t - 1][k]).powi(2))
+                .sum::<f32>()
+                .sqrt(),
+        })
+        .collect();
     let transitions: Vec<usize> = (1..n)
         .filter(|&t| (st[t][CLOSED] > 0.5) != (st[t - 1][CLOSED] > 0.5))
         .collect();
@@ -297,8 +303,7 @@ pub fn fine_phases(demo: &Demonstration, s: &Settings) -> Vec<bool> {
             // Local motion variation: the spread of speeds around t.
             let lo = t.saturating_sub(2);
             let hi = (t + 3).min(n);
-            let local: Vec<f32> = (lo..hi).map(speed).collect();
-            let mean = local.iter().sum::<f32>() / local.len() as f32;
+            let mean = speed[lo..hi].iter().sum::<f32>() / (hi - lo) as f32;
             let slow = mean <= s.fine_speed;
             let low = st[t][2] <= s.fine_height;
             gripper_active || (slow && low)

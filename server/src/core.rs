@@ -226,11 +226,6 @@ impl PolicyCore {
         &self.sessions
     }
 
-    /// Whether API keys are required.
-    pub fn auth_enabled(&self) -> bool {
-        self.cfg.keys.enabled()
-    }
-
     /// The caller of a request with this `Authorization` header value: its
     /// key is checked and one request is counted against its rate limit.
     /// Every session call starts here.

@@ -33,6 +33,15 @@ impl View {
 }
 
 const TABLE: [u8; 3] = [196, 178, 146];
+
+/// A receptacle's rim and floor colours as drawn (the annotation
+/// pipeline's verifier finds receptacles in a render by them).
+pub fn receptacle_colors(kind: ReceptacleKind) -> ([u8; 3], [u8; 3]) {
+    match kind {
+        ReceptacleKind::Basket => ([110, 70, 30], [160, 110, 60]),
+        ReceptacleKind::Bowl => ([90, 90, 120], [170, 170, 200]),
+    }
+}
 const OFF_TABLE: [u8; 3] = [70, 70, 78];
 
 struct Canvas<'a> {
@@ -81,10 +90,7 @@ pub fn render(scene: &Scene, view: View, size: usize) -> Vec<u8> {
         (0.0..=1.0).contains(&p[0]) && (0.0..=1.0).contains(&p[1])
     });
     for r in &scene.receptacles {
-        let (rim, floor) = match r.kind {
-            ReceptacleKind::Basket => ([110, 70, 30], [160, 110, 60]),
-            ReceptacleKind::Bowl => ([90, 90, 120], [170, 170, 200]),
-        };
+        let (rim, floor) = receptacle_colors(r.kind);
         let d = |p: [f32; 2]| ((p[0] - r.pos[0]).powi(2) + (p[1] - r.pos[1]).powi(2)).sqrt();
         c.fill(rim, |p| d(p) <= r.radius);
         c.fill(floor, |p| d(p) <= r.radius * 0.8);
