@@ -1,13 +1,15 @@
 #!/usr/bin/env bash
 # System packages the tests need, from Debian's archive, installed once:
 #   redis-server  the shared session store of the failover tests;
-#   promtool      (package prometheus) checks deploy/monitoring.
+#   promtool      (package prometheus) checks deploy/monitoring;
+#   DejaVu Sans   (fonts-dejavu-core) the font of every PNG figure.
 # kubectl (for `kubectl kustomize`) comes with this project's machine image.
 # Idempotent: installs only what is missing. Needs root (or sudo) for apt-get.
 set -euo pipefail
 missing=()
 command -v redis-server >/dev/null 2>&1 || missing+=(redis-server)
 command -v promtool >/dev/null 2>&1 || missing+=(prometheus)
+[ -f /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] || missing+=(fonts-dejavu-core)
 if [ ${#missing[@]} -gt 0 ]; then
   sudo=""
   if [ "$(id -u)" -ne 0 ]; then

@@ -79,10 +79,9 @@ fn action_only_never_runs_the_reasoning_modules() {
 
 #[test]
 fn a_saved_model_directory_loads_like_the_embedded_one() {
-    let tmp = tempfile::tempdir().unwrap();
-    let dir = tmp.path().join("m");
-    let out = adawam(&["init-model", "--out", dir.to_str().unwrap()]);
-    assert!(out.status.success(), "{}", stderr(&out));
+    // models/default as a directory gives what the compiled-in copy gives.
+    let copy = common::model_dir_with(|_| {});
+    let dir = copy.path();
     let args = [
         "run",
         "--json",
@@ -97,10 +96,21 @@ fn a_saved_model_directory_loads_like_the_embedded_one() {
     let mut with_dir = args.to_vec();
     with_dir.extend(["--model-dir", dir.to_str().unwrap()]);
     let from_dir = json_lines(&adawam(&with_dir));
+    assert_eq!(embedded.len(), from_dir.len());
     for (a, b) in embedded.iter().zip(&from_dir) {
         assert_eq!(a["actions"], b["actions"]);
         assert_eq!(a["subtask"], b["subtask"]);
     }
+    // An untrained directory from `init-model` loads and runs too.
+    let tmp = tempfile::tempdir().unwrap();
+    let seeded = tmp.path().join("m");
+    let out = adawam(&["init-model", "--out", seeded.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let mut with_seeded = args.to_vec();
+    with_seeded.extend(["--model-dir", seeded.to_str().unwrap()]);
+    let untrained = json_lines(&adawam(&with_seeded));
+    assert_eq!(untrained.len(), 2);
+    assert_ne!(untrained[0]["actions"], embedded[0]["actions"]);
 }
 
 #[test]

@@ -185,15 +185,21 @@ pub fn metric(text: &str, prefix: &str) -> f64 {
         .sum()
 }
 
-/// The `adawam-load` binary beside `adawam`.
-pub fn load_bin() -> PathBuf {
-    let bin = adawam_bin().with_file_name("adawam-load");
+/// The workspace binary `name` beside `adawam` (built by
+/// `cargo build --workspace --bins`, as scripts/test.sh does).
+pub fn workspace_bin(name: &str) -> PathBuf {
+    let bin = adawam_bin().with_file_name(name);
     assert!(
         bin.exists(),
         "{} is missing: build it first (`cargo build --workspace --bins`), as scripts/test.sh does",
         bin.display()
     );
     bin
+}
+
+/// The `adawam-load` binary beside `adawam`.
+pub fn load_bin() -> PathBuf {
+    workspace_bin("adawam-load")
 }
 
 /// A raw `h` x `w` x `c` image of `fill` in the HTTP API's JSON form.

@@ -302,83 +302,55 @@ pub fn print(s: &Summary) {
     }
 }
 
-fn load_font() -> anyhow::Result<()> {
-    let path = std::env::var("ADAWAM_PLOT_FONT")
-        .unwrap_or_else(|_| "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf".into());
-    let bytes = std::fs::read(&path).with_context(|| {
-        format!("reading the plot font {path} (apt-get install fonts-dejavu-core, or set ADAWAM_PLOT_FONT)")
-    })?;
-    let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-    plotters::style::register_font("sans-serif", plotters::style::FontStyle::Normal, bytes)
-        .map_err(|_| anyhow::anyhow!("{path} is not a usable TrueType font"))?;
-    Ok(())
-}
-
 /// Writes `summary.json`, `latency_cdf.png` and `timeline.png` into `dir`.
 pub fn write(dir: &Path, summary: &Summary, records: &[Record]) -> anyhow::Result<()> {
-    use plotters::prelude::*;
+    use adawam_plot::plotters::prelude::*;
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     std::fs::write(
         dir.join("summary.json"),
         serde_json::to_string_pretty(summary)?,
     )?;
-    load_font()?;
-    let err = |e: &dyn std::fmt::Display| anyhow::anyhow!("plotting: {e}");
+    adawam_plot::register_font()?;
 
     // Latency CDF by mode.
-    let path = dir.join("latency_cdf.png");
-    let root = BitMapBackend::new(&path, (900, 520)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| err(&e))?;
     let ok: Vec<&Record> = records.iter().filter(|r| r.outcome == "OK").collect();
-    let xmax = ok.iter().map(|r| r.latency_ms).fold(1.0, f64::max) * 1.05;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(
-            format!(
+    let series = summary
+        .modes
+        .iter()
+        .enumerate()
+        .filter_map(|(j, (mode, _))| {
+            let mut v: Vec<f64> = ok
+                .iter()
+                .filter(|r| r.mode == j)
+                .map(|r| r.latency_ms)
+                .collect();
+            v.sort_by(f64::total_cmp);
+            let n = v.len() as f64;
+            (!v.is_empty()).then(|| adawam_plot::Series {
+                name: mode.clone(),
+                points: v
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &x)| (x, (i + 1) as f64 / n))
+                    .collect(),
+            })
+        })
+        .collect();
+    adawam_plot::line_chart(
+        &dir.join("latency_cdf.png"),
+        &adawam_plot::LineChart {
+            title: format!(
                 "{}: latency CDF ({} {})",
                 summary.label, summary.target, summary.pattern
             ),
-            ("sans-serif", 22),
-        )
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(50)
-        .build_cartesian_2d(0.0..xmax, 0.0..1.0)
-        .map_err(|e| err(&e))?;
-    chart
-        .configure_mesh()
-        .x_desc("round-trip latency (ms)")
-        .y_desc("fraction of requests")
-        .draw()
-        .map_err(|e| err(&e))?;
-    for (j, (mode, _)) in summary.modes.iter().enumerate() {
-        let mut v: Vec<f64> = ok
-            .iter()
-            .filter(|r| r.mode == j)
-            .map(|r| r.latency_ms)
-            .collect();
-        if v.is_empty() {
-            continue;
-        }
-        v.sort_by(f64::total_cmp);
-        let n = v.len() as f64;
-        let color = Palette99::pick(j).to_rgba();
-        chart
-            .draw_series(LineSeries::new(
-                v.iter().enumerate().map(|(i, &x)| (x, (i + 1) as f64 / n)),
-                color.stroke_width(2),
-            ))
-            .map_err(|e| err(&e))?
-            .label(mode.clone())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
-    }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .position(SeriesLabelPosition::LowerRight)
-        .draw()
-        .map_err(|e| err(&e))?;
-    root.present().map_err(|e| err(&e))?;
+            x_label: "round-trip latency (ms)".into(),
+            y_label: "fraction of requests".into(),
+            log_y: false,
+            series,
+            legend: adawam_plot::Corner::LowerRight,
+        },
+    )?;
+    let err = |e: &dyn std::fmt::Display| anyhow::anyhow!("plotting: {e}");
 
     // Throughput and p50 latency per second.
     let path = dir.join("timeline.png");

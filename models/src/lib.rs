@@ -22,6 +22,7 @@
 //! | shared layers (attention, adaLN DiT block) | [`nn`] |
 //! | `config.json`, presets, weights, loading | [`config`], [`presets`], [`weights`], [`model`] |
 //! | device and dtype | [`runtime`] |
+//! | stage-1 / stage-2 objectives (§3.3): L_FM + λ Σ L_BCE, L_NLL | [`training`] |
 //!
 //! ## A first step
 //!
@@ -54,6 +55,7 @@ pub mod runtime;
 pub mod text_encoder;
 pub mod text_reasoner;
 pub mod tokenizer;
+pub mod training;
 pub mod video_dit;
 pub mod visual_encoder;
 pub mod weights;

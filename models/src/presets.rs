@@ -5,15 +5,17 @@
 
 use crate::config::*;
 
-/// Seed of the embedded default model's weights (`adawam init-model`'s default).
+/// `adawam init-model`'s default seed: an untrained model of the tiny
+/// preset, for tests and shapes. (The embedded default is trained:
+/// `scripts/train-default.sh`.)
 pub const DEFAULT_SEED: i64 = 20_260_101;
 
 fn identity_stats(n: usize) -> (Vec<f32>, Vec<f32>) {
     (vec![0.0; n], vec![1.0; n])
 }
 
-/// The tiny model: two 64x64 cameras, 32 latent tokens per frame, about 2.6M
-/// parameters. Runs a full adaptive step in milliseconds on one CPU core.
+/// The tiny model: two 64x64 cameras, 32 latent tokens per frame, about 2.5M
+/// parameters (the embedded default's architecture). Runs a full adaptive step in milliseconds on one CPU core.
 pub fn tiny() -> ModelConfig {
     let (state_mean, state_std) = identity_stats(8);
     let (action_mean, action_std) = identity_stats(7);

@@ -200,24 +200,53 @@ fn missing_files_and_garbage_are_clear_errors() {
 }
 
 #[test]
-fn the_embedded_default_is_what_init_model_makes_from_its_seed() {
+fn the_embedded_default_is_the_trained_checkpoint_with_its_training_record() {
+    // models/default is the output of `bash scripts/train-default.sh`: a
+    // model directory plus the run's record (checked against the committed
+    // config by adawam-training's own tests).
     let embedded = AdaWam::load_embedded(&opts()).unwrap();
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("default");
+    let on_disk = AdaWam::load_dir(&dir, &opts()).unwrap();
+    assert_eq!(embedded.config(), on_disk.config());
+    for (name, t) in on_disk.var_store().variables() {
+        assert!(t.equal(&embedded.var_store().variables()[&name]), "{name}");
+    }
     let tok = adawam_models::tokenizer::word_level_json(adawam_models::tokenizer::DEFAULT_WORDS);
+    assert_eq!(
+        ModelSource::embedded().tokenizer_json.as_ref(),
+        tok.as_bytes()
+    );
+    // Trained, not drawn from a seed: its normalization comes from the
+    // demonstrations, and its weights are not the initialization.
+    let n = &embedded.config().normalization;
+    assert!(
+        n.action_std.iter().any(|s| (*s - 1.0).abs() > 1e-3),
+        "{n:?}"
+    );
     let seeded = AdaWam::seeded(
         adawam_models::presets::tiny(),
         tok.as_bytes(),
         adawam_models::presets::DEFAULT_SEED,
     )
     .unwrap();
-    assert_eq!(embedded.config(), seeded.config());
-    assert_eq!(
-        ModelSource::embedded().tokenizer_json.as_ref(),
-        tok.as_bytes()
+    let vars = embedded.var_store().variables();
+    let name = vars
+        .keys()
+        .filter(|k| k.starts_with("action_dit."))
+        .min()
+        .cloned()
+        .unwrap();
+    assert!(
+        !vars[&name].equal(&seeded.var_store().variables()[&name]),
+        "{name}"
     );
-    for (name, t) in seeded.var_store().variables() {
-        assert!(
-            t.equal(&embedded.var_store().variables()[&name]),
-            "{name}: models/default is stale; regenerate it with `adawam init-model`"
-        );
+    for f in [
+        "training.toml",
+        "training-log.txt",
+        "training.json",
+        "loss.csv",
+        "loss.png",
+    ] {
+        assert!(dir.join(f).exists(), "models/default/{f} is missing");
     }
 }

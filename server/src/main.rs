@@ -5,8 +5,9 @@
 //!   runs the batched adaptive step on an observation (PNG/JPEG files or a
 //!   built-in synthetic scene), and prints the action chunk, the router
 //!   decisions and the per-module timings.
-//! * `adawam init-model` writes a model directory whose weights come from a
-//!   fixed seed (this is how `models/default/` is made).
+//! * `adawam init-model` writes an untrained model directory whose weights
+//!   come from a fixed seed (the embedded default is trained instead:
+//!   `scripts/train-default.sh`).
 //! * `adawam inspect` prints a model's config summary and every tensor name
 //!   and shape (the table in `docs/model-format.md` is its output).
 

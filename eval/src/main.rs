@@ -1,0 +1,81 @@
+//! `adawam-eval`: closed-loop evaluation of a running AdaWAM Serve over its
+//! HTTP API (see the crate docs and docs/evaluation.md).
+
+use std::path::PathBuf;
+
+use anyhow::Context as _;
+use clap::Parser;
+
+/// Evaluate the reasoning variants of a served model in adawam-world.
+#[derive(Debug, Parser)]
+#[command(name = "adawam-eval", version)]
+struct Args {
+    /// The server's HTTP base URL.
+    #[arg(long, default_value = "http://127.0.0.1:8080")]
+    url: String,
+    /// Episodes per split and variant.
+    #[arg(long, default_value_t = 50)]
+    episodes: usize,
+    /// Comma-separated session modes.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "adaptive,no_text_reasoning,no_visual_reasoning,always_visual,action_only"
+    )]
+    variants: Vec<String>,
+    /// Actions executed from each chunk (the training stride).
+    #[arg(long, default_value_t = 8)]
+    stride: usize,
+    /// Camera resolution (the model's).
+    #[arg(long, default_value_t = 64)]
+    image_size: usize,
+    /// Episodes run at once.
+    #[arg(long, default_value_t = 1)]
+    concurrency: usize,
+    /// Largest horizontal distance from an object's centre for a grasp
+    /// (default: the world's).
+    #[arg(long)]
+    grasp_tolerance: Option<f32>,
+    /// Largest horizontal distance from a receptacle's centre for a placement.
+    #[arg(long)]
+    place_tolerance: Option<f32>,
+    /// Largest gripper height above an object's top (or a receptacle's floor).
+    #[arg(long)]
+    height_tolerance: Option<f32>,
+    /// Where to write the results.
+    #[arg(long, default_value = "target/eval")]
+    out: PathBuf,
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let a = Args::parse();
+    anyhow::ensure!(a.episodes > 0, "--episodes must be at least 1");
+    anyhow::ensure!(a.stride > 0, "--stride must be at least 1");
+    let plan = adawam_eval::Plan {
+        variants: a.variants,
+        episodes: a.episodes,
+        stride: a.stride,
+        image_size: a.image_size,
+        concurrency: a.concurrency,
+        tolerances: {
+            let d = adawam_world::scene::Tolerances::default();
+            adawam_world::scene::Tolerances {
+                grasp: a.grasp_tolerance.unwrap_or(d.grasp),
+                place: a.place_tolerance.unwrap_or(d.place),
+                height: a.height_tolerance.unwrap_or(d.height),
+            }
+        },
+    };
+    let results = adawam_eval::run(&a.url, &plan, |done, total| {
+        if done % 10 == 0 || done == total {
+            eprintln!("adawam-eval: {done}/{total} episodes");
+        }
+    })
+    .await
+    .with_context(|| format!("evaluating against {}", a.url))?;
+    let summaries = adawam_eval::write(&a.out, &plan, &results)?;
+    print!("{}", adawam_eval::markdown(&summaries));
+    eprintln!("adawam-eval: results in {}", a.out.display());
+    Ok(())
+}

@@ -1,0 +1,178 @@
+//! End-to-end: `adawam-train` makes a model directory from a config, the real
+//! server serves it, and `adawam-eval` evaluates the five variants against
+//! that server over HTTP.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use std::process::Command;
+
+use common::{workspace_bin, Server};
+
+/// A run small enough for CI: 3 demonstrations, a few steps of each stage.
+const SMALL: &str = r#"
+seed = 3
+threads = 1
+[data]
+demos = 3
+validation_demos = 2
+noise_aim = 0.006
+noise_jitter = 0.004
+stride = 8
+p_stale_subtask = 0.3
+p_task_as_subtask = 0.15
+p_foresight = 0.5
+[stage1]
+steps = 6
+batch_size = 4
+lr = 1e-3
+min_lr = 1e-4
+warmup = 2
+weight_decay = 0.01
+grad_clip = 1.0
+eval_every = 3
+bce_weight = 0.5
+reconstruction_weight = 1.0
+latent_scale_weight = 0.1
+[stage2]
+steps = 4
+batch_size = 4
+lr = 1e-3
+min_lr = 1e-4
+warmup = 1
+weight_decay = 0.01
+grad_clip = 1.0
+eval_every = 2
+transition_window = 8
+"#;
+
+#[test]
+fn a_trained_checkpoint_is_served_and_evaluated_in_closed_loop() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("small.toml");
+    std::fs::write(&cfg, SMALL).unwrap();
+    let model = dir.path().join("model");
+    let out = Command::new(workspace_bin("adawam-train"))
+        .args([
+            "--config",
+            cfg.to_str().unwrap(),
+            "--out",
+            model.to_str().unwrap(),
+            "--no-progress",
+        ])
+        .output()
+        .unwrap();
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "adawam-train failed: {log}");
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["demos"], 3);
+    assert!(report["stage1"]["action_fm"].as_f64().unwrap().is_finite());
+    for f in [
+        "config.json",
+        "model.safetensors",
+        "tokenizer.json",
+        "training.toml",
+        "training-log.txt",
+        "training.json",
+        "loss.csv",
+        "loss.png",
+        "loss-stage2.png",
+        "checkpoints/stage1/model.safetensors",
+    ] {
+        assert!(model.join(f).exists(), "{f} missing; log: {log}");
+    }
+    // Train rows every step (eval_every / 10 rounds up to 1), validation
+    // rows at the evaluation steps: 6 + 2 for stage 1, 4 + 2 for stage 2.
+    let csv = std::fs::read_to_string(model.join("loss.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().skip(1).collect();
+    assert_eq!(rows.len(), 14, "{csv}");
+    assert_eq!(
+        rows.iter()
+            .filter(|r| r.starts_with("1,") && r.contains(",val,"))
+            .count(),
+        2
+    );
+    assert!(rows.iter().all(|r| r.split(',').count() == 14));
+    // The normalization comes from the demonstrations, not the identity.
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(model.join("config.json")).unwrap()).unwrap();
+    assert_ne!(config["normalization"]["action_std"][0], 1.0);
+    // A bad config is refused with the field's name.
+    std::fs::write(&cfg, SMALL.replace("stride = 8", "stride = 0")).unwrap();
+    let bad = Command::new(workspace_bin("adawam-train"))
+        .args([
+            "--config",
+            cfg.to_str().unwrap(),
+            "--out",
+            dir.path().join("x").to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("data.stride"));
+
+    // Serve it and evaluate every variant, one episode per split.
+    let server = Server::start(&["--model-dir", model.to_str().unwrap()]);
+    let results = dir.path().join("eval");
+    let out = Command::new(workspace_bin("adawam-eval"))
+        .args([
+            "--url",
+            &server.http,
+            "--episodes",
+            "1",
+            "--concurrency",
+            "2",
+            "--out",
+            results.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "adawam-eval failed: {}\nserver: {}",
+        String::from_utf8_lossy(&out.stderr),
+        server.log()
+    );
+    let table = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(table.lines().count(), 2 + 10, "{table}");
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(results.join("summary.json")).unwrap())
+            .unwrap();
+    let rows = s["summary"].as_array().unwrap();
+    assert_eq!(rows.len(), 10);
+    let rate = |variant: &str, key: &str| -> Vec<f64> {
+        rows.iter()
+            .filter(|r| r["variant"] == variant)
+            .map(|r| r[key].as_f64().unwrap())
+            .collect()
+    };
+    // What each variant forces, as the server reported it chunk by chunk.
+    assert_eq!(rate("action_only", "text_fire_rate"), [0.0, 0.0]);
+    assert_eq!(rate("action_only", "visual_fire_rate"), [0.0, 0.0]);
+    assert_eq!(rate("always_visual", "visual_fire_rate"), [1.0, 1.0]);
+    assert_eq!(rate("no_text_reasoning", "text_fire_rate"), [0.0, 0.0]);
+    assert_eq!(rate("no_visual_reasoning", "visual_fire_rate"), [0.0, 0.0]);
+    for r in rows {
+        assert!(r["episode_chunks"].as_f64().unwrap() >= 1.0, "{r}");
+        assert!(r["step_latency_ms"].as_f64().unwrap() > 0.0, "{r}");
+        assert!(r["step_compute_ms"].as_f64().unwrap() > 0.0, "{r}");
+    }
+    let episodes: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(results.join("episodes.json")).unwrap())
+            .unwrap();
+    let episodes = episodes.as_array().unwrap();
+    assert_eq!(episodes.len(), 10);
+    for e in episodes {
+        // An episode ends on success or after the world's 240 steps.
+        let steps = e["env_steps"].as_u64().unwrap();
+        assert!(e["success"].as_bool().unwrap() || steps == 240, "{e}");
+        assert_eq!(
+            e["latency_ms"].as_array().unwrap().len() as u64,
+            e["chunks"].as_u64().unwrap()
+        );
+    }
+    for f in ["results.md", "success.png", "time.png", "fire-rates.png"] {
+        assert!(results.join(f).exists(), "{f}");
+    }
+}

@@ -1,0 +1,219 @@
+//! The training configuration: one TOML file holds every schedule and
+//! hyperparameter of a run (`training/tiny.toml` makes the default model).
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::TrainError;
+
+/// A whole training run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Seeds the parameter initialization, the demonstrations and the sampling of batches.
+    pub seed: u64,
+    /// libtorch intra-op threads (0: libtorch's default).
+    #[serde(default)]
+    pub threads: usize,
+    /// Which demonstrations and how samples are drawn from them.
+    pub data: DataConfig,
+    /// Stage 1: backbone and router.
+    pub stage1: Stage1Config,
+    /// Stage 2: the text reasoner.
+    pub stage2: Stage2Config,
+}
+
+/// The demonstrations.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataConfig {
+    /// Training demonstrations (seen split, world seeds `0..demos`).
+    pub demos: usize,
+    /// Validation demonstrations (seen split, seeds from [`crate::data::VALIDATION_SEED`]).
+    pub validation_demos: usize,
+    /// Expert noise: standard deviation of each subtask's aim.
+    pub noise_aim: f32,
+    /// Expert noise: standard deviation added to each motion component.
+    pub noise_jitter: f32,
+    /// Environment steps between two chunks: the actions a client executes
+    /// from each chunk, and the spacing of the latent history and of the
+    /// foresight frames.
+    pub stride: usize,
+    /// Probability that the router is shown the previous subtask as the one
+    /// in force (a stale subtask, `<TR>` = 1) away from annotated transitions.
+    pub p_stale_subtask: f64,
+    /// Probability that the DiTs are conditioned on the task instead of the
+    /// subtask, as when text reasoning is off ("w/o T.R.").
+    pub p_task_as_subtask: f64,
+    /// Probability that a row's ActionDiT sees the foresight.
+    pub p_foresight: f64,
+}
+
+/// An AdamW schedule: linear warm-up, then cosine decay to `min_lr`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Schedule {
+    /// Optimizer steps.
+    pub steps: usize,
+    /// Samples per step.
+    pub batch_size: usize,
+    /// Peak learning rate.
+    pub lr: f64,
+    /// Final learning rate.
+    pub min_lr: f64,
+    /// Warm-up steps.
+    pub warmup: usize,
+    /// AdamW decoupled weight decay.
+    pub weight_decay: f64,
+    /// Gradient norm clip.
+    pub grad_clip: f64,
+    /// Validation every this many steps (and at the end).
+    pub eval_every: usize,
+}
+
+impl Schedule {
+    /// Learning rate at optimizer step `step` (0-based).
+    pub fn lr_at(&self, step: usize) -> f64 {
+        if step < self.warmup {
+            return self.lr * (step + 1) as f64 / self.warmup as f64;
+        }
+        let span = self.steps.saturating_sub(self.warmup).max(1) as f64;
+        let p = ((step - self.warmup) as f64 / span).min(1.0);
+        self.min_lr + 0.5 * (self.lr - self.min_lr) * (1.0 + (std::f64::consts::PI * p).cos())
+    }
+
+    fn check(&self, stage: &str) -> Result<(), TrainError> {
+        let bad =
+            |field: &str, why: &str| Err(TrainError::Config(format!("{stage}.{field}: {why}")));
+        if self.steps == 0 {
+            return bad("steps", "must be at least 1");
+        }
+        if self.batch_size == 0 {
+            return bad("batch_size", "must be at least 1");
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return bad("lr", "must be positive");
+        }
+        if !(self.min_lr >= 0.0 && self.min_lr <= self.lr) {
+            return bad("min_lr", "must be in [0, lr]");
+        }
+        if self.eval_every == 0 {
+            return bad("eval_every", "must be at least 1");
+        }
+        if self.grad_clip.is_nan() || self.grad_clip <= 0.0 {
+            return bad("grad_clip", "must be positive");
+        }
+        Ok(())
+    }
+}
+
+/// Stage 1.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Stage1Config {
+    /// Optimizer schedule.
+    #[serde(flatten)]
+    pub schedule: Schedule,
+    /// λ of the router BCE terms.
+    pub bce_weight: f64,
+    /// Weight of the image reconstruction.
+    pub reconstruction_weight: f64,
+    /// Weight of the latent-scale penalty.
+    pub latent_scale_weight: f64,
+}
+
+/// Stage 2.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Stage2Config {
+    /// Optimizer schedule.
+    #[serde(flatten)]
+    pub schedule: Schedule,
+    /// Frames after an annotated transition that count as its segment.
+    pub transition_window: usize,
+}
+
+impl TrainConfig {
+    /// Parses and checks TOML text.
+    pub fn from_toml(text: &str) -> Result<Self, TrainError> {
+        let c: TrainConfig = toml::from_str(text).map_err(|e| TrainError::Config(e.to_string()))?;
+        c.check()?;
+        Ok(c)
+    }
+
+    /// Reads and checks a TOML file.
+    pub fn from_file(path: &Path) -> Result<Self, TrainError> {
+        let text = std::fs::read_to_string(path).map_err(|e| TrainError::Io {
+            path: path.to_path_buf(),
+            source: e,
+        })?;
+        Self::from_toml(&text)
+    }
+
+    /// The TOML text of this config.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).unwrap_or_default()
+    }
+
+    fn check(&self) -> Result<(), TrainError> {
+        let bad = |f: &str, why: &str| Err(TrainError::Config(format!("{f}: {why}")));
+        let d = &self.data;
+        if d.demos == 0 {
+            return bad("data.demos", "must be at least 1");
+        }
+        if d.validation_demos == 0 {
+            return bad("data.validation_demos", "must be at least 1");
+        }
+        if d.stride == 0 {
+            return bad("data.stride", "must be at least 1");
+        }
+        for (f, p) in [
+            ("data.p_stale_subtask", d.p_stale_subtask),
+            ("data.p_task_as_subtask", d.p_task_as_subtask),
+            ("data.p_foresight", d.p_foresight),
+        ] {
+            if !(0.0..=1.0).contains(&p) {
+                return bad(f, "must be a probability in [0, 1]");
+            }
+        }
+        if !(d.noise_aim >= 0.0 && d.noise_jitter >= 0.0) {
+            return bad("data.noise_aim", "noise must be non-negative");
+        }
+        self.stage1.schedule.check("stage1")?;
+        self.stage2.schedule.check("stage2")?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const TINY: &str = include_str!("../tiny.toml");
+
+    #[test]
+    fn the_default_config_parses_and_round_trips() {
+        let c = TrainConfig::from_toml(TINY).unwrap();
+        assert_eq!(TrainConfig::from_toml(&c.to_toml()).unwrap(), c);
+    }
+
+    #[test]
+    fn errors_name_the_field() {
+        let bad = TINY.replace("p_foresight = 0.5", "p_foresight = 1.5");
+        let e = TrainConfig::from_toml(&bad).unwrap_err().to_string();
+        assert!(e.contains("data.p_foresight"), "{e}");
+        let unknown = TINY.replace("[stage2]", "[stage2]\nlearning_rate = 1");
+        let e = TrainConfig::from_toml(&unknown).unwrap_err().to_string();
+        assert!(e.contains("learning_rate"), "{e}");
+    }
+
+    #[test]
+    fn warmup_then_cosine() {
+        let s = TrainConfig::from_toml(TINY).unwrap().stage1.schedule;
+        assert!(s.lr_at(0) < s.lr);
+        assert!((s.lr_at(s.warmup) - s.lr).abs() < 1e-12);
+        assert!((s.lr_at(s.steps) - s.min_lr).abs() < 1e-9);
+        assert!(s.lr_at(s.warmup + 10) > s.lr_at(s.steps - 10));
+    }
+}

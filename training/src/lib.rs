@@ -1,0 +1,553 @@
+//! # adawam-training: AdaWAM's two-stage training, in Rust with tch
+//!
+//! The project cannot download AdaWAM weights, so it makes its own: the
+//! embedded default model (`models/default/`) is the output of
+//! `bash scripts/train-default.sh`, which runs this crate's `adawam-train`
+//! on [`tiny.toml`](../tiny.toml).
+//!
+//! | step | where |
+//! |---|---|
+//! | expert demonstrations of the world, rendered | `adawam-world`, [`data::episode`] |
+//! | subtask boundaries, `<TR>` / `<VR>` labels (§3.1) | `adawam-annotation`, [`data::episode`] |
+//! | samples at chunk boundaries, batches | [`data::Sampler`] |
+//! | the losses (§3.3) | `adawam_models::training` |
+//! | stage 1 then stage 2, AdamW, schedules | [`train`], [`config`] |
+//! | loss curves (CSV, PNG), the log, checkpoints | [`curves`], [`train`] |
+//!
+//! The output directory is a model directory (`config.json`,
+//! `model.safetensors`, `tokenizer.json`) that also holds the run's
+//! `training.toml`, `training-log.txt`, `loss.csv`, `loss.png` and
+//! `training.json`, and the stage-1 checkpoint under `checkpoints/stage1/`.
+
+pub mod config;
+pub mod curves;
+pub mod data;
+
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use adawam_models::presets;
+use adawam_models::tokenizer::{word_level_json, DEFAULT_WORDS};
+use adawam_models::training::Stage1Weights;
+use adawam_models::AdaWam;
+use adawam_world::task::Split;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use serde::{Deserialize, Serialize};
+use tch::nn::OptimizerConfig as _;
+
+pub use config::TrainConfig;
+use curves::{LossLog, Row};
+use data::Sampler;
+
+/// Why training stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// The configuration is invalid (names the field).
+    #[error("training config: {0}")]
+    Config(String),
+    /// A file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// The demonstrations could not be turned into batches.
+    #[error("training data: {0}")]
+    Data(String),
+    /// The model refused something.
+    #[error(transparent)]
+    Model(#[from] adawam_models::ModelError),
+    /// libtorch failed.
+    #[error("libtorch: {0}")]
+    Torch(#[from] tch::TchError),
+    /// A figure could not be drawn.
+    #[error(transparent)]
+    Plot(#[from] adawam_plot::PlotError),
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
+    move |source| TrainError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// How a run reports progress.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct TrainOptions {
+    /// Draw progress bars on stderr (only where stderr is a terminal).
+    pub progress: bool,
+}
+
+/// Validation results of stage 1.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Stage1Validation {
+    /// VideoDiT flow-matching loss.
+    pub video_fm: f64,
+    /// ActionDiT flow-matching loss.
+    pub action_fm: f64,
+    /// Router BCE, `<TR>`.
+    pub router_text: f64,
+    /// Router BCE, `<VR>`.
+    pub router_visual: f64,
+    /// Reconstruction MSE.
+    pub reconstruction: f64,
+    /// Fraction of samples whose `<TR>` bit matches the label.
+    pub text_accuracy: f64,
+    /// Fraction of samples whose `<VR>` bit matches the label.
+    pub visual_accuracy: f64,
+}
+
+/// Validation results of stage 2.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Stage2Validation {
+    /// Token NLL.
+    pub nll: f64,
+    /// Fraction of greedy decodes equal to the annotated subtask.
+    pub subtask_accuracy: f64,
+}
+
+/// What a run did (written as `training.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    /// Parameters of the model.
+    pub parameters: usize,
+    /// Training demonstrations, and the samples drawn from them.
+    pub demos: usize,
+    /// Stage-1 sample positions.
+    pub stage1_samples: usize,
+    /// Stage-2 sample positions (transition segments).
+    pub stage2_samples: usize,
+    /// Seconds spent making the data.
+    pub data_seconds: f64,
+    /// Seconds of stage 1.
+    pub stage1_seconds: f64,
+    /// Seconds of stage 2.
+    pub stage2_seconds: f64,
+    /// Validation at the end of stage 1.
+    pub stage1: Stage1Validation,
+    /// Validation at the end of stage 2.
+    pub stage2: Stage2Validation,
+}
+
+/// The run's text log, written as it goes.
+struct Log {
+    file: std::fs::File,
+    path: PathBuf,
+    start: Instant,
+}
+
+impl Log {
+    fn line(&mut self, bar: &ProgressBar, msg: &str) -> Result<(), TrainError> {
+        let line = format!("[{:>7.1}s] {msg}", self.start.elapsed().as_secs_f64());
+        bar.suspend(|| eprintln!("{line}"));
+        writeln!(self.file, "{line}").map_err(io(&self.path))
+    }
+}
+
+fn bar(steps: usize, prefix: &str, opts: &TrainOptions) -> ProgressBar {
+    let target = if opts.progress {
+        ProgressDrawTarget::stderr()
+    } else {
+        ProgressDrawTarget::hidden()
+    };
+    let pb = ProgressBar::with_draw_target(Some(steps as u64), target);
+    pb.set_style(
+        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {msg} ({elapsed} < {eta})")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    pb.set_prefix(prefix.to_string());
+    pb
+}
+
+/// A fresh AdamW over the model's parameters (those without gradient are skipped).
+fn adamw(model: &AdaWam, sch: &config::Schedule) -> Result<tch::nn::Optimizer, TrainError> {
+    Ok(tch::nn::AdamW {
+        wd: sch.weight_decay,
+        ..Default::default()
+    }
+    .build(model.var_store(), sch.lr)?)
+}
+
+/// One optimizer step on `loss` at learning rate `lr`, with the gradient norm clipped.
+fn descend(opt: &mut tch::nn::Optimizer, loss: &tch::Tensor, lr: f64, clip: f64) {
+    opt.set_lr(lr);
+    opt.zero_grad();
+    loss.backward();
+    opt.clip_grad_norm(clip);
+    opt.step();
+}
+
+/// Trains a model from `cfg` into the model directory `out`.
+pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Report, TrainError> {
+    std::fs::create_dir_all(out).map_err(io(out))?;
+    if cfg.threads > 0 {
+        tch::set_num_threads(cfg.threads as i32);
+    }
+    let log_path = out.join("training-log.txt");
+    let mut log = Log {
+        file: std::fs::File::create(&log_path).map_err(io(&log_path))?,
+        path: log_path,
+        start: Instant::now(),
+    };
+    let cfg_path = out.join("training.toml");
+    std::fs::write(&cfg_path, cfg.to_toml()).map_err(io(&cfg_path))?;
+    let quiet = ProgressBar::hidden();
+
+    let model_cfg = presets::tiny();
+    let tok = word_level_json(DEFAULT_WORDS);
+    let mut model = AdaWam::seeded(model_cfg.clone(), tok.as_bytes(), cfg.seed as i64)?;
+    log.line(
+        &quiet,
+        &format!(
+            "model adawam-tiny, {} parameters, seed {}",
+            model.parameter_count(),
+            cfg.seed
+        ),
+    )?;
+
+    // Data.
+    let t0 = Instant::now();
+    let gen = bar(cfg.data.demos + cfg.data.validation_demos, "demos", opts);
+    let mut train_eps = Vec::with_capacity(cfg.data.demos);
+    for s in 0..cfg.data.demos as u64 {
+        train_eps.push(data::episode(s, Split::Seen, &cfg.data, &model_cfg));
+        gen.inc(1);
+    }
+    let mut val_eps = Vec::with_capacity(cfg.data.validation_demos);
+    for s in 0..cfg.data.validation_demos as u64 {
+        val_eps.push(data::episode(
+            data::VALIDATION_SEED + s,
+            Split::Seen,
+            &cfg.data,
+            &model_cfg,
+        ));
+        gen.inc(1);
+    }
+    gen.finish_and_clear();
+    let norm = data::normalization(&train_eps);
+    model.set_normalization(norm.clone());
+    let window = cfg.stage2.transition_window;
+    let mut train_s = Sampler::new(
+        &train_eps,
+        &cfg.data,
+        window,
+        &norm,
+        model.tokenizer(),
+        &model_cfg,
+        cfg.seed,
+    )?;
+    let mut val_s = Sampler::new(
+        &val_eps,
+        &cfg.data,
+        window,
+        &norm,
+        model.tokenizer(),
+        &model_cfg,
+        cfg.seed ^ 0x7a11,
+    )?;
+    let data_seconds = t0.elapsed().as_secs_f64();
+    log.line(
+        &quiet,
+        &format!(
+            "data: {} demos ({} stage-1 samples, {} in transition segments), {} validation demos, {:.1}s",
+            train_eps.len(),
+            train_s.stage1_len(),
+            train_s.stage2_len(),
+            val_eps.len(),
+            data_seconds
+        ),
+    )?;
+
+    let mut curves = LossLog::default();
+
+    // Stage 1: everything but the text reasoner.
+    let s1 = &cfg.stage1;
+    let w = Stage1Weights {
+        bce: s1.bce_weight,
+        reconstruction: s1.reconstruction_weight,
+        latent_scale: s1.latent_scale_weight,
+    };
+    // (The text reasoner gets no gradient from these losses; AdamW skips it.)
+    let t1 = Instant::now();
+    let val1 = val_s.fixed_stage1(160);
+    let mut stage1_val = Stage1Validation::default();
+    {
+        let sch = &s1.schedule;
+        let mut opt = adamw(&model, sch)?;
+        let pb = bar(sch.steps, "stage 1", opts);
+        let every = (sch.eval_every / 10).max(1);
+        let mut acc = Row::default();
+        let mut n = 0usize;
+        for step in 0..sch.steps {
+            let lr = sch.lr_at(step);
+            let batch = train_s.stage1_batch(sch.batch_size)?;
+            let l = model.stage1_loss(&batch, &w);
+            descend(&mut opt, &l.total, lr, sch.grad_clip);
+            acc.add(&Row {
+                loss: f64::try_from(l.total.detach())?,
+                video_fm: l.video_fm,
+                action_fm: l.action_fm,
+                router_text: l.router_text,
+                router_visual: l.router_visual,
+                reconstruction: l.reconstruction,
+                ..Row::default()
+            });
+            n += 1;
+            pb.inc(1);
+            if (step + 1) % every == 0 || step + 1 == sch.steps {
+                let row = acc.mean(n, 1, step + 1, "train", lr);
+                pb.set_message(format!("loss {:.4}", row.loss));
+                curves.push(row);
+                acc = Row::default();
+                n = 0;
+            }
+            if (step + 1) % sch.eval_every == 0 || step + 1 == sch.steps {
+                stage1_val = validate1(&model, &mut val_s, &val1, &w, sch.batch_size, cfg.seed)?;
+                let v = &stage1_val;
+                curves.push(Row {
+                    stage: 1,
+                    step: step + 1,
+                    split: "val".into(),
+                    lr,
+                    loss: v.video_fm
+                        + v.action_fm
+                        + w.bce * (v.router_text + v.router_visual)
+                        + w.reconstruction * v.reconstruction,
+                    video_fm: v.video_fm,
+                    action_fm: v.action_fm,
+                    router_text: v.router_text,
+                    router_visual: v.router_visual,
+                    reconstruction: v.reconstruction,
+                    text_accuracy: v.text_accuracy,
+                    visual_accuracy: v.visual_accuracy,
+                    ..Row::default()
+                });
+                log.line(
+                    &pb,
+                    &format!(
+                        "stage 1 step {}/{}: val video_fm {:.4} action_fm {:.4} bce tr {:.3} vr {:.3} recon {:.4} | <TR> acc {:.3} <VR> acc {:.3} | lr {:.2e}",
+                        step + 1,
+                        sch.steps,
+                        v.video_fm,
+                        v.action_fm,
+                        v.router_text,
+                        v.router_visual,
+                        v.reconstruction,
+                        v.text_accuracy,
+                        v.visual_accuracy,
+                        lr
+                    ),
+                )?;
+                curves.write(out)?;
+            }
+        }
+        pb.finish_and_clear();
+    }
+    let stage1_seconds = t1.elapsed().as_secs_f64();
+    let ck = out.join("checkpoints").join("stage1");
+    model.save_dir(&ck)?;
+    log.line(
+        &quiet,
+        &format!(
+            "stage 1 done in {stage1_seconds:.0}s; checkpoint {}",
+            ck.display()
+        ),
+    )?;
+
+    // Stage 2: the text reasoner alone, on transition segments.
+    let kept = model.freeze_all_but("text_reasoner.");
+    log.line(
+        &quiet,
+        &format!("stage 2: backbone and router frozen, {kept} text-reasoner tensors train"),
+    )?;
+    let t2 = Instant::now();
+    let val2 = val_s.fixed_stage2(160);
+    let mut stage2_val = Stage2Validation::default();
+    {
+        let sch = &cfg.stage2.schedule;
+        let mut opt = adamw(&model, sch)?;
+        let pb = bar(sch.steps, "stage 2", opts);
+        let every = (sch.eval_every / 10).max(1);
+        let (mut sum, mut n) = (0.0, 0usize);
+        for step in 0..sch.steps {
+            let lr = sch.lr_at(step);
+            let batch = train_s.stage2_batch(sch.batch_size)?;
+            let l = model.stage2_loss(&batch);
+            descend(&mut opt, &l, lr, sch.grad_clip);
+            sum += f64::try_from(l.detach())?;
+            n += 1;
+            pb.inc(1);
+            if (step + 1) % every == 0 || step + 1 == sch.steps {
+                let nll = sum / n as f64;
+                pb.set_message(format!("nll {nll:.4}"));
+                curves.push(Row {
+                    stage: 2,
+                    step: step + 1,
+                    split: "train".into(),
+                    lr,
+                    loss: nll,
+                    nll,
+                    ..Row::default()
+                });
+                (sum, n) = (0.0, 0);
+            }
+            if (step + 1) % sch.eval_every == 0 || step + 1 == sch.steps {
+                stage2_val = validate2(&model, &mut val_s, &val2, sch.batch_size)?;
+                curves.push(Row {
+                    stage: 2,
+                    step: step + 1,
+                    split: "val".into(),
+                    lr,
+                    loss: stage2_val.nll,
+                    nll: stage2_val.nll,
+                    subtask_accuracy: stage2_val.subtask_accuracy,
+                    ..Row::default()
+                });
+                log.line(
+                    &pb,
+                    &format!(
+                        "stage 2 step {}/{}: val nll {:.4}, subtask exact match {:.3} | lr {:.2e}",
+                        step + 1,
+                        sch.steps,
+                        stage2_val.nll,
+                        stage2_val.subtask_accuracy,
+                        lr
+                    ),
+                )?;
+                curves.write(out)?;
+            }
+        }
+        pb.finish_and_clear();
+    }
+    model.unfreeze();
+    let stage2_seconds = t2.elapsed().as_secs_f64();
+    model.save_dir(out)?;
+    curves.write(out)?;
+    curves.plot(out)?;
+    let report = Report {
+        parameters: model.parameter_count(),
+        demos: train_eps.len(),
+        stage1_samples: train_s.stage1_len(),
+        stage2_samples: train_s.stage2_len(),
+        data_seconds,
+        stage1_seconds,
+        stage2_seconds,
+        stage1: stage1_val,
+        stage2: stage2_val,
+    };
+    let p = out.join("training.json");
+    std::fs::write(
+        &p,
+        serde_json::to_string_pretty(&report).unwrap_or_default() + "\n",
+    )
+    .map_err(io(&p))?;
+    log.line(
+        &quiet,
+        &format!(
+            "done: stage 1 {:.0}s, stage 2 {:.0}s; model directory {}",
+            stage1_seconds,
+            stage2_seconds,
+            out.display()
+        ),
+    )?;
+    Ok(report)
+}
+
+/// Stage-1 validation on fixed positions, with fixed noise.
+fn validate1(
+    model: &AdaWam,
+    s: &mut Sampler<'_>,
+    picks: &[(usize, usize)],
+    w: &Stage1Weights,
+    batch: usize,
+    seed: u64,
+) -> Result<Stage1Validation, TrainError> {
+    let mut v = Stage1Validation::default();
+    let mut total = 0usize;
+    let cfg = model.config();
+    for (i, chunk) in picks.chunks(batch.max(1)).enumerate() {
+        tch::manual_seed(seed as i64 + 1_000 + i as i64);
+        s.reseed(seed + i as u64);
+        let b = s.stage1_of(chunk)?;
+        let l = tch::no_grad(|| model.stage1_loss(&b, w));
+        let n = chunk.len();
+        let k = n as f64;
+        v.video_fm += l.video_fm * k;
+        v.action_fm += l.action_fm * k;
+        v.router_text += l.router_text * k;
+        v.router_visual += l.router_visual * k;
+        v.reconstruction += l.reconstruction * k;
+        let p = Vec::<f32>::try_from(l.router_logits.sigmoid().reshape([-1]))?;
+        let tl = Vec::<f32>::try_from(b.text_label)?;
+        let vl = Vec::<f32>::try_from(b.visual_label)?;
+        for j in 0..n {
+            let tr = p[2 * j] >= cfg.router.text_threshold;
+            let vr = p[2 * j + 1] >= cfg.router.visual_threshold;
+            v.text_accuracy += f64::from(u8::from(tr == (tl[j] > 0.5)));
+            v.visual_accuracy += f64::from(u8::from(vr == (vl[j] > 0.5)));
+        }
+        total += n;
+    }
+    let t = total.max(1) as f64;
+    for x in [
+        &mut v.video_fm,
+        &mut v.action_fm,
+        &mut v.router_text,
+        &mut v.router_visual,
+        &mut v.reconstruction,
+        &mut v.text_accuracy,
+        &mut v.visual_accuracy,
+    ] {
+        *x /= t;
+    }
+    Ok(v)
+}
+
+/// Stage-2 validation: NLL and greedy exact match on fixed positions.
+fn validate2(
+    model: &AdaWam,
+    s: &mut Sampler<'_>,
+    picks: &[(usize, usize)],
+    batch: usize,
+) -> Result<Stage2Validation, TrainError> {
+    let (mut nll, mut right, mut total) = (0.0, 0usize, 0usize);
+    for chunk in picks.chunks(batch.max(1)) {
+        let b = s.stage2_of(chunk)?;
+        nll += f64::try_from(tch::no_grad(|| model.stage2_loss(&b)))? * chunk.len() as f64;
+        let got = model.stage2_decode(&b)?;
+        let want = s.subtask_texts(chunk);
+        right += got.iter().zip(&want).filter(|(g, w)| g == w).count();
+        total += chunk.len();
+    }
+    let t = total.max(1) as f64;
+    Ok(Stage2Validation {
+        nll: nll / t,
+        subtask_accuracy: right as f64 / t,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_embedded_default_was_trained_from_the_committed_config() {
+        let shipped =
+            TrainConfig::from_toml(include_str!("../../models/default/training.toml")).unwrap();
+        let committed = TrainConfig::from_toml(include_str!("../tiny.toml")).unwrap();
+        assert_eq!(
+            shipped, committed,
+            "models/default was trained with another config; rerun scripts/train-default.sh"
+        );
+        let report: Report =
+            serde_json::from_str(include_str!("../../models/default/training.json")).unwrap();
+        assert_eq!(report.demos, committed.data.demos);
+        let model = AdaWam::load_embedded(&Default::default()).unwrap();
+        assert_eq!(report.parameters, model.parameter_count());
+    }
+}

@@ -1,0 +1,38 @@
+//! `adawam-train`: runs the two-stage training of a config file into a model
+//! directory (see the crate docs and docs/training.md).
+
+use std::path::PathBuf;
+
+use anyhow::Context as _;
+use clap::Parser;
+
+/// Train an AdaWAM model (stage 1, then stage 2) from a TOML config.
+#[derive(Debug, Parser)]
+#[command(name = "adawam-train", version)]
+struct Args {
+    /// The training config.
+    #[arg(long, default_value = "training/tiny.toml")]
+    config: PathBuf,
+    /// The model directory to write (created if missing).
+    #[arg(long)]
+    out: PathBuf,
+    /// Draw no progress bars.
+    #[arg(long)]
+    no_progress: bool,
+}
+
+fn main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    let cfg = adawam_training::TrainConfig::from_file(&args.config)
+        .with_context(|| format!("reading {}", args.config.display()))?;
+    let report = adawam_training::train(
+        &cfg,
+        &args.out,
+        &adawam_training::TrainOptions {
+            progress: !args.no_progress,
+        },
+    )
+    .with_context(|| format!("training into {}", args.out.display()))?;
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}
