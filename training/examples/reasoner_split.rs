@@ -1,0 +1,68 @@
+//! Open-loop check of the text reasoner on seen and unseen task
+//! combinations: on every frame of a transition segment of expert
+//! demonstrations (world seeds from 2 000 000, never trained on), does the
+//! greedy decode equal the annotated subtask?
+//!
+//!     cargo run --release -p adawam-training --example reasoner_split -- [EPISODES] [MODEL_DIR]
+//!
+//! Defaults: 40 episodes per split, the embedded default model.
+
+use adawam_models::{AdaWam, RuntimeOptions};
+use adawam_training::data::{episodes, Sampler};
+use adawam_training::TrainConfig;
+use adawam_world::task::Split;
+use anyhow::Context as _;
+
+const OBJECTS: [&str; 4] = ["red cube", "blue cylinder", "green ball", "yellow cube"];
+
+fn main() -> anyhow::Result<()> {
+    let n: u64 = std::env::args()
+        .nth(1)
+        .map(|s| s.parse())
+        .transpose()
+        .context("EPISODES must be a number")?
+        .unwrap_or(40);
+    let opts = RuntimeOptions::default();
+    let model = match std::env::args().nth(2) {
+        Some(dir) => AdaWam::load_dir(&dir, &opts)?,
+        None => AdaWam::load_embedded(&opts)?,
+    };
+    let train = TrainConfig::from_toml(include_str!("../tiny.toml"))?;
+    let cfg = model.config().clone();
+    println!("| split | transition frames | exact match | naming an object not in the task |");
+    println!("|---|---|---|---|");
+    for split in [Split::Seen, Split::Unseen] {
+        let eps = episodes(2_000_000..2_000_000 + n, split, &train.data, &cfg);
+        let mut s = Sampler::new(
+            &eps,
+            &train.data,
+            train.stage2.transition_window,
+            &cfg.normalization,
+            model.tokenizer(),
+            &cfg,
+            1,
+        )?;
+        let picks = s.fixed_stage2(usize::MAX);
+        let (mut right, mut foreign) = (0usize, 0usize);
+        for chunk in picks.chunks(64) {
+            let b = s.stage2_of(chunk)?;
+            let got = model.stage2_decode(&b)?;
+            let want = s.subtask_texts(chunk);
+            for (k, (g, w)) in got.iter().zip(&want).enumerate() {
+                right += usize::from(g == w);
+                let task = &eps[chunk[k].0].task;
+                let named: Vec<&str> = OBJECTS.iter().copied().filter(|o| g.contains(o)).collect();
+                foreign += usize::from(named.iter().any(|o| !task.contains(o)));
+            }
+        }
+        let t = picks.len().max(1) as f64;
+        println!(
+            "| {:?} | {} | {:.3} | {:.3} |",
+            split,
+            picks.len(),
+            right as f64 / t,
+            foreign as f64 / t
+        );
+    }
+    Ok(())
+}
