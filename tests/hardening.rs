@@ -589,7 +589,10 @@ fn vanish_mid_request(base: &str, path: &str, body: &Json) {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn clients_that_vanish_leave_no_session_work_behind() {
-    let dir = common::slow_video_model(400);
+    // The pass must outlast both clients' send-and-vanish (about 0.5 s) and
+    // the server noticing; 400 flow steps (~0.8 s) once left too little
+    // margin on a loaded CI machine, so 1500 (~3 s).
+    let dir = common::slow_video_model(1500);
     let s = Server::start(&["--model-dir", dir.path().to_str().unwrap()]);
     let api = std::sync::Arc::new(Api::new(&s));
     let anon = "Bearer unused";
