@@ -748,9 +748,16 @@ async fn bad_inputs_get_specific_errors_and_leave_sessions_intact() {
     ];
     let n_raw = raw_cases.len();
     for (ct, body, status, want) in raw_cases {
-        let (st, _, bytes) = h.raw(&act, ct, body).await;
+        let (st, headers, bytes) = h.raw(&act, ct, body).await;
         let text = String::from_utf8_lossy(&bytes).to_string();
         assert_eq!(st, status, "{ct}: {text}");
+        if st == 413 {
+            // The unread body makes the connection unusable: the server says so.
+            assert_eq!(
+                headers.get("connection").map(|v| v.as_bytes()),
+                Some(&b"close"[..])
+            );
+        }
         assert!(
             text.to_lowercase().contains(&want.to_lowercase()),
             "expected `{want}` in `{text}`"

@@ -350,6 +350,14 @@ impl IntoResponse for Reply {
                 r.headers_mut().insert(header::RETRY_AFTER, v);
             }
         }
+        if self.status == StatusCode::PAYLOAD_TOO_LARGE {
+            // The rest of the body was not read, so the connection cannot be
+            // reused: say so, or a pooling client may send its next request
+            // on a connection the server is closing (seen in CI as hyper's
+            // IncompleteMessage on the request after a 413).
+            r.headers_mut()
+                .insert(header::CONNECTION, HeaderValue::from_static("close"));
+        }
         if self.status == StatusCode::UNAUTHORIZED {
             r.headers_mut().insert(
                 header::WWW_AUTHENTICATE,
