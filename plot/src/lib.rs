@@ -39,6 +39,9 @@ pub enum PlotError {
         /// What plotters said.
         message: String,
     },
+    /// The font was not registered (the first attempt's error, kept for the process).
+    #[error("{0}")]
+    Registration(String),
     /// Nothing to draw.
     #[error("{0}: no data to plot")]
     Empty(PathBuf),
@@ -46,20 +49,25 @@ pub enum PlotError {
 
 static FONT: OnceLock<Result<(), String>> = OnceLock::new();
 
-/// Registers the TrueType font as plotters' `sans-serif` (once per process).
+/// Registers the TrueType font as plotters' `sans-serif`. The file is read
+/// and registered once per process; later calls return that outcome.
 pub fn register_font() -> Result<(), PlotError> {
-    let path =
-        PathBuf::from(std::env::var("ADAWAM_PLOT_FONT").unwrap_or_else(|_| DEFAULT_FONT.into()));
-    let bytes = std::fs::read(&path).map_err(|source| PlotError::Font {
-        path: path.clone(),
-        source,
-    })?;
     let done = FONT.get_or_init(|| {
+        let path = PathBuf::from(
+            std::env::var("ADAWAM_PLOT_FONT").unwrap_or_else(|_| DEFAULT_FONT.into()),
+        );
+        let bytes = std::fs::read(&path).map_err(|source| {
+            PlotError::Font {
+                path: path.clone(),
+                source,
+            }
+            .to_string()
+        })?;
         let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
         plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
-            .map_err(|_| path.display().to_string())
+            .map_err(|_| PlotError::BadFont(path.clone()).to_string())
     });
-    done.clone().map_err(|p| PlotError::BadFont(p.into()))
+    done.clone().map_err(PlotError::Registration)
 }
 
 /// One named line of a [`LineChart`].
@@ -270,7 +278,10 @@ mod tests {
         if !font_present() {
             // scripts/system-deps.sh installs the font; without it the
             // error names the package (checked below).
-            assert!(matches!(register_font(), Err(PlotError::Font { .. })));
+            assert!(register_font()
+                .unwrap_err()
+                .to_string()
+                .contains("fonts-dejavu-core"));
             return;
         }
         let dir = std::env::temp_dir().join(format!("adawam-plot-{}", std::process::id()));

@@ -432,7 +432,8 @@ impl<'a> Sampler<'a> {
         self.stage2_of(&picks)
     }
 
-    /// The stage-2 batch of the given positions; also returns the target texts.
+    /// The stage-2 batch of the given positions (their target texts:
+    /// [`Sampler::subtask_texts`]).
     pub fn stage2_of(&mut self, picks: &[(usize, usize)]) -> Result<Stage2Batch, TrainError> {
         let (mut now, mut past, mut hmask, mut tasks) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new());
