@@ -6,7 +6,7 @@
 #
 # Starts release servers on free 127.0.0.1 ports, runs bounded loads
 # (each at most DURATION seconds), and prints the figures table
-# (loadtests/figures.py). Takes about 10 minutes on the 2-core VM.
+# (loadtests/figures.py). Takes about 12 minutes on the 2-core VM.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 # shellcheck source=scripts/env.sh
@@ -44,16 +44,25 @@ load() { # label, then run flags
     --max-requests 100000 --out "$OUT/$label" "$@" >&2
 }
 
-echo "== in-process references (threads=$THREADS)" >&2
-for b in 1 16 32; do
-  "$LOAD" in-process --batch "$b" --seconds "$DURATION" --torch-threads "$THREADS" --out "$OUT/inproc_b$b.json" >&2
-done
-for f in 0.1 0.25 1.0; do
-  "$LOAD" in-process --batch 32 --vr-fraction "$f" --seconds "$DURATION" --torch-threads "$THREADS" \
-    --out "$OUT/inproc_b32_vr$f.json" >&2
-done
+# The in-process references, run before the server loads and again after
+# them (figures.py averages the two), so that a drift of the shared machine
+# over the ~10 minutes shows in both sides of a ratio alike.
+inprocess_refs() { # suffix
+  echo "== in-process references (threads=$THREADS)$1" >&2
+  for b in 1 16 32; do
+    "$LOAD" in-process --batch "$b" --seconds "$DURATION" --torch-threads "$THREADS" --out "$OUT/inproc_b$b$1.json" >&2
+  done
+  # The added-latency reference: one step at the low-load robot's 10 Hz.
+  "$LOAD" in-process --batch 1 --control-hz 10 --seconds "$DURATION" --torch-threads "$THREADS" \
+    --out "$OUT/inproc_b1_10hz$1.json" >&2
+  for f in 0.1 0.25 1.0; do
+    "$LOAD" in-process --batch 32 --vr-fraction "$f" --seconds "$DURATION" --torch-threads "$THREADS" \
+      --out "$OUT/inproc_b32_vr$f$1.json" >&2
+  done
+}
+inprocess_refs ""
 
-start_server
+start_server --openpi-mode action_only
 # Batching gain and serving overhead: saturating closed loops, action-only.
 for n in 1 16 32; do
   load "sat_grpc_$n" --target grpc --url "$GRPC" --sessions "$n" --mode action_only
@@ -64,8 +73,11 @@ load sat_openpi_32 --target openpi --url "$OPENPI" --sessions 32
 load low_grpc --target grpc --url "$GRPC" --sessions 1 --control-hz 10 --execute-actions 1 --mode action_only
 load low_http --target http --url "$HTTP" --sessions 1 --control-hz 10 --execute-actions 1 --mode action_only
 # Adaptive saving: compute per chunk at <VR> fractions, 32 saturating robots.
-load vr_0.1 --target grpc --url "$GRPC" --sessions 40 --mode action_only@36 --mode forced:tr=0,vr=1@4
-load vr_0.25 --target grpc --url "$GRPC" --sessions 32 --mode action_only@24 --mode forced:tr=0,vr=1@8
+# --mix request: every robot spreads its own requests over an action-only and
+# a dreaming session, so the fraction of chunks that dream is exact (a mix
+# over sessions fires less, because the dreaming robots are slower).
+load vr_0.1 --target grpc --url "$GRPC" --sessions 32 --mix request --mode action_only@9 --mode forced:tr=0,vr=1@1
+load vr_0.25 --target grpc --url "$GRPC" --sessions 32 --mix request --mode action_only@3 --mode forced:tr=0,vr=1@1
 load vr_1.0 --target grpc --url "$GRPC" --sessions 32 --mode forced:tr=0,vr=1
 # Isolation: the same offered load (Poisson, 60% of the action-only
 # saturation throughput), all action-only vs 25% of sessions dreaming.
@@ -74,9 +86,10 @@ load iso_action_only --target grpc --url "$GRPC" --pattern open --rate "$RATE" -
 load iso_mixed --target grpc --url "$GRPC" --pattern open --rate "$RATE" --sessions 64 \
   --mode action_only@48 --mode forced:tr=0,vr=1@16
 stop_server
+inprocess_refs "_after"
 
 # Memory: RSS per active session and for 10,000 idle ones.
-start_server --max-sessions 20000
+start_server --max-sessions 20000 --max-sessions-per-key 20000
 echo "== memory" >&2
 "$LOAD" memory --url "$HTTP" --pid "$SERVER_PID" --active 200 --idle 10000 --out "$OUT/memory.json" >&2
 stop_server

@@ -40,5 +40,5 @@ for n in 1 32; do
     --mode action_only --duration-secs "$DURATION" --label "sat_$n" --out "$OUT/sat_$n"
 done
 "$LOAD" run --quiet --target grpc --url "$GRPC" --metrics-url "$HTTP" --sessions 32 \
-  --mode action_only@24 --mode forced:tr=0,vr=1@8 --duration-secs "$DURATION" --label vr_0.25 --out "$OUT/vr_0.25"
+  --mix request --mode action_only@3 --mode forced:tr=0,vr=1@1 --duration-secs "$DURATION" --label vr_0.25 --out "$OUT/vr_0.25"
 for f in "$OUT"/inproc_*.json "$OUT"/*/summary.json; do echo "$f: $(tr -d '\n ' < "$f" | cut -c1-300)"; done

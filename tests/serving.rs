@@ -1115,14 +1115,15 @@ async fn action_only_rows_are_answered_before_the_video_dit_pass() {
     }
 }
 
-#[tokio::test(flavor = "multi_thread")]
-async fn action_only_requests_run_between_the_flow_steps_of_a_long_video_dit_pass() {
-    // A model whose VideoDiT takes 400 flow steps (the embedded weights, a
-    // longer sampler), so one pass is long. An action-only request sent while
-    // it runs must be answered before the pass ends: the scheduler preempts
-    // the pass between flow steps. This checks an order, not a duration.
+/// Against a model whose VideoDiT takes 400 flow steps (the embedded weights,
+/// a longer sampler, so one pass is long), served with `flags`: starts a
+/// `<VR>` step, sends an action-only step while its pass runs, and returns
+/// which chunk came back first and the preemption count.
+async fn first_answer_during_a_long_video_dit_pass(flags: &[&str]) -> (&'static str, f64) {
     let dir = common::slow_video_model(400);
-    let s = Server::start(&["--model-dir", dir.path().to_str().unwrap()]);
+    let mut args = vec!["--model-dir", dir.path().to_str().unwrap()];
+    args.extend_from_slice(flags);
+    let s = Server::start(&args);
     let h = std::sync::Arc::new(Http::new(&s));
     let vr = h.create(TASK, "always_visual", 1).await;
     let plain = h.create(TASK, "action_only", 1).await;
@@ -1134,9 +1135,52 @@ async fn action_only_requests_run_between_the_flow_steps_of_a_long_video_dit_pas
     let first = rx.recv().await.unwrap();
     let second = rx.recv().await.unwrap();
     assert_eq!((first.1, second.1), (200, 200));
+    let preemptions = metric(&h.metrics().await, "adawam_video_dit_preemptions_total");
+    (first.0, preemptions)
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn action_only_requests_run_between_the_flow_steps_of_a_long_video_dit_pass() {
+    // The action-only request must be answered before the pass ends: the
+    // scheduler preempts the pass between flow steps. This checks an order,
+    // not a duration.
+    let (first, preemptions) = first_answer_during_a_long_video_dit_pass(&[]).await;
     assert_eq!(
-        first.0, "action_only",
+        first, "action_only",
         "the action-only chunk waited for the whole VideoDiT pass"
     );
-    assert!(metric(&h.metrics().await, "adawam_video_dit_preemptions_total") >= 1.0);
+    assert!(preemptions >= 1.0);
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_video_yield_share_of_zero_turns_the_preemption_off() {
+    // With `--video-yield-share 0` the pass may give no time away, so the
+    // action-only request is answered only after the dream.
+    let (first, preemptions) =
+        first_answer_during_a_long_video_dit_pass(&["--video-yield-share", "0"]).await;
+    assert_eq!(first, "visual", "the pass yielded with a share of 0");
+    assert_eq!(preemptions, 0.0);
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_lone_robot_does_not_wait_out_the_batching_window() {
+    // A 2 s batching window. It applies only while batches have company (the
+    // server's warm-up, one step at a time, ends that), so a robot that is
+    // alone gets its batch at once instead of waiting 2 s for every chunk.
+    // The margin is a second, not a measured speed.
+    let s = Server::start(&["--max-wait-us", "2000000"]);
+    let h = Http::new(&s);
+    let id = h.create(TASK, "action_only", 3).await;
+    let mut queue_ms = Vec::new();
+    for k in 0..3u8 {
+        let (st, c) = h
+            .post(&format!("/v1/sessions/{id}/act"), &act_body(k * 9))
+            .await;
+        assert_eq!(st, 200, "{c}");
+        queue_ms.push(c["queue_ms"].as_f64().unwrap());
+    }
+    assert!(
+        queue_ms.iter().all(|&q| q < 1000.0),
+        "a lone robot waited out the window: {queue_ms:?}"
+    );
 }

@@ -19,6 +19,12 @@ pub struct InProcessArgs {
     /// Seconds to measure (after a warm-up of 3 steps).
     #[arg(long, default_value_t = 10.0)]
     pub seconds: f64,
+    /// Steps per second, like a robot's control rate (0 = back to back). A
+    /// robot leaves the CPU idle between its requests, and a step after an
+    /// idle gap runs slower than one in a tight loop (cold caches, a sleeping
+    /// core), so the low-load reference is paced like the robot.
+    #[arg(long, default_value_t = 0.0)]
+    pub control_hz: f64,
     /// libtorch intra-op threads (0 = libtorch's default).
     #[arg(long, default_value_t = 0)]
     pub torch_threads: i32,
@@ -46,7 +52,12 @@ pub struct InProcess {
     pub steps: usize,
     /// Median step, ms.
     pub median_step_ms: f64,
-    /// Chunks per second (rows × steps ÷ time).
+    /// Median of the step's module times (what the server reports as a
+    /// chunk's compute), ms; the rest of a step is glue between modules.
+    pub median_module_ms: f64,
+    /// Steps per second asked for (0 = back to back).
+    pub control_hz: f64,
+    /// Chunks per second (rows × steps ÷ time; when paced, the idle time counts).
     pub chunks_per_s: f64,
     /// libtorch threads in use.
     pub torch_threads: i32,
@@ -84,7 +95,7 @@ pub fn run(args: &InProcessArgs) -> anyhow::Result<InProcess> {
         .collect::<Result<Vec<_>, _>>()?;
     let mut fired = 0u64;
     // Row k of the run (k counts rows over all steps) fires <VR> by `fires`.
-    let step = |k: &mut u64, fired: &mut u64| -> anyhow::Result<Duration> {
+    let step = |k: &mut u64, fired: &mut u64| -> anyhow::Result<(Duration, Duration)> {
         let modes: Vec<ReasoningMode> = (0..b)
             .map(|_| {
                 let v = fires(*k, args.vr_fraction);
@@ -109,8 +120,12 @@ pub fn run(args: &InProcessArgs) -> anyhow::Result<InProcess> {
         let t = Instant::now();
         // The step returns host values (actions are copied out), so on a
         // GPU the time includes the device's work.
-        model.step(&reqs)?;
-        Ok(t.elapsed())
+        let out = model.step(&reqs)?;
+        let wall = t.elapsed();
+        let modules = out
+            .first()
+            .map_or(Duration::ZERO, |o| o.chunk.timings.total());
+        Ok((wall, modules))
     };
     let (mut k, mut ignored) = (0u64, 0u64);
     for _ in 0..3 {
@@ -118,18 +133,30 @@ pub fn run(args: &InProcessArgs) -> anyhow::Result<InProcess> {
     }
     k = 0;
     let mut times = Vec::new();
+    let mut modules = Vec::new();
     let start = Instant::now();
+    let period = (args.control_hz > 0.0).then(|| Duration::from_secs_f64(1.0 / args.control_hz));
     while start.elapsed().as_secs_f64() < args.seconds || times.len() < 3 {
-        times.push(step(&mut k, &mut fired)?.as_secs_f64());
+        if let Some(p) = period {
+            // The next tick of the control clock, as the robot's loop keeps it.
+            let due = start + p * times.len() as u32;
+            std::thread::sleep(due.saturating_duration_since(Instant::now()));
+        }
+        let (wall, m) = step(&mut k, &mut fired)?;
+        times.push(wall.as_secs_f64());
+        modules.push(m.as_secs_f64());
     }
     let total = start.elapsed().as_secs_f64();
     times.sort_by(f64::total_cmp);
+    modules.sort_by(f64::total_cmp);
     let r = InProcess {
         batch: b,
         vr_fraction: args.vr_fraction,
         vr_fired: fired as f64 / (times.len() * b) as f64,
         steps: times.len(),
         median_step_ms: times[times.len() / 2] * 1e3,
+        median_module_ms: modules[modules.len() / 2] * 1e3,
+        control_hz: args.control_hz,
         chunks_per_s: (times.len() * b) as f64 / total,
         torch_threads: adawam_models::runtime::threads(),
         device: format!("{:?}", args.device),

@@ -67,6 +67,12 @@ pub struct RunArgs {
     /// Reasoning mode mix, MODE@WEIGHT, repeatable (e.g. --mode action_only@3 --mode forced:tr=0,vr=1@1).
     #[arg(long = "mode", value_parser = workload::parse_share, default_value = "adaptive")]
     pub modes: Vec<ModeShare>,
+    /// What the mode mix divides: `session` gives each robot one mode;
+    /// `request` gives each robot a session of every mode and spreads its
+    /// own requests over them by the weights, so the share of chunks per
+    /// mode is exact even where one mode is slower (a closed loop).
+    #[arg(long, value_enum, default_value = "session")]
+    pub mix: workload::MixBy,
     /// Task instruction of every session.
     #[arg(
         long,
@@ -116,6 +122,28 @@ pub struct RunArgs {
 enum Robot {
     Sdk(adawam_client::Session),
     Openpi(openpi::Conn),
+}
+
+/// A simulated robot: one session per mode it uses, and the weighted
+/// schedule that picks the session of its next request.
+struct Member {
+    sessions: Vec<(usize, Robot)>,
+    schedule: workload::Schedule,
+}
+
+impl Member {
+    /// The mode index and session of the next request.
+    fn next(&mut self) -> (usize, &mut Robot) {
+        let k = self.schedule.next();
+        let (mode, robot) = &mut self.sessions[k];
+        (*mode, robot)
+    }
+
+    async fn close(self) {
+        for (_, r) in self.sessions {
+            r.close().await;
+        }
+    }
 }
 
 struct Reply {
@@ -273,18 +301,33 @@ pub async fn run(args: RunArgs) -> anyhow::Result<report::Summary> {
         Target::Http => Some(Client::http(args.url.clone())),
         Target::Openpi => None,
     };
+    let per_request = args.mix == workload::MixBy::Request && args.target != Target::Openpi;
     let assignment = workload::assign_modes(&args.modes, args.sessions);
     let mut robots = Vec::with_capacity(args.sessions);
     for (i, &m) in assignment.iter().enumerate() {
-        robots.push(
-            connect(
-                &args,
-                client.as_ref(),
-                &args.modes[m].mode,
-                args.seed * 1000 + i as u64,
-            )
-            .await?,
-        );
+        let seed = args.seed * 1000 + i as u64;
+        let member = if per_request {
+            let mut sessions = Vec::with_capacity(args.modes.len());
+            for (j, share) in args.modes.iter().enumerate() {
+                sessions.push((j, connect(&args, client.as_ref(), &share.mode, seed).await?));
+            }
+            let weights: Vec<f64> = args.modes.iter().map(|m| m.weight).collect();
+            Member {
+                sessions,
+                // Robot i starts i steps into the schedule, so the fleet's
+                // modes are mixed at every moment, not in lockstep.
+                schedule: workload::Schedule::new(&weights, i),
+            }
+        } else {
+            Member {
+                sessions: vec![(
+                    m,
+                    connect(&args, client.as_ref(), &args.modes[m].mode, seed).await?,
+                )],
+                schedule: workload::Schedule::new(&[1.0], 0),
+            }
+        };
+        robots.push(member);
     }
     if args.image_sizes.is_empty() || args.image_sizes.contains(&0) {
         bail!("--image-size: give one or more positive sizes");
@@ -302,11 +345,13 @@ pub async fn run(args: RunArgs) -> anyhow::Result<report::Summary> {
     };
     let timeout = Duration::from_millis(args.timeout_ms);
     // Warm-up, unmeasured.
-    for (i, r) in robots.iter_mut().enumerate() {
-        for t in 0..args.warmup {
-            r.step(&obs_of(i, t as u64)?, timeout)
-                .await
-                .map_err(|e| anyhow::anyhow!("warm-up request failed: {e}"))?;
+    for (i, member) in robots.iter_mut().enumerate() {
+        for (_, r) in member.sessions.iter_mut() {
+            for t in 0..args.warmup {
+                r.step(&obs_of(i, t as u64)?, timeout)
+                    .await
+                    .map_err(|e| anyhow::anyhow!("warm-up request failed: {e}"))?;
+            }
         }
     }
     let before = match &args.metrics_url {
@@ -356,9 +401,8 @@ pub async fn run(args: RunArgs) -> anyhow::Result<report::Summary> {
         Pattern::Closed => {
             let period = (args.control_hz > 0.0)
                 .then(|| Duration::from_secs_f64(args.execute_actions as f64 / args.control_hz));
-            let tasks = robots.into_iter().enumerate().map(|(i, mut robot)| {
+            let tasks = robots.into_iter().enumerate().map(|(i, mut member)| {
                 let shared = Arc::clone(&shared);
-                let mode = assignment[i];
                 let args = args.clone();
                 let size = size_of(i);
                 tokio::spawn(async move {
@@ -372,6 +416,7 @@ pub async fn run(args: RunArgs) -> anyhow::Result<report::Summary> {
                             i as u64,
                             t,
                         )?;
+                        let (mode, robot) = member.next();
                         let at = Instant::now();
                         let r = robot.step(&obs, timeout).await;
                         shared.record(record_of(at, shared.start, mode, r));
@@ -380,7 +425,7 @@ pub async fn run(args: RunArgs) -> anyhow::Result<report::Summary> {
                             tokio::time::sleep(p).await;
                         }
                     }
-                    anyhow::Ok(robot)
+                    anyhow::Ok(member)
                 })
             });
             let mut back = Vec::new();
@@ -395,7 +440,7 @@ pub async fn run(args: RunArgs) -> anyhow::Result<report::Summary> {
             }
             let exp = Exp::new(args.rate).context("--rate")?;
             let mut rng = rand::rngs::StdRng::seed_from_u64(args.seed);
-            let pool: Vec<Arc<tokio::sync::Mutex<(Robot, u64)>>> = robots
+            let pool: Vec<Arc<tokio::sync::Mutex<(Member, u64)>>> = robots
                 .into_iter()
                 .map(|r| Arc::new(tokio::sync::Mutex::new((r, warm))))
                 .collect();
@@ -425,11 +470,11 @@ pub async fn run(args: RunArgs) -> anyhow::Result<report::Summary> {
                     continue;
                 };
                 let shared2 = Arc::clone(&shared);
-                let mode = assignment[j];
                 let obs = obs_of(j, guard.1)?;
                 inflight.push(tokio::spawn(async move {
+                    let (mode, robot) = guard.0.next();
                     let at = Instant::now();
-                    let r = guard.0.step(&obs, timeout).await;
+                    let r = robot.step(&obs, timeout).await;
                     guard.1 += 1;
                     shared2.record(record_of(at, shared2.start, mode, r));
                 }));
@@ -468,10 +513,12 @@ pub async fn run(args: RunArgs) -> anyhow::Result<report::Summary> {
         .iter()
         .enumerate()
         .map(|(j, m)| {
-            (
-                m.mode.clone(),
-                assignment.iter().filter(|&&a| a == j).count(),
-            )
+            let sessions = if per_request {
+                args.sessions
+            } else {
+                assignment.iter().filter(|&&a| a == j).count()
+            };
+            (m.mode.clone(), sessions)
         })
         .collect();
     let summary = report::summarize(

@@ -57,6 +57,54 @@ pub fn assign_modes(shares: &[ModeShare], n: usize) -> Vec<usize> {
         .collect()
 }
 
+/// What a `--mode` mix divides.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum MixBy {
+    /// Each robot (session) has one mode; the weights divide the robots.
+    Session,
+    /// Each robot has a session of every mode; the weights divide its requests.
+    Request,
+}
+
+/// Smooth weighted round robin: which of the weighted entries the next
+/// request goes to. Over any `n` picks each entry's count is within one of
+/// `n × weight / total`, and the picks are spread out, not in runs.
+#[derive(Debug, Clone)]
+pub struct Schedule {
+    weights: Vec<f64>,
+    current: Vec<f64>,
+}
+
+impl Schedule {
+    /// A schedule over `weights` (positive), advanced by `skip` picks.
+    pub fn new(weights: &[f64], skip: usize) -> Self {
+        let mut s = Schedule {
+            weights: weights.to_vec(),
+            current: vec![0.0; weights.len()],
+        };
+        for _ in 0..skip {
+            s.next();
+        }
+        s
+    }
+
+    /// The index of the next pick.
+    pub fn next(&mut self) -> usize {
+        let total: f64 = self.weights.iter().sum();
+        for (c, w) in self.current.iter_mut().zip(&self.weights) {
+            *c += w;
+        }
+        let mut best = 0;
+        for (j, c) in self.current.iter().enumerate() {
+            if *c > self.current[best] {
+                best = j;
+            }
+        }
+        self.current[best] -= total;
+        best
+    }
+}
+
 /// How images travel.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Encoding {
@@ -120,6 +168,23 @@ pub fn observation(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_request_schedule_follows_the_weights_and_spreads_the_picks() {
+        let mut s = Schedule::new(&[36.0, 4.0], 0);
+        let picks: Vec<usize> = (0..400).map(|_| s.next()).collect();
+        assert_eq!(picks.iter().filter(|&&j| j == 1).count(), 40);
+        // Spread: never two light picks in a row, and every window of 10 has one.
+        assert!(picks.windows(2).all(|w| w != [1, 1]));
+        assert!(picks.windows(10).all(|w| w.contains(&1)), "{picks:?}");
+        let mut q = Schedule::new(&[3.0, 1.0], 0);
+        let first: Vec<usize> = (0..8).map(|_| q.next()).collect();
+        assert_eq!(first.iter().filter(|&&j| j == 1).count(), 2);
+        // A skipped schedule is the same sequence, later.
+        let mut r = Schedule::new(&[3.0, 1.0], 3);
+        let later: Vec<usize> = (0..5).map(|_| r.next()).collect();
+        assert_eq!(later, first[3..8]);
+    }
 
     #[test]
     fn shares_parse_and_assign_in_proportion() {

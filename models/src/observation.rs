@@ -5,7 +5,7 @@
 //! input is a typed [`ObservationError`] for its own request and never
 //! disturbs the other samples of a step.
 
-use tch::{Kind, Tensor};
+use tch::Tensor;
 
 use crate::config::ModelConfig;
 use crate::error::ObservationError;
@@ -114,8 +114,12 @@ pub fn prepare(
             });
         }
     }
-    let mut planes = Vec::with_capacity(spec.cameras.len());
-    for cam in &spec.cameras {
+    // One host buffer `[cameras, 3, H, W]` in [-1, 1], built in one pass and
+    // handed to libtorch once: a dozen small tensor ops per camera cost more
+    // than the conversion itself (about 0.5 ms per request on the tiny model).
+    let plane = spec.image_height * spec.image_width;
+    let mut pixels = vec![0f32; spec.cameras.len() * 3 * plane];
+    for (k, cam) in spec.cameras.iter().enumerate() {
         let img = obs
             .images
             .iter()
@@ -149,11 +153,12 @@ pub fn prepare(
                 expected_width: spec.image_width,
             });
         }
-        let t = Tensor::from_slice(&img.data)
-            .view([img.height as i64, img.width as i64, 3])
-            .permute([2, 0, 1])
-            .to_kind(Kind::Float);
-        planes.push(t / 127.5 - 1.0);
+        let planes = &mut pixels[k * 3 * plane..(k + 1) * 3 * plane];
+        for (i, rgb) in img.data.chunks_exact(3).enumerate() {
+            for (c, &v) in rgb.iter().enumerate() {
+                planes[c * plane + i] = v as f32 / 127.5 - 1.0;
+            }
+        }
     }
     if obs.state.len() != spec.state_dim {
         return Err(ObservationError::StateLength {
@@ -172,7 +177,12 @@ pub fn prepare(
         .map(|(x, (m, s))| (x - m) / s)
         .collect();
     Ok(PreparedObservation {
-        images: Tensor::stack(&planes, 0),
+        images: Tensor::from_slice(&pixels).view([
+            spec.cameras.len() as i64,
+            3,
+            spec.image_height as i64,
+            spec.image_width as i64,
+        ]),
         state: Tensor::from_slice(&state),
     })
 }
@@ -187,6 +197,32 @@ mod tests {
             images: vec![("wrist".into(), img.clone()), ("front".into(), img)],
             state: vec![0.5; cfg.observation.state_dim],
         }
+    }
+
+    #[test]
+    fn pixels_are_scaled_in_channel_planes_exactly_as_libtorch_would() {
+        let cfg = crate::presets::tiny();
+        let mut obs = good(&cfg);
+        obs.images[0].1 =
+            ImageU8::from_fn(64, 64, |r, c| [(r * 4) as u8, 255 - c as u8, (r ^ c) as u8]);
+        let p = prepare(&cfg, &obs).unwrap();
+        // The reference: the same scaling written as libtorch ops, camera by
+        // camera in the config's order (front, then wrist).
+        let planes: Vec<Tensor> = cfg
+            .observation
+            .cameras
+            .iter()
+            .map(|cam| {
+                let img = &obs.images.iter().find(|(n, _)| n == cam).unwrap().1;
+                Tensor::from_slice(&img.data)
+                    .view([64, 64, 3])
+                    .permute([2, 0, 1])
+                    .to_kind(tch::Kind::Float)
+                    / 127.5
+                    - 1.0
+            })
+            .collect();
+        assert!(p.images.equal(&Tensor::stack(&planes, 0)));
     }
 
     #[test]

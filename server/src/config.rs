@@ -86,9 +86,20 @@ pub struct ServeArgs {
     /// Longest wait for more requests after the first of a batch, in microseconds.
     #[arg(long, env = "ADAWAM_MAX_WAIT_US", default_value_t = 500)]
     pub max_wait_us: u64,
+    /// After finishing work, how long the executor polls the queue before it
+    /// sleeps, in microseconds (0 = sleep at once). A closed-loop robot's
+    /// next request arrives a round trip after its reply; a core that went to
+    /// sleep meanwhile runs the next step markedly slower (docs/performance.md).
+    #[arg(long, env = "ADAWAM_IDLE_SPIN_US", default_value_t = 2_000)]
+    pub idle_spin_us: u64,
     /// Longest a <VR> row waits for its VideoDiT batch under load, in microseconds.
     #[arg(long, env = "ADAWAM_VIDEO_MAX_WAIT_US", default_value_t = 20_000)]
     pub video_max_wait_us: u64,
+    /// How much time a VideoDiT pass may give to action-only batches that
+    /// arrive during it, as a multiple of its own compute time (0 = none:
+    /// no preemption). A dream then takes at most about 1 + this times its compute.
+    #[arg(long, env = "ADAWAM_VIDEO_YIELD_SHARE", default_value_t = 4.0)]
+    pub video_yield_share: f64,
     /// Requests that may wait in the scheduler queue; past it: 429 / RESOURCE_EXHAUSTED.
     #[arg(long, env = "ADAWAM_QUEUE_CAPACITY", default_value_t = 256)]
     pub queue_capacity: usize,

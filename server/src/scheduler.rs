@@ -6,7 +6,9 @@
 //! The executor loops over two kinds of work:
 //!
 //! 1. **Stage 1 + action** (the fast path). It takes up to `max_batch` steps
-//!    from the queue, waiting at most `max_wait` after the first one, and runs
+//!    from the queue, waiting at most `max_wait` after the first one (unless
+//!    the previous batch had a single row: a lone robot is not made to wait
+//!    for company that is not coming), and runs
 //!    [`AdaWam::perceive`] on them together (visual encoder, router, text
 //!    reasoner for the `<TR>` rows). The rows whose `<VR>` did not fire go
 //!    straight to [`AdaWam::act`] and are answered; they never wait for a
@@ -23,8 +25,14 @@
 //!    meanwhile go through the fast path (1.), one batch per step, so an
 //!    action-only request waits about one flow step for another robot's
 //!    dream, not the whole pass. The pass yields only while the time given
-//!    to such batches is below its own compute time, so a dream finishes in
-//!    at most about twice its compute time however many requests arrive.
+//!    to such batches is below `video_yield_share` times its own compute
+//!    time, so a dream finishes in at most about `1 + video_yield_share`
+//!    times its compute time however many requests arrive.
+//! 4. **Idle spin.** When the queue runs dry the executor polls it for
+//!    `idle_spin` (yielding the core to any other runnable thread) before it
+//!    sleeps. A closed-loop robot's next request comes one round trip after
+//!    its reply, and a step that starts on a core that has just slept runs
+//!    about 40% slower on the project's VM (docs/performance.md, Tuning).
 //!
 //! Admission is `try_send` on the bounded queue: past `queue_capacity` a
 //! request gets [`ServeError::QueueFull`] at once. A request whose deadline
@@ -40,7 +48,7 @@ use adawam_models::{
     AdaWam, EpisodeState, Foresight, Perception, PreparedObservation, ReasoningMode, StepOutput,
     StepRequest,
 };
-use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, TrySendError};
+use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, TryRecvError, TrySendError};
 use tokio::sync::oneshot;
 
 use crate::error::ServeError;
@@ -53,10 +61,16 @@ pub struct SchedulerConfig {
     pub max_batch: usize,
     /// Longest wait for more requests after the first one of a batch.
     pub max_wait: Duration,
+    /// How long the executor polls an empty queue before it sleeps.
+    pub idle_spin: Duration,
     /// Requests that may wait in the queue.
     pub queue_capacity: usize,
     /// Longest a `<VR>` row waits for its VideoDiT batch while new requests keep arriving.
     pub video_max_wait: Duration,
+    /// How much fast-path time a VideoDiT pass may give away, as a multiple
+    /// of its own compute time: a dream takes at most about `1 + share`
+    /// times its compute, and action-only rows wait for it only past that.
+    pub video_yield_share: f64,
 }
 
 /// A finished step.
@@ -265,6 +279,10 @@ struct ExecutorLoop {
     depth: Arc<AtomicUsize>,
     visual: Vec<VisualRow>,
     visual_since: Option<Instant>,
+    /// Rows of the last fast-path batch: more than one means sessions are
+    /// arriving together, so the next batch waits `max_wait` for company.
+    /// It starts at `max_batch`: company is assumed until a batch of one.
+    last_batch: usize,
     closing: bool,
 }
 
@@ -291,6 +309,7 @@ impl ExecutorLoop {
             depth,
             visual: Vec::new(),
             visual_since: None,
+            last_batch: cfg.max_batch,
             closing: false,
         }
     }
@@ -304,9 +323,9 @@ impl ExecutorLoop {
         loop {
             // Block for work only when no visual rows wait.
             let first = if self.visual.is_empty() {
-                match self.rx.recv() {
-                    Ok(j) => Some(j),
-                    Err(_) => break, // every handle dropped and the queue drained
+                match self.recv_idle() {
+                    Some(j) => Some(j),
+                    None => break, // every handle dropped and the queue drained
                 }
             } else {
                 self.rx.try_recv().ok()
@@ -329,30 +348,68 @@ impl ExecutorLoop {
         }
     }
 
-    /// The first job plus whatever arrives within `max_wait`, up to `max_batch` steps.
+    /// The next job, polling the queue for `idle_spin` before sleeping on
+    /// it; `None` once every handle is dropped and the queue is drained.
+    fn recv_idle(&self) -> Option<Job> {
+        let spin_until = Instant::now() + self.cfg.idle_spin;
+        loop {
+            match self.rx.try_recv() {
+                Ok(j) => return Some(j),
+                Err(TryRecvError::Disconnected) => return None,
+                Err(TryRecvError::Empty) if Instant::now() < spin_until => std::thread::yield_now(),
+                Err(TryRecvError::Empty) => return self.rx.recv().ok(),
+            }
+        }
+    }
+
+    /// A job that arrives by `until`, polling (not sleeping) for the part of
+    /// the wait that lies within `idle_spin`.
+    fn recv_by(&self, until: Instant) -> Option<Job> {
+        let spin_until = Instant::now() + self.cfg.idle_spin;
+        loop {
+            match self.rx.try_recv() {
+                Ok(j) => return Some(j),
+                Err(TryRecvError::Disconnected) => return None,
+                Err(TryRecvError::Empty) => {}
+            }
+            let now = Instant::now();
+            if now >= until {
+                return None;
+            }
+            if now < spin_until {
+                std::thread::yield_now();
+                continue;
+            }
+            return match self.rx.recv_timeout(until - now) {
+                Ok(j) => Some(j),
+                Err(RecvTimeoutError::Timeout) | Err(RecvTimeoutError::Disconnected) => None,
+            };
+        }
+    }
+
+    /// The first job plus whatever is queued, up to `max_batch` steps; unless
+    /// the last batch was a single row, also whatever arrives within `max_wait`.
     fn gather(&mut self, first: Job) -> Vec<StepJob> {
         let mut steps = Vec::with_capacity(self.cfg.max_batch);
         self.accept(first, &mut steps);
-        let until = Instant::now() + self.cfg.max_wait;
+        // Only a step waits for company; a session being created does not.
+        let wait = if self.last_batch > 1 && !steps.is_empty() {
+            self.cfg.max_wait
+        } else {
+            Duration::ZERO
+        };
+        let until = Instant::now() + wait;
         while steps.len() < self.cfg.max_batch {
-            let now = Instant::now();
-            if now >= until {
-                match self.rx.try_recv() {
-                    Ok(j) => {
-                        self.dequeued();
-                        self.accept(j, &mut steps);
-                        continue;
-                    }
-                    Err(_) => break,
-                }
-            }
-            match self.rx.recv_timeout(until - now) {
-                Ok(j) => {
+            match self.recv_by(until) {
+                Some(j) => {
                     self.dequeued();
                     self.accept(j, &mut steps);
                 }
-                Err(RecvTimeoutError::Timeout) | Err(RecvTimeoutError::Disconnected) => break,
+                None => break,
             }
+        }
+        if !steps.is_empty() {
+            self.last_batch = steps.len();
         }
         steps
     }
@@ -494,11 +551,11 @@ impl ExecutorLoop {
     /// steps, if requests arrived meanwhile, one batch of them goes through
     /// the fast path, so action-only rows are answered without waiting for
     /// the whole pass (their `<VR>` rows join the visual queue for a later
-    /// pass). Fair share: the pass yields only while the time spent on such
-    /// batches is below the time the pass itself has computed, so under a
-    /// steady stream of action-only requests a dream takes at most about
-    /// twice its compute time and never starves. The foresight equals one
-    /// uninterrupted pass.
+    /// pass). Bounded share: the pass yields only while the time spent on
+    /// such batches is below `video_yield_share` times the time the pass
+    /// itself has computed, so under a steady stream of action-only requests
+    /// a dream takes at most about `1 + video_yield_share` times its compute
+    /// time and never starves. The foresight equals one uninterrupted pass.
     fn imagine_preemptibly(
         &mut self,
         rows: &[Perception],
@@ -511,7 +568,10 @@ impl ExecutorLoop {
             self.model.imagine_advance(&mut pass, 1)?;
             dreaming += t.elapsed();
             // After a shutdown job, the queue is left for the drain.
-            if pass.done() || self.closing || yielded >= dreaming {
+            if pass.done()
+                || self.closing
+                || yielded >= dreaming.mul_f64(self.cfg.video_yield_share)
+            {
                 continue;
             }
             if let Ok(job) = self.rx.try_recv() {

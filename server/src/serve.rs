@@ -175,8 +175,10 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
         SchedulerConfig {
             max_batch: args.max_batch.max(1),
             max_wait: Duration::from_micros(args.max_wait_us),
+            idle_spin: Duration::from_micros(args.idle_spin_us),
             queue_capacity: args.queue_capacity.max(1),
             video_max_wait: Duration::from_micros(args.video_max_wait_us),
+            video_yield_share: args.video_yield_share.max(0.0),
         },
     )
     .context("starting the executor thread")?;
