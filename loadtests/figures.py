@@ -28,7 +28,7 @@ def main():
         return mean
 
     sat = {n: run(f"sat_grpc_{n}") for n in (1, 16, 32)}
-    ip = {b: inproc(f"inproc_b{b}") for b in (1, 16, 32)}
+    ip = {b: inproc(f"inproc_b{b}") for b in (1, 8, 16, 32) if (d / f"inproc_b{b}.json").exists()}
     lines = []
     add = lines.append
 

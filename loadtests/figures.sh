@@ -49,7 +49,7 @@ load() { # label, then run flags
 # over the ~10 minutes shows in both sides of a ratio alike.
 inprocess_refs() { # suffix
   echo "== in-process references (threads=$THREADS)$1" >&2
-  for b in 1 16 32; do
+  for b in 1 8 16 32; do
     "$LOAD" in-process --batch "$b" --seconds "$DURATION" --torch-threads "$THREADS" --out "$OUT/inproc_b$b$1.json" >&2
   done
   # The added-latency reference: one step at the low-load robot's 10 Hz.
