@@ -1093,9 +1093,11 @@ async fn grpcurl_works_through_reflection_without_a_proto_file() {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn action_only_rows_are_answered_before_the_video_dit_pass() {
-    // A long batching window puts both requests in one stage-1 batch; the
-    // action-only row must then be answered before the <VR> row's VideoDiT pass
-    // ends. This checks an order, not a duration.
+    // Two requests at once. Whether they share a stage-1 batch (the long
+    // batching window applies once a batch has had company) or not (the
+    // action-only one then arrives during the VideoDiT pass, or is queued
+    // before it), the action-only chunk must come back before the <VR> row's
+    // pass ends. This checks an order, not a duration.
     let s = Server::start(&["--max-wait-us", "200000"]);
     let h = std::sync::Arc::new(Http::new(&s));
     for round in 0..3 {
@@ -1164,10 +1166,9 @@ async fn a_video_yield_share_of_zero_turns_the_preemption_off() {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn a_lone_robot_does_not_wait_out_the_batching_window() {
-    // A 2 s batching window. It applies only while batches have company (the
-    // server's warm-up, one step at a time, ends that), so a robot that is
-    // alone gets its batch at once instead of waiting 2 s for every chunk.
-    // The margin is a second, not a measured speed.
+    // A 2 s batching window. It applies only after a batch that had company,
+    // so a robot that is alone gets its batch at once instead of waiting 2 s
+    // for every chunk. The margin is a second, not a measured speed.
     let s = Server::start(&["--max-wait-us", "2000000"]);
     let h = Http::new(&s);
     let id = h.create(TASK, "action_only", 3).await;

@@ -306,26 +306,25 @@ pub async fn run(args: RunArgs) -> anyhow::Result<report::Summary> {
     let mut robots = Vec::with_capacity(args.sessions);
     for (i, &m) in assignment.iter().enumerate() {
         let seed = args.seed * 1000 + i as u64;
-        let member = if per_request {
-            let mut sessions = Vec::with_capacity(args.modes.len());
-            for (j, share) in args.modes.iter().enumerate() {
-                sessions.push((j, connect(&args, client.as_ref(), &share.mode, seed).await?));
-            }
-            let weights: Vec<f64> = args.modes.iter().map(|m| m.weight).collect();
-            Member {
-                sessions,
-                // Robot i starts i steps into the schedule, so the fleet's
-                // modes are mixed at every moment, not in lockstep.
-                schedule: workload::Schedule::new(&weights, i),
-            }
+        // Per request: a session of every mode; per session: the assigned one.
+        let modes: Vec<usize> = if per_request {
+            (0..args.modes.len()).collect()
         } else {
-            Member {
-                sessions: vec![(
-                    m,
-                    connect(&args, client.as_ref(), &args.modes[m].mode, seed).await?,
-                )],
-                schedule: workload::Schedule::new(&[1.0], 0),
-            }
+            vec![m]
+        };
+        let mut sessions = Vec::with_capacity(modes.len());
+        for &j in &modes {
+            sessions.push((
+                j,
+                connect(&args, client.as_ref(), &args.modes[j].mode, seed).await?,
+            ));
+        }
+        let weights: Vec<f64> = modes.iter().map(|&j| args.modes[j].weight).collect();
+        let member = Member {
+            sessions,
+            // Robot i starts i steps into the schedule, so the fleet's modes
+            // are mixed at every moment, not in lockstep.
+            schedule: workload::Schedule::new(&weights, i),
         };
         robots.push(member);
     }

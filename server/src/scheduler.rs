@@ -6,9 +6,9 @@
 //! The executor loops over two kinds of work:
 //!
 //! 1. **Stage 1 + action** (the fast path). It takes up to `max_batch` steps
-//!    from the queue, waiting at most `max_wait` after the first one (unless
-//!    the previous batch had a single row: a lone robot is not made to wait
-//!    for company that is not coming), and runs
+//!    from the queue, waiting at most `max_wait` after the first one (only when
+//!    the previous batch had more than one row: a lone robot is not made to
+//!    wait for company that is not coming), and runs
 //!    [`AdaWam::perceive`] on them together (visual encoder, router, text
 //!    reasoner for the `<TR>` rows). The rows whose `<VR>` did not fire go
 //!    straight to [`AdaWam::act`] and are answered; they never wait for a
@@ -48,7 +48,7 @@ use adawam_models::{
     AdaWam, EpisodeState, Foresight, Perception, PreparedObservation, ReasoningMode, StepOutput,
     StepRequest,
 };
-use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, TryRecvError, TrySendError};
+use crossbeam_channel::{Receiver, Sender, TryRecvError, TrySendError};
 use tokio::sync::oneshot;
 
 use crate::error::ServeError;
@@ -279,9 +279,9 @@ struct ExecutorLoop {
     depth: Arc<AtomicUsize>,
     visual: Vec<VisualRow>,
     visual_since: Option<Instant>,
-    /// Rows of the last fast-path batch: more than one means sessions are
-    /// arriving together, so the next batch waits `max_wait` for company.
-    /// It starts at `max_batch`: company is assumed until a batch of one.
+    /// Rows of the last fast-path batch (0 before the first): more than one
+    /// means sessions are arriving together, so the next batch waits
+    /// `max_wait` for company.
     last_batch: usize,
     closing: bool,
 }
@@ -309,7 +309,7 @@ impl ExecutorLoop {
             depth,
             visual: Vec::new(),
             visual_since: None,
-            last_batch: cfg.max_batch,
+            last_batch: 0,
             closing: false,
         }
     }
@@ -323,7 +323,7 @@ impl ExecutorLoop {
         loop {
             // Block for work only when no visual rows wait.
             let first = if self.visual.is_empty() {
-                match self.recv_idle() {
+                match self.recv_by(None) {
                     Some(j) => Some(j),
                     None => break, // every handle dropped and the queue drained
                 }
@@ -348,23 +348,11 @@ impl ExecutorLoop {
         }
     }
 
-    /// The next job, polling the queue for `idle_spin` before sleeping on
-    /// it; `None` once every handle is dropped and the queue is drained.
-    fn recv_idle(&self) -> Option<Job> {
-        let spin_until = Instant::now() + self.cfg.idle_spin;
-        loop {
-            match self.rx.try_recv() {
-                Ok(j) => return Some(j),
-                Err(TryRecvError::Disconnected) => return None,
-                Err(TryRecvError::Empty) if Instant::now() < spin_until => std::thread::yield_now(),
-                Err(TryRecvError::Empty) => return self.rx.recv().ok(),
-            }
-        }
-    }
-
-    /// A job that arrives by `until`, polling (not sleeping) for the part of
-    /// the wait that lies within `idle_spin`.
-    fn recv_by(&self, until: Instant) -> Option<Job> {
+    /// The next job that arrives by `until` (`None`: however long it takes),
+    /// polling the queue (yielding the core) for the first `idle_spin` of the
+    /// wait and sleeping on it after that. `None` when `until` passes, or
+    /// once every handle is dropped and the queue is drained.
+    fn recv_by(&self, until: Option<Instant>) -> Option<Job> {
         let spin_until = Instant::now() + self.cfg.idle_spin;
         loop {
             match self.rx.try_recv() {
@@ -373,22 +361,23 @@ impl ExecutorLoop {
                 Err(TryRecvError::Empty) => {}
             }
             let now = Instant::now();
-            if now >= until {
+            if until.is_some_and(|u| now >= u) {
                 return None;
             }
             if now < spin_until {
                 std::thread::yield_now();
                 continue;
             }
-            return match self.rx.recv_timeout(until - now) {
-                Ok(j) => Some(j),
-                Err(RecvTimeoutError::Timeout) | Err(RecvTimeoutError::Disconnected) => None,
+            return match until {
+                None => self.rx.recv().ok(),
+                Some(u) => self.rx.recv_timeout(u - now).ok(),
             };
         }
     }
 
-    /// The first job plus whatever is queued, up to `max_batch` steps; unless
-    /// the last batch was a single row, also whatever arrives within `max_wait`.
+    /// The first job plus whatever is queued, up to `max_batch` steps; when
+    /// the last batch had more than one row, also whatever arrives within
+    /// `max_wait`.
     fn gather(&mut self, first: Job) -> Vec<StepJob> {
         let mut steps = Vec::with_capacity(self.cfg.max_batch);
         self.accept(first, &mut steps);
@@ -400,7 +389,7 @@ impl ExecutorLoop {
         };
         let until = Instant::now() + wait;
         while steps.len() < self.cfg.max_batch {
-            match self.recv_by(until) {
+            match self.recv_by(Some(until)) {
                 Some(j) => {
                     self.dequeued();
                     self.accept(j, &mut steps);
