@@ -97,6 +97,12 @@ pub struct EpisodeResult {
     pub visual_fired: usize,
     /// The subtasks the server reported, in order of change.
     pub subtask_trace: Vec<String>,
+    /// The gripper's closest horizontal approach to the first subtask's
+    /// target (the first object to pick) while that subtask was pending, in
+    /// table units: a graded signal of how well the policy localizes. A
+    /// grasp needs 0.03.
+    #[serde(default)]
+    pub first_target_closest: f64,
 }
 
 fn split_name(s: Split) -> &'static str {
@@ -106,7 +112,8 @@ fn split_name(s: Split) -> &'static str {
     }
 }
 
-fn observation(world: &World, size: usize) -> Observation {
+/// The observation of `world`: both cameras at `size` x `size`, raw RGB, and the state.
+pub fn observation(world: &World, size: usize) -> Observation {
     let o = world.observe(size);
     let raw = |data: Vec<u8>| Image::Raw {
         height: size,
@@ -157,7 +164,16 @@ pub async fn run_episode(
         text_fired: 0,
         visual_fired: 0,
         subtask_trace: Vec::new(),
+        first_target_closest: f64::INFINITY,
     };
+    let closest = |w: &World, r: &mut EpisodeResult| {
+        if w.done == 0 {
+            if let Some(d) = w.target_distance() {
+                r.first_target_closest = r.first_target_closest.min(f64::from(d));
+            }
+        }
+    };
+    closest(&world, &mut r);
     while !world.finished() {
         let obs = observation(&world, plan.image_size);
         let t0 = Instant::now();
@@ -175,6 +191,7 @@ pub async fn run_episode(
         }
         for j in 0..plan.stride.min(chunk.horizon) {
             world.step(chunk.action(j));
+            closest(&world, &mut r);
             if world.finished() {
                 break;
             }
@@ -236,6 +253,9 @@ pub struct Summary {
     pub success_ci95: (f64, f64),
     /// Mean fraction of subtasks done.
     pub subtask_progress: f64,
+    /// Median over episodes of the closest approach to the first target
+    /// ([`EpisodeResult::first_target_closest`]).
+    pub first_target_closest_median: f64,
     /// Mean round-trip time per chunk, ms.
     pub step_latency_ms: f64,
     /// Mean server compute time per chunk, ms.
@@ -293,6 +313,9 @@ pub fn summarize(results: &[EpisodeResult], variants: &[String]) -> Vec<Summary>
                 success_rate: k as f64 / n as f64,
                 success_ci95: wilson(k, n),
                 subtask_progress: mean(&|r| r.subtasks_done as f64 / r.subtasks.max(1) as f64),
+                first_target_closest_median: median(
+                    rs.iter().map(|r| r.first_target_closest).collect(),
+                ),
                 step_latency_ms: per_chunk(&|r| r.latency_ms.iter().sum()),
                 step_compute_ms: per_chunk(&|r| r.compute_ms.iter().sum()),
                 episode_env_steps: mean(&|r| r.env_steps as f64),
@@ -306,14 +329,28 @@ pub fn summarize(results: &[EpisodeResult], variants: &[String]) -> Vec<Summary>
     out
 }
 
+/// The median of `v` (the mean of the middle two for an even count).
+fn median(mut v: Vec<f64>) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        (v[n / 2 - 1] + v[n / 2]) / 2.0
+    }
+}
+
 /// The results as a Markdown table.
 pub fn markdown(summaries: &[Summary]) -> String {
     let mut s = String::from(
-        "| variant | split | success | 95% CI | subtasks done | ms/step (round trip) | ms/step (server compute) | env steps/episode | chunks/episode | inference s/episode | `<TR>` rate | `<VR>` rate |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "| variant | split | success | 95% CI | subtasks done | closest to 1st target (median) | ms/step (round trip) | ms/step (server compute) | env steps/episode | chunks/episode | inference s/episode | `<TR>` rate | `<VR>` rate |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for m in summaries {
         s.push_str(&format!(
-            "| {} | {} | {}/{} ({:.0}%) | {:.0}–{:.0}% | {:.0}% | {:.1} | {:.1} | {:.1} | {:.1} | {:.2} | {:.2} | {:.2} |\n",
+            "| {} | {} | {}/{} ({:.0}%) | {:.0}–{:.0}% | {:.0}% | {:.3} | {:.1} | {:.1} | {:.1} | {:.1} | {:.2} | {:.2} | {:.2} |\n",
             variant_name(&m.variant),
             m.split,
             m.successes,
@@ -322,6 +359,7 @@ pub fn markdown(summaries: &[Summary]) -> String {
             100.0 * m.success_ci95.0,
             100.0 * m.success_ci95.1,
             100.0 * m.subtask_progress,
+            m.first_target_closest_median,
             m.step_latency_ms,
             m.step_compute_ms,
             m.episode_env_steps,
@@ -476,6 +514,7 @@ mod tests {
             text_fired: tr,
             visual_fired: vr,
             subtask_trace: vec![],
+            first_target_closest: if success { 0.01 } else { 0.2 },
         }
     }
 
@@ -502,6 +541,7 @@ mod tests {
         assert!((seen.visual_fire_rate - 4.0 / 6.0).abs() < 1e-9);
         assert!((seen.episode_inference_s - (0.03 + 0.12) / 2.0).abs() < 1e-9);
         assert!((seen.subtask_progress - 0.5).abs() < 1e-9);
+        assert!((seen.first_target_closest_median - 0.105).abs() < 1e-9);
         let md = markdown(&s);
         assert!(
             md.contains("| AdaWAM (adaptive) | seen | 1/2 (50%) |"),

@@ -4,7 +4,8 @@
 //!
 //! **Design choice: cross-attention to a prefilled context**, rather than
 //! Fast-WAM's attention shared with the video expert's layers. The context
-//! `[z_t tokens ‖ state token ‖ subtask tokens ‖ foresight tokens?]` is
+//! `[z_t tokens ‖ keypoint tokens? ‖ state token ‖ subtask tokens ‖
+//! foresight tokens?]` is
 //! encoded once per chunk by a small transformer ([`ActionDit::prefill`]),
 //! and each DiT block's cross-attention keys/values over it are computed
 //! then too, so the flow steps only run the H action tokens. This keeps the
@@ -35,6 +36,10 @@ pub struct ActionDit {
     ctx_state: nn::Linear,
     ctx_text: nn::Linear,
     ctx_foresight: nn::Linear,
+    keypoints: Option<KeypointReadout>,
+    /// The state-and-keypoints MLP whose output joins the flow time in
+    /// every block's adaLN conditioning (`action_dit.global_condition`).
+    global: Option<(nn::Linear, nn::Linear)>,
     latent_pos: Tensor,
     foresight_pos: Tensor,
     types: Tensor,
@@ -54,6 +59,7 @@ pub struct ActionDit {
 pub struct ActionContext {
     kv: Vec<KeyValue>,
     mask: Tensor,
+    global: Option<Tensor>,
 }
 
 /// Inputs of the prefill, batch-first.
@@ -61,6 +67,10 @@ pub struct ActionContext {
 pub struct ActionConditioning<'a> {
     /// Current latent z_t `[B, N, C]`.
     pub latents: &'a Tensor,
+    /// The visual encoder's feature maps of the current frame
+    /// `[B, cameras, channels, h, w]` (`Encoded::features`), which a model
+    /// with keypoints reads them from (ignored by one without).
+    pub features: Option<&'a Tensor>,
     /// Normalized proprio state `[B, S]`.
     pub state: &'a Tensor,
     /// Subtask embedding c̃_t.
@@ -79,6 +89,16 @@ impl ActionDit {
         let k = cfg.video_dit.future_frames as i64;
         let lc = nn::LinearConfig::default();
         ActionDit {
+            keypoints: (cfg.keypoints_per_frame() > 0)
+                .then(|| KeypointReadout::new(&vs / "keypoints", cfg)),
+            global: a.global_condition.then(|| {
+                let inputs = cfg.observation.state_dim as i64
+                    + cfg.keypoints_per_frame() as i64 * KEYPOINT_FEATURES;
+                (
+                    nn::linear(&vs / "global" / "fc1", inputs, d, lc),
+                    nn::linear(&vs / "global" / "fc2", d, d, lc),
+                )
+            }),
             ctx_latent: nn::linear(&vs / "ctx_latent", c, d, lc),
             ctx_state: nn::linear(&vs / "ctx_state", cfg.observation.state_dim as i64, d, lc),
             ctx_text: nn::linear(&vs / "ctx_text", cfg.text_encoder.dim as i64, d, lc),
@@ -120,8 +140,20 @@ impl ActionDit {
             self.ctx_text.forward(&cond.subtask.tokens) + ty(TYPE_TEXT),
         ];
         let n = cond.latents.size()[1];
+        let mut fixed = n + 1;
+        let mut global_in = vec![cond.state.shallow_clone()];
+        if let (Some(readout), Some(f)) = (&self.keypoints, cond.features) {
+            let (kp, coords) = readout.forward(f, &cond.subtask.pooled);
+            fixed += kp.size()[1];
+            parts.insert(1, kp);
+            global_in.push(coords.reshape([b, -1]).to_kind(cond.state.kind()));
+        }
+        let global = self
+            .global
+            .as_ref()
+            .map(|(fc1, fc2)| fc2.forward(&fc1.forward(&Tensor::cat(&global_in, 1)).gelu("tanh")));
         let mut masks = vec![
-            Tensor::ones([b, n + 1], (Kind::Bool, device)),
+            Tensor::ones([b, fixed], (Kind::Bool, device)),
             cond.subtask.mask.shallow_clone(),
         ];
         if let Some(f) = cond.foresight {
@@ -143,13 +175,16 @@ impl ActionDit {
             .iter()
             .map(|blk| blk.context_key_value(&x))
             .collect();
-        ActionContext { kv, mask }
+        ActionContext { kv, mask, global }
     }
 
     /// Velocity of the (normalized) action tokens `x` `[B, H, A]` at flow time `tau` `[B]`.
     pub fn velocity(&self, ctx: &ActionContext, x: &Tensor, tau: &Tensor) -> Tensor {
         let mut h = self.action_in.forward(x) + self.action_pos.unsqueeze(0);
-        let cond = self.t_embed.forward(tau).to_kind(h.kind());
+        let mut cond = self.t_embed.forward(tau).to_kind(h.kind());
+        if let Some(g) = &ctx.global {
+            cond += g;
+        }
         for (blk, kv) in self.blocks.iter().zip(&ctx.kv) {
             let m = blk.modulation(&cond);
             h = blk.forward(&h, &m, None, None, kv, Some(&ctx.mask)).0;
@@ -170,5 +205,150 @@ impl ActionDit {
     /// `(H, A)`.
     pub fn chunk_shape(&self) -> (i64, i64) {
         (self.horizon, self.action_dim)
+    }
+}
+
+/// Features per keypoint: mean x, mean y, spread x, spread y.
+const KEYPOINT_FEATURES: i64 = 4;
+
+/// Spatial-softmax keypoints (Levine et al. 2016), read from the visual
+/// encoder's feature maps at stage `keypoint_stage`, finer than the latent
+/// grid. Per camera, each query (a learned vector, or one written by the
+/// subtask embedding) scores every position of the map against a key
+/// projection of its features; the softmax over positions is a distribution
+/// whose mean and spread `[x, y, σx, σy]` (image coordinates in [-1, 1]) and
+/// mean feature become one context token. The latent tokens are 16x16-pixel
+/// cells of a 64x64 image; a keypoint locates a 3-pixel object to a
+/// fraction of a pixel, and a subtask query finds the object the subtask
+/// names.
+#[derive(Debug)]
+struct KeypointReadout {
+    key: nn::Linear,
+    value: nn::Linear,
+    coords: nn::Linear,
+    learned: Option<Tensor>,
+    from_subtask: Option<nn::Linear>,
+    pos: Tensor,
+    learned_n: i64,
+    subtask_n: i64,
+    key_dim: i64,
+}
+
+impl KeypointReadout {
+    fn new(vs: nn::Path<'_>, cfg: &ModelConfig) -> Self {
+        let a = &cfg.action_dit;
+        let d = a.dim as i64;
+        let ve = &cfg.visual_encoder;
+        let c = ve.stages[ve.keypoint_stage.min(ve.stages.len() - 1)] as i64;
+        let key_dim = c;
+        let (learned_n, subtask_n) = (a.keypoints as i64, a.subtask_keypoints as i64);
+        let lc = nn::LinearConfig::default();
+        KeypointReadout {
+            key: nn::linear(&vs / "key", c, key_dim, lc),
+            value: nn::linear(&vs / "value", c, d, lc),
+            coords: nn::linear(&vs / "coords", KEYPOINT_FEATURES, d, lc),
+            learned: (learned_n > 0).then(|| {
+                vs.var(
+                    "queries",
+                    &[learned_n, key_dim],
+                    nn::Init::Randn {
+                        mean: 0.0,
+                        stdev: 1.0,
+                    },
+                )
+            }),
+            from_subtask: (subtask_n > 0).then(|| {
+                nn::linear(
+                    &vs / "subtask_query",
+                    cfg.text_encoder.dim as i64,
+                    subtask_n * key_dim,
+                    lc,
+                )
+            }),
+            pos: table(&vs, "pos", cfg.keypoints_per_frame() as i64, d),
+            learned_n,
+            subtask_n,
+            key_dim,
+        }
+    }
+
+    /// `features` `[B, cams, c, h, w]`, `subtask` pooled `[B, D_text]` →
+    /// keypoint tokens `[B, cams · (K + K_s), D]` and their coordinates
+    /// `[B, cams, K + K_s, 4]`.
+    fn forward(&self, features: &Tensor, subtask: &Tensor) -> (Tensor, Tensor) {
+        let s = features.size();
+        let (b, cams, c, h, w) = (s[0], s[1], s[2], s[3], s[4]);
+        let f = features.view([b, cams, c, h * w]).transpose(2, 3); // [B, cams, hw, c]
+        let keys = self.key.forward(&f); // [B, cams, hw, dk]
+        let mut queries = Vec::new();
+        if let Some(q) = &self.learned {
+            queries.push(
+                q.unsqueeze(0)
+                    .expand([b, self.learned_n, self.key_dim], false),
+            );
+        }
+        if let Some(q) = &self.from_subtask {
+            queries.push(q.forward(subtask).view([b, self.subtask_n, self.key_dim]));
+        }
+        let q = Tensor::cat(&queries, 1).to_kind(keys.kind()); // [B, M, dk]
+        let m = q.size()[1];
+        let logits = q.unsqueeze(1).matmul(&keys.transpose(2, 3)) / (self.key_dim as f64).sqrt();
+        let p = logits.softmax(-1, logits.kind()).view([b, cams, m, h, w]);
+        let coords = spatial_moments(&p); // [B, cams, M, 4]
+        let mean_feature = p.view([b, cams, m, h * w]).matmul(&f); // [B, cams, M, c]
+        let tokens = self.coords.forward(&coords) + self.value.forward(&mean_feature);
+        let d = tokens.size()[3];
+        (
+            tokens.reshape([b, cams * m, d]) + self.pos.unsqueeze(0),
+            coords,
+        )
+    }
+}
+
+/// The mean and spread `[x, y, σx, σy]` of distributions `p` `[..., h, w]`
+/// over cell centres in [-1, 1] → `[..., 4]`.
+fn spatial_moments(p: &Tensor) -> Tensor {
+    let s = p.size();
+    let (h, w) = (s[s.len() - 2], s[s.len() - 1]);
+    let kind = p.kind();
+    let opts = (kind, p.device());
+    let xs = (Tensor::arange(w, opts) * 2.0 + 1.0) / w as f64 - 1.0;
+    let ys = (Tensor::arange(h, opts) * 2.0 + 1.0) / h as f64 - 1.0;
+    let last = s.len() as i64 - 1;
+    let px = p.sum_dim_intlist(last - 1, false, kind); // [..., w]
+    let py = p.sum_dim_intlist(last, false, kind); // [..., h]
+    let moment = |marginal: &Tensor, grid: &Tensor| {
+        let mean = (marginal * grid).sum_dim_intlist(-1, false, kind);
+        let var = (marginal * grid.square()).sum_dim_intlist(-1, false, kind) - mean.square();
+        (mean, (var.clamp_min(0.0) + 1e-6).sqrt())
+    };
+    let (mx, sx) = moment(&px, &xs);
+    let (my, sy) = moment(&py, &ys);
+    Tensor::stack(&[mx, my, sx, sy], -1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+
+    #[test]
+    fn spatial_moments_find_a_peak_and_its_spread() {
+        // One sharp peak at row 1, column 6 of a 4x8 map; one flat map.
+        let logits = Tensor::zeros([2, 4 * 8], (Kind::Float, Device::Cpu));
+        let _ = logits.get(0).get(8 + 6).fill_(50.0);
+        let p = logits.softmax(-1, Kind::Float).view([2, 4, 8]);
+        let kp = Vec::<f32>::try_from(spatial_moments(&p).reshape([-1])).unwrap();
+        let (x, y) = ((2.0 * 6.0 + 1.0) / 8.0 - 1.0, (2.0 * 1.0 + 1.0) / 4.0 - 1.0);
+        assert!(
+            (kp[0] - x).abs() < 1e-4 && (kp[1] - y).abs() < 1e-4,
+            "{kp:?}"
+        );
+        assert!(kp[2] < 0.01 && kp[3] < 0.01, "a peak has no spread: {kp:?}");
+        // The flat map: centred, with the spread of a uniform grid
+        // (sqrt(21/64) across 8 cells, sqrt(5/16) across 4).
+        assert!(kp[4].abs() < 1e-5 && kp[5].abs() < 1e-5, "{kp:?}");
+        assert!((kp[6] - (21.0f32 / 64.0).sqrt()).abs() < 1e-4, "{kp:?}");
+        assert!((kp[7] - (5.0f32 / 16.0).sqrt()).abs() < 1e-4, "{kp:?}");
     }
 }

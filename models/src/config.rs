@@ -104,6 +104,18 @@ pub struct VisualEncoderConfig {
     pub stages: Vec<usize>,
     /// Channels of a latent token (C).
     pub latent_channels: usize,
+    /// The stage (index into `stages`) whose feature maps the ActionDiT's
+    /// keypoints are read from (see [`ActionDitConfig::keypoints`]).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub keypoint_stage: usize,
+}
+
+fn is_zero(v: &usize) -> bool {
+    *v == 0
+}
+
+fn is_false(v: &bool) -> bool {
+    !*v
 }
 
 /// Text embeddings: a small bidirectional transformer over token ids.
@@ -200,6 +212,22 @@ pub struct ActionDitConfig {
     pub timestep_dim: usize,
     /// Sampler settings.
     pub flow: FlowConfig,
+    /// Spatial-softmax keypoints per camera with a learned query (0: none):
+    /// each is where one learned feature is in the image, read from the
+    /// visual encoder's stage `visual_encoder.keypoint_stage` at sub-token
+    /// precision, and becomes a context token.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub keypoints: usize,
+    /// Keypoints per camera whose query is written by the subtask embedding
+    /// (0: none): where the thing the subtask names is.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub subtask_keypoints: usize,
+    /// Also condition every DiT block's adaLN modulation, beside the flow
+    /// time, on an MLP of the proprio state and the keypoints' coordinates,
+    /// so the blocks see where the gripper is relative to what it seeks
+    /// directly, not only through cross-attention. Optional, off when absent.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub global_condition: bool,
 }
 
 impl ModelConfig {
@@ -230,6 +258,12 @@ impl ModelConfig {
     pub fn tokens_per_camera(&self) -> usize {
         let d = self.downsample();
         (self.observation.image_height / d) * (self.observation.image_width / d)
+    }
+
+    /// Keypoint tokens per frame, all cameras together (0 without keypoints).
+    pub fn keypoints_per_frame(&self) -> usize {
+        (self.action_dit.keypoints + self.action_dit.subtask_keypoints)
+            * self.observation.cameras.len()
     }
 
     /// Latent tokens per frame (N), all cameras together.
@@ -342,6 +376,17 @@ impl ModelConfig {
             "visual_encoder.latent_channels",
             self.visual_encoder.latent_channels,
         )?;
+        let ve = &self.visual_encoder;
+        if self.keypoints_per_frame() > 0 && ve.keypoint_stage >= ve.stages.len() {
+            return Err(bad(
+                "visual_encoder.keypoint_stage",
+                format!(
+                    "is {}, but the encoder has {} stages",
+                    ve.keypoint_stage,
+                    ve.stages.len()
+                ),
+            ));
+        }
 
         let te = &self.text_encoder;
         heads("text_encoder", te.dim, te.heads)?;
@@ -493,6 +538,10 @@ mod tests {
         type Mutation = Box<dyn Fn(&mut ModelConfig)>;
         let cases: Vec<(&str, Mutation)> = vec![
             ("video_dit.heads", Box::new(|c| c.video_dit.heads = 5)),
+            (
+                "visual_encoder.keypoint_stage",
+                Box::new(|c| c.visual_encoder.keypoint_stage = 4),
+            ),
             (
                 "observation.image_height",
                 Box::new(|c| c.observation.image_height = 50),

@@ -225,6 +225,7 @@ pub struct StepOutput {
 pub struct Perception {
     episode: EpisodeState,
     latents: Tensor,
+    features: Option<Tensor>,
     history: Tensor,
     history_mask: Tensor,
     state: Tensor,
@@ -540,7 +541,9 @@ impl AdaWam {
         let t0 = Instant::now();
         let images: Vec<&Tensor> = batch.iter().map(|r| &r.observation.images).collect();
         let images = Tensor::stack(&images, 0).to_device(dev).to_kind(kind);
-        let z = self.visual_encoder.encode(&images); // [B, N, C]
+        let encoded = self.visual_encoder.encode_full(&images);
+        let has_keypoints = cfg.keypoints_per_frame() > 0;
+        let z = encoded.latents; // [B, N, C]
         let t_encoder = elapsed(t0);
         self.invocations.record(Module::Encoder, b);
 
@@ -681,6 +684,7 @@ impl AdaWam {
             out.push(Perception {
                 episode: r.episode.clone(),
                 latents,
+                features: has_keypoints.then(|| encoded.features.get(i as i64)),
                 history: history.get(i as i64),
                 history_mask: history_mask.get(i as i64),
                 state: r.observation.state.to_device(dev).to_kind(kind),
@@ -787,6 +791,11 @@ impl AdaWam {
                 Tensor::stack(&group.iter().map(|&i| f(&rows[i].0)).collect::<Vec<_>>(), 0)
             };
             let latents = stack(|p| &p.latents);
+            let features: Option<Tensor> = group
+                .iter()
+                .map(|&i| rows[i].0.features.as_ref())
+                .collect::<Option<Vec<_>>>()
+                .map(|k| Tensor::stack(&k, 0));
             let state = stack(|p| &p.state);
             let subtask = TextEmbedding::stack(
                 &group
@@ -805,6 +814,7 @@ impl AdaWam {
             });
             let ctx = self.action_dit.prefill(&ActionConditioning {
                 latents: &latents,
+                features: features.as_ref(),
                 state: &state,
                 subtask: &subtask,
                 foresight: foresight.as_ref(),

@@ -47,6 +47,7 @@ pub fn tiny() -> ModelConfig {
         visual_encoder: VisualEncoderConfig {
             stages: vec![16, 32, 64, 64],
             latent_channels: 32,
+            keypoint_stage: 1,
         },
         text_encoder: TextEncoderConfig {
             dim: 64,
@@ -90,6 +91,9 @@ pub fn tiny() -> ModelConfig {
                 steps: 10,
                 shift: 5.0,
             },
+            keypoints: 8,
+            subtask_keypoints: 4,
+            global_condition: true,
         },
     }
 }
@@ -132,6 +136,7 @@ pub fn real_scale_libero() -> ModelConfig {
         visual_encoder: VisualEncoderConfig {
             stages: vec![128, 256, 512, 512, 512],
             latent_channels: 48,
+            keypoint_stage: 0,
         },
         text_encoder: TextEncoderConfig {
             dim: 4096,
@@ -175,6 +180,9 @@ pub fn real_scale_libero() -> ModelConfig {
                 steps: 10,
                 shift: 5.0,
             },
+            keypoints: 0,
+            subtask_keypoints: 0,
+            global_condition: false,
         },
     }
 }

@@ -72,6 +72,11 @@ pub struct Stage1Weights {
     /// Weight of the penalty that keeps latents at unit mean square, the
     /// scale the VideoDiT's Gaussian noise assumes.
     pub latent_scale: f64,
+    /// Flow-matching draws (τ, x_0) per sample for the ActionDiT, all on
+    /// one context prefill; their losses are averaged. More draws lower the
+    /// variance of the policy's gradient for little compute, since a
+    /// velocity pass runs only the H action tokens (at least 1).
+    pub action_draws: usize,
 }
 
 /// Stage-1 loss: the total to back-propagate and each term's value.
@@ -126,13 +131,25 @@ impl AdaWam {
 
     /// Encodes `[B, F, cams, 3, H, W]` → latents `[B, F, N, C]`.
     fn encode_frames(&self, frames: &Tensor) -> Tensor {
+        self.encode_frames_full(frames).0
+    }
+
+    /// [`encode_frames`](Self::encode_frames), with the feature maps the
+    /// ActionDiT's keypoints read, `[B, F, cams, c, h, w]`.
+    fn encode_frames_full(&self, frames: &Tensor) -> (Tensor, Tensor) {
         let s = frames.size();
         let (b, f) = (s[0], s[1]);
-        let z = self
+        let e = self
             .visual_encoder
-            .encode(&frames.reshape([b * f, s[2], s[3], s[4], s[5]]));
-        let zs = z.size();
-        z.view([b, f, zs[1], zs[2]])
+            .encode_full(&frames.reshape([b * f, s[2], s[3], s[4], s[5]]));
+        let zs = e.latents.size();
+        let mut fs = e.features.size();
+        fs[0] = f;
+        fs.insert(0, b);
+        (
+            e.latents.view([b, f, zs[1], zs[2]]),
+            e.features.view(fs.as_slice()),
+        )
     }
 
     /// Stage-1 objective on one batch (see the module docs).
@@ -150,9 +167,10 @@ impl AdaWam {
             ],
             1,
         );
-        let z_all = self.encode_frames(&all); // [B, T-1+1+K, N, C]
+        let (z_all, features_all) = self.encode_frames_full(&all); // [B, T-1+1+K, N, C]
         let history = z_all.narrow(1, 0, past + 1); // [B, T, N, C]
         let z = z_all.select(1, past); // [B, N, C]
+        let features = features_all.select(1, past); // [B, cams, c, h, w]
         let future = z_all.narrow(1, past + 1, k).detach(); // targets: no gradient
         let (n, c) = (z.size()[1], z.size()[2]);
 
@@ -185,10 +203,10 @@ impl AdaWam {
         let l_video = mse(&v_pred, &v_target);
 
         // ActionDiT flow matching, with and without foresight.
-        let (tau_a, x_a, a_target) = flow_pair(&batch.actions);
         let mut l_action = Tensor::zeros([], (Kind::Float, dev));
         let with: Vec<bool> = Vec::<bool>::try_from(batch.with_foresight.to_kind(Kind::Bool))
             .unwrap_or_else(|_| vec![false; b as usize]);
+        let draws = w.action_draws.max(1);
         for group in [true, false] {
             let rows: Vec<i64> = (0..b).filter(|&i| with[i as usize] == group).collect();
             if rows.is_empty() {
@@ -204,13 +222,18 @@ impl AdaWam {
             let foresight = group.then(|| pick(&z1));
             let actx = self.action_dit.prefill(&ActionConditioning {
                 latents: &pick(&z),
+                features: Some(&pick(&features)),
                 state: &pick(&batch.state),
                 subtask: &sub,
                 foresight: foresight.as_ref(),
             });
-            let pred = self.action_dit.velocity(&actx, &pick(&x_a), &pick(&tau_a));
-            let share = rows.len() as f64 / b as f64;
-            l_action += mse(&pred, &pick(&a_target)) * share;
+            let actions = pick(&batch.actions);
+            let share = rows.len() as f64 / (b as f64 * draws as f64);
+            for _ in 0..draws {
+                let (tau_a, x_a, a_target) = flow_pair(&actions);
+                let pred = self.action_dit.velocity(&actx, &x_a, &tau_a);
+                l_action += mse(&pred, &a_target) * share;
+            }
         }
 
         let total = &l_video
@@ -403,6 +426,7 @@ mod tests {
             bce: 0.5,
             reconstruction: 1.0,
             latent_scale: 0.1,
+            action_draws: 2,
         };
         let mut opt = tch::nn::AdamW::default()
             .build(m.var_store(), 1e-3)
@@ -452,6 +476,7 @@ mod tests {
             bce: 0.5,
             reconstruction: 1.0,
             latent_scale: 0.1,
+            action_draws: 2,
         };
         let mut opt1 = tch::nn::AdamW::default()
             .build(m.var_store(), 1e-3)

@@ -5,6 +5,10 @@
 //! per-camera token grids are concatenated in the order of
 //! `observation.cameras`, so a frame has `N = cameras · (H/d) · (W/d)` tokens
 //! of `latent_channels` each (d = `2^stages`).
+//!
+//! [`VisualEncoder::encode_full`] also returns the feature maps of stage
+//! `keypoint_stage`, finer than the latent grid, from which the ActionDiT
+//! reads its spatial-softmax keypoints.
 
 use tch::nn::{self, Module};
 use tch::Tensor;
@@ -18,10 +22,21 @@ pub struct VisualEncoder {
     to_latent: nn::Conv2D,
     from_latent: nn::Conv2D,
     decoder: Vec<nn::ConvTranspose2D>,
+    keypoint_stage: usize,
     cameras: i64,
     grid_h: i64,
     grid_w: i64,
     latent: i64,
+}
+
+/// One encoder pass: the latent tokens and the feature maps the
+/// ActionDiT's keypoints are read from.
+#[derive(Debug)]
+pub struct Encoded {
+    /// Latent tokens z `[B, N, C]`.
+    pub latents: Tensor,
+    /// Stage `keypoint_stage`'s output `[B, cameras, channels, h, w]`.
+    pub features: Tensor,
 }
 
 impl VisualEncoder {
@@ -66,6 +81,7 @@ impl VisualEncoder {
         }
         let d = cfg.downsample() as i64;
         VisualEncoder {
+            keypoint_stage: ve.keypoint_stage.min(ve.stages.len().saturating_sub(1)),
             encoder,
             to_latent,
             from_latent,
@@ -79,16 +95,32 @@ impl VisualEncoder {
 
     /// `images` `[B, cameras, 3, H, W]` in [-1, 1] → latent tokens `[B, N, C]`.
     pub fn encode(&self, images: &Tensor) -> Tensor {
+        self.encode_full(images).latents
+    }
+
+    /// The latent tokens and stage `keypoint_stage`'s feature maps.
+    pub fn encode_full(&self, images: &Tensor) -> Encoded {
         let s = images.size();
         let b = s[0];
         let mut x = images.reshape([b * self.cameras, 3, s[3], s[4]]);
-        for conv in &self.encoder {
+        let mut features = None;
+        for (i, conv) in self.encoder.iter().enumerate() {
             x = conv.forward(&x).gelu("tanh");
+            if i == self.keypoint_stage {
+                let fs = x.size();
+                features = Some(x.view([b, self.cameras, fs[1], fs[2], fs[3]]));
+            }
         }
         let z = self.to_latent.forward(&x); // [B*cams, C, h, w]
-        z.view([b, self.cameras, self.latent, self.grid_h * self.grid_w])
+        let latents = z
+            .view([b, self.cameras, self.latent, self.grid_h * self.grid_w])
             .permute([0, 1, 3, 2])
-            .reshape([b, self.cameras * self.grid_h * self.grid_w, self.latent])
+            .reshape([b, self.cameras * self.grid_h * self.grid_w, self.latent]);
+        Encoded {
+            latents,
+            // Stages are never empty (the config is validated).
+            features: features.unwrap_or_else(|| x.shallow_clone()),
+        }
     }
 
     /// Latent tokens `[B, N, C]` → images `[B, cameras, 3, H, W]` in [-1, 1].

@@ -43,8 +43,10 @@ fn observation(m: &AdaWam, variant: usize) -> PreparedObservation {
             (cam.clone(), img)
         })
         .collect();
+    // Within the range of the world's states (positions in the unit cube,
+    // flags in {0, 1}), as the policy is trained on.
     let state = (0..spec.state_dim)
-        .map(|i| (i as f32 - variant as f32) * 0.1)
+        .map(|i| ((i * 37 + variant * 11) % 100) as f32 / 100.0)
         .collect();
     m.prepare(&Observation { images, state }).unwrap()
 }
@@ -703,5 +705,44 @@ fn a_video_dit_pass_run_one_flow_step_at_a_time_equals_one_pass() {
     for (a, b) in out1.iter().zip(&out2) {
         assert_eq!(a.chunk.actions, b.chunk.actions, "bit for bit");
         assert_eq!(a.chunk.dreams, b.chunk.dreams);
+    }
+}
+
+#[test]
+fn a_config_without_keypoints_builds_the_earlier_architecture_and_steps() {
+    // Model directories written before the keypoint readout have none of its
+    // fields; they must still parse, build without its tensors, and run.
+    let src = ModelSource::embedded();
+    let mut cfg: serde_json::Value = serde_json::from_str(&src.config_json).unwrap();
+    for f in ["keypoints", "subtask_keypoints", "global_condition"] {
+        cfg["action_dit"].as_object_mut().unwrap().remove(f);
+    }
+    cfg["visual_encoder"]
+        .as_object_mut()
+        .unwrap()
+        .remove("keypoint_stage");
+    let cfg: adawam_models::ModelConfig = serde_json::from_value(cfg).unwrap();
+    assert_eq!(cfg.keypoints_per_frame(), 0);
+    assert!(!cfg.action_dit.global_condition);
+    let plain = AdaWam::seeded(cfg, &src.tokenizer_json, 5).unwrap();
+    let names: Vec<String> = plain.var_store().variables().into_keys().collect();
+    assert!(
+        !names
+            .iter()
+            .any(|n| n.starts_with("action_dit.keypoints") || n.starts_with("action_dit.global")),
+        "{names:?}"
+    );
+    // The embedded default has them.
+    let with = model();
+    assert!(with.config().keypoints_per_frame() > 0);
+    assert!(with
+        .var_store()
+        .variables()
+        .contains_key("action_dit.keypoints.subtask_query.weight"));
+    let eps = vec![plain.new_episode(TASKS[0], 3).unwrap()];
+    let obs = vec![observation(&plain, 1)];
+    for mode in [ReasoningMode::ActionOnly, ReasoningMode::AlwaysVisual] {
+        let out = run(&plain, &eps, &obs, &[mode], false);
+        assert!(out[0].chunk.actions.iter().all(|v| v.is_finite()));
     }
 }

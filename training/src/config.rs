@@ -121,6 +121,14 @@ pub struct Stage1Config {
     pub reconstruction_weight: f64,
     /// Weight of the latent-scale penalty.
     pub latent_scale_weight: f64,
+    /// Flow-matching draws per sample for the ActionDiT, on one context
+    /// (`Stage1Weights::action_draws`); 1 when absent.
+    #[serde(default = "one")]
+    pub action_draws: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 /// Stage 2.
@@ -158,6 +166,9 @@ impl TrainConfig {
 
     fn check(&self) -> Result<(), TrainError> {
         let bad = |f: &str, why: &str| Err(TrainError::Config(format!("{f}: {why}")));
+        if self.stage1.action_draws == 0 {
+            return bad("stage1.action_draws", "must be at least 1");
+        }
         let d = &self.data;
         if d.demos == 0 {
             return bad("data.demos", "must be at least 1");

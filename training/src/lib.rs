@@ -271,6 +271,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
         bce: s1.bce_weight,
         reconstruction: s1.reconstruction_weight,
         latent_scale: s1.latent_scale_weight,
+        action_draws: s1.action_draws,
     };
     // (The text reasoner gets no gradient from these losses; AdamW skips it.)
     let t1 = Instant::now();

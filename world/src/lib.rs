@@ -261,20 +261,31 @@ impl World {
         self.success() || self.steps >= MAX_STEPS
     }
 
+    /// The xy position the current subtask aims the gripper at: the object
+    /// to pick, or the receptacle to place in. `None` once every subtask is done.
+    pub fn target_xy(&self) -> Option<[f32; 2]> {
+        let s = &self.scene;
+        match self.subtasks.get(self.done)? {
+            Subtask::Pick(o) => Some([s.objects[*o].pos[0], s.objects[*o].pos[1]]),
+            Subtask::Place(_, r) => Some(s.receptacles[*r].pos),
+        }
+    }
+
+    /// The gripper's horizontal distance to [`target_xy`](Self::target_xy).
+    pub fn target_distance(&self) -> Option<f32> {
+        let g = self.scene.gripper.pos;
+        self.target_xy()
+            .map(|p| ((g[0] - p[0]).powi(2) + (g[1] - p[1]).powi(2)).sqrt())
+    }
+
     /// The ground truth now.
     pub fn phase(&self) -> Phase {
         let s = &self.scene;
         let g = s.gripper.pos;
-        let near =
-            |p: [f32; 2], r: f32| ((g[0] - p[0]).powi(2) + (g[1] - p[1]).powi(2)).sqrt() <= r;
+        let d = self.target_distance().unwrap_or(f32::INFINITY);
         let fine = match self.subtasks.get(self.done) {
-            Some(Subtask::Pick(o)) => {
-                let o = &s.objects[*o];
-                near([o.pos[0], o.pos[1]], 2.0 * s.tol.grasp) && g[2] < 0.12
-            }
-            Some(Subtask::Place(_, r)) => {
-                near(s.receptacles[*r].pos, 2.0 * s.tol.place) && g[2] < 0.14
-            }
+            Some(Subtask::Pick(_)) => d <= 2.0 * s.tol.grasp && g[2] < 0.12,
+            Some(Subtask::Place(..)) => d <= 2.0 * s.tol.place && g[2] < 0.14,
             None => false,
         };
         Phase {
