@@ -141,17 +141,20 @@ impl ActionDit {
         ];
         let n = cond.latents.size()[1];
         let mut fixed = n + 1;
-        let mut global_in = vec![cond.state.shallow_clone()];
+        let mut keypoint_coords = None;
         if let (Some(readout), Some(f)) = (&self.keypoints, cond.features) {
             let (kp, coords) = readout.forward(f, &cond.subtask.pooled);
             fixed += kp.size()[1];
             parts.insert(1, kp);
-            global_in.push(coords.reshape([b, -1]).to_kind(cond.state.kind()));
+            keypoint_coords = Some(coords);
         }
-        let global = self
-            .global
-            .as_ref()
-            .map(|(fc1, fc2)| fc2.forward(&fc1.forward(&Tensor::cat(&global_in, 1)).gelu("tanh")));
+        let global = self.global.as_ref().map(|(fc1, fc2)| {
+            let mut inputs = vec![cond.state.shallow_clone()];
+            if let Some(coords) = &keypoint_coords {
+                inputs.push(coords.reshape([b, -1]).to_kind(cond.state.kind()));
+            }
+            fc2.forward(&fc1.forward(&Tensor::cat(&inputs, 1)).gelu("tanh"))
+        });
         let mut masks = vec![
             Tensor::ones([b, fixed], (Kind::Bool, device)),
             cond.subtask.mask.shallow_clone(),
@@ -239,7 +242,7 @@ impl KeypointReadout {
         let a = &cfg.action_dit;
         let d = a.dim as i64;
         let ve = &cfg.visual_encoder;
-        let c = ve.stages[ve.keypoint_stage.min(ve.stages.len() - 1)] as i64;
+        let c = ve.stages[ve.keypoint_stage] as i64; // validated index
         let key_dim = c;
         let (learned_n, subtask_n) = (a.keypoints as i64, a.subtask_keypoints as i64);
         let lc = nn::LinearConfig::default();

@@ -377,7 +377,7 @@ impl ModelConfig {
             self.visual_encoder.latent_channels,
         )?;
         let ve = &self.visual_encoder;
-        if self.keypoints_per_frame() > 0 && ve.keypoint_stage >= ve.stages.len() {
+        if ve.keypoint_stage >= ve.stages.len() {
             return Err(bad(
                 "visual_encoder.keypoint_stage",
                 format!(

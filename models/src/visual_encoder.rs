@@ -81,7 +81,7 @@ impl VisualEncoder {
         }
         let d = cfg.downsample() as i64;
         VisualEncoder {
-            keypoint_stage: ve.keypoint_stage.min(ve.stages.len().saturating_sub(1)),
+            keypoint_stage: ve.keypoint_stage,
             encoder,
             to_latent,
             from_latent,
@@ -103,24 +103,22 @@ impl VisualEncoder {
         let s = images.size();
         let b = s[0];
         let mut x = images.reshape([b * self.cameras, 3, s[3], s[4]]);
-        let mut features = None;
-        for (i, conv) in self.encoder.iter().enumerate() {
+        // The config is validated: `keypoint_stage` indexes a stage.
+        let (head, tail) = self.encoder.split_at(self.keypoint_stage + 1);
+        for conv in head {
             x = conv.forward(&x).gelu("tanh");
-            if i == self.keypoint_stage {
-                let fs = x.size();
-                features = Some(x.view([b, self.cameras, fs[1], fs[2], fs[3]]));
-            }
+        }
+        let fs = x.size();
+        let features = x.view([b, self.cameras, fs[1], fs[2], fs[3]]);
+        for conv in tail {
+            x = conv.forward(&x).gelu("tanh");
         }
         let z = self.to_latent.forward(&x); // [B*cams, C, h, w]
         let latents = z
             .view([b, self.cameras, self.latent, self.grid_h * self.grid_w])
             .permute([0, 1, 3, 2])
             .reshape([b, self.cameras * self.grid_h * self.grid_w, self.latent]);
-        Encoded {
-            latents,
-            // Stages are never empty (the config is validated).
-            features: features.unwrap_or_else(|| x.shallow_clone()),
-        }
+        Encoded { latents, features }
     }
 
     /// Latent tokens `[B, N, C]` → images `[B, cameras, 3, H, W]` in [-1, 1].
