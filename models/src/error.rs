@@ -76,6 +76,14 @@ pub enum WeightError {
         /// The stored dtype.
         dtype: String,
     },
+    /// Every problem found in one checkpoint, each naming its tensor.
+    #[error("{file}: {} problem(s) with the checkpoint:\n{}", problems.len(), problems.iter().map(|p| format!("  - {p}")).collect::<Vec<_>>().join("\n"))]
+    Checkpoint {
+        /// The file (or source) the tensors came from.
+        file: String,
+        /// Missing, unexpected, wrong-shaped or wrong-dtype tensors.
+        problems: Vec<WeightError>,
+    },
     /// The bytes are not a safetensors file.
     #[error("weights: not a valid safetensors file: {0}")]
     Format(String),

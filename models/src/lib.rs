@@ -23,6 +23,8 @@
 //! | `config.json`, presets, weights, loading | [`config`], [`presets`], [`weights`], [`model`] |
 //! | device and dtype | [`runtime`] |
 //! | stage-1 / stage-2 objectives (§3.3): L_FM + λ Σ L_BCE, L_NLL | [`training`] |
+//! | Fast-WAM (the real backbone): video expert, action expert, mixture-of-transformers attention | [`fastwam`] |
+//! | checkpoint tensors by name, strict, memory-mapped | [`tensor_source`] |
 //!
 //! ## A first step
 //!
@@ -44,6 +46,7 @@ pub mod action_dit;
 pub mod config;
 pub mod episode;
 pub mod error;
+pub mod fastwam;
 pub mod flow;
 pub mod model;
 pub mod nn;
@@ -52,6 +55,7 @@ pub mod pipeline;
 pub mod presets;
 pub mod router;
 pub mod runtime;
+pub mod tensor_source;
 pub mod text_encoder;
 pub mod text_reasoner;
 pub mod tokenizer;

@@ -26,9 +26,6 @@ use crate::video_dit::VideoDit;
 use crate::visual_encoder::VisualEncoder;
 use crate::weights;
 
-/// Serializes model construction (see [`AdaWam::build`]).
-static BUILD_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
 /// File names inside a model directory.
 pub const CONFIG_FILE: &str = "config.json";
 /// Weights file.
@@ -154,7 +151,7 @@ impl AdaWam {
         Self::build_seeded(config, tokenizer_json, device, None)
     }
 
-    /// Builds under [`BUILD_LOCK`]: parameter initialization draws from
+    /// Builds under [`crate::runtime::lock_global_rng`]: parameter initialization draws from
     /// libtorch's global generator, so two concurrent builds would interleave
     /// their draws and a seeded build would stop being reproducible.
     fn build_seeded(
@@ -163,9 +160,7 @@ impl AdaWam {
         device: Device,
         seed: Option<i64>,
     ) -> Result<Self, ModelError> {
-        let _guard = BUILD_LOCK
-            .lock()
-            .unwrap_or_else(|poisoned| poisoned.into_inner());
+        let _guard = crate::runtime::lock_global_rng();
         if let Some(seed) = seed {
             tch::manual_seed(seed);
         }

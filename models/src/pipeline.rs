@@ -26,6 +26,7 @@ use crate::flow::{seeded_noise, FlowSampler, NoiseStream};
 use crate::model::{AdaWam, Module};
 use crate::observation::{prepare, ImageU8, Observation, PreparedObservation};
 use crate::router;
+use crate::runtime::guarded;
 use crate::text_encoder::TextEmbedding;
 use crate::text_reasoner::ReasonerInput;
 
@@ -883,22 +884,6 @@ impl AdaWam {
             outputs.push(StepOutput { chunk, episode });
         }
         Ok(outputs)
-    }
-}
-
-/// Runs `f` without autograd, turning a libtorch exception (raised as a
-/// panic by tch's infallible calls) into [`ModelError::Internal`].
-fn guarded<T>(f: impl FnOnce() -> Result<T, ModelError>) -> Result<T, ModelError> {
-    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| tch::no_grad(f))) {
-        Ok(r) => r,
-        Err(payload) => {
-            let msg = payload
-                .downcast_ref::<String>()
-                .cloned()
-                .or_else(|| payload.downcast_ref::<&str>().map(|s| s.to_string()))
-                .unwrap_or_else(|| "unknown panic".into());
-            Err(ModelError::Internal(msg))
-        }
     }
 }
 

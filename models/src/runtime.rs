@@ -8,6 +8,18 @@ use tch::Kind;
 
 pub use tch::Device;
 
+static GLOBAL_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// Holds the process-wide lock on libtorch's global CPU generator. Whoever
+/// seeds it (`tch::manual_seed`) and draws from it does so under this guard,
+/// so that concurrent model builds or reference-convention noise draws do
+/// not interleave and each stays reproducible.
+pub fn lock_global_rng() -> std::sync::MutexGuard<'static, ()> {
+    GLOBAL_RNG
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 /// Sets libtorch's intra-op thread count for this process.
 pub fn set_threads(n: i32) {
     tch::set_num_threads(n);
@@ -103,6 +115,24 @@ impl RuntimeOptions {
             }
         }
         Ok(())
+    }
+}
+
+/// Runs `f` without autograd, turning a libtorch exception (raised as a
+/// panic by tch's infallible calls) into [`crate::error::ModelError::Internal`].
+pub(crate) fn guarded<T>(
+    f: impl FnOnce() -> Result<T, crate::error::ModelError>,
+) -> Result<T, crate::error::ModelError> {
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| tch::no_grad(f))) {
+        Ok(r) => r,
+        Err(payload) => {
+            let msg = payload
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| payload.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_else(|| "unknown panic".into());
+            Err(crate::error::ModelError::Internal(msg))
+        }
     }
 }
 

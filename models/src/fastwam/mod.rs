@@ -1,0 +1,34 @@
+//! # Fast-WAM in tch
+//!
+//! Fast-WAM (github yuantianyuan01/FastWAM) is the backbone the paper's
+//! AdaWAM builds on: a mixture of transformers of a video expert (the
+//! Wan2.2-TI2V-5B DiT) and a 1B action expert that attend together at every
+//! layer. Its `first_frame` inference (prefill the current latent, then
+//! sample the actions) is the paper's action-only chunk; its `idm` inference
+//! (dream the future latents, then sample the actions on them) is the `<VR>`
+//! chunk. The facts this port follows are in
+//! `shared/reference/fastwam.md`; parity with a PyTorch reference is tested
+//! in `models/tests/fastwam_parity.rs`.
+//!
+//! | module | file | checkpoint keys |
+//! |---|---|---|
+//! | shared layers: RMSNorm, RoPE, sinusoid, the Wan DiT block | [`layers`] | `blocks.{i}.*` |
+//! | video expert (`WanVideoDiT`) | [`video_dit`] | `mot.mixtures.video.*` |
+//! | action expert (`ActionDiT`) | [`action_dit`] | `mot.mixtures.action.*` |
+//! | mixture-of-transformers attention, video prefill, cached action pass | [`mot`] | |
+//! | flow matching as Fast-WAM samples | [`flow`] | |
+//! | config, loader, proprio encoder, one chunk | [`model`] | `proprio_encoder.*` |
+//!
+//! Not yet here (issue #15): the Wan2.2 VAE, the umT5 encoder and its
+//! tokenizer, the checkpoint converter and the serving path; until then a
+//! chunk takes the VAE latent of the current frame and the text embeddings
+//! as tensors.
+
+pub mod action_dit;
+pub mod flow;
+pub mod layers;
+pub mod model;
+pub mod mot;
+pub mod video_dit;
+
+pub use model::{ChunkContext, ChunkMode, ChunkOutput, FastWam, FastWamConfig};

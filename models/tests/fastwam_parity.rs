@@ -1,0 +1,282 @@
+//! Parity of the Fast-WAM port with a PyTorch reference written from the
+//! documented behaviour (`models/tests/fastwam/reference.py`), on tiny
+//! random weights in the released checkpoint's key layout.
+//!
+//! The reference runs the mixture's joint attention at every flow step; the
+//! port prefills the video once and caches every step-invariant K/V, so
+//! equality also checks the caches. The test set-up (`scripts/env.sh`)
+//! installs torch and safetensors; the reference runs in the project's
+//! virtual environment.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use adawam_models::fastwam::{ChunkMode, FastWam};
+use adawam_models::model::WEIGHTS_FILE;
+use adawam_models::{DType, ModelError, RuntimeOptions, WeightError};
+use tch::{Kind, Tensor};
+
+/// The project's Python (the virtual environment of `scripts/env.sh`).
+fn python() -> PathBuf {
+    match std::env::var_os("VIRTUAL_ENV") {
+        Some(venv) => Path::new(&venv).join("bin").join("python"),
+        None => PathBuf::from("python3"),
+    }
+}
+
+/// Runs the reference into a fresh directory: config.json,
+/// model.safetensors, case.safetensors.
+fn reference() -> (tempfile::TempDir, PathBuf) {
+    let tmp = tempfile::Builder::new()
+        .prefix("fastwam")
+        .tempdir()
+        .unwrap();
+    let dir = tmp.path().join("model");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fastwam/reference.py");
+    let out = Command::new(python())
+        .arg(&script)
+        .arg(&dir)
+        .output()
+        .expect("run the PyTorch reference (source scripts/env.sh first)");
+    assert!(
+        out.status.success(),
+        "reference.py failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    (tmp, dir)
+}
+
+fn case(dir: &Path) -> HashMap<String, Tensor> {
+    Tensor::read_safetensors(dir.join("case.safetensors"))
+        .unwrap()
+        .into_iter()
+        .collect()
+}
+
+fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
+    assert_eq!(a.size(), b.size());
+    f64::try_from(
+        (a.to_kind(Kind::Double) - b.to_kind(Kind::Double))
+            .abs()
+            .max(),
+    )
+    .unwrap()
+}
+
+fn mean_abs(a: &Tensor) -> f64 {
+    f64::try_from(a.to_kind(Kind::Double).abs().mean(Kind::Double)).unwrap()
+}
+
+fn assert_close(name: &str, ours: &Tensor, theirs: &Tensor, tol: f64) {
+    let d = max_diff(ours, theirs);
+    assert!(d <= tol, "{name}: max abs diff {d:e} > {tol:e}");
+}
+
+const TOL: f64 = 1e-4;
+
+#[test]
+fn first_frame_and_idm_chunks_match_the_reference_in_f32() {
+    let (_tmp, dir) = reference();
+    let c = case(&dir);
+    let m = FastWam::load(&dir, &RuntimeOptions::default()).unwrap();
+    let first = &c["input.first_frame_latents"];
+    let text = &c["input.text_context"];
+    let state = &c["input.state"];
+    let noise = &c["input.action_noise"];
+    let vnoise = &c["input.video_noise"];
+
+    // The weights are not inert: the chunk moves far from its noise, and the
+    // two modes disagree (the dream conditions the actions).
+    let ref_ff = &c["output.first_frame.actions"];
+    assert!(mean_abs(&(ref_ff - noise)) > 0.3);
+    assert!(mean_abs(&(ref_ff - &c["output.idm.actions"])) > 0.05);
+
+    let ctx = m.chunk_context(text, state).unwrap();
+    assert_close("context", &ctx.context, &c["output.context"], 1e-5);
+
+    let t = Tensor::from_slice(&[f32::try_from(&c["input.probe_timestep"].get(0)).unwrap(); 2]);
+    let v = tch::no_grad(|| m.video().velocity(vnoise, &t, &ctx.video));
+    assert_close("video velocity", &v, &c["output.video_velocity"], TOL);
+
+    let ff = m
+        .chunk(ChunkMode::FirstFrame, first, text, state, noise, None)
+        .unwrap();
+    assert_close(
+        "first_frame velocity0",
+        &ff.first_velocity,
+        &c["output.first_frame.velocity0"],
+        TOL,
+    );
+    assert_close("first_frame actions", &ff.actions, ref_ff, TOL);
+    assert!(ff.video.is_none());
+
+    let idm = m
+        .chunk(ChunkMode::Idm, first, text, state, noise, Some(vnoise))
+        .unwrap();
+    assert_close(
+        "idm video",
+        idm.video.as_ref().unwrap(),
+        &c["output.idm.video"],
+        TOL,
+    );
+    assert_close(
+        "idm velocity0",
+        &idm.first_velocity,
+        &c["output.idm.velocity0"],
+        TOL,
+    );
+    assert_close("idm actions", &idm.actions, &c["output.idm.actions"], TOL);
+    // The caller's noise is not changed by the dream.
+    assert!(vnoise.equal(&c["input.video_noise"]));
+}
+
+#[test]
+fn a_session_gets_the_same_chunk_alone_or_in_a_batch() {
+    let (_tmp, dir) = reference();
+    let c = case(&dir);
+    let m = FastWam::load(&dir, &RuntimeOptions::default()).unwrap();
+    let row = |k: &str| c[k].narrow(0, 1, 1);
+    for mode in [ChunkMode::FirstFrame, ChunkMode::Idm] {
+        let alone = m
+            .chunk(
+                mode,
+                &row("input.first_frame_latents"),
+                &row("input.text_context"),
+                &row("input.state"),
+                &row("input.action_noise"),
+                Some(&row("input.video_noise")),
+            )
+            .unwrap();
+        let key = match mode {
+            ChunkMode::FirstFrame => "output.first_frame.actions",
+            ChunkMode::Idm => "output.idm.actions",
+        };
+        assert_close(&format!("{mode:?} alone"), &alone.actions, &row(key), TOL);
+    }
+}
+
+#[test]
+fn bf16_follows_the_f32_reference_loosely() {
+    let (_tmp, dir) = reference();
+    let c = case(&dir);
+    let opts = RuntimeOptions {
+        dtype: DType::BF16,
+        ..RuntimeOptions::default()
+    };
+    let m = FastWam::load(&dir, &opts).unwrap();
+    assert_eq!(m.kind(), Kind::BFloat16);
+    let out = m
+        .chunk(
+            ChunkMode::FirstFrame,
+            &c["input.first_frame_latents"],
+            &c["input.text_context"],
+            &c["input.state"],
+            &c["input.action_noise"],
+            None,
+        )
+        .unwrap();
+    let reference = &c["output.first_frame.actions"];
+    let rel = mean_abs(&(&out.actions - reference)) / mean_abs(reference);
+    assert!(rel < 0.05, "bf16 mean relative error {rel}");
+}
+
+#[test]
+fn a_wrong_checkpoint_names_every_bad_tensor() {
+    let (_tmp, dir) = reference();
+    let path = dir.join(WEIGHTS_FILE);
+    let mut tensors = Tensor::read_safetensors(&path).unwrap();
+    let missing = "mot.mixtures.action.blocks.1.ffn.2.bias";
+    let reshaped = "mot.mixtures.video.blocks.0.self_attn.q.weight";
+    tensors.retain(|(n, _)| n != missing);
+    for (n, t) in tensors.iter_mut() {
+        if n == reshaped {
+            *t = Tensor::zeros([48, 40], (Kind::Float, tch::Device::Cpu));
+        }
+    }
+    tensors.push((
+        "mot.mixtures.video.freqs".into(),
+        Tensor::zeros([3], (Kind::Float, tch::Device::Cpu)),
+    ));
+    Tensor::write_safetensors(&tensors, &path).unwrap();
+    let err = FastWam::load(&dir, &RuntimeOptions::default()).unwrap_err();
+    let ModelError::Weights(WeightError::Checkpoint { file, problems }) = &err else {
+        panic!("unexpected error: {err}");
+    };
+    assert!(file.ends_with(WEIGHTS_FILE));
+    assert_eq!(problems.len(), 3, "{err}");
+    let text = err.to_string();
+    assert!(text.contains(missing) && text.contains("[32]"), "{text}");
+    assert!(
+        text.contains(reshaped) && text.contains("[48, 40]") && text.contains("[48, 48]"),
+        "{text}"
+    );
+    assert!(text.contains("mot.mixtures.video.freqs"), "{text}");
+}
+
+#[test]
+fn a_bad_config_names_its_field() {
+    let (_tmp, dir) = reference();
+    let path = dir.join("config.json");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let mut json: serde_json::Value = serde_json::from_str(&text).unwrap();
+    json["action_dit"]["num_layers"] = 3.into();
+    std::fs::write(&path, json.to_string()).unwrap();
+    let err = FastWam::load(&dir, &RuntimeOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("action_dit.num_layers"), "{err}");
+    json["action_dit"]["num_layers"] = 2.into();
+    json["video_dit"]["attn_head_dim"] = 16.into();
+    json["action_dit"]["attn_head_dim"] = 16.into();
+    std::fs::write(&path, json.to_string()).unwrap();
+    let err = FastWam::load(&dir, &RuntimeOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("video_dit.attn_head_dim"), "{err}");
+    json["video_dit"]["attn_head_dim"] = 24.into();
+    json["action_dit"]["attn_head_dim"] = 24.into();
+    json["video_dit"]["heads"] = 2.into();
+    std::fs::write(&path, json.to_string()).unwrap();
+    let err = FastWam::load(&dir, &RuntimeOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("video_dit") && err.contains("heads"), "{err}");
+}
+
+#[test]
+fn inputs_of_the_wrong_shape_are_named() {
+    let (_tmp, dir) = reference();
+    let c = case(&dir);
+    let m = FastWam::load(&dir, &RuntimeOptions::default()).unwrap();
+    let first = &c["input.first_frame_latents"];
+    let text = &c["input.text_context"];
+    let state = &c["input.state"];
+    let noise = &c["input.action_noise"];
+    let err = |r: Result<_, ModelError>| r.unwrap_err().to_string();
+    let bad_state = state.narrow(1, 0, 5);
+    assert!(
+        err(m.chunk(ChunkMode::FirstFrame, first, text, &bad_state, noise, None))
+            .starts_with("state:")
+    );
+    let bad_text = text.narrow(2, 0, 8);
+    assert!(
+        err(m.chunk(ChunkMode::FirstFrame, first, &bad_text, state, noise, None))
+            .starts_with("text:")
+    );
+    let bad_noise = noise.narrow(1, 0, 3);
+    assert!(
+        err(m.chunk(ChunkMode::FirstFrame, first, text, state, &bad_noise, None))
+            .starts_with("action_noise:")
+    );
+    assert!(
+        err(m.chunk(ChunkMode::Idm, first, text, state, noise, None)).starts_with("video_noise:")
+    );
+    let two_frames = Tensor::cat(&[first, first], 2);
+    assert!(
+        err(m.chunk(ChunkMode::FirstFrame, &two_frames, text, state, noise, None))
+            .starts_with("first_frame_latents:")
+    );
+}
