@@ -1,6 +1,11 @@
-//! Parity of the Fast-WAM port with a PyTorch reference written from the
-//! documented behaviour (`models/tests/fastwam/reference.py`), on tiny
-//! random weights in the released checkpoint's key layout.
+//! Parity of the Fast-WAM port, on tiny random weights in the released
+//! checkpoint's key layout, with two kinds of reference:
+//! - a PyTorch reference written from the documented behaviour
+//!   (`models/tests/fastwam/reference.py`) for the action expert, the
+//!   mixture and whole chunks in both modes;
+//! - the PyPI implementations of the upstream modules
+//!   (`models/tests/fastwam/diffusers_reference.py`): diffusers'
+//!   `WanTransformer3DModel` for the video expert.
 //!
 //! The reference runs the mixture's joint attention at every flow step; the
 //! port prefills the video once and caches every step-invariant K/V, so
@@ -14,8 +19,10 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+use adawam_models::fastwam::video_dit::{VideoDitConfig, WanVideoDit};
 use adawam_models::fastwam::{ChunkMode, FastWam};
 use adawam_models::model::WEIGHTS_FILE;
+use adawam_models::tensor_source::TensorSource;
 use adawam_models::{DType, ModelError, RuntimeOptions, WeightError};
 use tch::{Kind, Tensor};
 
@@ -27,33 +34,45 @@ fn python() -> PathBuf {
     }
 }
 
-/// Runs the reference into a fresh directory: config.json,
-/// model.safetensors, case.safetensors.
-fn reference() -> (tempfile::TempDir, PathBuf) {
+/// Runs `models/tests/fastwam/SCRIPT ARGS... DIR` into a fresh directory.
+fn run_reference(script: &str, args: &[&str]) -> (tempfile::TempDir, PathBuf) {
     let tmp = tempfile::Builder::new()
         .prefix("fastwam")
         .tempdir()
         .unwrap();
     let dir = tmp.path().join("model");
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fastwam/reference.py");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fastwam")
+        .join(script);
     let out = Command::new(python())
         .arg(&script)
+        .args(args)
         .arg(&dir)
         .output()
         .expect("run the PyTorch reference (source scripts/env.sh first)");
     assert!(
         out.status.success(),
-        "reference.py failed:\n{}",
+        "{} failed:\n{}",
+        script.display(),
         String::from_utf8_lossy(&out.stderr)
     );
     (tmp, dir)
 }
 
-fn case(dir: &Path) -> HashMap<String, Tensor> {
-    Tensor::read_safetensors(dir.join("case.safetensors"))
+/// The spec-written reference: config.json, model.safetensors, case.safetensors.
+fn reference() -> (tempfile::TempDir, PathBuf) {
+    run_reference("reference.py", &[])
+}
+
+fn read(path: &Path) -> HashMap<String, Tensor> {
+    Tensor::read_safetensors(path)
         .unwrap()
         .into_iter()
         .collect()
+}
+
+fn case(dir: &Path) -> HashMap<String, Tensor> {
+    read(&dir.join("case.safetensors"))
 }
 
 fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
@@ -279,4 +298,31 @@ fn inputs_of_the_wrong_shape_are_named() {
         err(m.chunk(ChunkMode::FirstFrame, &two_frames, text, state, noise, None))
             .starts_with("first_frame_latents:")
     );
+}
+
+#[test]
+fn the_video_expert_matches_diffusers_wan_transformer() {
+    let (_tmp, dir) = run_reference("diffusers_reference.py", &["video_dit"]);
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("video_dit.json")).unwrap())
+            .unwrap();
+    let cfg: VideoDitConfig = serde_json::from_value(meta["video_dit"].clone()).unwrap();
+    cfg.validate().unwrap();
+    let text_dim = meta["text_dim"].as_i64().unwrap();
+    let mut src = TensorSource::open(
+        &dir.join("video_dit.safetensors"),
+        tch::Device::Cpu,
+        Kind::Float,
+    )
+    .unwrap();
+    let dit = WanVideoDit::take(&mut src, &cfg, text_dim);
+    src.finish().unwrap();
+    let c = read(&dir.join("video_dit_case.safetensors"));
+    let v = tch::no_grad(|| {
+        let tokens = dit.patchify(&c["latents"]);
+        let ctx = dit.context_key_values(&dit.embed_context(&c["context"]));
+        dit.denoise(&tokens, &c["token_timesteps"], &ctx, None)
+    });
+    assert!(mean_abs(&c["velocity"]) > 0.3);
+    assert_close("video expert vs diffusers", &v, &c["velocity"], TOL);
 }

@@ -232,14 +232,18 @@ impl WanVideoDit {
         self.context.forward(ctx)
     }
 
-    /// Per-token time of a denoising step: frame 0 at t = 0, every other
-    /// token at `timestep` `[B]`. Returns `(t [B, S, D], t_mod [B, S, 6, D])`.
-    pub fn time(&self, timestep: &Tensor, tokens: &VideoTokens) -> (Tensor, Tensor) {
-        let b = timestep.size()[0];
-        let (s, first) = (tokens.len(), tokens.per_frame());
-        let tok = timestep.unsqueeze(1).repeat([1, s]);
-        let _ = tok.narrow(1, 0, first).fill_(0.0);
-        let (t, m) = self.time.forward(&tok.flatten(0, 1));
+    /// Per-token timesteps of a denoising step: frame 0 at t = 0 (the clean
+    /// condition), every other token at `timestep` `[B]`. `[B, S]`.
+    pub fn token_timesteps(&self, timestep: &Tensor, tokens: &VideoTokens) -> Tensor {
+        let tok = timestep.unsqueeze(1).repeat([1, tokens.len()]);
+        let _ = tok.narrow(1, 0, tokens.per_frame()).fill_(0.0);
+        tok
+    }
+
+    /// `(t [B, S, D], t_mod [B, S, 6, D])` of per-token timesteps `[B, S]`.
+    pub fn time(&self, token_t: &Tensor) -> (Tensor, Tensor) {
+        let (b, s) = token_t.size2().unwrap_or((0, 0));
+        let (t, m) = self.time.forward(&token_t.flatten(0, 1));
         (t.view([b, s, -1]), m.view([b, s, 6, -1]))
     }
 
@@ -259,17 +263,31 @@ impl WanVideoDit {
     }
 
     /// Velocity of every latent frame at `timestep` `[B]` (frame 0 held at
-    /// t = 0), attending within the video under the first-frame-causal mask.
-    /// `ctx` holds each block's context keys/values
-    /// ([`context_key_values`](Self::context_key_values)). `[B, C_out, F, H, W]`.
+    /// t = 0), attending within the video under the first-frame-causal mask:
+    /// Fast-WAM's video denoising step. `ctx` holds each block's context
+    /// keys/values ([`context_key_values`](Self::context_key_values)).
+    /// `[B, C_out, F, H, W]`.
     pub fn velocity(&self, latents: &Tensor, timestep: &Tensor, ctx: &[KeyValue]) -> Tensor {
         let tokens = self.patchify(latents);
-        let (t, t_mod) = self.time(timestep, &tokens);
+        let token_t = self.token_timesteps(timestep, &tokens);
         let mask = first_frame_causal(tokens.grid.0, tokens.per_frame(), latents.device());
+        self.denoise(&tokens, &token_t, ctx, mask.as_ref())
+    }
+
+    /// The plain Wan2.2 DiT forward: velocity of `tokens` at per-token
+    /// timesteps `[B, S]` under `mask` (`None`: bidirectional).
+    pub fn denoise(
+        &self,
+        tokens: &VideoTokens,
+        token_t: &Tensor,
+        ctx: &[KeyValue],
+        mask: Option<&Tensor>,
+    ) -> Tensor {
+        let (t, t_mod) = self.time(token_t);
         let mut x = tokens.x.shallow_clone();
         for (block, ctx_kv) in self.blocks.iter().zip(ctx) {
             let m = block.modulation(&t_mod);
-            x = block.forward(&x, &m, &tokens.rope, mask.as_ref(), ctx_kv);
+            x = block.forward(&x, &m, &tokens.rope, mask, ctx_kv);
         }
         self.unpatchify(&self.head_forward(&x, &t), tokens.grid)
     }
