@@ -4,8 +4,9 @@
 //!   (`models/tests/fastwam/reference.py`) for the action expert, the
 //!   mixture and whole chunks in both modes;
 //! - the PyPI implementations of the upstream modules
-//!   (`models/tests/fastwam/diffusers_reference.py`): diffusers'
-//!   `WanTransformer3DModel` for the video expert.
+//!   (`models/tests/fastwam/pypi_reference.py`): diffusers'
+//!   `WanTransformer3DModel` for the video expert, transformers'
+//!   `UMT5EncoderModel` and fast tokenizer for the prompt path.
 //!
 //! The reference runs the mixture's joint attention at every flow step; the
 //! port prefills the video once and caches every step-invariant K/V, so
@@ -19,6 +20,8 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+use adawam_models::fastwam::text_encoder::{TextEncoderConfig, UmT5Encoder};
+use adawam_models::fastwam::tokenizer::PromptTokenizer;
 use adawam_models::fastwam::video_dit::{VideoDitConfig, WanVideoDit};
 use adawam_models::fastwam::{ChunkMode, FastWam};
 use adawam_models::model::WEIGHTS_FILE;
@@ -302,7 +305,7 @@ fn inputs_of_the_wrong_shape_are_named() {
 
 #[test]
 fn the_video_expert_matches_diffusers_wan_transformer() {
-    let (_tmp, dir) = run_reference("diffusers_reference.py", &["video_dit"]);
+    let (_tmp, dir) = run_reference("pypi_reference.py", &["video_dit"]);
     let meta: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("video_dit.json")).unwrap())
             .unwrap();
@@ -325,4 +328,48 @@ fn the_video_expert_matches_diffusers_wan_transformer() {
     });
     assert!(mean_abs(&c["velocity"]) > 0.3);
     assert_close("video expert vs diffusers", &v, &c["velocity"], TOL);
+}
+
+#[test]
+fn the_text_encoder_and_tokenizer_match_transformers_umt5() {
+    let (_tmp, dir) = run_reference("pypi_reference.py", &["umt5"]);
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("umt5.json")).unwrap()).unwrap();
+    let cfg: TextEncoderConfig = serde_json::from_value(meta["text_encoder"].clone()).unwrap();
+    cfg.validate().unwrap();
+    let c = read(&dir.join("umt5_case.safetensors"));
+
+    let tok = PromptTokenizer::from_json(
+        &std::fs::read(dir.join("tokenizer.json")).unwrap(),
+        cfg.max_len as usize,
+    )
+    .unwrap();
+    let prompts: Vec<&str> = meta["prompts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p.as_str().unwrap())
+        .collect();
+    let tokens = tok.encode(&prompts, "task").unwrap();
+    assert!(tokens.ids.equal(&c["ids"]), "ids {:?}", tokens.ids);
+    assert!(tokens.mask.equal(&c["mask"]));
+    // The long prompt was truncated and still ends in `</s>` (id 1).
+    assert_eq!(tokens.lengths[2], cfg.max_len as usize);
+    assert_eq!(
+        i64::try_from(tokens.ids.get(2).get(cfg.max_len - 1)).unwrap(),
+        1
+    );
+
+    let mut src =
+        TensorSource::open(&dir.join("umt5.safetensors"), tch::Device::Cpu, Kind::Float).unwrap();
+    let t5 = UmT5Encoder::take(&mut src, &cfg);
+    src.finish().unwrap();
+    let hidden = tch::no_grad(|| t5.encode(&tokens.ids, &tokens.mask));
+    assert!(mean_abs(&c["hidden"]) > 0.2);
+    assert_close("umT5 vs transformers", &hidden, &c["hidden"], TOL);
+    // Padded positions are exactly zero.
+    assert_eq!(
+        f64::try_from(hidden.get(1).narrow(0, 4, 12).abs().max()).unwrap(),
+        0.0
+    );
 }

@@ -17,10 +17,11 @@
 //! | action expert (`ActionDiT`) | [`action_dit`] | `mot.mixtures.action.*` |
 //! | mixture-of-transformers attention, video prefill, cached action pass | [`mot`] | |
 //! | flow matching as Fast-WAM samples | [`flow`] | |
+//! | umT5-XXL text encoder | [`text_encoder`] | `token_embedding`, `blocks.{i}.*`, `norm` |
+//! | prompt template, Wan's text cleaning, the padded umT5 tokenizer | [`tokenizer`] | `tokenizer.json` |
 //! | config, loader, proprio encoder, one chunk | [`model`] | `proprio_encoder.*` |
 //!
-//! Not yet here (issue #15): the Wan2.2 VAE, the umT5 encoder and its
-//! tokenizer, the checkpoint converter and the serving path; until then a
+//! Not yet here (issue #15): the Wan2.2 VAE, the checkpoint converter and the serving path; until then a
 //! chunk takes the VAE latent of the current frame and the text embeddings
 //! as tensors.
 
@@ -29,6 +30,8 @@ pub mod flow;
 pub mod layers;
 pub mod model;
 pub mod mot;
+pub mod text_encoder;
+pub mod tokenizer;
 pub mod video_dit;
 
 pub use model::{ChunkContext, ChunkMode, ChunkOutput, FastWam, FastWamConfig};

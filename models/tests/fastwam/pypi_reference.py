@@ -1,15 +1,16 @@
 """Independent references from PyPI for the Fast-WAM port's parity tests:
 diffusers' WanTransformer3DModel (the Wan2.2-TI2V-5B DiT) for the video
-expert.
+expert, transformers' UMT5EncoderModel for the text encoder, and a
+transformers fast tokenizer for the prompt tokenization.
 
-The module is built at a tiny configuration, every parameter is
+Each module is built at a tiny configuration, every parameter is
 re-randomized so that a porting bug moves the output (weights
 N(0, 1/fan_in), biases N(0, 0.1^2), norm scales 1 + N(0, 0.1^2), modulation
 tables N(0, 0.3^2)), and its state dict is written under the original Wan
 key names that Fast-WAM checkpoints use (`blocks.{i}.self_attn.q`, ...; the
 renaming is below), with the inputs and diffusers' output.
 
-Usage: python diffusers_reference.py video_dit OUT_DIR
+Usage: python pypi_reference.py video_dit|umt5 OUT_DIR
 """
 
 import json
@@ -121,7 +122,80 @@ def video_dit(out):
         json.dump({"video_dit": config, "text_dim": cfg["text_dim"]}, fh)
 
 
+# transformers name -> Wan name, for the umT5 encoder.
+T5_RENAMES = [
+    ("encoder.embed_tokens.", "token_embedding."),
+    ("encoder.block.", "blocks."),
+    (".layer.0.SelfAttention.relative_attention_bias.", ".pos_embedding.embedding."),
+    (".layer.0.SelfAttention.", ".attn."),
+    (".layer.0.layer_norm.", ".norm1."),
+    (".layer.1.DenseReluDense.wi_0.", ".ffn.gate.0."),
+    (".layer.1.DenseReluDense.wi_1.", ".ffn.fc1."),
+    (".layer.1.DenseReluDense.wo.", ".ffn.fc2."),
+    (".layer.1.layer_norm.", ".norm2."),
+    ("encoder.final_layer_norm.", "norm."),
+]
+
+
+def t5_name(name):
+    for a, b in T5_RENAMES:
+        name = name.replace(a, b)
+    return name
+
+
+def tiny_tokenizer(path):
+    """A small Unigram tokenizer in umT5's form: Metaspace pre-tokenizer,
+    `</s>` appended, `<pad>` = 0."""
+    from tokenizers import Tokenizer, models, pre_tokenizers, processors
+
+    words = "a video recorded from robot's point of view executing the following instruction: " \
+            "put pick place open close drawer bowl in on red cube basket plate".split()
+    pieces = [("<pad>", 0.0), ("</s>", 0.0), ("<unk>", 0.0)]
+    pieces += [("\u2581" + w, -1.0 - 0.01 * i) for i, w in enumerate(dict.fromkeys(words))]
+    pieces += [(ch, -8.0) for ch in "\u2581abcdefghijklmnopqrstuvwxyz':&<>"]
+    tok = Tokenizer(models.Unigram(pieces, unk_id=2, byte_fallback=False))
+    tok.pre_tokenizer = pre_tokenizers.Metaspace()
+    tok.post_processor = processors.TemplateProcessing(single="$A </s>", special_tokens=[("</s>", 1)])
+    tok.save(path)
+    return tok
+
+
+PROMPTS = [
+    "put the red cube in the basket",
+    "open the drawer",
+    "pick the bowl and place it on the plate, then close the drawer and put the cube in the basket",
+]
+
+
+def umt5(out):
+    from transformers import PreTrainedTokenizerFast, UMT5Config, UMT5EncoderModel
+
+    max_len = 16
+    tok = tiny_tokenizer(os.path.join(out, "tokenizer.json"))
+    hf_tok = PreTrainedTokenizerFast(tokenizer_object=tok, pad_token="<pad>", eos_token="</s>", unk_token="<unk>")
+    enc = hf_tok(PROMPTS, padding="max_length", truncation=True, max_length=max_len,
+                 add_special_tokens=True, return_tensors="pt")
+    cfg = UMT5Config(vocab_size=tok.get_vocab_size(), d_model=32, d_kv=8, d_ff=48, num_layers=2,
+                     num_heads=4, relative_attention_num_buckets=32, relative_attention_max_distance=128,
+                     feed_forward_proj="gated-gelu", dropout_rate=0.0)
+    m = UMT5EncoderModel(cfg).eval()
+    rerandomize(m)
+    with torch.no_grad():
+        hidden = m(input_ids=enc["input_ids"], attention_mask=enc["attention_mask"]).last_hidden_state
+    # Fast-WAM's encode_prompt zeroes the outputs past each prompt's length.
+    hidden = hidden * enc["attention_mask"].unsqueeze(-1)
+    weights = {t5_name(k): v.contiguous() for k, v in m.state_dict().items() if k != "shared.weight"}
+    save_file(weights, os.path.join(out, "umt5.safetensors"))
+    save_file({"ids": enc["input_ids"].contiguous(), "mask": enc["attention_mask"].contiguous(),
+               "hidden": hidden.contiguous()}, os.path.join(out, "umt5_case.safetensors"))
+    config = {"vocab": cfg.vocab_size, "dim": cfg.d_model, "dim_attn": cfg.d_kv * cfg.num_heads,
+              "dim_ffn": cfg.d_ff, "num_heads": cfg.num_heads, "num_layers": cfg.num_layers,
+              "num_buckets": 32, "max_distance": 128, "max_len": max_len}
+    with open(os.path.join(out, "umt5.json"), "w") as fh:
+        json.dump({"text_encoder": config, "prompts": PROMPTS}, fh)
+
+
 if __name__ == "__main__":
     what, out = sys.argv[1], sys.argv[2]
     os.makedirs(out, exist_ok=True)
-    {"video_dit": video_dit}[what](out)
+    {"video_dit": video_dit, "umt5": umt5}[what](out)
