@@ -5,7 +5,8 @@
 //!   mixture and whole chunks in both modes;
 //! - the PyPI implementations of the upstream modules
 //!   (`models/tests/fastwam/pypi_reference.py`): diffusers'
-//!   `WanTransformer3DModel` for the video expert, transformers'
+//!   `WanTransformer3DModel` for the video expert, `AutoencoderKLWan` for
+//!   the VAE encoder, transformers'
 //!   `UMT5EncoderModel` and fast tokenizer for the prompt path.
 //!
 //! The reference runs the mixture's joint attention at every flow step; the
@@ -22,6 +23,7 @@ use std::process::Command;
 
 use adawam_models::fastwam::text_encoder::{TextEncoderConfig, UmT5Encoder};
 use adawam_models::fastwam::tokenizer::PromptTokenizer;
+use adawam_models::fastwam::vae::{VaeConfig, WanVaeEncoder};
 use adawam_models::fastwam::video_dit::{VideoDitConfig, WanVideoDit};
 use adawam_models::fastwam::{ChunkMode, FastWam};
 use adawam_models::model::WEIGHTS_FILE;
@@ -372,4 +374,23 @@ fn the_text_encoder_and_tokenizer_match_transformers_umt5() {
         f64::try_from(hidden.get(1).narrow(0, 4, 12).abs().max()).unwrap(),
         0.0
     );
+}
+
+#[test]
+fn the_vae_encoder_matches_diffusers_autoencoder_kl_wan() {
+    let (_tmp, dir) = run_reference("pypi_reference.py", &["vae"]);
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("vae.json")).unwrap()).unwrap();
+    let cfg: VaeConfig = serde_json::from_value(meta["vae"].clone()).unwrap();
+    cfg.validate().unwrap();
+    assert_eq!(cfg.spatial_stride(), 16);
+    let mut src =
+        TensorSource::open(&dir.join("vae.safetensors"), tch::Device::Cpu, Kind::Float).unwrap();
+    let vae = WanVaeEncoder::take(&mut src, &cfg);
+    src.finish().unwrap();
+    let c = read(&dir.join("vae_case.safetensors"));
+    let z = tch::no_grad(|| vae.encode(&c["pixels"]));
+    assert_eq!(z.size(), [2, 8, 1, 4, 6]);
+    assert!(mean_abs(&c["latents"]) > 0.2);
+    assert_close("VAE encoder vs diffusers", &z, &c["latents"], TOL);
 }

@@ -19,9 +19,10 @@
 //! | flow matching as Fast-WAM samples | [`flow`] | |
 //! | umT5-XXL text encoder | [`text_encoder`] | `token_embedding`, `blocks.{i}.*`, `norm` |
 //! | prompt template, Wan's text cleaning, the padded umT5 tokenizer | [`tokenizer`] | `tokenizer.json` |
+//! | Wan2.2 VAE encoder (z = 48, stride 16) | [`vae`] | `encoder.*`, `conv1.*` |
 //! | config, loader, proprio encoder, one chunk | [`model`] | `proprio_encoder.*` |
 //!
-//! Not yet here (issue #15): the Wan2.2 VAE, the checkpoint converter and the serving path; until then a
+//! Not yet here (issue #15): the VAE's decoder, the checkpoint converter and the serving path; until then a
 //! chunk takes the VAE latent of the current frame and the text embeddings
 //! as tensors.
 
@@ -32,6 +33,7 @@ pub mod model;
 pub mod mot;
 pub mod text_encoder;
 pub mod tokenizer;
+pub mod vae;
 pub mod video_dit;
 
 pub use model::{ChunkContext, ChunkMode, ChunkOutput, FastWam, FastWamConfig};

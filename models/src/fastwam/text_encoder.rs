@@ -233,7 +233,7 @@ impl UmT5Encoder {
             )
             .transpose(1, 2)
             .reshape([b, l, c.dim_attn]);
-            x = x + a.linear(&blk.o, None::<&Tensor>);
+            x += a.linear(&blk.o, None::<&Tensor>);
             let h = blk.norm2.forward(&x);
             let gated = h.linear(&blk.fc1, None::<&Tensor>)
                 * h.linear(&blk.gate, None::<&Tensor>).gelu("tanh");

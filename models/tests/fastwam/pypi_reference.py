@@ -1,6 +1,7 @@
 """Independent references from PyPI for the Fast-WAM port's parity tests:
 diffusers' WanTransformer3DModel (the Wan2.2-TI2V-5B DiT) for the video
-expert, transformers' UMT5EncoderModel for the text encoder, and a
+expert, diffusers' AutoencoderKLWan (Wan2.2 configuration) for the VAE
+encoder, transformers' UMT5EncoderModel for the text encoder, and a
 transformers fast tokenizer for the prompt tokenization.
 
 Each module is built at a tiny configuration, every parameter is
@@ -10,11 +11,12 @@ tables N(0, 0.3^2)), and its state dict is written under the original Wan
 key names that Fast-WAM checkpoints use (`blocks.{i}.self_attn.q`, ...; the
 renaming is below), with the inputs and diffusers' output.
 
-Usage: python pypi_reference.py video_dit|umt5 OUT_DIR
+Usage: python pypi_reference.py video_dit|vae|umt5 OUT_DIR
 """
 
 import json
 import os
+import re
 import sys
 
 import torch
@@ -195,7 +197,59 @@ def umt5(out):
         json.dump({"text_encoder": config, "prompts": PROMPTS}, fh)
 
 
+def vae_name(name, res_blocks):
+    """diffusers AutoencoderKLWan encoder name -> Wan2.2_VAE name (None: not the encoder)."""
+    resnet = [(".norm1.", ".residual.0."), (".conv1.", ".residual.2."), (".norm2.", ".residual.3."),
+              (".conv2.", ".residual.6."), (".conv_shortcut.", ".shortcut.")]
+    if name.startswith("quant_conv."):
+        return name.replace("quant_conv.", "conv1.")
+    if not name.startswith("encoder."):
+        return None
+    name = name.replace("encoder.conv_in.", "encoder.conv1.")
+    name = name.replace("encoder.norm_out.", "encoder.head.0.").replace("encoder.conv_out.", "encoder.head.2.")
+    name = re.sub(r"encoder\.down_blocks\.(\d+)\.resnets\.(\d+)\.", r"encoder.downsamples.\1.downsamples.\2.", name)
+    name = re.sub(r"encoder\.down_blocks\.(\d+)\.downsampler\.", rf"encoder.downsamples.\1.downsamples.{res_blocks}.", name)
+    name = name.replace("encoder.mid_block.resnets.0.", "encoder.middle.0.")
+    name = name.replace("encoder.mid_block.attentions.0.", "encoder.middle.1.")
+    name = name.replace("encoder.mid_block.resnets.1.", "encoder.middle.2.")
+    if ".middle.1." not in name and ".head." not in name and "resample" not in name and "time_conv" not in name:
+        for a, b in resnet:
+            name = name.replace(a, b) if not name.startswith("encoder.conv1.") else name
+    return name
+
+
+def vae(out):
+    from diffusers import AutoencoderKLWan
+
+    z = 8
+    cfg = dict(base_dim=16, decoder_base_dim=16, z_dim=z, dim_mult=[1, 2, 4, 4], num_res_blocks=2,
+               temperal_downsample=[False, True, True], is_residual=True, in_channels=12, out_channels=12,
+               patch_size=2, scale_factor_temporal=4, scale_factor_spatial=16,
+               latents_mean=[0.0] * z, latents_std=[1.0] * z)
+    m = AutoencoderKLWan(**cfg).eval()
+    rerandomize(m)
+    mean = (0.5 * torch.randn(z)).tolist()
+    std = (0.5 + torch.rand(z)).tolist()
+    pixels = torch.rand(2, 3, 1, 64, 96) * 2 - 1
+    with torch.no_grad():
+        mu = m.encode(pixels).latent_dist.mean
+    scaled = (mu - torch.tensor(mean).view(1, z, 1, 1, 1)) / torch.tensor(std).view(1, z, 1, 1, 1)
+    weights = {}
+    for k, v in m.state_dict().items():
+        n = vae_name(k, cfg["num_res_blocks"])
+        if n is not None:
+            weights[n] = v.contiguous()
+    save_file(weights, os.path.join(out, "vae.safetensors"))
+    save_file({"pixels": pixels[:, :, 0].contiguous(), "latents": scaled.contiguous()},
+              os.path.join(out, "vae_case.safetensors"))
+    config = {"dim": cfg["base_dim"], "z_dim": z, "dim_mult": cfg["dim_mult"], "num_res_blocks": 2,
+              "temporal_downsample": cfg["temperal_downsample"], "patch_size": 2,
+              "latents_mean": mean, "latents_std": std}
+    with open(os.path.join(out, "vae.json"), "w") as fh:
+        json.dump({"vae": config}, fh)
+
+
 if __name__ == "__main__":
     what, out = sys.argv[1], sys.argv[2]
     os.makedirs(out, exist_ok=True)
-    {"video_dit": video_dit, "umt5": umt5}[what](out)
+    {"video_dit": video_dit, "vae": vae, "umt5": umt5}[what](out)

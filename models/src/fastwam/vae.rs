@@ -1,0 +1,466 @@
+//! The Wan2.2 VAE's encoder (`Wan2.2_VAE`, z = 48, stride 4×16×16): what
+//! turns the current camera frame into the latent the video expert
+//! prefills. Keys as in the Wan file: `encoder.*` and `conv1.*`.
+//!
+//! One image per call (`T = 1`, the first chunk of Wan's causal video
+//! encoding), which is all a chunk needs: every causal 3×3×3 convolution
+//! then sees two zero frames in front, the temporal downsamplers skip their
+//! `time_conv` (as Wan does on a first chunk), and the average-pool
+//! shortcut averages in the zero frame it pads. The pixels are patchified
+//! 2×2 into 12 channels in Wan's `(c, w-sub, h-sub)` order first; the mean
+//! of the posterior is returned, scaled by the checkpoint's per-channel
+//! latent statistics: `(μ − mean) / std`.
+
+use serde::{Deserialize, Serialize};
+use tch::{Kind, Tensor};
+
+use crate::error::ConfigError;
+use crate::tensor_source::TensorSource;
+
+/// The VAE's configuration (`vae` in a Fast-WAM config).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VaeConfig {
+    /// Base width (160).
+    pub dim: i64,
+    /// Latent channels (48).
+    pub z_dim: i64,
+    /// Width multipliers of the four stages ([1, 2, 4, 4]).
+    pub dim_mult: Vec<i64>,
+    /// Residual blocks per stage (2).
+    pub num_res_blocks: i64,
+    /// Which of the first stages also halve time ([false, true, true]).
+    pub temporal_downsample: Vec<bool>,
+    /// Pixel patch before the encoder (2).
+    pub patch_size: i64,
+    /// Per-channel latent mean (z_dim values, from the Wan2.2 release).
+    pub latents_mean: Vec<f64>,
+    /// Per-channel latent standard deviation (z_dim values).
+    pub latents_std: Vec<f64>,
+}
+
+impl VaeConfig {
+    /// Checks the fields; the error names the first bad one.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let f = |n: &str| format!("vae.{n}");
+        for (name, v) in [
+            ("dim", self.dim),
+            ("z_dim", self.z_dim),
+            ("num_res_blocks", self.num_res_blocks),
+            ("patch_size", self.patch_size),
+        ] {
+            if v < 1 {
+                return Err(ConfigError::invalid(f(name), "must be at least 1"));
+            }
+        }
+        if self.dim_mult.is_empty() || self.dim_mult.iter().any(|&m| m < 1) {
+            return Err(ConfigError::invalid(
+                f("dim_mult"),
+                "must list at least one positive multiplier",
+            ));
+        }
+        if self.temporal_downsample.len() + 1 != self.dim_mult.len() {
+            return Err(ConfigError::invalid(
+                f("temporal_downsample"),
+                format!(
+                    "has {} entries; one per downsampling stage ({}) is needed",
+                    self.temporal_downsample.len(),
+                    self.dim_mult.len() - 1
+                ),
+            ));
+        }
+        for (name, v) in [
+            ("latents_mean", &self.latents_mean),
+            ("latents_std", &self.latents_std),
+        ] {
+            if v.len() as i64 != self.z_dim {
+                return Err(ConfigError::invalid(
+                    f(name),
+                    format!("has {} values, z_dim is {}", v.len(), self.z_dim),
+                ));
+            }
+        }
+        if self.latents_std.iter().any(|&s| s.is_nan() || s <= 0.0) {
+            return Err(ConfigError::invalid(
+                f("latents_std"),
+                "every value must be positive",
+            ));
+        }
+        Ok(())
+    }
+
+    /// Total spatial stride: the patch times 2 per downsampling stage (16).
+    pub fn spatial_stride(&self) -> i64 {
+        self.patch_size * (1 << (self.dim_mult.len() - 1))
+    }
+}
+
+/// Wan's `RMS_norm`: `normalize(x, dim = 1) · √C · γ` (in float32).
+#[derive(Debug)]
+struct RmsNorm {
+    gamma: Tensor,
+    scale: f64,
+}
+
+impl RmsNorm {
+    fn take(src: &mut TensorSource, name: &str, dim: i64, shape: &[i64]) -> Self {
+        RmsNorm {
+            gamma: src.scoped(name, |s| s.take("gamma", shape)),
+            scale: (dim as f64).sqrt(),
+        }
+    }
+
+    fn forward(&self, x: &Tensor) -> Tensor {
+        let xf = x.to_kind(Kind::Float);
+        let norm = xf
+            .square()
+            .sum_dim_intlist(1, true, Kind::Float)
+            .sqrt()
+            .clamp_min(1e-12);
+        (xf / norm).to_kind(x.kind()) * self.scale * &self.gamma
+    }
+}
+
+/// A causal 3-D convolution: zero padding `2p` frames in front, none behind.
+#[derive(Debug)]
+struct CausalConv3d {
+    weight: Tensor,
+    bias: Tensor,
+    pad: i64,
+}
+
+impl CausalConv3d {
+    fn take(src: &mut TensorSource, name: &str, cin: i64, cout: i64, k: i64) -> Self {
+        src.scoped(name, |s| CausalConv3d {
+            weight: s.take("weight", &[cout, cin, k, k, k]),
+            bias: s.take("bias", &[cout]),
+            pad: k / 2,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Tensor {
+        let p = self.pad;
+        let x = x.constant_pad_nd([p, p, p, p, 2 * p, 0]);
+        x.conv3d(
+            &self.weight,
+            Some(&self.bias),
+            [1, 1, 1],
+            [0, 0, 0],
+            [1, 1, 1],
+            1,
+        )
+    }
+}
+
+#[derive(Debug)]
+struct ResidualBlock {
+    norm1: RmsNorm,
+    conv1: CausalConv3d,
+    norm2: RmsNorm,
+    conv2: CausalConv3d,
+    shortcut: Option<CausalConv3d>,
+}
+
+impl ResidualBlock {
+    fn take(src: &mut TensorSource, cin: i64, cout: i64) -> Self {
+        let res = |s: &mut TensorSource| {
+            (
+                RmsNorm::take(s, "0", cin, &[cin, 1, 1, 1]),
+                CausalConv3d::take(s, "2", cin, cout, 3),
+                RmsNorm::take(s, "3", cout, &[cout, 1, 1, 1]),
+                CausalConv3d::take(s, "6", cout, cout, 3),
+            )
+        };
+        let (norm1, conv1, norm2, conv2) = src.scoped("residual", res);
+        ResidualBlock {
+            norm1,
+            conv1,
+            norm2,
+            conv2,
+            shortcut: (cin != cout).then(|| CausalConv3d::take(src, "shortcut", cin, cout, 1)),
+        }
+    }
+
+    fn forward(&self, x: &Tensor) -> Tensor {
+        let h = self.conv1.forward(&self.norm1.forward(x).silu());
+        let h = self.conv2.forward(&self.norm2.forward(&h).silu());
+        match &self.shortcut {
+            Some(s) => h + s.forward(x),
+            None => h + x,
+        }
+    }
+}
+
+/// Per-frame 2-D map over `[B, C, T, H, W]`.
+fn per_frame(x: &Tensor, f: impl FnOnce(&Tensor) -> Tensor) -> Tensor {
+    let s = x.size();
+    let (b, c, t, h, w) = (s[0], s[1], s[2], s[3], s[4]);
+    let y = f(&x.permute([0, 2, 1, 3, 4]).reshape([b * t, c, h, w]));
+    let ys = y.size();
+    y.view([b, t, ys[1], ys[2], ys[3]]).permute([0, 2, 1, 3, 4])
+}
+
+/// `ZeroPad2d((0, 1, 0, 1))` + a stride-2 3×3 convolution per frame; the
+/// temporal `time_conv` of a 3-D downsampler is loaded but, on a first
+/// chunk, not run.
+#[derive(Debug)]
+struct Downsample {
+    weight: Tensor,
+    bias: Tensor,
+    _time_conv: Option<(Tensor, Tensor)>,
+}
+
+impl Downsample {
+    fn take(src: &mut TensorSource, dim: i64, temporal: bool) -> Self {
+        Downsample {
+            weight: src.scoped("resample", |s| {
+                s.scoped(1, |s| s.take("weight", &[dim, dim, 3, 3]))
+            }),
+            bias: src.scoped("resample", |s| s.scoped(1, |s| s.take("bias", &[dim]))),
+            _time_conv: temporal.then(|| {
+                src.scoped("time_conv", |s| {
+                    (
+                        s.take("weight", &[dim, dim, 3, 1, 1]),
+                        s.take("bias", &[dim]),
+                    )
+                })
+            }),
+        }
+    }
+
+    fn forward(&self, x: &Tensor) -> Tensor {
+        per_frame(x, |f| {
+            f.constant_pad_nd([0, 1, 0, 1]).conv2d(
+                &self.weight,
+                Some(&self.bias),
+                [2, 2],
+                [0, 0],
+                [1, 1],
+                1,
+            )
+        })
+    }
+}
+
+/// The parameter-free shortcut of a stage: zero frames padded in front to
+/// a multiple of `ft`, then the `ft·fs·fs` neighbours folded into channels
+/// and averaged in groups down to `cout` channels.
+fn avg_down(x: &Tensor, cout: i64, ft: i64, fs: i64) -> Tensor {
+    let t = x.size()[2];
+    let pad = (ft - t % ft) % ft;
+    let x = x.constant_pad_nd([0, 0, 0, 0, pad, 0]);
+    let s = x.size();
+    let (b, c, t, h, w) = (s[0], s[1], s[2], s[3], s[4]);
+    let f = ft * fs * fs;
+    let (t2, h2, w2) = (t / ft, h / fs, w / fs);
+    x.view(&[b, c, t2, ft, h2, fs, w2, fs][..])
+        .permute(&[0, 1, 3, 5, 7, 2, 4, 6][..])
+        .contiguous()
+        .view([b, cout, c * f / cout, t2, h2, w2])
+        .mean_dim(2, false, x.kind())
+}
+
+#[derive(Debug)]
+struct Stage {
+    blocks: Vec<ResidualBlock>,
+    down: Option<Downsample>,
+    cout: i64,
+    shortcut_t: i64,
+    shortcut_s: i64,
+}
+
+impl Stage {
+    fn forward(&self, x: &Tensor) -> Tensor {
+        let mut h = x.shallow_clone();
+        for b in &self.blocks {
+            h = b.forward(&h);
+        }
+        if let Some(d) = &self.down {
+            h = d.forward(&h);
+        }
+        h + avg_down(x, self.cout, self.shortcut_t, self.shortcut_s)
+    }
+}
+
+/// The single-head attention of the middle, per frame.
+#[derive(Debug)]
+struct Attention {
+    norm: RmsNorm,
+    qkv_w: Tensor,
+    qkv_b: Tensor,
+    proj_w: Tensor,
+    proj_b: Tensor,
+}
+
+impl Attention {
+    fn take(src: &mut TensorSource, dim: i64) -> Self {
+        Attention {
+            norm: RmsNorm::take(src, "norm", dim, &[dim, 1, 1]),
+            qkv_w: src.scoped("to_qkv", |s| s.take("weight", &[3 * dim, dim, 1, 1])),
+            qkv_b: src.scoped("to_qkv", |s| s.take("bias", &[3 * dim])),
+            proj_w: src.scoped("proj", |s| s.take("weight", &[dim, dim, 1, 1])),
+            proj_b: src.scoped("proj", |s| s.take("bias", &[dim])),
+        }
+    }
+
+    fn forward(&self, x: &Tensor) -> Tensor {
+        let y = per_frame(x, |f| {
+            let s = f.size();
+            let (n, c, h, w) = (s[0], s[1], s[2], s[3]);
+            let qkv = self
+                .norm
+                .forward(f)
+                .conv2d(&self.qkv_w, Some(&self.qkv_b), [1, 1], [0, 0], [1, 1], 1)
+                .view([n, 1, 3 * c, h * w])
+                .permute([0, 1, 3, 2]);
+            let parts = qkv.chunk(3, -1);
+            let a = Tensor::scaled_dot_product_attention(
+                &parts[0],
+                &parts[1],
+                &parts[2],
+                None::<&Tensor>,
+                0.0,
+                false,
+                None,
+                false,
+            );
+            a.squeeze_dim(1)
+                .permute([0, 2, 1])
+                .reshape([n, c, h, w])
+                .conv2d(&self.proj_w, Some(&self.proj_b), [1, 1], [0, 0], [1, 1], 1)
+        });
+        y + x
+    }
+}
+
+/// The Wan2.2 VAE encoder.
+#[derive(Debug)]
+pub struct WanVaeEncoder {
+    config: VaeConfig,
+    conv_in: CausalConv3d,
+    stages: Vec<Stage>,
+    middle: (ResidualBlock, Attention, ResidualBlock),
+    head_norm: RmsNorm,
+    head_conv: CausalConv3d,
+    quant_w: Tensor,
+    quant_b: Tensor,
+    mean: Tensor,
+    inv_std: Tensor,
+}
+
+impl WanVaeEncoder {
+    /// Takes `encoder.*` and `conv1.*` under the source's current prefix.
+    pub fn take(src: &mut TensorSource, config: &VaeConfig) -> Self {
+        let c = config;
+        let dims: Vec<i64> = std::iter::once(c.dim)
+            .chain(c.dim_mult.iter().map(|m| m * c.dim))
+            .collect();
+        let cin = 3 * c.patch_size * c.patch_size;
+        let last = c.dim_mult.len() - 1;
+        let (conv_in, stages, middle, head_norm, head_conv) = src.scoped("encoder", |s| {
+            let conv_in = CausalConv3d::take(s, "conv1", cin, dims[0], 3);
+            let stages = (0..c.dim_mult.len())
+                .map(|i| {
+                    let (a, b) = (dims[i], dims[i + 1]);
+                    let down = i != last;
+                    let temporal = down && c.temporal_downsample[i];
+                    s.scoped("downsamples", |s| {
+                        s.scoped(i, |s| {
+                            s.scoped("downsamples", |s| Stage {
+                                blocks: (0..c.num_res_blocks)
+                                    .map(|j| {
+                                        s.scoped(j, |s| {
+                                            ResidualBlock::take(s, if j == 0 { a } else { b }, b)
+                                        })
+                                    })
+                                    .collect(),
+                                down: down.then(|| {
+                                    s.scoped(c.num_res_blocks, |s| Downsample::take(s, b, temporal))
+                                }),
+                                cout: b,
+                                shortcut_t: if temporal { 2 } else { 1 },
+                                shortcut_s: if down { 2 } else { 1 },
+                            })
+                        })
+                    })
+                })
+                .collect();
+            let top = dims[dims.len() - 1];
+            let middle = s.scoped("middle", |s| {
+                (
+                    s.scoped(0, |s| ResidualBlock::take(s, top, top)),
+                    s.scoped(1, |s| Attention::take(s, top)),
+                    s.scoped(2, |s| ResidualBlock::take(s, top, top)),
+                )
+            });
+            let head_norm = s.scoped("head", |s| RmsNorm::take(s, "0", top, &[top, 1, 1, 1]));
+            let head_conv = s.scoped("head", |s| CausalConv3d::take(s, "2", top, 2 * c.z_dim, 3));
+            (conv_in, stages, middle, head_norm, head_conv)
+        });
+        let z2 = 2 * c.z_dim;
+        let (quant_w, quant_b) = src.scoped("conv1", |s| {
+            (s.take("weight", &[z2, z2, 1, 1, 1]), s.take("bias", &[z2]))
+        });
+        let (kind, device) = (src.kind(), src.device());
+        let stat = |v: &[f64]| {
+            Tensor::from_slice(v)
+                .to_kind(Kind::Float)
+                .view([1, c.z_dim, 1, 1, 1])
+                .to_device(device)
+        };
+        let inv: Vec<f64> = c.latents_std.iter().map(|s| 1.0 / s).collect();
+        WanVaeEncoder {
+            conv_in,
+            stages,
+            middle,
+            head_norm,
+            head_conv,
+            quant_w,
+            quant_b,
+            mean: stat(&c.latents_mean).to_kind(kind),
+            inv_std: stat(&inv).to_kind(kind),
+            config: config.clone(),
+        }
+    }
+
+    /// The config.
+    pub fn config(&self) -> &VaeConfig {
+        &self.config
+    }
+
+    /// `[B, 3, H, W]` → `[B, 3·p·p, 1, H/p, W/p]`, channel order (c, w-sub, h-sub).
+    fn patchify(&self, x: &Tensor) -> Tensor {
+        let p = self.config.patch_size;
+        let s = x.size();
+        let (b, c, h, w) = (s[0], s[1], s[2], s[3]);
+        x.view(&[b, c, h / p, p, w / p, p][..])
+            .permute(&[0, 1, 5, 3, 2, 4][..])
+            .reshape([b, c * p * p, 1, h / p, w / p])
+    }
+
+    /// The posterior mean before scaling, `[B, z, 1, H/16, W/16]`.
+    pub fn posterior_mean(&self, pixels: &Tensor) -> Tensor {
+        let mut x = self.conv_in.forward(&self.patchify(pixels));
+        for s in &self.stages {
+            x = s.forward(&x);
+        }
+        let (r0, attn, r1) = &self.middle;
+        x = r1.forward(&attn.forward(&r0.forward(&x)));
+        x = self.head_conv.forward(&self.head_norm.forward(&x).silu());
+        let q = x.conv3d(
+            &self.quant_w,
+            Some(&self.quant_b),
+            [1, 1, 1],
+            [0, 0, 0],
+            [1, 1, 1],
+            1,
+        );
+        q.narrow(1, 0, self.config.z_dim)
+    }
+
+    /// Encodes images `[B, 3, H, W]` in [−1, 1] (H, W multiples of the
+    /// spatial stride) to scaled latents `[B, z, 1, H/16, W/16]`.
+    pub fn encode(&self, pixels: &Tensor) -> Tensor {
+        (self.posterior_mean(pixels) - &self.mean) * &self.inv_std
+    }
+}
