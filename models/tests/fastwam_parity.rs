@@ -21,14 +21,16 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+use adawam_models::fastwam::convert::{convert, Sources};
+use adawam_models::fastwam::layout::Layout;
 use adawam_models::fastwam::text_encoder::{TextEncoderConfig, UmT5Encoder};
 use adawam_models::fastwam::tokenizer::PromptTokenizer;
 use adawam_models::fastwam::vae::{VaeConfig, WanVaeEncoder};
 use adawam_models::fastwam::video_dit::{VideoDitConfig, WanVideoDit};
-use adawam_models::fastwam::{ChunkMode, FastWam};
+use adawam_models::fastwam::{ChunkMode, FastWam, FastWamPolicy, NoiseSpec, PolicyInput};
 use adawam_models::model::WEIGHTS_FILE;
 use adawam_models::tensor_source::TensorSource;
-use adawam_models::{DType, ModelError, RuntimeOptions, WeightError};
+use adawam_models::{DType, ImageU8, ModelError, RuntimeOptions, WeightError};
 use tch::{Kind, Tensor};
 
 /// The project's Python (the virtual environment of `scripts/env.sh`).
@@ -393,4 +395,120 @@ fn the_vae_encoder_matches_diffusers_autoencoder_kl_wan() {
     assert_eq!(z.size(), [2, 8, 1, 4, 6]);
     assert!(mean_abs(&c["latents"]) > 0.2);
     assert_close("VAE encoder vs diffusers", &z, &c["latents"], TOL);
+}
+
+fn image(t: &Tensor) -> ImageU8 {
+    let (h, w, c) = t.size3().unwrap();
+    ImageU8 {
+        height: h as usize,
+        width: w as usize,
+        channels: c as usize,
+        data: Vec::<u8>::try_from(t.flatten(0, -1)).unwrap(),
+    }
+}
+
+fn release_sources(rel: &Path) -> Sources {
+    Sources {
+        checkpoint: rel.join("checkpoint.pt"),
+        dataset_stats: rel.join("dataset_stats.json"),
+        vae: rel.join("vae.pth"),
+        text_encoder: rel.join("t5.pth"),
+        tokenizer: rel.join("tokenizer.json"),
+        layout: Layout::Libero,
+        attn_head_dim: 24,
+        latents_stats: None,
+    }
+}
+
+#[test]
+fn a_release_in_the_published_layout_converts_loads_and_matches_upstream_actions() {
+    let (_tmp, rel) = run_reference("release.py", &[]);
+    let out = rel.with_file_name("converted");
+    let report = convert(&release_sources(&rel), &out).unwrap();
+    assert!(report.dropped > 0, "the VAE decoder is dropped");
+    let pipeline = report.config.pipeline.as_ref().unwrap();
+    assert_eq!(pipeline.vae.z_dim, 48);
+    assert_eq!(report.config.action_dit.action_dim, 7);
+
+    let policy = FastWamPolicy::load(&out, &RuntimeOptions::default()).unwrap();
+    let c = read(&rel.join("expected.safetensors"));
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(rel.join("inputs.json")).unwrap()).unwrap();
+    let tasks: Vec<&str> = meta["tasks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t.as_str().unwrap())
+        .collect();
+    let images: Vec<Vec<(String, ImageU8)>> = (0..2)
+        .map(|i| {
+            vec![
+                ("agentview".to_string(), image(&c["input.agentview"].get(i))),
+                ("wrist".to_string(), image(&c["input.wrist"].get(i))),
+            ]
+        })
+        .collect();
+    let states: Vec<Vec<f32>> = (0..2)
+        .map(|i| Vec::<f32>::try_from(c["input.state"].get(i)).unwrap())
+        .collect();
+    let batch: Vec<PolicyInput<'_>> = (0..2)
+        .map(|i| PolicyInput {
+            images: &images[i],
+            state: &states[i],
+            task: tasks[i],
+            noise: NoiseSpec::Reference { seed: 42 },
+        })
+        .collect();
+    let out = policy.act(&batch, ChunkMode::FirstFrame).unwrap();
+    assert_eq!(policy.cached_prompts(), 2);
+    for (i, o) in out.iter().enumerate() {
+        let i = i as i64;
+        assert_close("latent", &o.stages.latent, &c["latent"].get(i), TOL);
+        assert_close("text", &o.stages.text, &c["text"].get(i), TOL);
+        assert_close("chunk", &o.stages.chunk, &c["chunk"].get(i), TOL);
+        let expected = Vec::<f32>::try_from(c["actions"].get(i).flatten(0, -1)).unwrap();
+        assert_eq!((o.horizon, o.action_dim), (32, 7));
+        for (a, b) in o.actions.iter().zip(&expected) {
+            assert!((a - b).abs() < 1e-3, "action {a} vs {b}");
+        }
+    }
+    // The same prompt again is served from the cache.
+    let again = policy.act(&batch[..1], ChunkMode::Idm).unwrap();
+    assert_eq!(policy.cached_prompts(), 2);
+    assert!(again[0].stages.video.is_some());
+}
+
+#[test]
+fn a_release_with_a_bad_file_is_refused_naming_it() {
+    let (_tmp, rel) = run_reference("release.py", &[]);
+    let mut src = release_sources(&rel);
+    std::fs::write(rel.join("bad_stats.json"), r#"{"state": {"default": {}}}"#).unwrap();
+    src.dataset_stats = rel.join("bad_stats.json");
+    let err = convert(&src, &rel.with_file_name("c1"))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("state.default.global_min"), "{err}");
+    let mut src = release_sources(&rel);
+    src.vae = rel.join("t5.pth");
+    let err = convert(&src, &rel.with_file_name("c2"))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("t5.pth") && err.contains("encoder.conv1.weight"),
+        "{err}"
+    );
+    // A converted directory whose VAE file lost a tensor does not load.
+    let out = rel.with_file_name("c3");
+    convert(&release_sources(&rel), &out).unwrap();
+    let vae = out.join("vae.safetensors");
+    let mut t = Tensor::read_safetensors(&vae).unwrap();
+    t.retain(|(n, _)| n != "encoder.head.2.bias");
+    Tensor::write_safetensors(&t, &vae).unwrap();
+    let err = FastWamPolicy::load(&out, &RuntimeOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("vae.safetensors") && err.contains("encoder.head.2.bias"),
+        "{err}"
+    );
 }

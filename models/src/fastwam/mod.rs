@@ -21,19 +21,26 @@
 //! | prompt template, Wan's text cleaning, the padded umT5 tokenizer | [`tokenizer`] | `tokenizer.json` |
 //! | Wan2.2 VAE encoder (z = 48, stride 16) | [`vae`] | `encoder.*`, `conv1.*` |
 //! | config, loader, proprio encoder, one chunk | [`model`] | `proprio_encoder.*` |
+//! | LIBERO / RoboTwin views, canvas, normalization, gripper | [`layout`] | `dataset_stats.json` |
+//! | observation → actions: prompt cache, VAE, chunk, de-normalization | [`policy`] | |
+//! | the released files → a model directory | [`convert`] | `*.pt`, `*.pth`, `*.safetensors` |
 //!
-//! Not yet here (issue #15): the VAE's decoder, the checkpoint converter and the serving path; until then a
-//! chunk takes the VAE latent of the current frame and the text embeddings
-//! as tensors.
+//! Not yet here (issue #15): the VAE's decoder (dreams are returned as
+//! latents) and the serving path, which waits for the engine's
+//! model-agnostic staged-model trait (issue #16).
 
 pub mod action_dit;
+pub mod convert;
 pub mod flow;
 pub mod layers;
+pub mod layout;
 pub mod model;
 pub mod mot;
+pub mod policy;
 pub mod text_encoder;
 pub mod tokenizer;
 pub mod vae;
 pub mod video_dit;
 
-pub use model::{ChunkContext, ChunkMode, ChunkOutput, FastWam, FastWamConfig};
+pub use model::{ChunkContext, ChunkMode, ChunkOutput, FastWam, FastWamConfig, PipelineConfig};
+pub use policy::{FastWamPolicy, NoiseSpec, PolicyInput, PolicyOutput};

@@ -15,7 +15,10 @@ use tch::{Device, Kind, Tensor};
 use super::action_dit::{ActionDit, ActionDitConfig};
 use super::flow::FlowSchedule;
 use super::layers::{KeyValue, Linear};
+use super::layout::{Layout, Normalization};
 use super::mot::{action_velocity, ActionContext, VideoCache};
+use super::text_encoder::TextEncoderConfig;
+use super::vae::VaeConfig;
 use super::video_dit::{VideoDitConfig, WanVideoDit};
 use crate::config::FlowConfig;
 use crate::error::{ConfigError, ModelError};
@@ -43,6 +46,25 @@ pub struct FastWamConfig {
     pub action_horizon: i64,
     /// Euler steps and timestep shift (10, 5), shared by video and actions.
     pub flow: FlowConfig,
+    /// What turns observations into the experts' inputs and their output
+    /// into robot actions; absent in a directory that holds only the
+    /// experts (then chunks take latents and text embeddings as tensors).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pipeline: Option<PipelineConfig>,
+}
+
+/// The observation side of a Fast-WAM model directory (`pipeline`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PipelineConfig {
+    /// Embodiment conventions (cameras, canvas, gripper).
+    pub layout: Layout,
+    /// The umT5 encoder (`text_encoder.safetensors`).
+    pub text_encoder: TextEncoderConfig,
+    /// The VAE encoder (`vae.safetensors`).
+    pub vae: VaeConfig,
+    /// State and action statistics.
+    pub normalization: Normalization,
 }
 
 impl FastWamConfig {
@@ -69,6 +91,7 @@ impl FastWamConfig {
                 steps: 10,
                 shift: 5.0,
             },
+            pipeline: None,
         }
     }
 
@@ -108,6 +131,32 @@ impl FastWamConfig {
         }
         if self.flow.shift.is_nan() || self.flow.shift <= 0.0 {
             return Err(ConfigError::invalid("flow.shift", "must be positive"));
+        }
+        if let Some(p) = &self.pipeline {
+            p.text_encoder.validate()?;
+            if p.text_encoder.dim != self.text_dim {
+                return Err(ConfigError::invalid(
+                    "pipeline.text_encoder.dim",
+                    format!(
+                        "{} differs from text_dim = {}",
+                        p.text_encoder.dim, self.text_dim
+                    ),
+                ));
+            }
+            p.vae.validate()?;
+            if p.vae.z_dim != self.video_dit.in_dim {
+                return Err(ConfigError::invalid(
+                    "pipeline.vae.z_dim",
+                    format!(
+                        "{} differs from video_dit.in_dim = {}",
+                        p.vae.z_dim, self.video_dit.in_dim
+                    ),
+                ));
+            }
+            p.normalization.validate_dims(
+                Some(self.proprio_dim as usize),
+                Some(self.action_dit.action_dim as usize),
+            )?;
         }
         Ok(())
     }

@@ -1,0 +1,321 @@
+//! [`FastWamPolicy`]: a whole Fast-WAM model directory, from observations
+//! (camera images, proprio state, task instruction) to robot actions.
+//!
+//! Per chunk, for a batch of sessions: the prompt's umT5 embedding (from a
+//! bounded LRU shared by every session with the same prompt: the reference
+//! re-encodes it every chunk), the canvas of the layout's views through the
+//! VAE encoder, the state normalized, the chunk in the mode asked for, the
+//! actions de-normalized (and LIBERO's gripper mapped). Every stage's
+//! output can be returned for comparison with a PyTorch run.
+
+use std::num::NonZeroUsize;
+use std::path::Path;
+use std::sync::Mutex;
+
+use lru::LruCache;
+use tch::{Device, Kind, Tensor};
+
+use super::layout::{libero_gripper, Layout};
+use super::model::{ChunkMode, FastWam, FastWamConfig, PipelineConfig};
+use super::text_encoder::UmT5Encoder;
+use super::tokenizer::{prompt, PromptTokenizer};
+use super::vae::WanVaeEncoder;
+use crate::error::{ConfigError, ModelError, ObservationError};
+use crate::flow::{seeded_noise, NoiseStream};
+use crate::model::{CONFIG_FILE, TOKENIZER_FILE, WEIGHTS_FILE};
+use crate::observation::ImageU8;
+use crate::runtime::{guarded, lock_global_rng, RuntimeOptions};
+use crate::tensor_source::TensorSource;
+
+/// The VAE encoder's weights in a Fast-WAM model directory.
+pub const VAE_FILE: &str = "vae.safetensors";
+/// The umT5 encoder's weights in a Fast-WAM model directory.
+pub const TEXT_ENCODER_FILE: &str = "text_encoder.safetensors";
+/// Prompts whose embeddings are kept, by default.
+pub const PROMPT_CACHE: usize = 256;
+
+/// Where a chunk's initial noise comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NoiseSpec {
+    /// Fast-WAM's own convention: a CPU generator seeded with `seed` at
+    /// every call, so every chunk starts from the same noise (upstream uses
+    /// 42). The video noise comes from a second generator with the same
+    /// seed. Reproduces an upstream run.
+    Reference {
+        /// The generator's seed.
+        seed: u64,
+    },
+    /// The project's counter-based noise: a pure function of the session's
+    /// seed and step (`crate::flow::seeded_noise`), the same on every device
+    /// and in every batch.
+    Seeded {
+        /// The session's seed.
+        seed: u64,
+        /// The chunk's step index.
+        step: u64,
+    },
+}
+
+/// One session's observation.
+#[derive(Debug, Clone)]
+pub struct PolicyInput<'a> {
+    /// Camera name → RGB image, the layout's cameras.
+    pub images: &'a [(String, ImageU8)],
+    /// Proprio state in robot units.
+    pub state: &'a [f32],
+    /// The task instruction (the prompt template is applied).
+    pub task: &'a str,
+    /// Its noise.
+    pub noise: NoiseSpec,
+}
+
+/// Every stage's output for one session, float32 on the CPU.
+#[derive(Debug)]
+pub struct StageOutputs {
+    /// The VAE latent of the current canvas `[48, 1, h, w]`.
+    pub latent: Tensor,
+    /// The prompt's text embedding `[max_len, text_dim]` (padding zeroed).
+    pub text: Tensor,
+    /// The first flow step's action velocity `[H, A]`.
+    pub velocity0: Tensor,
+    /// The normalized chunk `[H, A]`.
+    pub chunk: Tensor,
+    /// The dreamed latents `[48, 1 + K, h, w]` (IDM only).
+    pub video: Option<Tensor>,
+}
+
+/// One session's result.
+#[derive(Debug)]
+pub struct PolicyOutput {
+    /// `H × A` actions in robot units, row-major.
+    pub actions: Vec<f32>,
+    /// Actions per chunk.
+    pub horizon: usize,
+    /// Width of one action.
+    pub action_dim: usize,
+    /// Every stage's output.
+    pub stages: StageOutputs,
+}
+
+/// A loaded Fast-WAM model directory.
+#[derive(Debug)]
+pub struct FastWamPolicy {
+    core: FastWam,
+    pipeline: PipelineConfig,
+    text_encoder: UmT5Encoder,
+    tokenizer: PromptTokenizer,
+    vae: WanVaeEncoder,
+    prompts: Mutex<LruCache<String, Tensor>>,
+}
+
+impl FastWamPolicy {
+    /// Loads `config.json` (with its `pipeline`), `model.safetensors`,
+    /// `vae.safetensors`, `text_encoder.safetensors` and `tokenizer.json`.
+    /// Any bad file fails the whole load, naming the file and the tensor or field.
+    pub fn load(dir: &Path, opts: &RuntimeOptions) -> Result<Self, ModelError> {
+        opts.check().map_err(ModelError::InvalidRequest)?;
+        let cfg_path = dir.join(CONFIG_FILE);
+        let text = std::fs::read_to_string(&cfg_path).map_err(|e| ModelError::io(&cfg_path, e))?;
+        let config = FastWamConfig::from_json(&text)?;
+        let pipeline = config.pipeline.clone().ok_or_else(|| {
+            ConfigError::invalid(
+                "pipeline",
+                "missing: this directory holds only the experts (convert the release with `adawam convert-fastwam`)",
+            )
+        })?;
+        let (device, kind) = (opts.device, opts.dtype.kind());
+        let tok_path = dir.join(TOKENIZER_FILE);
+        let tok_bytes = std::fs::read(&tok_path).map_err(|e| ModelError::io(&tok_path, e))?;
+        let tokenizer =
+            PromptTokenizer::from_json(&tok_bytes, pipeline.text_encoder.max_len as usize)?;
+        guarded(|| {
+            let core = FastWam::from_source(
+                config.clone(),
+                TensorSource::open(&dir.join(WEIGHTS_FILE), device, kind)?,
+            )?;
+            let mut src = TensorSource::open(&dir.join(VAE_FILE), device, kind)?;
+            let vae = WanVaeEncoder::take(&mut src, &pipeline.vae);
+            src.finish()?;
+            let mut src = TensorSource::open(&dir.join(TEXT_ENCODER_FILE), device, kind)?;
+            let text_encoder = UmT5Encoder::take(&mut src, &pipeline.text_encoder);
+            src.finish()?;
+            Ok(FastWamPolicy {
+                core,
+                pipeline,
+                text_encoder,
+                tokenizer,
+                vae,
+                prompts: Mutex::new(LruCache::new(
+                    NonZeroUsize::MIN.saturating_add(PROMPT_CACHE - 1),
+                )),
+            })
+        })
+    }
+
+    /// The experts.
+    pub fn core(&self) -> &FastWam {
+        &self.core
+    }
+
+    /// The config.
+    pub fn config(&self) -> &FastWamConfig {
+        self.core.config()
+    }
+
+    /// The embodiment.
+    pub fn layout(&self) -> Layout {
+        self.pipeline.layout
+    }
+
+    /// Prompts whose embeddings are cached now.
+    pub fn cached_prompts(&self) -> usize {
+        self.prompts.lock().map(|c| c.len()).unwrap_or(0)
+    }
+
+    /// The text embedding `[max_len, text_dim]` of a task, from the cache
+    /// or encoded once.
+    pub fn text_embedding(&self, task: &str) -> Result<Tensor, ModelError> {
+        let p = prompt(task.trim());
+        if task.trim().is_empty() {
+            return Err(crate::error::TextError::Empty {
+                field: "task".into(),
+            }
+            .into());
+        }
+        if let Some(t) = self
+            .prompts
+            .lock()
+            .ok()
+            .and_then(|mut c| c.get(&p).map(Tensor::shallow_clone))
+        {
+            return Ok(t);
+        }
+        let tokens = self.tokenizer.encode(&[p.as_str()], "task")?;
+        let emb = guarded(|| {
+            Ok(self
+                .text_encoder
+                .encode(&tokens.ids, &tokens.mask)
+                .squeeze_dim(0))
+        })?;
+        if let Ok(mut c) = self.prompts.lock() {
+            c.put(p, emb.shallow_clone());
+        }
+        Ok(emb)
+    }
+
+    fn check_state(&self, i: usize, state: &[f32]) -> Result<(), ModelError> {
+        let want = self.config().proprio_dim as usize;
+        if state.len() != want {
+            return Err(ObservationError::StateLength {
+                len: state.len(),
+                expected: want,
+            }
+            .into());
+        }
+        if let Some((index, &value)) = state.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            let _ = i;
+            return Err(ObservationError::NonFinite { index, value }.into());
+        }
+        Ok(())
+    }
+
+    fn noise(&self, spec: NoiseSpec, shape: &[i64], stream: NoiseStream) -> Tensor {
+        match spec {
+            NoiseSpec::Reference { seed } => {
+                let _guard = lock_global_rng();
+                tch::manual_seed(seed as i64);
+                Tensor::randn(shape, (Kind::Float, Device::Cpu))
+            }
+            NoiseSpec::Seeded { seed, step } => {
+                let n: i64 = shape.iter().product();
+                Tensor::from_slice(&seeded_noise(seed, step, stream, n as usize)).view(shape)
+            }
+        }
+    }
+
+    /// One chunk for each session of the batch, in `mode`.
+    pub fn act(
+        &self,
+        batch: &[PolicyInput<'_>],
+        mode: ChunkMode,
+    ) -> Result<Vec<PolicyOutput>, ModelError> {
+        let cfg = self.config().clone();
+        let (h, a) = (cfg.action_horizon, cfg.action_dit.action_dim);
+        let mut canvases = Vec::with_capacity(batch.len());
+        let mut texts = Vec::with_capacity(batch.len());
+        let mut states = Vec::with_capacity(batch.len());
+        for (i, input) in batch.iter().enumerate() {
+            self.check_state(i, input.state)?;
+            canvases.push(self.pipeline.layout.canvas_tensor(input.images)?);
+            texts.push(self.text_embedding(input.task)?);
+            states.push(Tensor::from_slice(
+                &self.pipeline.normalization.normalize_state(input.state),
+            ));
+        }
+        let kind = self.core.kind();
+        let device = self.core.device();
+        let latent = guarded(|| {
+            let pixels = Tensor::cat(&canvases, 0).to_device(device).to_kind(kind);
+            Ok(self.vae.encode(&pixels))
+        })?;
+        let text = Tensor::stack(&texts, 0);
+        let state = Tensor::stack(&states, 0);
+        let action_noise = Tensor::cat(
+            &batch
+                .iter()
+                .map(|x| self.noise(x.noise, &[1, h, a], NoiseStream::Action))
+                .collect::<Vec<_>>(),
+            0,
+        );
+        let lat = latent.size();
+        let video_noise = (mode == ChunkMode::Idm).then(|| {
+            let frames = 1 + 2; // Fast-WAM's IDM: the current latent frame and two future ones
+            Tensor::cat(
+                &batch
+                    .iter()
+                    .map(|x| {
+                        self.noise(
+                            x.noise,
+                            &[1, lat[1], frames, lat[3], lat[4]],
+                            NoiseStream::Video,
+                        )
+                    })
+                    .collect::<Vec<_>>(),
+                0,
+            )
+        });
+        let out = self.core.chunk(
+            mode,
+            &latent,
+            &text,
+            &state,
+            &action_noise,
+            video_noise.as_ref(),
+        )?;
+        let mut results = Vec::with_capacity(batch.len());
+        for i in 0..batch.len() as i64 {
+            let chunk = out.actions.get(i);
+            let normalized: Vec<f32> =
+                Vec::<f32>::try_from(chunk.flatten(0, -1)).map_err(ModelError::Torch)?;
+            let mut actions = self.pipeline.normalization.denormalize_action(&normalized);
+            if self.pipeline.layout == Layout::Libero {
+                for row in actions.chunks_mut(a as usize) {
+                    libero_gripper(row);
+                }
+            }
+            results.push(PolicyOutput {
+                actions,
+                horizon: h as usize,
+                action_dim: a as usize,
+                stages: StageOutputs {
+                    latent: latent.get(i).to_kind(Kind::Float).to_device(Device::Cpu),
+                    text: text.get(i).to_kind(Kind::Float).to_device(Device::Cpu),
+                    velocity0: out.first_velocity.get(i).to_device(Device::Cpu),
+                    chunk: chunk.to_device(Device::Cpu),
+                    video: out.video.as_ref().map(|v| v.get(i).to_device(Device::Cpu)),
+                },
+            });
+        }
+        Ok(results)
+    }
+}
