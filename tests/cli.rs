@@ -258,3 +258,126 @@ fn an_unreachable_session_store_stops_start_up_without_leaking_its_password() {
     );
     assert!(!err.contains("hunter2"), "the password leaked: {err}");
 }
+
+/// A tiny random Fast-WAM release in the published file layouts
+/// (`models/tests/fastwam/release.py`, run with the project's Python).
+fn fastwam_release() -> (tempfile::TempDir, std::path::PathBuf) {
+    let tmp = tempfile::tempdir().unwrap();
+    let rel = tmp.path().join("release");
+    let python = std::env::var_os("VIRTUAL_ENV")
+        .map(|v| std::path::Path::new(&v).join("bin/python"))
+        .unwrap_or_else(|| "python3".into());
+    let script =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/tests/fastwam/release.py");
+    let out = std::process::Command::new(python)
+        .arg(script)
+        .arg(&rel)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "release.py: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    (tmp, rel)
+}
+
+#[test]
+fn convert_fastwam_then_run_gives_the_reference_actions_and_dumps_every_stage() {
+    let (_tmp, rel) = fastwam_release();
+    let p = |name: &str| rel.join(name).display().to_string();
+    let model = p("model");
+    let out = adawam(&[
+        "convert-fastwam",
+        "--checkpoint",
+        &p("checkpoint.pt"),
+        "--stats",
+        &p("dataset_stats.json"),
+        "--vae",
+        &p("vae.pth"),
+        "--text-encoder",
+        &p("t5.pth"),
+        "--tokenizer",
+        &p("tokenizer.json"),
+        "--layout",
+        "libero",
+        "--attn-head-dim",
+        "24",
+        "--out",
+        &model,
+    ]);
+    assert!(out.status.success(), "convert: {}", stderr(&out));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("model.safetensors") && text.contains("VAE decoder"),
+        "{text}"
+    );
+
+    let inputs: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(rel.join("inputs.json")).unwrap()).unwrap();
+    let state: Vec<String> = inputs["states"][0]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap().to_string())
+        .collect();
+    let state = state.join(",");
+    let agent = format!("agentview={}", p("agentview0.png"));
+    let wrist = format!("wrist={}", p("wrist0.png"));
+    let dump = p("stages.safetensors");
+    let task = inputs["tasks"][0].as_str().unwrap();
+    let base = [
+        "run",
+        "--model-dir",
+        &model,
+        "--image",
+        &agent,
+        "--image",
+        &wrist,
+        "--state",
+        &state,
+        "--task",
+        task,
+    ];
+    let mut args = base.to_vec();
+    args.extend([
+        "--mode",
+        "action_only",
+        "--reference-noise",
+        "--seed",
+        "42",
+        "--json",
+        "--dump",
+        &dump,
+    ]);
+    let lines = json_lines(&adawam(&args));
+    assert_eq!(lines.len(), 1);
+    let got = lines[0]["actions"].as_array().unwrap();
+    let want = inputs["actions"][0].as_array().unwrap();
+    assert_eq!(got.len(), 32);
+    for (g, w) in got.iter().zip(want) {
+        for (a, b) in g.as_array().unwrap().iter().zip(w.as_array().unwrap()) {
+            let (a, b) = (a.as_f64().unwrap(), b.as_f64().unwrap());
+            assert!((a - b).abs() < 1e-3, "{a} vs {b}");
+        }
+    }
+    // Five named tensors per chunk (no dream in action-only).
+    let names =
+        adawam_models::tensor_source::TensorSource::names(std::path::Path::new(&dump)).unwrap();
+    for n in [
+        "vae_latent",
+        "text_embedding",
+        "action_velocity0",
+        "actions_normalized",
+        "actions",
+    ] {
+        assert!(names.contains(&format!("step0.sample0.{n}")), "{names:?}");
+    }
+
+    // A Fast-WAM checkpoint has no router: adaptive is refused, saying why.
+    let mut args = base.to_vec();
+    args.extend(["--mode", "adaptive"]);
+    let out = adawam(&args);
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("no router"), "{}", stderr(&out));
+}

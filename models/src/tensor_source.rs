@@ -112,6 +112,17 @@ impl TensorSource {
         }
     }
 
+    /// The tensor names of a safetensors file, sorted (its header only).
+    pub fn names(path: &Path) -> Result<Vec<String>, ModelError> {
+        let src = Self::open(path, Device::Cpu, Kind::Float)?;
+        let mut names: Vec<String> = match &src.backend {
+            Backend::File { header, .. } => header.tensors().into_keys().collect(),
+            Backend::Random { .. } => Vec::new(),
+        };
+        names.sort();
+        Ok(names)
+    }
+
     /// Where the tensors come from, for messages.
     pub fn origin(&self) -> &str {
         &self.origin

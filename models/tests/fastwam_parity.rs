@@ -472,6 +472,20 @@ fn a_release_in_the_published_layout_converts_loads_and_matches_upstream_actions
             assert!((a - b).abs() < 1e-3, "action {a} vs {b}");
         }
     }
+    // Noise given in a file (here: upstream's seed-42 draw) gives the same chunk.
+    tch::manual_seed(42);
+    let noise = Tensor::randn([32, 7], (Kind::Float, tch::Device::Cpu));
+    let noise_path = rel.join("noise.safetensors");
+    Tensor::write_safetensors(&[("action_noise".to_string(), noise)], &noise_path).unwrap();
+    let given = NoiseSpec::from_file(&noise_path).unwrap();
+    let one = [PolicyInput {
+        noise: given,
+        ..batch[0].clone()
+    }];
+    let from_file = policy.act(&one, ChunkMode::FirstFrame).unwrap();
+    for (a, b) in from_file[0].actions.iter().zip(&out[0].actions) {
+        assert!((a - b).abs() < 1e-4, "{a} vs {b}"); // batch of one vs two: BLAS rounding
+    }
     // The same prompt again is served from the cache.
     let again = policy.act(&batch[..1], ChunkMode::Idm).unwrap();
     assert_eq!(policy.cached_prompts(), 2);

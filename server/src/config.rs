@@ -36,18 +36,34 @@ pub fn auto_torch_threads(cores: usize) -> i32 {
 }
 
 impl ModelArgs {
-    /// Loads the model.
-    pub fn load(&self) -> anyhow::Result<AdaWam> {
+    /// Sets libtorch's thread count and returns the device and dtype.
+    pub fn runtime(&self) -> RuntimeOptions {
         let threads = if self.torch_threads > 0 {
             self.torch_threads
         } else {
             auto_torch_threads(std::thread::available_parallelism().map_or(1, |n| n.get()))
         };
         adawam_models::runtime::set_threads(threads);
-        let opts = RuntimeOptions {
+        RuntimeOptions {
             device: self.device,
             dtype: self.dtype,
-        };
+        }
+    }
+
+    /// Whether `--model-dir` holds a Fast-WAM model (its `config.json`
+    /// says `"family": "fastwam"`).
+    pub fn is_fastwam(&self) -> bool {
+        self.model_dir.as_ref().is_some_and(|d| {
+            std::fs::read_to_string(d.join(adawam_models::model::CONFIG_FILE))
+                .ok()
+                .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+                .is_some_and(|v| v["family"] == adawam_models::fastwam::model::FAMILY)
+        })
+    }
+
+    /// Loads the model.
+    pub fn load(&self) -> anyhow::Result<AdaWam> {
+        let opts = self.runtime();
         match &self.model_dir {
             Some(dir) => AdaWam::load_dir(dir, &opts)
                 .with_context(|| format!("loading model directory {}", dir.display())),

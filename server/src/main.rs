@@ -10,6 +10,8 @@
 //!   `scripts/train-default.sh`).
 //! * `adawam inspect` prints a model's config summary and every tensor name
 //!   and shape (the table in `docs/model-format.md` is its output).
+//! * `adawam convert-fastwam` turns Fast-WAM's released files into a model
+//!   directory; `adawam run --model-dir` runs one (docs/models/fastwam.md).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -22,6 +24,7 @@ use adawam_server::config::ModelArgs;
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 
+mod fastwam_cmd;
 mod scene;
 
 /// AdaWAM Serve: adaptive multimodal reasoning for World Action Models.
@@ -42,6 +45,9 @@ enum Command {
     InitModel(InitArgs),
     /// Print a model's config and its tensor names and shapes.
     Inspect(InspectArgs),
+    /// Convert Fast-WAM's released checkpoint, VAE, umT5 encoder and
+    /// tokenizer into a model directory.
+    ConvertFastwam(fastwam_cmd::ConvertArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -80,6 +86,20 @@ struct RunArgs {
     /// Print JSON (one object per chunk) instead of text.
     #[arg(long)]
     json: bool,
+    /// Fast-WAM: write every stage's output (VAE latent, text embedding,
+    /// first action velocity, normalized and final actions, dreamed
+    /// latents) to this safetensors file (names in docs/models/fastwam.md).
+    #[arg(long)]
+    dump: Option<PathBuf>,
+    /// Fast-WAM: the initial noise from this safetensors file
+    /// (`action_noise` [H, A], `video_noise` [C, 3, h, w] for IDM).
+    #[arg(long)]
+    noise_file: Option<PathBuf>,
+    /// Fast-WAM: upstream's noise convention, a CPU generator seeded with
+    /// --seed at every chunk (upstream's evaluation uses 42), instead of the
+    /// per-session counter-based noise.
+    #[arg(long)]
+    reference_noise: bool,
 }
 
 #[derive(clap::Args, Debug)]
@@ -124,6 +144,7 @@ fn main() -> Result<()> {
         Command::Run(a) => run(a),
         Command::InitModel(a) => init_model(a),
         Command::Inspect(a) => inspect(a),
+        Command::ConvertFastwam(a) => fastwam_cmd::convert_cmd(a),
     }
 }
 
@@ -181,6 +202,12 @@ fn observation(cfg: &ModelConfig, args: &RunArgs, step: usize) -> Result<Observa
 }
 
 fn run(args: RunArgs) -> Result<()> {
+    if args.model.is_fastwam() {
+        return fastwam_cmd::run(&args);
+    }
+    if args.dump.is_some() || args.noise_file.is_some() || args.reference_noise {
+        bail!("--dump, --noise-file and --reference-noise apply to Fast-WAM model directories");
+    }
     let t_load = Instant::now();
     let model = args.model.load()?;
     let load_ms = t_load.elapsed().as_secs_f64() * 1e3;

@@ -35,7 +35,7 @@ pub const TEXT_ENCODER_FILE: &str = "text_encoder.safetensors";
 pub const PROMPT_CACHE: usize = 256;
 
 /// Where a chunk's initial noise comes from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone)]
 pub enum NoiseSpec {
     /// Fast-WAM's own convention: a CPU generator seeded with `seed` at
     /// every call, so every chunk starts from the same noise (upstream uses
@@ -54,6 +54,63 @@ pub enum NoiseSpec {
         /// The chunk's step index.
         step: u64,
     },
+    /// Noise given by the caller (e.g. saved from an upstream run):
+    /// actions `[H, A]`, and for an IDM chunk the video `[C, 1 + K, h, w]`.
+    Given {
+        /// The actions' initial noise.
+        action: std::sync::Arc<HostTensor>,
+        /// The video's initial noise (IDM only).
+        video: Option<std::sync::Arc<HostTensor>>,
+    },
+}
+
+/// A float32 tensor in host memory (shareable across threads).
+#[derive(Debug, Clone, PartialEq)]
+pub struct HostTensor {
+    /// Its shape.
+    pub shape: Vec<i64>,
+    /// Row-major values.
+    pub data: Vec<f32>,
+}
+
+impl HostTensor {
+    fn from_tensor(t: &Tensor) -> Result<Self, ModelError> {
+        Ok(HostTensor {
+            shape: t.size(),
+            data: Vec::<f32>::try_from(t.to_kind(Kind::Float).flatten(0, -1))?,
+        })
+    }
+
+    fn to_tensor(&self) -> Tensor {
+        Tensor::from_slice(&self.data).view(self.shape.as_slice())
+    }
+}
+
+impl NoiseSpec {
+    /// Reads given noise from a safetensors file holding `action_noise`
+    /// `[H, A]` and, for IDM chunks, `video_noise` `[C, 1 + K, h, w]`.
+    pub fn from_file(path: &Path) -> Result<Self, ModelError> {
+        let tensors = Tensor::read_safetensors(path)
+            .map_err(|e| ModelError::io(path, std::io::Error::other(e.to_string())))?;
+        let mut action = None;
+        let mut video = None;
+        for (name, t) in tensors {
+            match name.as_str() {
+                "action_noise" => action = Some(std::sync::Arc::new(HostTensor::from_tensor(&t)?)),
+                "video_noise" => video = Some(std::sync::Arc::new(HostTensor::from_tensor(&t)?)),
+                other => {
+                    return Err(ModelError::InvalidRequest(format!(
+                        "{}: unexpected tensor `{other}` (expected action_noise, video_noise)",
+                        path.display()
+                    )))
+                }
+            }
+        }
+        let action = action.ok_or_else(|| {
+            ModelError::InvalidRequest(format!("{}: no tensor `action_noise`", path.display()))
+        })?;
+        Ok(NoiseSpec::Given { action, video })
+    }
 }
 
 /// One session's observation.
@@ -82,6 +139,49 @@ pub struct StageOutputs {
     pub chunk: Tensor,
     /// The dreamed latents `[48, 1 + K, h, w]` (IDM only).
     pub video: Option<Tensor>,
+}
+
+impl StageOutputs {
+    /// The named tensors `{prefix}.vae_latent`, `.text_embedding`,
+    /// `.action_velocity0`, `.actions_normalized` and (IDM) `.video_latents`.
+    fn named(&self, prefix: &str) -> Vec<(String, Tensor)> {
+        let mut v = vec![
+            (format!("{prefix}.vae_latent"), self.latent.shallow_clone()),
+            (
+                format!("{prefix}.text_embedding"),
+                self.text.shallow_clone(),
+            ),
+            (
+                format!("{prefix}.action_velocity0"),
+                self.velocity0.shallow_clone(),
+            ),
+            (
+                format!("{prefix}.actions_normalized"),
+                self.chunk.shallow_clone(),
+            ),
+        ];
+        if let Some(video) = &self.video {
+            v.push((format!("{prefix}.video_latents"), video.shallow_clone()));
+        }
+        v
+    }
+}
+
+/// Writes the stage outputs of several results into one safetensors file:
+/// for each `(prefix, output)`, the [`StageOutputs`] tensors and
+/// `{prefix}.actions` (robot units, `[H, A]`). Returns the tensor count.
+pub fn write_stages(path: &Path, outputs: &[(String, &PolicyOutput)]) -> Result<usize, ModelError> {
+    let mut all = Vec::new();
+    for (prefix, o) in outputs {
+        all.extend(o.stages.named(prefix));
+        all.push((
+            format!("{prefix}.actions"),
+            Tensor::from_slice(&o.actions).view([o.horizon as i64, o.action_dim as i64]),
+        ));
+    }
+    Tensor::write_safetensors(&all, path)
+        .map_err(|e| ModelError::io(path, std::io::Error::other(e.to_string())))?;
+    Ok(all.len())
 }
 
 /// One session's result.
@@ -219,8 +319,13 @@ impl FastWamPolicy {
         Ok(())
     }
 
-    fn noise(&self, spec: NoiseSpec, shape: &[i64], stream: NoiseStream) -> Tensor {
-        match spec {
+    fn noise(
+        &self,
+        spec: &NoiseSpec,
+        shape: &[i64],
+        stream: NoiseStream,
+    ) -> Result<Tensor, ModelError> {
+        Ok(match *spec {
             NoiseSpec::Reference { seed } => {
                 let _guard = lock_global_rng();
                 tch::manual_seed(seed as i64);
@@ -230,7 +335,26 @@ impl FastWamPolicy {
                 let n: i64 = shape.iter().product();
                 Tensor::from_slice(&seeded_noise(seed, step, stream, n as usize)).view(shape)
             }
-        }
+            NoiseSpec::Given {
+                ref action,
+                ref video,
+            } => {
+                let (t, field) = match stream {
+                    NoiseStream::Action => (Some(action), "action_noise"),
+                    NoiseStream::Video => (video.as_ref(), "video_noise"),
+                };
+                let t =
+                    t.ok_or_else(|| ModelError::InvalidRequest(format!("{field}: not given")))?;
+                if t.shape != shape[1..] {
+                    return Err(ModelError::InvalidRequest(format!(
+                        "{field}: shape {:?}, expected {:?}",
+                        t.shape,
+                        &shape[1..]
+                    )));
+                }
+                t.to_tensor().unsqueeze(0)
+            }
+        })
     }
 
     /// One chunk for each session of the batch, in `mode`.
@@ -263,27 +387,22 @@ impl FastWamPolicy {
         let action_noise = Tensor::cat(
             &batch
                 .iter()
-                .map(|x| self.noise(x.noise, &[1, h, a], NoiseStream::Action))
-                .collect::<Vec<_>>(),
+                .map(|x| self.noise(&x.noise, &[1, h, a], NoiseStream::Action))
+                .collect::<Result<Vec<_>, _>>()?,
             0,
         );
         let lat = latent.size();
-        let video_noise = (mode == ChunkMode::Idm).then(|| {
+        let video_noise = if mode == ChunkMode::Idm {
             let frames = 1 + 2; // Fast-WAM's IDM: the current latent frame and two future ones
-            Tensor::cat(
-                &batch
-                    .iter()
-                    .map(|x| {
-                        self.noise(
-                            x.noise,
-                            &[1, lat[1], frames, lat[3], lat[4]],
-                            NoiseStream::Video,
-                        )
-                    })
-                    .collect::<Vec<_>>(),
-                0,
-            )
-        });
+            let shape = [1, lat[1], frames, lat[3], lat[4]];
+            let rows = batch
+                .iter()
+                .map(|x| self.noise(&x.noise, &shape, NoiseStream::Video))
+                .collect::<Result<Vec<_>, _>>()?;
+            Some(Tensor::cat(&rows, 0))
+        } else {
+            None
+        };
         let out = self.core.chunk(
             mode,
             &latent,

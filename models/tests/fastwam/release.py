@@ -15,8 +15,9 @@ Writes into OUT_DIR:
   spec-written mixture reference (`reference.py`) in float32 from the same
   bf16 weights, with Fast-WAM's noise convention (a CPU generator seeded 42
   at every call);
-- `inputs.json`: the tasks (the images and states are `input.*` in
-  `expected.safetensors`).
+- `inputs.json`: the tasks, states and expected robot actions; the views
+  are also `agentview{i}.png` and `wrist{i}.png`, and `input.*` in
+  `expected.safetensors`.
 
 Usage: python release.py OUT_DIR
 """
@@ -117,8 +118,11 @@ def main():
     g = torch.Generator().manual_seed(5)
     views = torch.randint(0, 256, (2, 2, 224, 224, 3), generator=g, dtype=torch.uint8)
     states = (torch.rand(2, R.CONFIG["proprio_dim"], generator=g) * 4 - 2)
-    with open(os.path.join(out, "inputs.json"), "w") as fh:
-        json.dump({"tasks": TASKS}, fh)
+    from PIL import Image
+
+    for i in range(2):
+        for v, name in enumerate(("agentview", "wrist")):
+            Image.fromarray(views[i, v].numpy()).save(os.path.join(out, f"{name}{i}.png"))
 
     sd = f32(mot)
     with torch.no_grad():
@@ -142,6 +146,8 @@ def main():
         scale = 2 / (hi - lo)
         actions = (chunk - (-1 - scale * lo)) / scale
         actions[..., -1] = torch.sign(-(actions[..., -1] * 2 - 1))
+    with open(os.path.join(out, "inputs.json"), "w") as fh:
+        json.dump({"tasks": TASKS, "states": states.tolist(), "actions": actions.tolist()}, fh)
     save_file({"input.agentview": views[:, 0].contiguous(), "input.wrist": views[:, 1].contiguous(),
                "input.state": states.contiguous(),
                "latent": latent.contiguous(), "text": text.contiguous(), "chunk": chunk.contiguous(),

@@ -1,0 +1,232 @@
+//! The Fast-WAM commands of the `adawam` binary: `adawam convert-fastwam`
+//! (the released files into a model directory) and the Fast-WAM path of
+//! `adawam run` (one or more chunks in process, every stage's output
+//! optionally written to a safetensors file).
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use adawam_models::fastwam::convert::{convert, Sources};
+use adawam_models::fastwam::layout::Layout;
+use adawam_models::fastwam::policy::write_stages;
+use adawam_models::fastwam::{ChunkMode, FastWamPolicy, NoiseSpec, PolicyInput, PolicyOutput};
+use adawam_models::{ImageU8, ReasoningMode};
+use anyhow::{bail, Context, Result};
+
+use crate::RunArgs;
+
+/// `adawam convert-fastwam`.
+#[derive(clap::Args, Debug)]
+pub struct ConvertArgs {
+    /// The Fast-WAM checkpoint, e.g. `libero_uncond_2cam224.pt`.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Its normalization statistics, e.g. `libero_uncond_2cam224_dataset_stats.json`.
+    #[arg(long)]
+    stats: PathBuf,
+    /// The Wan2.2 VAE: `Wan2.2_VAE.pth` or `.safetensors`.
+    #[arg(long)]
+    vae: PathBuf,
+    /// The umT5 encoder: `models_t5_umt5-xxl-enc-bf16.pth` or `.safetensors`.
+    #[arg(long)]
+    text_encoder: PathBuf,
+    /// umT5's `tokenizer.json`, or the folder holding it (`google/umt5-xxl`).
+    #[arg(long)]
+    tokenizer: PathBuf,
+    /// The embodiment the checkpoint was trained on: libero or robotwin.
+    #[arg(long, value_parser = parse_layout)]
+    layout: Layout,
+    /// Width of one attention head (128 for every Wan2.2 model).
+    #[arg(long, default_value_t = 128)]
+    attn_head_dim: i64,
+    /// Output model directory.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+fn parse_layout(s: &str) -> Result<Layout, String> {
+    match s {
+        "libero" => Ok(Layout::Libero),
+        "robotwin" => Ok(Layout::Robotwin),
+        other => Err(format!("layout `{other}`: expected libero or robotwin")),
+    }
+}
+
+/// Converts and prints what was written.
+pub fn convert_cmd(a: ConvertArgs) -> Result<()> {
+    let t0 = Instant::now();
+    let src = Sources {
+        checkpoint: a.checkpoint,
+        dataset_stats: a.stats,
+        vae: a.vae,
+        text_encoder: a.text_encoder,
+        tokenizer: a.tokenizer,
+        layout: a.layout,
+        attn_head_dim: a.attn_head_dim,
+        latents_stats: None,
+    };
+    let report = convert(&src, &a.out).context("converting the Fast-WAM release")?;
+    let c = &report.config;
+    println!(
+        "wrote {} in {:.1} s: video expert {} layers x {} wide, action expert {} x {}, {}-D actions, {}-D state",
+        a.out.display(),
+        t0.elapsed().as_secs_f64(),
+        c.video_dit.num_layers,
+        c.video_dit.hidden_dim,
+        c.action_dit.num_layers,
+        c.action_dit.hidden_dim,
+        c.action_dit.action_dim,
+        c.proprio_dim
+    );
+    for (file, n) in &report.tensors {
+        println!("  {file}: {n} tensors");
+    }
+    if report.dropped > 0 {
+        println!(
+            "  ({} VAE decoder tensors not used by the policy were left out)",
+            report.dropped
+        );
+    }
+    Ok(())
+}
+
+fn chunk_mode(mode: ReasoningMode) -> Result<ChunkMode> {
+    match mode {
+        ReasoningMode::ActionOnly => Ok(ChunkMode::FirstFrame),
+        ReasoningMode::AlwaysVisual => Ok(ChunkMode::Idm),
+        other => bail!(
+            "--mode {other}: a Fast-WAM checkpoint has no router; use action_only (first-frame inference) or always_visual (IDM)"
+        ),
+    }
+}
+
+fn images(args: &RunArgs, layout: Layout, step: usize) -> Result<Vec<(String, ImageU8)>> {
+    let mut out = Vec::new();
+    for spec in &args.images {
+        let (cam, path) = spec
+            .split_once('=')
+            .with_context(|| format!("--image {spec}: expected CAMERA=FILE"))?;
+        let img = image::open(path)
+            .with_context(|| format!("reading image {path}"))?
+            .to_rgb8();
+        out.push((
+            cam.to_string(),
+            ImageU8 {
+                height: img.height() as usize,
+                width: img.width() as usize,
+                channels: 3,
+                data: img.into_raw(),
+            },
+        ));
+    }
+    for (i, view) in layout.views().iter().enumerate() {
+        if !out.iter().any(|(c, _)| c == view.camera) {
+            let (h, w) = view.size;
+            out.push((
+                view.camera.to_string(),
+                crate::scene::render(h as usize, w as usize, i, step),
+            ));
+        }
+    }
+    Ok(out)
+}
+
+/// `adawam run` on a Fast-WAM model directory.
+pub fn run(args: &RunArgs) -> Result<()> {
+    let opts = args.model.runtime();
+    let dir = args
+        .model
+        .model_dir
+        .as_ref()
+        .context("--model-dir is required")?;
+    let t0 = Instant::now();
+    let policy = FastWamPolicy::load(dir, &opts)
+        .with_context(|| format!("loading Fast-WAM model directory {}", dir.display()))?;
+    let load_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let mode = chunk_mode(args.mode)?;
+    if args.batch == 0 {
+        bail!("--batch must be at least 1");
+    }
+    let cfg = policy.config();
+    if !args.json {
+        println!(
+            "Fast-WAM ({:?}, {:?}) from {}: {}-layer experts, {:?} on {:?}, loaded in {load_ms:.0} ms",
+            policy.layout(),
+            mode,
+            dir.display(),
+            cfg.video_dit.num_layers,
+            policy.core().kind(),
+            policy.core().device()
+        );
+    }
+    let given = args
+        .noise_file
+        .as_ref()
+        .map(|p| NoiseSpec::from_file(p))
+        .transpose()
+        .context("--noise-file")?;
+    let state = match &args.state {
+        Some(s) => s.clone(),
+        None => vec![0.0; cfg.proprio_dim as usize],
+    };
+    let mut dump: Vec<(String, PolicyOutput)> = Vec::new();
+    for step in 0..args.steps {
+        let imgs = images(args, policy.layout(), step)?;
+        let batch: Vec<PolicyInput<'_>> = (0..args.batch)
+            .map(|i| PolicyInput {
+                images: &imgs,
+                state: &state,
+                task: &args.task,
+                noise: match (&given, args.reference_noise) {
+                    (Some(g), _) => g.clone(),
+                    (None, true) => NoiseSpec::Reference {
+                        seed: args.seed + i as u64,
+                    },
+                    (None, false) => NoiseSpec::Seeded {
+                        seed: args.seed + i as u64,
+                        step: step as u64,
+                    },
+                },
+            })
+            .collect();
+        let t = Instant::now();
+        let outs = policy.act(&batch, mode).context("Fast-WAM chunk")?;
+        let wall_ms = t.elapsed().as_secs_f64() * 1e3;
+        for (i, o) in outs.iter().enumerate() {
+            let rows: Vec<&[f32]> = o.actions.chunks(o.action_dim).collect();
+            if args.json {
+                println!(
+                    "{}",
+                    serde_json::json!({"sample": i, "step": step, "actions": rows, "chunk_wall_ms": wall_ms})
+                );
+            } else {
+                println!(
+                    "\nstep {step} sample {i}: {} x {} actions in {wall_ms:.1} ms (whole batch)",
+                    o.horizon, o.action_dim
+                );
+                for r in rows.iter().take(4) {
+                    let cells: Vec<String> = r.iter().map(|v| format!("{v:+.4}")).collect();
+                    println!("  [{}]", cells.join(", "));
+                }
+                if o.horizon > 4 {
+                    println!("  ... {} more rows", o.horizon - 4);
+                }
+            }
+        }
+        if args.dump.is_some() {
+            dump.extend(
+                outs.into_iter()
+                    .enumerate()
+                    .map(|(i, o)| (format!("step{step}.sample{i}"), o)),
+            );
+        }
+    }
+    if let Some(path) = &args.dump {
+        let refs: Vec<(String, &PolicyOutput)> = dump.iter().map(|(p, o)| (p.clone(), o)).collect();
+        let n = write_stages(path, &refs).with_context(|| format!("writing {}", path.display()))?;
+        if !args.json {
+            println!("\nwrote {n} stage tensors to {}", path.display());
+        }
+    }
+    Ok(())
+}
