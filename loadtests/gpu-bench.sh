@@ -4,8 +4,13 @@
 #   bash loadtests/gpu-bench.sh              # cuda:0, bf16
 #   DEVICE=cuda:1 DTYPE=f32 bash loadtests/gpu-bench.sh
 #
-# In-process batched step at B = 1, 8, 32 and <VR> fractions 0, 0.25, 1.0,
-# then a server on the GPU under saturating gRPC loads. Results go to
+# First Fast-WAM at the released LIBERO architecture (5B video + 1B action
+# expert, random weights): per-module ms, chunks/s at B = 1, 8, 16, 32 and
+# <VR> fractions 0, 0.1, 1, each module against the roofline (PEAK_TFLOPS,
+# BANDWIDTH_GBS: an H100 SXM's dense bf16 and HBM figures by default), and
+# the cached action steps against the reference's way. Then the tiny
+# model's in-process batched step at B = 1, 8, 32 and <VR> fractions 0,
+# 0.25, 1.0, and a server on the GPU under saturating gRPC loads. Results go to
 # target/perf-gpu/<time>/ as JSON (and the load runs' PNGs); the last lines
 # print them. Compare with `python3 loadtests/cost_model.py`, which predicts
 # the real-scale model, not this tiny one.
@@ -21,6 +26,9 @@ mkdir -p "$OUT"
 python -c 'import torch; assert torch.cuda.is_available(), "torch sees no CUDA device"; print(torch.cuda.get_device_name(0))' | tee "$OUT/device.txt"
 cargo build --release -q -p adawam-server --bin adawam -p adawam-loadtests --bin adawam-load
 LOAD=target/release/adawam-load
+"$LOAD" fastwam --config libero --device "$DEVICE" --dtype "$DTYPE" --batch 1,8,16,32 \
+  --vr-fraction 0,0.1,1 --iters 5 --compare-reference \
+  --peak-tflops "${PEAK_TFLOPS:-989}" --bandwidth-gbs "${BANDWIDTH_GBS:-3350}" > "$OUT/fastwam_libero.json"
 for b in 1 8 32; do
   for f in 0 0.25 1.0; do
     "$LOAD" in-process --device "$DEVICE" --dtype "$DTYPE" --batch "$b" --vr-fraction "$f" \
@@ -41,4 +49,4 @@ for n in 1 32; do
 done
 "$LOAD" run --quiet --target grpc --url "$GRPC" --metrics-url "$HTTP" --sessions 32 \
   --mix request --mode action_only@3 --mode forced:tr=0,vr=1@1 --duration-secs "$DURATION" --label vr_0.25 --out "$OUT/vr_0.25"
-for f in "$OUT"/inproc_*.json "$OUT"/*/summary.json; do echo "$f: $(tr -d '\n ' < "$f" | cut -c1-300)"; done
+for f in "$OUT"/fastwam_libero.json "$OUT"/inproc_*.json "$OUT"/*/summary.json; do echo "$f: $(tr -d '\n ' < "$f" | cut -c1-300)"; done

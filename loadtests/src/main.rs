@@ -13,6 +13,7 @@
 //! `docs/performance.md` lists the exact commands behind each figure
 //! (`loadtests/figures.sh` runs them all).
 
+mod fastwam;
 mod inprocess;
 mod memory;
 mod openpi;
@@ -35,6 +36,8 @@ enum Cmd {
     InProcess(inprocess::InProcessArgs),
     /// Measure the server's memory per session.
     Memory(memory::MemoryArgs),
+    /// Measure the Fast-WAM experts in process, with random weights.
+    Fastwam(fastwam::FastWamArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -48,6 +51,10 @@ fn main() -> anyhow::Result<()> {
             } else {
                 report::print(&s);
             }
+        }
+        Cmd::Fastwam(args) => {
+            let r = fastwam::run(&args)?;
+            println!("{}", serde_json::to_string_pretty(&r)?);
         }
         Cmd::InProcess(args) => {
             let r = inprocess::run(&args)?;

@@ -1,0 +1,367 @@
+//! `adawam-load fastwam`: the Fast-WAM experts in process, with random
+//! weights of a chosen architecture (the released LIBERO one, or tiny).
+//!
+//! Measures per module (video prefill, the 10 action steps, the IDM dream)
+//! at each batch size, chunks/s at each `<VR>` fraction (a chunk mix of
+//! `first_frame` and `idm` rows, as the scheduler would batch them), and
+//! each module's achieved TFLOP/s beside a roofline given by `--peak-tflops`
+//! and `--bandwidth-gbs`. With `--compare-reference`, also the action
+//! sampling as the reference computes it (the context's cross-attention
+//! K/V recomputed at every step), against the cached one.
+
+use std::time::Instant;
+
+use adawam_models::fastwam::flow::FlowSchedule;
+use adawam_models::fastwam::mot::{action_velocity, ActionContext};
+use adawam_models::fastwam::{ChunkMode, FastWam, FastWamConfig};
+use adawam_models::{DType, RuntimeOptions};
+use anyhow::{bail, Context, Result};
+use serde::Serialize;
+use tch::{Kind, Tensor};
+
+/// Options.
+#[derive(clap::Args, Debug)]
+pub struct FastWamArgs {
+    /// libero (the released architecture: 5B video + 1B action expert) or tiny.
+    #[arg(long, default_value = "tiny")]
+    config: String,
+    /// Keep only this many layers of each expert (0 = all); per-layer
+    /// costs scale linearly, the report scales them back.
+    #[arg(long, default_value_t = 0)]
+    layers: i64,
+    /// cpu, cuda or cuda:N.
+    #[arg(long, default_value = "cpu", value_parser = adawam_models::runtime::parse_device)]
+    device: tch::Device,
+    /// f32, bf16 or f16.
+    #[arg(long, default_value = "f32")]
+    dtype: DType,
+    /// Batch sizes.
+    #[arg(long, value_delimiter = ',', default_value = "1")]
+    batch: Vec<i64>,
+    /// `<VR>` fractions for the chunk mix.
+    #[arg(long, value_delimiter = ',', default_value = "0")]
+    vr_fraction: Vec<f64>,
+    /// Timed repetitions of each measurement (after one warm-up).
+    #[arg(long, default_value_t = 3)]
+    iters: usize,
+    /// Peak dense TFLOP/s of the device at this dtype, for the roofline.
+    #[arg(long, default_value_t = 0.0)]
+    peak_tflops: f64,
+    /// Memory bandwidth in GB/s, for the roofline.
+    #[arg(long, default_value_t = 0.0)]
+    bandwidth_gbs: f64,
+    /// Also time the action steps the reference's way (context K/V per step).
+    #[arg(long)]
+    compare_reference: bool,
+    /// Skip the IDM modules (a dream at full scale is ~30 TFLOP: minutes on a CPU).
+    #[arg(long)]
+    skip_dream: bool,
+    /// libtorch threads (0: libtorch's default).
+    #[arg(long, default_value_t = 0)]
+    torch_threads: i32,
+}
+
+/// One module at one batch size.
+#[derive(Debug, Serialize)]
+pub struct ModuleTime {
+    /// Module.
+    pub module: String,
+    /// Rows in the batch.
+    pub batch: i64,
+    /// Median ms per call (scaled to the full depth).
+    pub ms: f64,
+    /// Dense FLOPs per call (full depth).
+    pub gflop: f64,
+    /// Achieved TFLOP/s.
+    pub tflops: f64,
+    /// max(compute, weight-read) time at the given peak and bandwidth, ms (0 if not given).
+    pub roofline_ms: f64,
+}
+
+/// The whole report.
+#[derive(Debug, Serialize)]
+pub struct Report {
+    /// Architecture name.
+    pub config: String,
+    /// Device and dtype.
+    pub device: String,
+    /// Parameters of the two experts (full depth).
+    pub parameters: f64,
+    /// Seconds to build the random weights.
+    pub build_s: f64,
+    /// Peak resident memory after building, MiB (Linux).
+    pub peak_rss_mib: f64,
+    /// Per module.
+    pub modules: Vec<ModuleTime>,
+    /// Chunks/s per (batch, `<VR>` fraction).
+    pub chunks_per_s: Vec<(i64, f64, f64)>,
+    /// Cached action sampling ms / reference-style action sampling ms, per batch.
+    pub cache_ratio: Vec<(i64, f64)>,
+}
+
+fn peak_rss_mib() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| {
+                l.split_whitespace()
+                    .nth(1)
+                    .and_then(|v| v.parse::<f64>().ok())
+            })
+        })
+        .map_or(0.0, |kb| kb / 1024.0)
+}
+
+fn median_ms(iters: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    let mut v: Vec<f64> = (0..iters.max(1))
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Dense FLOPs of one Wan block over `s` query tokens attending `kv` keys
+/// with `lc` context tokens, width `d`, attention width `w`, FFN `f`.
+fn block_flops(s: f64, kv: f64, lc: f64, d: f64, w: f64, f: f64, ctx_cached: bool) -> f64 {
+    let proj = 2.0 * s * d * w * 4.0 + 2.0 * s * d * w * 2.0; // self q,k,v,o + cross q,o
+    let ctx = if ctx_cached {
+        0.0
+    } else {
+        2.0 * lc * d * w * 2.0
+    };
+    let attn = 4.0 * s * kv * w + 4.0 * s * lc * w;
+    proj + ctx + attn + 2.0 * s * d * f * 2.0
+}
+
+fn sync(device: tch::Device) {
+    if let tch::Device::Cuda(i) = device {
+        tch::Cuda::synchronize(i as i64);
+    }
+}
+
+/// Runs the benchmark.
+pub fn run(a: &FastWamArgs) -> Result<Report> {
+    if a.torch_threads > 0 {
+        tch::set_num_threads(a.torch_threads);
+    }
+    let mut cfg = match a.config.as_str() {
+        "libero" => FastWamConfig::libero(),
+        "tiny" => {
+            let mut c = FastWamConfig::libero();
+            c.video_dit.hidden_dim = 96;
+            c.video_dit.ffn_dim = 256;
+            c.video_dit.freq_dim = 32;
+            c.video_dit.num_heads = 4;
+            c.video_dit.attn_head_dim = 24;
+            c.video_dit.num_layers = 4;
+            c.action_dit.hidden_dim = 64;
+            c.action_dit.ffn_dim = 256;
+            c.action_dit.freq_dim = 32;
+            c.action_dit.num_heads = 4;
+            c.action_dit.attn_head_dim = 24;
+            c.action_dit.num_layers = 4;
+            c.text_dim = 128;
+            c
+        }
+        other => bail!("--config {other}: expected libero or tiny"),
+    };
+    let full_layers = cfg.video_dit.num_layers as f64;
+    if a.layers > 0 {
+        cfg.video_dit.num_layers = a.layers.min(cfg.video_dit.num_layers);
+        cfg.action_dit.num_layers = cfg.video_dit.num_layers;
+    }
+    let depth_scale = full_layers / cfg.video_dit.num_layers as f64;
+    let opts = RuntimeOptions {
+        device: a.device,
+        dtype: a.dtype,
+    };
+    let t0 = Instant::now();
+    let m = FastWam::random(cfg.clone(), 7, &opts).context("building random weights")?;
+    let build_s = t0.elapsed().as_secs_f64();
+    let peak = peak_rss_mib();
+    let (v, ac) = (&cfg.video_dit, &cfg.action_dit);
+    let (h, adim) = (cfg.action_horizon, ac.action_dim);
+    let (lat_h, lat_w) = (14, 28); // LIBERO: 224x448 through the VAE's stride 16
+    let tpf = (lat_h / 2 * lat_w / 2) as f64;
+    let lc = 129.0; // 128 text tokens + the proprio token
+    let w = (v.num_heads * v.attn_head_dim) as f64;
+    let kind = a.dtype.kind();
+    // Per block: self q, k, v, o and cross q, k, v, o (d·w each), the FFN (2·d·f).
+    let per_layer = |d: i64, f: i64| 8.0 * d as f64 * w + 2.0 * d as f64 * f as f64;
+    let params =
+        full_layers * (per_layer(v.hidden_dim, v.ffn_dim) + per_layer(ac.hidden_dim, ac.ffn_dim));
+    let elem = if a.dtype == DType::F32 { 4.0 } else { 2.0 };
+    let roof = |gflop: f64, weight_params: f64| {
+        if a.peak_tflops <= 0.0 || a.bandwidth_gbs <= 0.0 {
+            return 0.0;
+        }
+        let compute = gflop / (a.peak_tflops * 1e3) * 1e3;
+        let read = weight_params * elem / (a.bandwidth_gbs * 1e9) * 1e3;
+        compute.max(read)
+    };
+    let video_params = full_layers * per_layer(v.hidden_dim, v.ffn_dim);
+    let action_params = full_layers * per_layer(ac.hidden_dim, ac.ffn_dim);
+
+    let mut modules = Vec::new();
+    let mut chunks = Vec::new();
+    let mut ratios = Vec::new();
+    for &b in &a.batch {
+        let rand = |shape: &[i64]| Tensor::randn(shape, (Kind::Float, tch::Device::Cpu));
+        let text = rand(&[b, 128, cfg.text_dim]);
+        let state = rand(&[b, cfg.proprio_dim]);
+        let first = rand(&[b, v.in_dim, 1, lat_h, lat_w]);
+        let noise = rand(&[b, h, adim]);
+        let vnoise = rand(&[b, v.in_dim, 3, lat_h, lat_w]);
+        let ctx = m.chunk_context(&text, &state)?;
+        let mut record = |name: &str, ms: f64, gflop: f64, wparams: f64| {
+            let ms = ms * depth_scale;
+            modules.push(ModuleTime {
+                module: name.into(),
+                batch: b,
+                ms,
+                gflop,
+                tflops: gflop / ms,
+                roofline_ms: roof(gflop, wparams),
+            });
+        };
+        let bf = b as f64;
+        let steps = cfg.flow.steps as f64;
+        let prefill_gflop = bf
+            * full_layers
+            * block_flops(tpf, tpf, lc, v.hidden_dim as f64, w, v.ffn_dim as f64, true)
+            / 1e9;
+        let ms = median_ms(a.iters, || {
+            let _ = tch::no_grad(|| m.prefill(&first, &ctx, ChunkMode::FirstFrame));
+            sync(a.device);
+        });
+        record("video_prefill", ms, prefill_gflop, video_params);
+        let cache = m.prefill(&first, &ctx, ChunkMode::FirstFrame)?;
+        let act_gflop = bf
+            * steps
+            * full_layers
+            * block_flops(
+                h as f64,
+                tpf + h as f64,
+                lc,
+                ac.hidden_dim as f64,
+                w,
+                ac.ffn_dim as f64,
+                true,
+            )
+            / 1e9;
+        let cached_ms = median_ms(a.iters, || {
+            let _ = m.sample_actions(&cache, &ctx, &noise);
+            sync(a.device);
+        });
+        record("action_steps", cached_ms, act_gflop, steps * action_params);
+        if a.compare_reference {
+            let sched = FlowSchedule::new(&cfg.flow);
+            let ref_ms = median_ms(a.iters, || {
+                tch::no_grad(|| {
+                    let mut x = noise.to_device(a.device).to_kind(kind);
+                    for i in 0..sched.steps() {
+                        // As the reference: the context's embedding and
+                        // cross-attention K/V at every step.
+                        let actx = ActionContext::new(m.action(), &ctx.context, h);
+                        let t = sched.timestep(i, b, kind, a.device);
+                        let vel = action_velocity(m.action(), &cache, &actx, &x, &t);
+                        x = sched.euler(i, &x, &vel);
+                    }
+                });
+                sync(a.device);
+            });
+            ratios.push((b, cached_ms / ref_ms));
+        }
+        if a.skip_dream {
+            let chunk_ff = (ms + cached_ms) * depth_scale;
+            chunks.push((b, 0.0, bf / chunk_ff * 1e3));
+            continue;
+        }
+        let dream_gflop = bf
+            * steps
+            * full_layers
+            * block_flops(
+                3.0 * tpf,
+                3.0 * tpf,
+                lc,
+                v.hidden_dim as f64,
+                w,
+                v.ffn_dim as f64,
+                true,
+            )
+            / 1e9;
+        let dream_ms = median_ms(a.iters.min(2), || {
+            let _ = m.dream(&first, &vnoise, &ctx);
+            sync(a.device);
+        });
+        record("idm_dream", dream_ms, dream_gflop, steps * video_params);
+        let video = m.dream(&first, &vnoise, &ctx)?;
+        let idm_prefill_ms = median_ms(a.iters, || {
+            let _ = m.prefill(&video, &ctx, ChunkMode::Idm);
+            sync(a.device);
+        });
+        let idm_prefill_gflop = bf
+            * full_layers
+            * block_flops(
+                3.0 * tpf,
+                3.0 * tpf,
+                lc,
+                v.hidden_dim as f64,
+                w,
+                v.ffn_dim as f64,
+                true,
+            )
+            / 1e9;
+        record(
+            "idm_prefill",
+            idm_prefill_ms,
+            idm_prefill_gflop,
+            video_params,
+        );
+        let idm_cache = m.prefill(&video, &ctx, ChunkMode::Idm)?;
+        let idm_act_ms = median_ms(a.iters, || {
+            let _ = m.sample_actions(&idm_cache, &ctx, &noise);
+            sync(a.device);
+        });
+        let idm_act_gflop = bf
+            * steps
+            * full_layers
+            * block_flops(
+                h as f64,
+                3.0 * tpf + h as f64,
+                lc,
+                ac.hidden_dim as f64,
+                w,
+                ac.ffn_dim as f64,
+                true,
+            )
+            / 1e9;
+        record(
+            "idm_action_steps",
+            idm_act_ms,
+            idm_act_gflop,
+            steps * action_params,
+        );
+        let chunk_ff = (ms + cached_ms) * depth_scale;
+        let chunk_idm = (dream_ms + idm_prefill_ms + idm_act_ms) * depth_scale;
+        for &f in &a.vr_fraction {
+            let per_chunk_ms = (1.0 - f) * chunk_ff + f * chunk_idm;
+            chunks.push((b, f, bf / per_chunk_ms * 1e3));
+        }
+    }
+    Ok(Report {
+        config: a.config.clone(),
+        device: format!("{:?} {}", a.device, a.dtype),
+        parameters: params,
+        build_s,
+        peak_rss_mib: peak,
+        modules,
+        chunks_per_s: chunks,
+        cache_ratio: ratios,
+    })
+}
