@@ -80,29 +80,23 @@ impl TensorSource {
         let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| ModelError::io(path, e))?;
         let (header_len, header) = SafeTensors::read_metadata(&map)
             .map_err(|e| WeightError::Format(format!("{}: {e:?}", path.display())))?;
-        Ok(TensorSource {
-            backend: Backend::File {
-                map,
-                data_start: 8 + header_len,
-                header,
-            },
-            origin: path.display().to_string(),
+        let backend = Backend::File {
+            map,
+            data_start: 8 + header_len,
+            header,
+        };
+        Ok(Self::with_backend(
+            backend,
+            path.display().to_string(),
             device,
             kind,
-            prefix: Vec::new(),
-            taken: RefCell::new(BTreeSet::new()),
-            problems: RefCell::new(Vec::new()),
-            drawn: RefCell::new(0),
-        })
+        ))
     }
 
-    /// Seeded random tensors of whatever shape is asked for: weights
-    /// N(0, 1/fan_in) (fan-in = the product of all but the first dim),
-    /// 1-D tensors near 1 (norm scales) . For benchmarks, never for serving.
-    pub fn random(seed: i64, device: Device, kind: Kind) -> Self {
+    fn with_backend(backend: Backend, origin: String, device: Device, kind: Kind) -> Self {
         TensorSource {
-            backend: Backend::Random { seed },
-            origin: format!("random(seed {seed})"),
+            backend,
+            origin,
             device,
             kind,
             prefix: Vec::new(),
@@ -110,6 +104,18 @@ impl TensorSource {
             problems: RefCell::new(Vec::new()),
             drawn: RefCell::new(0),
         }
+    }
+
+    /// Seeded random tensors of whatever shape is asked for: weights
+    /// N(0, 1/fan_in) (fan-in = the product of all but the first dim),
+    /// 1-D tensors near 1 (norm scales). For benchmarks, never for serving.
+    pub fn random(seed: i64, device: Device, kind: Kind) -> Self {
+        Self::with_backend(
+            Backend::Random { seed },
+            format!("random(seed {seed})"),
+            device,
+            kind,
+        )
     }
 
     /// The tensor names of a safetensors file, sorted (its header only).

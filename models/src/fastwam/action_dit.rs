@@ -54,15 +54,14 @@ impl ActionDitConfig {
     /// layer for layer (the mixture shares one attention per layer).
     pub fn validate(&self, video: &VideoDitConfig) -> Result<(), ConfigError> {
         let f = |name: &str| format!("action_dit.{name}");
-        for (name, v) in [
-            ("action_dim", self.action_dim),
-            ("hidden_dim", self.hidden_dim),
-            ("ffn_dim", self.ffn_dim),
-        ] {
-            if v < 1 {
-                return Err(ConfigError::invalid(f(name), "must be at least 1"));
-            }
-        }
+        super::at_least_one(
+            "action_dit",
+            &[
+                ("action_dim", self.action_dim),
+                ("hidden_dim", self.hidden_dim),
+                ("ffn_dim", self.ffn_dim),
+            ],
+        )?;
         if self.freq_dim < 2 || self.freq_dim % 2 != 0 {
             return Err(ConfigError::invalid(
                 f("freq_dim"),

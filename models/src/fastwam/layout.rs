@@ -129,16 +129,6 @@ impl Layout {
                 }
                 .into());
             }
-            if img.height == 0 || img.width == 0 {
-                return Err(ObservationError::ImageSize {
-                    camera: name.clone(),
-                    height: img.height,
-                    width: img.width,
-                    expected_height: 224,
-                    expected_width: 224,
-                }
-                .into());
-            }
         }
         let (ch, cw) = self.canvas();
         let mut canvas = RgbImage::new(cw, ch);
@@ -164,6 +154,16 @@ impl Layout {
                     .into())
                 }
             };
+            if img.height == 0 || img.width == 0 {
+                return Err(ObservationError::ImageSize {
+                    camera: view.camera.into(),
+                    height: img.height,
+                    width: img.width,
+                    expected_height: view.size.0 as usize,
+                    expected_width: view.size.1 as usize,
+                }
+                .into());
+            }
             let rgb = RgbImage::from_raw(img.width as u32, img.height as u32, img.data.clone())
                 .ok_or_else(|| ObservationError::DataLength {
                     camera: view.camera.into(),
@@ -453,6 +453,17 @@ mod tests {
         );
         assert_eq!(f64::try_from(t.get(0).get(0).get(0).get(0)).unwrap(), -1.0);
         assert_eq!(f64::try_from(t.get(0).get(2).get(5).get(300)).unwrap(), 1.0);
+        let empty = ImageU8 {
+            height: 0,
+            width: 224,
+            channels: 3,
+            data: Vec::new(),
+        };
+        let err = Layout::Libero
+            .canvas_tensor(&[("agentview".into(), b.clone()), ("wrist".into(), empty)])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("wrist") && err.contains("0x224"), "{err}");
         let err = Layout::Libero
             .canvas_tensor(&[("agentview".into(), b)])
             .unwrap_err()

@@ -303,7 +303,7 @@ impl FastWamPolicy {
         Ok(emb)
     }
 
-    fn check_state(&self, i: usize, state: &[f32]) -> Result<(), ModelError> {
+    fn check_state(&self, state: &[f32]) -> Result<(), ModelError> {
         let want = self.config().proprio_dim as usize;
         if state.len() != want {
             return Err(ObservationError::StateLength {
@@ -313,7 +313,6 @@ impl FastWamPolicy {
             .into());
         }
         if let Some((index, &value)) = state.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-            let _ = i;
             return Err(ObservationError::NonFinite { index, value }.into());
         }
         Ok(())
@@ -368,8 +367,8 @@ impl FastWamPolicy {
         let mut canvases = Vec::with_capacity(batch.len());
         let mut texts = Vec::with_capacity(batch.len());
         let mut states = Vec::with_capacity(batch.len());
-        for (i, input) in batch.iter().enumerate() {
-            self.check_state(i, input.state)?;
+        for input in batch {
+            self.check_state(input.state)?;
             canvases.push(self.pipeline.layout.canvas_tensor(input.images)?);
             texts.push(self.text_embedding(input.task)?);
             states.push(Tensor::from_slice(

@@ -57,18 +57,17 @@ impl TextEncoderConfig {
     /// Checks the fields; the error names the first bad one.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let f = |n: &str| format!("text_encoder.{n}");
-        for (name, v) in [
-            ("vocab", self.vocab),
-            ("dim", self.dim),
-            ("dim_ffn", self.dim_ffn),
-            ("num_heads", self.num_heads),
-            ("num_layers", self.num_layers),
-            ("max_len", self.max_len),
-        ] {
-            if v < 1 {
-                return Err(ConfigError::invalid(f(name), "must be at least 1"));
-            }
-        }
+        super::at_least_one(
+            "text_encoder",
+            &[
+                ("vocab", self.vocab),
+                ("dim", self.dim),
+                ("dim_ffn", self.dim_ffn),
+                ("num_heads", self.num_heads),
+                ("num_layers", self.num_layers),
+                ("max_len", self.max_len),
+            ],
+        )?;
         if self.dim_attn < 1 || self.dim_attn % self.num_heads != 0 {
             return Err(ConfigError::invalid(
                 f("dim_attn"),

@@ -43,16 +43,15 @@ impl VaeConfig {
     /// Checks the fields; the error names the first bad one.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let f = |n: &str| format!("vae.{n}");
-        for (name, v) in [
-            ("dim", self.dim),
-            ("z_dim", self.z_dim),
-            ("num_res_blocks", self.num_res_blocks),
-            ("patch_size", self.patch_size),
-        ] {
-            if v < 1 {
-                return Err(ConfigError::invalid(f(name), "must be at least 1"));
-            }
-        }
+        super::at_least_one(
+            "vae",
+            &[
+                ("dim", self.dim),
+                ("z_dim", self.z_dim),
+                ("num_res_blocks", self.num_res_blocks),
+                ("patch_size", self.patch_size),
+            ],
+        )?;
         if self.dim_mult.is_empty() || self.dim_mult.iter().any(|&m| m < 1) {
             return Err(ConfigError::invalid(
                 f("dim_mult"),

@@ -66,18 +66,17 @@ impl VideoDitConfig {
     /// head width whose third is even).
     pub fn validate(&self) -> Result<(), ConfigError> {
         let f = |name: &str| format!("video_dit.{name}");
-        for (name, v) in [
-            ("in_dim", self.in_dim),
-            ("out_dim", self.out_dim),
-            ("hidden_dim", self.hidden_dim),
-            ("ffn_dim", self.ffn_dim),
-            ("num_heads", self.num_heads),
-            ("num_layers", self.num_layers),
-        ] {
-            if v < 1 {
-                return Err(ConfigError::invalid(f(name), "must be at least 1"));
-            }
-        }
+        super::at_least_one(
+            "video_dit",
+            &[
+                ("in_dim", self.in_dim),
+                ("out_dim", self.out_dim),
+                ("hidden_dim", self.hidden_dim),
+                ("ffn_dim", self.ffn_dim),
+                ("num_heads", self.num_heads),
+                ("num_layers", self.num_layers),
+            ],
+        )?;
         if self.freq_dim < 2 || self.freq_dim % 2 != 0 {
             return Err(ConfigError::invalid(
                 f("freq_dim"),
