@@ -362,8 +362,12 @@ fn convert_fastwam_then_run_gives_the_reference_actions_and_dumps_every_stage() 
         }
     }
     // Five named tensors per chunk (no dream in action-only).
-    let names =
-        adawam_models::tensor_source::TensorSource::names(std::path::Path::new(&dump)).unwrap();
+    let names: Vec<String> =
+        adawam_models::tensor_source::TensorSource::shapes(std::path::Path::new(&dump))
+            .unwrap()
+            .into_iter()
+            .map(|(n, _)| n)
+            .collect();
     for n in [
         "vae_latent",
         "text_embedding",
@@ -372,6 +376,19 @@ fn convert_fastwam_then_run_gives_the_reference_actions_and_dumps_every_stage() 
         "actions",
     ] {
         assert!(names.contains(&format!("step0.sample0.{n}")), "{names:?}");
+    }
+
+    // inspect loads the directory strictly and lists every file's tensors.
+    let out = adawam(&["inspect", "--model-dir", &model]);
+    assert!(out.status.success(), "inspect: {}", stderr(&out));
+    let text = String::from_utf8_lossy(&out.stdout);
+    for needle in [
+        "Fast-WAM",
+        "mot.mixtures.video.patch_embedding.weight",
+        "encoder.conv1.weight",
+        "token_embedding.weight",
+    ] {
+        assert!(text.contains(needle), "{needle} not in {text}");
     }
 
     // A Fast-WAM checkpoint has no router: adaptive is refused, saying why.

@@ -118,15 +118,20 @@ impl TensorSource {
         )
     }
 
-    /// The tensor names of a safetensors file, sorted (its header only).
-    pub fn names(path: &Path) -> Result<Vec<String>, ModelError> {
+    /// The tensor names and shapes of a safetensors file, sorted by name
+    /// (read from its header only).
+    pub fn shapes(path: &Path) -> Result<Vec<(String, Vec<i64>)>, ModelError> {
         let src = Self::open(path, Device::Cpu, Kind::Float)?;
-        let mut names: Vec<String> = match &src.backend {
-            Backend::File { header, .. } => header.tensors().into_keys().collect(),
+        let mut v: Vec<(String, Vec<i64>)> = match &src.backend {
+            Backend::File { header, .. } => header
+                .tensors()
+                .into_iter()
+                .map(|(n, i)| (n, i.shape.iter().map(|&d| d as i64).collect()))
+                .collect(),
             Backend::Random { .. } => Vec::new(),
         };
-        names.sort();
-        Ok(names)
+        v.sort();
+        Ok(v)
     }
 
     /// Where the tensors come from, for messages.

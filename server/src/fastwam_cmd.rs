@@ -230,3 +230,57 @@ pub fn run(args: &RunArgs) -> Result<()> {
     }
     Ok(())
 }
+
+/// `adawam inspect` on a Fast-WAM model directory: loads it strictly, then
+/// prints the config summary and every file's tensor names and shapes.
+pub fn inspect(model: &adawam_server::config::ModelArgs, markdown: bool) -> Result<()> {
+    use adawam_models::fastwam::policy::{TEXT_ENCODER_FILE, VAE_FILE};
+    use adawam_models::model::WEIGHTS_FILE;
+    use adawam_models::tensor_source::TensorSource;
+    let dir = model
+        .model_dir
+        .as_ref()
+        .context("--model-dir is required")?;
+    let policy = FastWamPolicy::load(dir, &model.runtime())
+        .with_context(|| format!("loading Fast-WAM model directory {}", dir.display()))?;
+    let c = policy.config();
+    if !markdown {
+        println!("Fast-WAM ({:?}) from {}", policy.layout(), dir.display());
+        println!(
+            "video expert: {} layers x {} (FFN {}), {} heads x {}; action expert: {} layers x {} (FFN {}); {}-D actions x {}, {}-D state",
+            c.video_dit.num_layers,
+            c.video_dit.hidden_dim,
+            c.video_dit.ffn_dim,
+            c.video_dit.num_heads,
+            c.video_dit.attn_head_dim,
+            c.action_dit.num_layers,
+            c.action_dit.hidden_dim,
+            c.action_dit.ffn_dim,
+            c.action_dit.action_dim,
+            c.action_horizon,
+            c.proprio_dim
+        );
+    }
+    for file in [WEIGHTS_FILE, VAE_FILE, TEXT_ENCODER_FILE] {
+        let shapes = TensorSource::shapes(&dir.join(file))?;
+        let params: i64 = shapes.iter().map(|(_, s)| s.iter().product::<i64>()).sum();
+        if markdown {
+            println!("\n`{file}`\n\n| tensor | shape |\n|---|---|");
+        } else {
+            println!(
+                "\n{file}: {} tensors, {:.2}M parameters",
+                shapes.len(),
+                params as f64 / 1e6
+            );
+        }
+        for (name, shape) in &shapes {
+            let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
+            if markdown {
+                println!("| `{name}` | [{}] |", dims.join(", "));
+            } else {
+                println!("  {name} [{}]", dims.join(", "));
+            }
+        }
+    }
+    Ok(())
+}

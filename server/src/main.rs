@@ -365,6 +365,9 @@ fn init_model(a: InitArgs) -> Result<()> {
 }
 
 fn inspect(a: InspectArgs) -> Result<()> {
+    if a.model.is_fastwam() {
+        return fastwam_cmd::inspect(&a.model, a.markdown);
+    }
     let model = a.model.load()?;
     let shapes = adawam_models::weights::parameter_shapes(model.var_store());
     if a.markdown {
