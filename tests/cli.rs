@@ -309,7 +309,7 @@ fn convert_fastwam_then_run_gives_the_reference_actions_and_dumps_every_stage() 
     assert!(out.status.success(), "convert: {}", stderr(&out));
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(
-        text.contains("model.safetensors") && text.contains("VAE decoder"),
+        text.contains("model.safetensors") && text.contains("vae.safetensors"),
         "{text}"
     );
 
@@ -377,6 +377,18 @@ fn convert_fastwam_then_run_gives_the_reference_actions_and_dumps_every_stage() 
     ] {
         assert!(names.contains(&format!("step0.sample0.{n}")), "{names:?}");
     }
+
+    // IDM: the dream is decoded to 1 + 4 + 4 frames of the canvas.
+    let dreams = rel.join("dreams");
+    let mut args = base.to_vec();
+    let dreams_arg = dreams.display().to_string();
+    args.extend(["--mode", "always_visual", "--dreams-dir", &dreams_arg]);
+    let out = adawam(&args);
+    assert!(out.status.success(), "idm run: {}", stderr(&out));
+    let frames = std::fs::read_dir(&dreams).unwrap().count();
+    assert_eq!(frames, 9);
+    let f = image::open(dreams.join("s0_step0_f8.png")).unwrap();
+    assert_eq!((f.width(), f.height()), (448, 224));
 
     // inspect loads the directory strictly and lists every file's tensors.
     let out = adawam(&["inspect", "--model-dir", &model]);

@@ -6,7 +6,7 @@
 //! - the PyPI implementations of the upstream modules
 //!   (`models/tests/fastwam/pypi_reference.py`): diffusers'
 //!   `WanTransformer3DModel` for the video expert, `AutoencoderKLWan` for
-//!   the VAE encoder, transformers'
+//!   the VAE encoder and decoder, transformers'
 //!   `UMT5EncoderModel` and fast tokenizer for the prompt path.
 //!
 //! The reference runs the mixture's joint attention at every flow step; the
@@ -25,7 +25,7 @@ use adawam_models::fastwam::convert::{convert, Sources};
 use adawam_models::fastwam::layout::Layout;
 use adawam_models::fastwam::text_encoder::{TextEncoderConfig, UmT5Encoder};
 use adawam_models::fastwam::tokenizer::PromptTokenizer;
-use adawam_models::fastwam::vae::{VaeConfig, WanVaeEncoder};
+use adawam_models::fastwam::vae::{VaeConfig, WanVaeDecoder, WanVaeEncoder};
 use adawam_models::fastwam::video_dit::{VideoDitConfig, WanVideoDit};
 use adawam_models::fastwam::{ChunkMode, FastWam, FastWamPolicy, NoiseSpec, PolicyInput};
 use adawam_models::model::WEIGHTS_FILE;
@@ -389,12 +389,18 @@ fn the_vae_encoder_matches_diffusers_autoencoder_kl_wan() {
     let mut src =
         TensorSource::open(&dir.join("vae.safetensors"), tch::Device::Cpu, Kind::Float).unwrap();
     let vae = WanVaeEncoder::take(&mut src, &cfg);
+    let dec = WanVaeDecoder::take(&mut src, &cfg).unwrap();
     src.finish().unwrap();
     let c = read(&dir.join("vae_case.safetensors"));
     let z = tch::no_grad(|| vae.encode(&c["pixels"]));
     assert_eq!(z.size(), [2, 8, 1, 4, 6]);
     assert!(mean_abs(&c["latents"]) > 0.2);
     assert_close("VAE encoder vs diffusers", &z, &c["latents"], TOL);
+    // Three latent frames through the causal cache: 1 + 4 + 4 frames.
+    let px = tch::no_grad(|| dec.decode(&c["dream"]));
+    assert_eq!(px.size(), [2, 3, 9, 64, 96]);
+    assert!(mean_abs(&c["decoded"]) > 0.1);
+    assert_close("VAE decoder vs diffusers", &px, &c["decoded"], TOL);
 }
 
 fn image(t: &Tensor) -> ImageU8 {
@@ -425,9 +431,10 @@ fn a_release_in_the_published_layout_converts_loads_and_matches_upstream_actions
     let (_tmp, rel) = run_reference("release.py", &[]);
     let out = rel.with_file_name("converted");
     let report = convert(&release_sources(&rel), &out).unwrap();
-    assert!(report.dropped > 0, "the VAE decoder is dropped");
+    assert_eq!(report.dropped, 0);
     let pipeline = report.config.pipeline.as_ref().unwrap();
     assert_eq!(pipeline.vae.z_dim, 48);
+    assert_eq!(pipeline.vae.decoder_dim, Some(16));
     assert_eq!(report.config.action_dit.action_dim, 7);
 
     let policy = FastWamPolicy::load(&out, &RuntimeOptions::default()).unwrap();
@@ -489,7 +496,12 @@ fn a_release_in_the_published_layout_converts_loads_and_matches_upstream_actions
     // The same prompt again is served from the cache.
     let again = policy.act(&batch[..1], ChunkMode::Idm).unwrap();
     assert_eq!(policy.cached_prompts(), 2);
-    assert!(again[0].stages.video.is_some());
+    // The dream decodes to 1 + 4 + 4 frames of the canvas.
+    let frames = policy
+        .decode_dreams(again[0].stages.video.as_ref().unwrap())
+        .unwrap();
+    assert_eq!(frames.len(), 9);
+    assert_eq!((frames[0].height, frames[0].width), (224, 448));
 }
 
 #[test]

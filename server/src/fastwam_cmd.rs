@@ -131,6 +131,25 @@ fn images(args: &RunArgs, layout: Layout, step: usize) -> Result<Vec<(String, Im
     Ok(out)
 }
 
+/// Writes decoded dream frames as `s{sample}_step{step}_f{t}.png` (frame 0
+/// is the current view, reconstructed).
+fn write_frames(
+    dir: &std::path::Path,
+    step: usize,
+    sample: usize,
+    frames: &[ImageU8],
+) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    for (t, f) in frames.iter().enumerate() {
+        let img = image::RgbImage::from_raw(f.width as u32, f.height as u32, f.data.clone())
+            .context("dream frame buffer")?;
+        let p = dir.join(format!("s{sample}_step{step}_f{t}.png"));
+        img.save(&p)
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
+}
+
 /// `adawam run` on a Fast-WAM model directory.
 pub fn run(args: &RunArgs) -> Result<()> {
     let opts = args.model.runtime();
@@ -210,6 +229,18 @@ pub fn run(args: &RunArgs) -> Result<()> {
                 }
                 if o.horizon > 4 {
                     println!("  ... {} more rows", o.horizon - 4);
+                }
+            }
+        }
+        if let Some(dir) = &args.dreams_dir {
+            for (i, o) in outs.iter().enumerate() {
+                if let Some(video) = &o.stages.video {
+                    write_frames(
+                        dir,
+                        step,
+                        i,
+                        &policy.decode_dreams(video).context("decoding the dream")?,
+                    )?;
                 }
             }
         }

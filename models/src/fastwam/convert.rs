@@ -10,7 +10,8 @@
 //!
 //! Output (docs/model-format.md, "Fast-WAM"): `config.json`,
 //! `model.safetensors` (`mot.mixtures.*`, `proprio_encoder.*`),
-//! `vae.safetensors` (the encoder: `encoder.*`, `conv1.*`),
+//! `vae.safetensors` (`encoder.*`, `conv1.*`, and the decoder's
+//! `decoder.*`, `conv2.*` when the file has it),
 //! `text_encoder.safetensors`, `tokenizer.json`. Tensors keep their stored
 //! dtype (bf16 for the release). Conversion holds one output file's tensors
 //! in memory at a time (about 12 GB for the release's experts).
@@ -75,7 +76,7 @@ pub struct Report {
     pub config: FastWamConfig,
     /// Tensors per output file.
     pub tensors: BTreeMap<String, usize>,
-    /// Tensors of the inputs that the model does not use (the VAE's decoder).
+    /// Tensors of the VAE file that are neither encoder nor decoder.
     pub dropped: usize,
 }
 
@@ -173,8 +174,9 @@ fn expert_configs(
     Ok((video, action, text_dim))
 }
 
-/// The VAE file's encoder tensors (an optional `model.` prefix or
-/// `model_state` wrapper removed), its config, and how many tensors were dropped.
+/// The VAE file's encoder and decoder tensors (an optional `model.` prefix
+/// or `model_state` wrapper removed), its config, and how many other
+/// tensors were left out.
 fn vae_part(
     path: &Path,
     stats: Option<(Vec<f64>, Vec<f64>)>,
@@ -187,7 +189,11 @@ fn vae_part(
     let kept: Raw = raw
         .into_iter()
         .map(|(k, t)| (k.strip_prefix("model.").map(str::to_string).unwrap_or(k), t))
-        .filter(|(k, _)| k.starts_with("encoder.") || k.starts_with("conv1."))
+        .filter(|(k, _)| {
+            ["encoder.", "conv1.", "decoder.", "conv2."]
+                .iter()
+                .any(|p| k.starts_with(p))
+        })
         .collect();
     let conv_in = shape(&kept, path, "encoder.conv1.weight")?;
     let quant = shape(&kept, path, "conv1.weight")?;
@@ -218,7 +224,11 @@ fn vae_part(
             ));
         }
     };
+    let decoder_dim = kept
+        .get("decoder.conv1.weight")
+        .map(|t| t.dims()[0] as i64 / mult.last().copied().unwrap_or(1));
     let cfg = VaeConfig {
+        decoder_dim,
         dim,
         z_dim,
         dim_mult: mult,

@@ -19,15 +19,14 @@
 //! | flow matching as Fast-WAM samples | [`flow`] | |
 //! | umT5-XXL text encoder | [`text_encoder`] | `token_embedding`, `blocks.{i}.*`, `norm` |
 //! | prompt template, Wan's text cleaning, the padded umT5 tokenizer | [`tokenizer`] | `tokenizer.json` |
-//! | Wan2.2 VAE encoder (z = 48, stride 16) | [`vae`] | `encoder.*`, `conv1.*` |
+//! | Wan2.2 VAE encoder and decoder (z = 48, stride 16) | [`vae`] | `encoder.*`, `conv1.*`, `decoder.*`, `conv2.*` |
 //! | config, loader, proprio encoder, one chunk | [`model`] | `proprio_encoder.*` |
 //! | LIBERO / RoboTwin views, canvas, normalization, gripper | [`layout`] | `dataset_stats.json` |
 //! | observation → actions: prompt cache, VAE, chunk, de-normalization | [`policy`] | |
 //! | the released files → a model directory | [`convert`] | `*.pt`, `*.pth`, `*.safetensors` |
 //!
-//! Not yet here (issue #15): the VAE's decoder (dreams are returned as
-//! latents) and the serving path, which waits for the engine's
-//! model-agnostic staged-model trait (issue #16).
+//! Not yet here (issue #15): the serving path, which waits for the
+//! engine's model-agnostic staged-model trait (issue #16).
 
 pub mod action_dit;
 pub mod convert;

@@ -19,7 +19,7 @@ use super::layout::{libero_gripper, Layout};
 use super::model::{ChunkMode, FastWam, FastWamConfig, PipelineConfig};
 use super::text_encoder::UmT5Encoder;
 use super::tokenizer::{prompt, PromptTokenizer};
-use super::vae::WanVaeEncoder;
+use super::vae::{WanVaeDecoder, WanVaeEncoder};
 use crate::error::{ConfigError, ModelError, ObservationError};
 use crate::flow::{seeded_noise, NoiseStream};
 use crate::model::{CONFIG_FILE, TOKENIZER_FILE, WEIGHTS_FILE};
@@ -205,6 +205,7 @@ pub struct FastWamPolicy {
     text_encoder: UmT5Encoder,
     tokenizer: PromptTokenizer,
     vae: WanVaeEncoder,
+    decoder: Option<WanVaeDecoder>,
     prompts: Mutex<LruCache<String, Tensor>>,
 }
 
@@ -235,6 +236,10 @@ impl FastWamPolicy {
             )?;
             let mut src = TensorSource::open(&dir.join(VAE_FILE), device, kind)?;
             let vae = WanVaeEncoder::take(&mut src, &pipeline.vae);
+            let decoder = match pipeline.vae.decoder_dim {
+                Some(_) => Some(WanVaeDecoder::take(&mut src, &pipeline.vae)?),
+                None => None,
+            };
             src.finish()?;
             let mut src = TensorSource::open(&dir.join(TEXT_ENCODER_FILE), device, kind)?;
             let text_encoder = UmT5Encoder::take(&mut src, &pipeline.text_encoder);
@@ -245,6 +250,7 @@ impl FastWamPolicy {
                 text_encoder,
                 tokenizer,
                 vae,
+                decoder,
                 prompts: Mutex::new(LruCache::new(
                     NonZeroUsize::MIN.saturating_add(PROMPT_CACHE - 1),
                 )),
@@ -353,6 +359,42 @@ impl FastWamPolicy {
                 }
                 t.to_tensor().unsqueeze(0)
             }
+        })
+    }
+
+    /// Decodes dreamed latents `[z, F, h, w]` (an IDM chunk's
+    /// `stages.video`) into `1 + 4(F − 1)` RGB frames. An error when the
+    /// directory's VAE has no decoder.
+    pub fn decode_dreams(&self, latents: &Tensor) -> Result<Vec<ImageU8>, ModelError> {
+        let dec = self.decoder.as_ref().ok_or_else(|| {
+            ModelError::InvalidRequest(
+                "this model directory's VAE has no decoder (vae.decoder_dim)".into(),
+            )
+        })?;
+        guarded(|| {
+            let x = latents
+                .to_device(self.core.device())
+                .to_kind(self.core.kind())
+                .unsqueeze(0);
+            let px = dec.decode(&x).squeeze_dim(0); // [3, T, H, W] in [-1, 1]
+            let u8s = ((px.to_kind(Kind::Float) + 1.0) * 127.5)
+                .round()
+                .clamp(0.0, 255.0)
+                .to_kind(Kind::Uint8)
+                .permute([1, 2, 3, 0])
+                .to_device(Device::Cpu)
+                .contiguous();
+            let s = u8s.size();
+            (0..s[0])
+                .map(|t| {
+                    Ok(ImageU8 {
+                        height: s[1] as usize,
+                        width: s[2] as usize,
+                        channels: 3,
+                        data: Vec::<u8>::try_from(u8s.get(t).flatten(0, -1))?,
+                    })
+                })
+                .collect()
         })
     }
 

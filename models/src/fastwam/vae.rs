@@ -1,6 +1,7 @@
-//! The Wan2.2 VAE's encoder (`Wan2.2_VAE`, z = 48, stride 4×16×16): what
-//! turns the current camera frame into the latent the video expert
-//! prefills. Keys as in the Wan file: `encoder.*` and `conv1.*`.
+//! The Wan2.2 VAE (`Wan2.2_VAE`, z = 48, stride 4×16×16): the encoder turns
+//! the current camera frame into the latent the video expert prefills
+//! (keys `encoder.*`, `conv1.*`); the decoder turns dreamed latents back
+//! into frames to show (keys `decoder.*`, `conv2.*`).
 //!
 //! One image per call (`T = 1`, the first chunk of Wan's causal video
 //! encoding), which is all a chunk needs: every causal 3×3×3 convolution
@@ -33,6 +34,10 @@ pub struct VaeConfig {
     pub temporal_downsample: Vec<bool>,
     /// Pixel patch before the encoder (2).
     pub patch_size: i64,
+    /// Base width of the decoder (256); absent when the directory holds
+    /// only the encoder.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub decoder_dim: Option<i64>,
     /// Per-channel latent mean (z_dim values, from the Wan2.2 release).
     pub latents_mean: Vec<f64>,
     /// Per-channel latent standard deviation (z_dim values).
@@ -52,6 +57,9 @@ impl VaeConfig {
                 ("patch_size", self.patch_size),
             ],
         )?;
+        if self.decoder_dim.is_some_and(|d| d < 1) {
+            return Err(ConfigError::invalid(f("decoder_dim"), "must be at least 1"));
+        }
         if self.dim_mult.is_empty() || self.dim_mult.iter().any(|&m| m < 1) {
             return Err(ConfigError::invalid(
                 f("dim_mult"),
@@ -125,7 +133,57 @@ impl RmsNorm {
 struct CausalConv3d {
     weight: Tensor,
     bias: Tensor,
-    pad: i64,
+    pad_t: i64,
+    pad_s: i64,
+}
+
+/// What each causal convolution of the decoder carries from one latent
+/// frame to the next (Wan's `feat_cache`), in the order they run.
+#[derive(Debug, Default)]
+pub struct FrameCache {
+    slots: Vec<Slot>,
+    idx: usize,
+}
+
+#[derive(Debug, Default)]
+enum Slot {
+    /// Nothing seen yet.
+    #[default]
+    Empty,
+    /// A temporal upsampler that has seen the first chunk (it skips its
+    /// `time_conv` there).
+    Rep,
+    /// The last input frames, prepended to the next chunk's.
+    Frames(Tensor),
+}
+
+impl FrameCache {
+    fn next(&mut self) -> &mut Slot {
+        if self.idx == self.slots.len() {
+            self.slots.push(Slot::Empty);
+        }
+        self.idx += 1;
+        &mut self.slots[self.idx - 1]
+    }
+
+    fn rewind(&mut self) {
+        self.idx = 0;
+    }
+}
+
+/// The last two frames of `x`, with the previous chunk's last frame in
+/// front when `x` has only one.
+fn carried(x: &Tensor, slot: &Slot) -> Tensor {
+    let t = x.size()[2];
+    let keep = x.narrow(2, (t - 2).max(0), t.min(2));
+    match slot {
+        Slot::Frames(prev) if keep.size()[2] < 2 => {
+            let last = prev.size()[2] - 1;
+            Tensor::cat(&[&prev.narrow(2, last, 1), &keep], 2)
+        }
+        Slot::Rep if keep.size()[2] < 2 => Tensor::cat(&[&keep.zeros_like(), &keep], 2),
+        _ => keep,
+    }
 }
 
 impl CausalConv3d {
@@ -133,14 +191,36 @@ impl CausalConv3d {
         src.scoped(name, |s| CausalConv3d {
             weight: s.take("weight", &[cout, cin, k, k, k]),
             bias: s.take("bias", &[cout]),
-            pad: k / 2,
+            pad_t: k / 2,
+            pad_s: k / 2,
+        })
+    }
+
+    /// A `(3, 1, 1)` temporal convolution, `cin → cout`.
+    fn take_temporal(src: &mut TensorSource, name: &str, cin: i64, cout: i64) -> Self {
+        src.scoped(name, |s| CausalConv3d {
+            weight: s.take("weight", &[cout, cin, 3, 1, 1]),
+            bias: s.take("bias", &[cout]),
+            pad_t: 1,
+            pad_s: 0,
         })
     }
 
     fn forward(&self, x: &Tensor) -> Tensor {
-        let p = self.pad;
-        let x = x.constant_pad_nd([p, p, p, p, 2 * p, 0]);
-        x.conv3d(
+        self.forward_after(x, None)
+    }
+
+    /// `prev` frames stand in for as many of the zero frames in front.
+    fn forward_after(&self, x: &Tensor, prev: Option<&Tensor>) -> Tensor {
+        let (p, mut front) = (self.pad_s, 2 * self.pad_t);
+        let x = match prev {
+            Some(c) if front > 0 => {
+                front -= c.size()[2];
+                Tensor::cat(&[c, x], 2)
+            }
+            _ => x.shallow_clone(),
+        };
+        x.constant_pad_nd([p, p, p, p, front, 0]).conv3d(
             &self.weight,
             Some(&self.bias),
             [1, 1, 1],
@@ -148,6 +228,19 @@ impl CausalConv3d {
             [1, 1, 1],
             1,
         )
+    }
+
+    /// One chunk of a causal sequence: the cached frames of the previous
+    /// chunk in front, this chunk's last frames kept for the next.
+    fn forward_cached(&self, x: &Tensor, cache: &mut FrameCache) -> Tensor {
+        let slot = cache.next();
+        let keep = carried(x, slot);
+        let out = match slot {
+            Slot::Frames(prev) => self.forward_after(x, Some(prev)),
+            _ => self.forward_after(x, None),
+        };
+        *slot = Slot::Frames(keep);
+        out
     }
 }
 
@@ -183,6 +276,20 @@ impl ResidualBlock {
     fn forward(&self, x: &Tensor) -> Tensor {
         let h = self.conv1.forward(&self.norm1.forward(x).silu());
         let h = self.conv2.forward(&self.norm2.forward(&h).silu());
+        self.add_shortcut(h, x)
+    }
+
+    fn forward_cached(&self, x: &Tensor, cache: &mut FrameCache) -> Tensor {
+        let h = self
+            .conv1
+            .forward_cached(&self.norm1.forward(x).silu(), cache);
+        let h = self
+            .conv2
+            .forward_cached(&self.norm2.forward(&h).silu(), cache);
+        self.add_shortcut(h, x)
+    }
+
+    fn add_shortcut(&self, h: Tensor, x: &Tensor) -> Tensor {
         match &self.shortcut {
             Some(s) => h + s.forward(x),
             None => h + x,
@@ -461,5 +568,252 @@ impl WanVaeEncoder {
     /// spatial stride) to scaled latents `[B, z, 1, H/16, W/16]`.
     pub fn encode(&self, pixels: &Tensor) -> Tensor {
         (self.posterior_mean(pixels) - &self.mean) * &self.inv_std
+    }
+}
+
+/// Nearest ×2 per frame, then a 3×3 convolution; a temporal upsampler
+/// first doubles the frames with its `time_conv` (from the second chunk on).
+#[derive(Debug)]
+struct Upsample {
+    weight: Tensor,
+    bias: Tensor,
+    time_conv: Option<CausalConv3d>,
+}
+
+impl Upsample {
+    fn take(src: &mut TensorSource, dim: i64, temporal: bool) -> Self {
+        Upsample {
+            weight: src.scoped("resample", |s| {
+                s.scoped(1, |s| s.take("weight", &[dim, dim, 3, 3]))
+            }),
+            bias: src.scoped("resample", |s| s.scoped(1, |s| s.take("bias", &[dim]))),
+            time_conv: temporal
+                .then(|| CausalConv3d::take_temporal(src, "time_conv", dim, 2 * dim)),
+        }
+    }
+
+    fn forward(&self, x: &Tensor, cache: &mut FrameCache) -> Tensor {
+        let mut x = x.shallow_clone();
+        if let Some(tc) = &self.time_conv {
+            let slot = cache.next();
+            match slot {
+                Slot::Empty => *slot = Slot::Rep,
+                _ => {
+                    let keep = carried(&x, slot);
+                    let y = match slot {
+                        Slot::Frames(prev) => tc.forward_after(&x, Some(prev)),
+                        _ => tc.forward_after(&x, None),
+                    };
+                    *slot = Slot::Frames(keep);
+                    let s = y.size();
+                    let (b, c, t, h, w) = (s[0], s[1] / 2, s[2], s[3], s[4]);
+                    let y = y.view(&[b, 2, c, t, h, w][..]);
+                    x = Tensor::stack(&[y.select(1, 0), y.select(1, 1)], 3).reshape([
+                        b,
+                        c,
+                        2 * t,
+                        h,
+                        w,
+                    ]);
+                }
+            }
+        }
+        per_frame(&x, |f| {
+            let s = f.size();
+            f.upsample_nearest2d([s[2] * 2, s[3] * 2], Some(2.0), Some(2.0))
+                .conv2d(&self.weight, Some(&self.bias), [1, 1], [1, 1], [1, 1], 1)
+        })
+    }
+}
+
+/// The parameter-free shortcut of an up stage: channels repeated, then
+/// unfolded into `ft` frames and `fs × fs` pixels; a first chunk drops the
+/// frames before its last.
+fn dup_up(x: &Tensor, cout: i64, ft: i64, fs: i64, first_chunk: bool) -> Tensor {
+    let s = x.size();
+    let (b, c, t, h, w) = (s[0], s[1], s[2], s[3], s[4]);
+    let repeats = cout * ft * fs * fs / c;
+    let y = x
+        .repeat_interleave_self_int(repeats, Some(1), None)
+        .view(&[b, cout, ft, fs, fs, t, h, w][..])
+        .permute(&[0, 1, 5, 2, 6, 3, 7, 4][..])
+        .reshape([b, cout, t * ft, h * fs, w * fs]);
+    if first_chunk {
+        y.narrow(2, ft - 1, t * ft - (ft - 1))
+    } else {
+        y
+    }
+}
+
+#[derive(Debug)]
+struct UpStage {
+    blocks: Vec<ResidualBlock>,
+    up: Option<Upsample>,
+    cout: i64,
+    temporal: bool,
+}
+
+impl UpStage {
+    fn forward(&self, x: &Tensor, cache: &mut FrameCache, first_chunk: bool) -> Tensor {
+        let mut h = x.shallow_clone();
+        for b in &self.blocks {
+            h = b.forward_cached(&h, cache);
+        }
+        match &self.up {
+            Some(u) => {
+                let h = u.forward(&h, cache);
+                h + dup_up(
+                    x,
+                    self.cout,
+                    if self.temporal { 2 } else { 1 },
+                    2,
+                    first_chunk,
+                )
+            }
+            None => h,
+        }
+    }
+}
+
+/// The Wan2.2 VAE decoder: scaled latents back to pixels, one latent frame
+/// at a time through Wan's causal cache (the first latent frame gives one
+/// frame, every later one four). Keys `decoder.*` and `conv2.*`.
+#[derive(Debug)]
+pub struct WanVaeDecoder {
+    config: VaeConfig,
+    post_quant: CausalConv3d,
+    conv_in: CausalConv3d,
+    middle: (ResidualBlock, Attention, ResidualBlock),
+    stages: Vec<UpStage>,
+    head_norm: RmsNorm,
+    head_conv: CausalConv3d,
+    mean: Tensor,
+    std: Tensor,
+}
+
+impl WanVaeDecoder {
+    /// Takes `decoder.*` and `conv2.*`; the config's `decoder_dim` must be set.
+    pub fn take(
+        src: &mut TensorSource,
+        config: &VaeConfig,
+    ) -> Result<Self, crate::error::ConfigError> {
+        let c = config;
+        let base = c.decoder_dim.ok_or_else(|| {
+            crate::error::ConfigError::invalid(
+                "vae.decoder_dim",
+                "missing: this VAE has no decoder",
+            )
+        })?;
+        let mult: Vec<i64> = std::iter::once(c.dim_mult[c.dim_mult.len() - 1])
+            .chain(c.dim_mult.iter().rev().copied())
+            .collect();
+        let dims: Vec<i64> = mult.iter().map(|m| m * base).collect();
+        let temporal: Vec<bool> = c.temporal_downsample.iter().rev().copied().collect();
+        let n = c.dim_mult.len();
+        let post_quant = src.scoped("conv2", |s| CausalConv3d {
+            weight: s.take("weight", &[c.z_dim, c.z_dim, 1, 1, 1]),
+            bias: s.take("bias", &[c.z_dim]),
+            pad_t: 0,
+            pad_s: 0,
+        });
+        let (conv_in, middle, stages, head_norm, head_conv) = src.scoped("decoder", |s| {
+            let conv_in = CausalConv3d::take(s, "conv1", c.z_dim, dims[0], 3);
+            let top = dims[0];
+            let middle = s.scoped("middle", |s| {
+                (
+                    s.scoped(0, |s| ResidualBlock::take(s, top, top)),
+                    s.scoped(1, |s| Attention::take(s, top)),
+                    s.scoped(2, |s| ResidualBlock::take(s, top, top)),
+                )
+            });
+            let stages = (0..n)
+                .map(|i| {
+                    let (a, b) = (dims[i], dims[i + 1]);
+                    let up = i != n - 1;
+                    let temporal = up && temporal[i];
+                    s.scoped("upsamples", |s| {
+                        s.scoped(i, |s| {
+                            s.scoped("upsamples", |s| UpStage {
+                                blocks: (0..=c.num_res_blocks)
+                                    .map(|j| {
+                                        s.scoped(j, |s| {
+                                            ResidualBlock::take(s, if j == 0 { a } else { b }, b)
+                                        })
+                                    })
+                                    .collect(),
+                                up: up.then(|| {
+                                    s.scoped(c.num_res_blocks + 1, |s| {
+                                        Upsample::take(s, b, temporal)
+                                    })
+                                }),
+                                cout: b,
+                                temporal,
+                            })
+                        })
+                    })
+                })
+                .collect();
+            let last = dims[n];
+            let head_norm = s.scoped("head", |s| RmsNorm::take(s, "0", last, &[last, 1, 1, 1]));
+            let head_conv = s.scoped("head", |s| {
+                CausalConv3d::take(s, "2", last, 3 * c.patch_size * c.patch_size, 3)
+            });
+            (conv_in, middle, stages, head_norm, head_conv)
+        });
+        let (kind, device) = (src.kind(), src.device());
+        let stat = |v: &[f64]| {
+            Tensor::from_slice(v)
+                .to_kind(Kind::Float)
+                .view([1, c.z_dim, 1, 1, 1])
+                .to_device(device)
+                .to_kind(kind)
+        };
+        Ok(WanVaeDecoder {
+            post_quant,
+            conv_in,
+            middle,
+            stages,
+            head_norm,
+            head_conv,
+            mean: stat(&c.latents_mean),
+            std: stat(&c.latents_std),
+            config: config.clone(),
+        })
+    }
+
+    /// `[B, 3·p·p, T, h, w]` → `[B, 3, T, h·p, w·p]`.
+    fn unpatchify(&self, x: &Tensor) -> Tensor {
+        let p = self.config.patch_size;
+        let s = x.size();
+        let (b, t, h, w) = (s[0], s[2], s[3], s[4]);
+        x.view(&[b, 3, p, p, t, h, w][..])
+            .permute(&[0, 1, 4, 5, 3, 6, 2][..])
+            .reshape([b, 3, t, h * p, w * p])
+    }
+
+    /// Scaled latents `[B, z, F, h, w]` → pixels `[B, 3, 1 + 4(F − 1), 16h, 16w]`
+    /// in [−1, 1].
+    pub fn decode(&self, latents: &Tensor) -> Tensor {
+        let z = latents * &self.std + &self.mean;
+        let x = self.post_quant.forward(&z);
+        let frames = x.size()[2];
+        let mut cache = FrameCache::default();
+        let mut out = Vec::with_capacity(frames as usize);
+        for i in 0..frames {
+            cache.rewind();
+            let mut h = self.conv_in.forward_cached(&x.narrow(2, i, 1), &mut cache);
+            let (r0, attn, r1) = &self.middle;
+            h = r0.forward_cached(&h, &mut cache);
+            h = attn.forward(&h);
+            h = r1.forward_cached(&h, &mut cache);
+            for s in &self.stages {
+                h = s.forward(&h, &mut cache, i == 0);
+            }
+            h = self
+                .head_conv
+                .forward_cached(&self.head_norm.forward(&h).silu(), &mut cache);
+            out.push(h);
+        }
+        self.unpatchify(&Tensor::cat(&out, 2)).clamp(-1.0, 1.0)
     }
 }

@@ -197,8 +197,37 @@ def umt5(out):
         json.dump({"text_encoder": config, "prompts": PROMPTS}, fh)
 
 
+def vae_decoder_name(name, res_blocks):
+    """diffusers AutoencoderKLWan decoder name -> Wan2.2_VAE name."""
+    if name.startswith("post_quant_conv."):
+        return name.replace("post_quant_conv.", "conv2.")
+    resnet = [(".norm1.", ".residual.0."), (".conv1.", ".residual.2."), (".norm2.", ".residual.3."),
+              (".conv2.", ".residual.6."), (".conv_shortcut.", ".shortcut.")]
+    m = re.match(r"decoder\.up_blocks\.(\d+)\.resnets\.(\d+)\.(.*)", name)
+    if m:
+        rest = "." + m.group(3)
+        for a, b in resnet:
+            rest = rest.replace(a, b)
+        return f"decoder.upsamples.{m.group(1)}.upsamples.{m.group(2)}{rest}"
+    m = re.match(r"decoder\.up_blocks\.(\d+)\.upsampler\.(.*)", name)
+    if m:
+        return f"decoder.upsamples.{m.group(1)}.upsamples.{res_blocks + 1}.{m.group(2)}"
+    m = re.match(r"decoder\.mid_block\.resnets\.(\d)\.(.*)", name)
+    if m:
+        rest = "." + m.group(2)
+        for a, b in resnet:
+            rest = rest.replace(a, b)
+        return f"decoder.middle.{0 if m.group(1) == '0' else 2}{rest}"
+    name = name.replace("decoder.mid_block.attentions.0.", "decoder.middle.1.")
+    name = name.replace("decoder.conv_in.", "decoder.conv1.")
+    name = name.replace("decoder.norm_out.", "decoder.head.0.").replace("decoder.conv_out.", "decoder.head.2.")
+    return name
+
+
 def vae_name(name, res_blocks):
-    """diffusers AutoencoderKLWan encoder name -> Wan2.2_VAE name (None: not the encoder)."""
+    """diffusers AutoencoderKLWan name -> Wan2.2_VAE name."""
+    if name.startswith("decoder.") or name.startswith("post_quant_conv."):
+        return vae_decoder_name(name, res_blocks)
     resnet = [(".norm1.", ".residual.0."), (".conv1.", ".residual.2."), (".norm2.", ".residual.3."),
               (".conv2.", ".residual.6."), (".conv_shortcut.", ".shortcut.")]
     if name.startswith("quant_conv."):
@@ -231,18 +260,20 @@ def vae(out):
     mean = (0.5 * torch.randn(z)).tolist()
     std = (0.5 + torch.rand(z)).tolist()
     pixels = torch.rand(2, 3, 1, 64, 96) * 2 - 1
+    # Three latent frames to decode (the IDM dream's shape): 1 + 4 + 4 frames.
+    dream = torch.randn(2, z, 3, 4, 6)
+    mean_t, std_t = torch.tensor(mean).view(1, z, 1, 1, 1), torch.tensor(std).view(1, z, 1, 1, 1)
     with torch.no_grad():
         mu = m.encode(pixels).latent_dist.mean
-    scaled = (mu - torch.tensor(mean).view(1, z, 1, 1, 1)) / torch.tensor(std).view(1, z, 1, 1, 1)
-    weights = {}
-    for k, v in m.state_dict().items():
-        n = vae_name(k, cfg["num_res_blocks"])
-        if n is not None:
-            weights[n] = v.contiguous()
+        decoded = m.decode(dream * std_t + mean_t).sample
+    scaled = (mu - mean_t) / std_t
+    weights = {vae_name(k, cfg["num_res_blocks"]): v.contiguous() for k, v in m.state_dict().items()}
     save_file(weights, os.path.join(out, "vae.safetensors"))
-    save_file({"pixels": pixels[:, :, 0].contiguous(), "latents": scaled.contiguous()},
+    save_file({"pixels": pixels[:, :, 0].contiguous(), "latents": scaled.contiguous(),
+               "dream": dream.contiguous(), "decoded": decoded.contiguous()},
               os.path.join(out, "vae_case.safetensors"))
-    config = {"dim": cfg["base_dim"], "z_dim": z, "dim_mult": cfg["dim_mult"], "num_res_blocks": 2,
+    config = {"dim": cfg["base_dim"], "decoder_dim": cfg["decoder_base_dim"], "z_dim": z,
+              "dim_mult": cfg["dim_mult"], "num_res_blocks": 2,
               "temporal_downsample": cfg["temperal_downsample"], "patch_size": 2,
               "latents_mean": mean, "latents_std": std}
     with open(os.path.join(out, "vae.json"), "w") as fh:

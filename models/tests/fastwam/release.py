@@ -95,12 +95,8 @@ def main():
                            out_channels=12, patch_size=2, scale_factor_temporal=4, scale_factor_spatial=16).eval()
     P.rerandomize(vae)
     vae.to(torch.bfloat16).float()  # the weights the release holds, seen in float32
-    vae_sd = {}
-    for k, v in vae.state_dict().items():
-        name = P.vae_name(k, 2)
-        if name is None:  # the decoder ships in the same file; the converter drops it
-            name = k.replace("post_quant_conv.", "conv2.")
-        vae_sd[name] = v.to(torch.bfloat16)
+    # The encoder and the decoder, under the Wan file's names.
+    vae_sd = {P.vae_name(k, 2): v.to(torch.bfloat16) for k, v in vae.state_dict().items()}
     torch.save(vae_sd, os.path.join(out, "vae.pth"))
 
     tok = P.tiny_tokenizer(os.path.join(out, "tokenizer.json"))
