@@ -523,6 +523,25 @@ fn a_release_with_a_bad_file_is_refused_naming_it() {
         err.contains("t5.pth") && err.contains("encoder.conv1.weight"),
         "{err}"
     );
+    // A tokenizer with more ids than the text encoder has rows is not its tokenizer.
+    let tok: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(rel.join("tokenizer.json")).unwrap())
+            .unwrap();
+    let mut big = tok.clone();
+    let vocab = big["model"]["vocab"].as_array_mut().unwrap();
+    for i in 0..400 {
+        vocab.push(serde_json::json!([format!("\u{2581}extra{i}"), -20.0]));
+    }
+    std::fs::write(rel.join("big.json"), big.to_string()).unwrap();
+    let mut src = release_sources(&rel);
+    src.tokenizer = rel.join("big.json");
+    let err = convert(&src, &rel.with_file_name("c4"))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("big.json") && err.contains("text encoder"),
+        "{err}"
+    );
     // A converted directory whose VAE file lost a tensor does not load.
     let out = rel.with_file_name("c3");
     convert(&release_sources(&rel), &out).unwrap();

@@ -283,6 +283,7 @@ pub fn convert(src: &Sources, out: &Path) -> Result<Report, ModelError> {
     };
     let tok = std::fs::read(&tok_path).map_err(|e| ModelError::io(&tok_path, e))?;
     super::tokenizer::PromptTokenizer::from_json(&tok, t5_cfg.max_len as usize)
+        .and_then(|t| t.check_vocab(t5_cfg.vocab))
         .map_err(|e| ModelError::Tokenizer(format!("{}: {e}", tok_path.display())))?;
 
     let config = FastWamConfig {

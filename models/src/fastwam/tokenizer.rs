@@ -75,6 +75,22 @@ impl PromptTokenizer {
         Ok(PromptTokenizer { inner, max_len })
     }
 
+    /// Ids the tokenizer can produce (its vocabulary with added tokens).
+    pub fn vocab_size(&self) -> usize {
+        self.inner.get_vocab_size(true)
+    }
+
+    /// Checks that every id fits an embedding table of `vocab` rows.
+    pub fn check_vocab(&self, vocab: i64) -> Result<(), ModelError> {
+        let n = self.vocab_size();
+        if n as i64 > vocab {
+            return Err(ModelError::Tokenizer(format!(
+                "{n} tokens, more than the text encoder's {vocab}: not the text encoder's tokenizer"
+            )));
+        }
+        Ok(())
+    }
+
     /// Tokens per prompt.
     pub fn max_len(&self) -> usize {
         self.max_len
