@@ -1185,3 +1185,88 @@ async fn a_lone_robot_does_not_wait_out_the_batching_window() {
         "a lone robot waited out the window: {queue_ms:?}"
     );
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn zero_size_images_are_refused_on_every_api_naming_the_camera() {
+    // The default server resizes images; a 0-row or 0-column image used to be
+    // "resized" into a real step.
+    let s = Server::start(&[]);
+    let h = Http::new(&s);
+    let id = h.create(TASK, "action_only", 3).await;
+    let act = format!("/v1/sessions/{id}/act");
+    let step = |b: Json| b["step"].clone();
+    let before = step(h.get(&format!("/v1/sessions/{id}")).await.1);
+    let check = |what: &str, text: &str| {
+        assert!(
+            text.contains("observation.images.front") && text.contains("at least one row"),
+            "{what}: {text}"
+        );
+    };
+    // HTTP JSON.
+    for shape in [json!([0, 64, 3]), json!([64, 0, 3])] {
+        let mut body = act_body(10);
+        body["images"]["front"] = json!({"shape": shape, "data": ""});
+        let (st, b) = h.post(&act, &body).await;
+        assert_eq!(st, 400, "{b}");
+        check("json", b["error"]["message"].as_str().unwrap_or_default());
+    }
+    // HTTP msgpack-numpy.
+    let empty = Value::Map(vec![
+        (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
+        (Value::Binary(b"data".to_vec()), Value::Binary(Vec::new())),
+        (Value::Binary(b"dtype".to_vec()), Value::from("|u1")),
+        (
+            Value::Binary(b"shape".to_vec()),
+            Value::Array(vec![0.into(), 64.into(), 3.into()]),
+        ),
+    ]);
+    let wrist = Value::Map(vec![
+        (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
+        (
+            Value::Binary(b"data".to_vec()),
+            Value::Binary(vec![3; 64 * 64 * 3]),
+        ),
+        (Value::Binary(b"dtype".to_vec()), Value::from("|u1")),
+        (
+            Value::Binary(b"shape".to_vec()),
+            Value::Array(vec![64.into(), 64.into(), 3.into()]),
+        ),
+    ]);
+    let m = Value::Map(vec![
+        (
+            Value::from("images"),
+            Value::Map(vec![
+                (Value::from("front"), empty),
+                (Value::from("wrist"), wrist),
+            ]),
+        ),
+        (Value::from("state"), mpn::encode_f32(&[8], &[0.0; 8])),
+    ]);
+    let (st, _, bytes) = h.raw(&act, "application/msgpack", mpn::to_bytes(&m)).await;
+    assert_eq!(st, 400);
+    check("msgpack", &format!("{}", mpn::from_bytes(&bytes).unwrap()));
+    // gRPC raw.
+    let mut c = PolicyServiceClient::connect(s.grpc.clone()).await.unwrap();
+    for (height, width) in [(0, 64), (64, 0)] {
+        let mut obs = pb_observation(10);
+        obs.images[0].data = Some(pb::image::Data::Raw(pb::RawImage {
+            height,
+            width,
+            channels: 3,
+            data: Vec::new(),
+        }));
+        let e = c
+            .act(pb::ActRequest {
+                session_id: id.clone(),
+                observation: Some(obs),
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        check("grpc", e.message());
+    }
+    // No step was applied, and the session still serves.
+    assert_eq!(step(h.get(&format!("/v1/sessions/{id}")).await.1), before);
+    let (st, b) = h.post(&act, &act_body(10)).await;
+    assert_eq!(st, 200, "{b}");
+}

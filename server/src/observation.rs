@@ -159,6 +159,12 @@ pub fn to_model(
                 data,
             } => {
                 let needs_resize = (height, width) != (h, w);
+                if height == 0 || width == 0 {
+                    return Err(ServeError::InvalidArgument(format!(
+                        "observation.images.{}: image is {height}x{width}: an image needs at least one row and one column",
+                        img.camera
+                    )));
+                }
                 if height > max_dim as usize || width > max_dim as usize {
                     return Err(too_large(&img.camera, height as u64, width as u64, max_dim));
                 }
@@ -320,5 +326,27 @@ mod tests {
         };
         let e = to_model(wire(raw), &spec(), true, 64).unwrap_err();
         assert!(e.to_string().contains("70x10"), "{e}");
+    }
+
+    #[test]
+    fn zero_size_images_are_refused_naming_the_camera() {
+        for (h, w) in [(0, 64), (64, 0), (0, 0)] {
+            let raw = WireImageData::Raw {
+                height: h,
+                width: w,
+                channels: 3,
+                data: Vec::new(),
+            };
+            for resize in [true, false] {
+                let e = to_model(wire(raw.clone()), &spec(), resize, DEFAULT_MAX_IMAGE_DIM)
+                    .unwrap_err();
+                let msg = e.to_string();
+                assert!(
+                    msg.contains("observation.images.") && msg.contains(&format!("{h}x{w}")),
+                    "{msg}"
+                );
+                assert!(matches!(e, ServeError::InvalidArgument(_)));
+            }
+        }
     }
 }

@@ -94,6 +94,7 @@ def raw_connection(server):
         ("flat image", "expected a 3-D uint8 image"),
         ("missing wrist", "observation/wrist_image: missing"),
         ("short state", "observation.state: has 3 values"),
+        ("zero-size image", "at least one row and one column"),
     ],
 )
 def test_bad_frames_get_the_openpi_error_and_spare_other_connections(server, payload, message):
@@ -110,6 +111,8 @@ def test_bad_frames_get_the_openpi_error_and_spare_other_connections(server, pay
         del obs["observation/wrist_image"]
     elif payload == "short state":
         obs["observation/state"] = np.zeros(3, dtype=np.float32)
+    elif payload == "zero-size image":
+        obs["observation/image"] = np.zeros((0, 224, 3), dtype=np.uint8)
     data = payload if isinstance(payload, bytes) else msgpack_numpy.packb(obs)
 
     conn = raw_connection(server)
