@@ -410,3 +410,17 @@ fn convert_fastwam_then_run_gives_the_reference_actions_and_dumps_every_stage() 
     assert!(!out.status.success());
     assert!(stderr(&out).contains("no router"), "{}", stderr(&out));
 }
+
+#[test]
+fn init_model_needs_an_explicit_out_and_leaves_the_embedded_model_alone() {
+    let default = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../models/default/model.safetensors");
+    let before = std::fs::metadata(&default).unwrap().modified().unwrap();
+    let out = adawam(&["init-model"]);
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("--out"), "{}", stderr(&out));
+    assert_eq!(
+        std::fs::metadata(&default).unwrap().modified().unwrap(),
+        before
+    );
+}

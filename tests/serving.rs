@@ -1270,3 +1270,31 @@ async fn zero_size_images_are_refused_on_every_api_naming_the_camera() {
     let (st, b) = h.post(&act, &act_body(10)).await;
     assert_eq!(st, 200, "{b}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_grpc_timeout_past_what_an_instant_holds_is_no_deadline() {
+    let s = Server::start(&[]);
+    let h = Http::new(&s);
+    let id = h.create(TASK, "action_only", 4).await;
+    let mut c = PolicyServiceClient::connect(s.grpc.clone()).await.unwrap();
+    let req = || pb::ActRequest {
+        session_id: id.clone(),
+        observation: Some(pb_observation(10)),
+    };
+    let mut unary = tonic::Request::new(req());
+    unary
+        .metadata_mut()
+        .insert("grpc-timeout", "18446744073709551615S".parse().unwrap());
+    let chunk = c.act(unary).await.unwrap().into_inner();
+    assert_eq!(chunk.step, 0);
+    let mut streamed = tonic::Request::new(futures::stream::iter(vec![req(), req()]));
+    streamed
+        .metadata_mut()
+        .insert("grpc-timeout", "18446744073709551615S".parse().unwrap());
+    let mut stream = c.act_stream(streamed).await.unwrap().into_inner();
+    let mut steps = Vec::new();
+    while let Some(ch) = stream.message().await.unwrap() {
+        steps.push(ch.step);
+    }
+    assert_eq!(steps, vec![1, 2]);
+}

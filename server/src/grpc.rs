@@ -96,7 +96,8 @@ pub fn parse_grpc_timeout(v: &str) -> Option<Duration> {
 
 fn deadline<T>(req: &Request<T>) -> Option<Instant> {
     let v = req.metadata().get("grpc-timeout")?.to_str().ok()?;
-    parse_grpc_timeout(v).map(|d| Instant::now() + d)
+    // A timeout past what an Instant can hold is no deadline at all.
+    parse_grpc_timeout(v).and_then(|d| Instant::now().checked_add(d))
 }
 
 fn mode_from_pb(mode: i32, forced: Option<pb::ForcedBits>) -> Result<ReasoningMode, ServeError> {

@@ -104,8 +104,9 @@ struct RunArgs {
 
 #[derive(clap::Args, Debug)]
 struct InitArgs {
-    /// Output model directory.
-    #[arg(long, default_value = "models/default")]
+    /// Output model directory (required: with a default, a run in a
+    /// checkout overwrote the embedded, trained model).
+    #[arg(long)]
     out: PathBuf,
     /// Seed of libtorch's generator for the initial weights.
     #[arg(long, default_value_t = presets::DEFAULT_SEED)]
