@@ -1298,3 +1298,19 @@ async fn a_grpc_timeout_past_what_an_instant_holds_is_no_deadline() {
     }
     assert_eq!(steps, vec![1, 2]);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_metric_is_exported_before_the_first_request() {
+    let s = Server::start(&[]);
+    let text = Http::new(&s).metrics().await;
+    for name in adawam_server::metrics::ALL {
+        assert!(
+            text.lines().any(|l| l.starts_with(name)),
+            "{name} is not exported before the first request"
+        );
+    }
+    assert!(
+        text.contains(r#"adawam_requests_total{api="grpc",method="Act",outcome="OK"} 0"#),
+        "{text}"
+    );
+}

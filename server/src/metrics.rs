@@ -68,7 +68,49 @@ pub fn install() -> Result<PrometheusHandle, metrics_exporter_prometheus::BuildE
         .set_buckets_for_metric(Matcher::Full(BATCH_SIZE.into()), BATCH_BUCKETS)?
         .install_recorder()?;
     describe();
+    register();
     Ok(handle)
+}
+
+/// Registers every metric with its known label sets at zero, so that each
+/// is exported from start-up (a scrape before the first request sees
+/// `adawam_requests_total{...} 0`, not nothing).
+fn register() {
+    use metrics::{counter, gauge, histogram};
+    for (api, method) in [("grpc", "Act"), ("http", "Act"), ("openpi", "infer")] {
+        counter!(REQUESTS, "api" => api, "method" => method, "outcome" => "OK").absolute(0);
+        let _ = histogram!(REQUEST_DURATION, "api" => api, "method" => method);
+    }
+    let _ = histogram!(QUEUE_SECONDS);
+    for module in [
+        "encoder",
+        "router",
+        "text_reasoner",
+        "video_dit",
+        "action_dit",
+    ] {
+        let _ = histogram!(MODULE_SECONDS, "module" => module);
+        counter!(MODULE_SAMPLES, "module" => module).absolute(0);
+    }
+    for stage in ["perceive", "imagine", "act"] {
+        let _ = histogram!(BATCH_SIZE, "stage" => stage);
+    }
+    for bit in ["text", "visual"] {
+        counter!(ROUTER_FIRES, "bit" => bit).absolute(0);
+    }
+    for op in ["version", "load", "put", "delete"] {
+        counter!(STORE_OPS, "op" => op, "outcome" => "ok").absolute(0);
+        let _ = histogram!(STORE_SECONDS, "op" => op);
+    }
+    for reason in ["missing", "stale"] {
+        counter!(SESSION_RESTORES, "reason" => reason).absolute(0);
+    }
+    for name in [CHUNKS, PREEMPTIONS, ABANDONED] {
+        counter!(name).absolute(0);
+    }
+    for name in [ACTIVE_SESSIONS, QUEUE_DEPTH, READY] {
+        gauge!(name).set(0.0);
+    }
 }
 
 fn describe() {
