@@ -377,6 +377,21 @@ fn bad(msg: String) -> ServeError {
     ServeError::InvalidArgument(msg)
 }
 
+/// What kind of msgpack value `v` is, for messages.
+fn value_kind(v: &Value) -> &'static str {
+    match v {
+        Value::Nil => "nil",
+        Value::Boolean(_) => "a boolean",
+        Value::Integer(_) => "an integer",
+        Value::F32(_) | Value::F64(_) => "a float",
+        Value::String(_) => "a string",
+        Value::Binary(_) => "bytes",
+        Value::Array(_) => "an array",
+        Value::Map(_) => "a map",
+        Value::Ext(..) => "an extension value",
+    }
+}
+
 fn string_at(map: &[(Value, Value)], key: &str) -> Option<String> {
     mpn::get(map, key).and_then(|v| match v {
         Value::String(s) => s.as_str().map(str::to_string),
@@ -495,7 +510,28 @@ async fn step(
             "endpoint: `{endpoint}` is not `infer` or `reset`"
         )));
     }
-    let prompt = string_at(map, "prompt")
+    // A prompt of the wrong type is an error, never silently the previous one.
+    let given = match mpn::get(map, "prompt") {
+        None | Some(Value::Nil) => None,
+        Some(Value::String(s)) => Some(
+            s.as_str()
+                .ok_or_else(|| bad("prompt: not valid UTF-8".into()))?
+                .to_string(),
+        ),
+        Some(Value::Binary(b)) => {
+            Some(String::from_utf8(b.clone()).map_err(|_| bad("prompt: not valid UTF-8".into()))?)
+        }
+        Some(other) => {
+            return Err(bad(format!(
+                "prompt: expected a string, got {}",
+                value_kind(other)
+            )))
+        }
+    };
+    if given.as_deref().is_some_and(|p| p.trim().is_empty()) {
+        return Err(bad("prompt: must not be empty".into()));
+    }
+    let prompt = given
         .or_else(|| episode.as_ref().map(|e| e.prompt.clone()))
         .or_else(|| st.cfg.default_prompt.clone())
         .ok_or_else(|| {

@@ -95,6 +95,8 @@ def raw_connection(server):
         ("missing wrist", "observation/wrist_image: missing"),
         ("short state", "observation.state: has 3 values"),
         ("zero-size image", "at least one row and one column"),
+        ("numeric prompt", "prompt: expected a string, got an integer"),
+        ("empty prompt", "prompt: must not be empty"),
     ],
 )
 def test_bad_frames_get_the_openpi_error_and_spare_other_connections(server, payload, message):
@@ -111,6 +113,10 @@ def test_bad_frames_get_the_openpi_error_and_spare_other_connections(server, pay
         del obs["observation/wrist_image"]
     elif payload == "short state":
         obs["observation/state"] = np.zeros(3, dtype=np.float32)
+    elif payload == "numeric prompt":
+        obs["prompt"] = 5
+    elif payload == "empty prompt":
+        obs["prompt"] = "   "
     elif payload == "zero-size image":
         obs["observation/image"] = np.zeros((0, 224, 3), dtype=np.uint8)
     data = payload if isinstance(payload, bytes) else msgpack_numpy.packb(obs)
