@@ -424,3 +424,27 @@ fn init_model_needs_an_explicit_out_and_leaves_the_embedded_model_alone() {
         before
     );
 }
+
+#[test]
+fn run_exits_quietly_when_its_reader_goes_away() {
+    use std::io::Read;
+    let mut child = std::process::Command::new(common::adawam_bin())
+        .args(["run", "--steps", "50"])
+        .env_remove("ADAWAM_MODEL_DIR")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut first = [0u8; 16];
+    child
+        .stdout
+        .as_mut()
+        .unwrap()
+        .read_exact(&mut first)
+        .unwrap();
+    drop(child.stdout.take()); // like `| head` closing the pipe
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{:?}: {err}", out.status);
+    assert!(!err.contains("panicked"), "{err}");
+}

@@ -67,7 +67,7 @@ pub fn convert_cmd(a: ConvertArgs) -> Result<()> {
     };
     let report = convert(&src, &a.out).context("converting the Fast-WAM release")?;
     let c = &report.config;
-    println!(
+    out!(
         "wrote {} in {:.1} s: video expert {} layers x {} wide, action expert {} x {}, {}-D actions, {}-D state",
         a.out.display(),
         t0.elapsed().as_secs_f64(),
@@ -77,15 +77,15 @@ pub fn convert_cmd(a: ConvertArgs) -> Result<()> {
         c.action_dit.hidden_dim,
         c.action_dit.action_dim,
         c.proprio_dim
-    );
+    )?;
     for (file, n) in &report.tensors {
-        println!("  {file}: {n} tensors");
+        out!("  {file}: {n} tensors")?;
     }
     if report.dropped > 0 {
-        println!(
+        out!(
             "  ({} VAE decoder tensors not used by the policy were left out)",
             report.dropped
-        );
+        )?;
     }
     Ok(())
 }
@@ -168,7 +168,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
     }
     let cfg = policy.config();
     if !args.json {
-        println!(
+        out!(
             "Fast-WAM ({:?}, {:?}) from {}: {}-layer experts, {:?} on {:?}, loaded in {load_ms:.0} ms",
             policy.layout(),
             mode,
@@ -176,7 +176,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
             cfg.video_dit.num_layers,
             policy.core().kind(),
             policy.core().device()
-        );
+        )?;
     }
     let given = args
         .noise_file
@@ -214,21 +214,22 @@ pub fn run(args: &RunArgs) -> Result<()> {
         for (i, o) in outs.iter().enumerate() {
             let rows: Vec<&[f32]> = o.actions.chunks(o.action_dim).collect();
             if args.json {
-                println!(
+                out!(
                     "{}",
                     serde_json::json!({"sample": i, "step": step, "actions": rows, "chunk_wall_ms": wall_ms})
-                );
+                )?;
             } else {
-                println!(
+                out!(
                     "\nstep {step} sample {i}: {} x {} actions in {wall_ms:.1} ms (whole batch)",
-                    o.horizon, o.action_dim
-                );
+                    o.horizon,
+                    o.action_dim
+                )?;
                 for r in rows.iter().take(4) {
                     let cells: Vec<String> = r.iter().map(|v| format!("{v:+.4}")).collect();
-                    println!("  [{}]", cells.join(", "));
+                    out!("  [{}]", cells.join(", "))?;
                 }
                 if o.horizon > 4 {
-                    println!("  ... {} more rows", o.horizon - 4);
+                    out!("  ... {} more rows", o.horizon - 4)?;
                 }
             }
         }
@@ -256,7 +257,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
         let refs: Vec<(String, &PolicyOutput)> = dump.iter().map(|(p, o)| (p.clone(), o)).collect();
         let n = write_stages(path, &refs).with_context(|| format!("writing {}", path.display()))?;
         if !args.json {
-            println!("\nwrote {n} stage tensors to {}", path.display());
+            out!("\nwrote {n} stage tensors to {}", path.display())?;
         }
     }
     Ok(())
@@ -276,8 +277,8 @@ pub fn inspect(model: &adawam_server::config::ModelArgs, markdown: bool) -> Resu
         .with_context(|| format!("loading Fast-WAM model directory {}", dir.display()))?;
     let c = policy.config();
     if !markdown {
-        println!("Fast-WAM ({:?}) from {}", policy.layout(), dir.display());
-        println!(
+        out!("Fast-WAM ({:?}) from {}", policy.layout(), dir.display())?;
+        out!(
             "video expert: {} layers x {} (FFN {}), {} heads x {}; action expert: {} layers x {} (FFN {}); {}-D actions x {}, {}-D state",
             c.video_dit.num_layers,
             c.video_dit.hidden_dim,
@@ -290,26 +291,26 @@ pub fn inspect(model: &adawam_server::config::ModelArgs, markdown: bool) -> Resu
             c.action_dit.action_dim,
             c.action_horizon,
             c.proprio_dim
-        );
+        )?;
     }
     for file in [WEIGHTS_FILE, VAE_FILE, TEXT_ENCODER_FILE] {
         let shapes = TensorSource::shapes(&dir.join(file))?;
         let params: i64 = shapes.iter().map(|(_, s)| s.iter().product::<i64>()).sum();
         if markdown {
-            println!("\n`{file}`\n\n| tensor | shape |\n|---|---|");
+            out!("\n`{file}`\n\n| tensor | shape |\n|---|---|")?;
         } else {
-            println!(
+            out!(
                 "\n{file}: {} tensors, {:.2}M parameters",
                 shapes.len(),
                 params as f64 / 1e6
-            );
+            )?;
         }
         for (name, shape) in &shapes {
             let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
             if markdown {
-                println!("| `{name}` | [{}] |", dims.join(", "));
+                out!("| `{name}` | [{}] |", dims.join(", "))?;
             } else {
-                println!("  {name} [{}]", dims.join(", "));
+                out!("  {name} [{}]", dims.join(", "))?;
             }
         }
     }

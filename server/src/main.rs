@@ -24,6 +24,15 @@ use adawam_server::config::ModelArgs;
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 
+/// `println!` that returns the write error instead of panicking, so that a
+/// closed stdout (`adawam run | head`) ends the command quietly.
+macro_rules! out {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        writeln!(std::io::stdout().lock(), $($arg)*)
+    }};
+}
+
 mod fastwam_cmd;
 mod scene;
 
@@ -140,12 +149,22 @@ fn main() -> Result<()> {
         .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
         .with_writer(std::io::stderr)
         .init();
-    match cli.command {
+    let result = match cli.command {
         Command::Serve(_) => Ok(()),
         Command::Run(a) => run(a),
         Command::InitModel(a) => init_model(a),
         Command::Inspect(a) => inspect(a),
         Command::ConvertFastwam(a) => fastwam_cmd::convert_cmd(a),
+    };
+    match result {
+        // The reader went away (`| head`): not an error of ours.
+        Err(e)
+            if e.downcast_ref::<std::io::Error>()
+                .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe) =>
+        {
+            Ok(())
+        }
+        other => other,
     }
 }
 
@@ -217,7 +236,7 @@ fn run(args: RunArgs) -> Result<()> {
         bail!("--batch must be at least 1");
     }
     if !args.json {
-        println!(
+        out!(
             "model {} ({}) from {}: {:.2}M parameters on {:?} {:?}, loaded in {load_ms:.0} ms",
             cfg.name,
             args.mode,
@@ -225,8 +244,8 @@ fn run(args: RunArgs) -> Result<()> {
             model.parameter_count() as f64 / 1e6,
             model.device(),
             model.kind(),
-        );
-        println!("task: {:?}", args.task);
+        )?;
+        out!("task: {:?}", args.task)?;
     }
     let mut episodes = (0..args.batch)
         .map(|i| model.new_episode(&args.task, args.seed + i as u64))
@@ -255,12 +274,12 @@ fn run(args: RunArgs) -> Result<()> {
                 write_dreams(dir, i, &out.chunk)?;
             }
             if args.json {
-                println!(
+                out!(
                     "{}",
                     serde_json::to_string(&chunk_json(i, &out.chunk, wall))?
-                );
+                )?;
             } else {
-                print_chunk(i, &out.chunk, wall, args.batch);
+                print_chunk(i, &out.chunk, wall, args.batch)?;
             }
             next.push(out.episode);
         }
@@ -290,7 +309,12 @@ fn chunk_json(sample: usize, c: &ActionChunk, wall: std::time::Duration) -> serd
     })
 }
 
-fn print_chunk(sample: usize, c: &ActionChunk, wall: std::time::Duration, batch: usize) {
+fn print_chunk(
+    sample: usize,
+    c: &ActionChunk,
+    wall: std::time::Duration,
+    batch: usize,
+) -> Result<()> {
     let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
     let r = &c.router;
     let who = if batch > 1 {
@@ -298,17 +322,17 @@ fn print_chunk(sample: usize, c: &ActionChunk, wall: std::time::Duration, batch:
     } else {
         String::new()
     };
-    println!(
+    out!(
         "\nstep {}{who}: <TR> p={:.3} {}  <VR> p={:.3} {}",
         c.step,
         r.text_prob,
         if r.text { "FIRED" } else { "off" },
         r.visual_prob,
         if r.visual { "FIRED" } else { "off" },
-    );
-    println!("  subtask: {:?}", c.subtask);
+    )?;
+    out!("  subtask: {:?}", c.subtask)?;
     let t = &c.timings;
-    println!(
+    out!(
         "  compute ms: encoder {:.2}  router {:.2}  text {:.2}  video {:.2}  action {:.2}  (step wall {:.2})",
         ms(t.encoder),
         ms(t.router),
@@ -316,15 +340,16 @@ fn print_chunk(sample: usize, c: &ActionChunk, wall: std::time::Duration, batch:
         ms(t.video_dit),
         ms(t.action_dit),
         ms(wall)
-    );
+    )?;
     if !c.dreams.is_empty() {
-        println!("  dreams: {} frames", c.dreams.len());
+        out!("  dreams: {} frames", c.dreams.len())?;
     }
-    println!("  actions ({} x {}):", c.horizon, c.action_dim);
+    out!("  actions ({} x {}):", c.horizon, c.action_dim)?;
     for (h, row) in c.actions.chunks(c.action_dim).enumerate() {
         let cells: Vec<String> = row.iter().map(|v| format!("{v:+.3}")).collect();
-        println!("    {h:>2}: {}", cells.join(" "));
+        out!("    {h:>2}: {}", cells.join(" "))?;
     }
+    Ok(())
 }
 
 fn write_dreams(dir: &std::path::Path, sample: usize, c: &ActionChunk) -> Result<()> {
@@ -356,12 +381,12 @@ fn init_model(a: InitArgs) -> Result<()> {
     model
         .save_dir(&a.out)
         .with_context(|| format!("writing {}", a.out.display()))?;
-    println!(
+    out!(
         "wrote {} ({} parameters, seed {})",
         a.out.display(),
         model.parameter_count(),
         a.seed
-    );
+    )?;
     Ok(())
 }
 
@@ -372,17 +397,17 @@ fn inspect(a: InspectArgs) -> Result<()> {
     let model = a.model.load()?;
     let shapes = adawam_models::weights::parameter_shapes(model.var_store());
     if a.markdown {
-        println!("| tensor | shape |");
-        println!("|---|---|");
+        out!("| tensor | shape |")?;
+        out!("|---|---|")?;
         for (name, shape) in &shapes {
             let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
-            println!("| `{name}` | [{}] |", dims.join(", "));
+            out!("| `{name}` | [{}] |", dims.join(", "))?;
         }
         return Ok(());
     }
     let cfg = model.config();
-    println!("model: {} from {}", cfg.name, model.origin());
-    println!(
+    out!("model: {} from {}", cfg.name, model.origin())?;
+    out!(
         "cameras: {:?} at {}x{}, state {}, actions {} x {}",
         cfg.observation.cameras,
         cfg.observation.image_height,
@@ -390,8 +415,8 @@ fn inspect(a: InspectArgs) -> Result<()> {
         cfg.observation.state_dim,
         cfg.action.chunk_len,
         cfg.action.action_dim
-    );
-    println!("latent tokens per frame: {}", cfg.tokens_per_frame());
+    )?;
+    out!("latent tokens per frame: {}", cfg.tokens_per_frame())?;
     for prefix in [
         "visual_encoder",
         "text_encoder",
@@ -405,12 +430,12 @@ fn inspect(a: InspectArgs) -> Result<()> {
             .filter(|(k, _)| k.starts_with(&format!("{prefix}.")))
             .map(|(_, s)| s.iter().product::<i64>())
             .sum();
-        println!("  {prefix:<15} {n:>10} parameters");
+        out!("  {prefix:<15} {n:>10} parameters")?;
     }
-    println!(
+    out!(
         "  {:<15} {:>10} parameters",
         "total",
         model.parameter_count()
-    );
+    )?;
     Ok(())
 }
