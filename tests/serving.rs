@@ -698,7 +698,7 @@ async fn bad_inputs_get_specific_errors_and_leave_sessions_intact() {
             "text/plain",
             b"hello".to_vec(),
             415,
-            "unsupported content type `text/plain`",
+            "UNSUPPORTED_MEDIA_TYPE",
         ),
         (
             "application/json",
@@ -743,7 +743,7 @@ async fn bad_inputs_get_specific_errors_and_leave_sessions_intact() {
             "application/json",
             vec![b'x'; 400_000],
             413,
-            "payload too large",
+            "larger than the limit of 300000 bytes (--max-body-bytes)",
         ),
     ];
     let n_raw = raw_cases.len();

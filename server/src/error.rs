@@ -124,6 +124,9 @@ impl ServeError {
     /// A stable machine-readable name (the gRPC code's name), used in JSON
     /// error bodies and as the `outcome` label of the request metrics.
     pub fn code_name(&self) -> &'static str {
+        if let ServeError::UnsupportedMediaType(_) = self {
+            return "UNSUPPORTED_MEDIA_TYPE";
+        }
         match self.grpc_code() {
             tonic::Code::InvalidArgument => "INVALID_ARGUMENT",
             tonic::Code::NotFound => "NOT_FOUND",

@@ -57,6 +57,8 @@ pub struct HttpState {
     pub core: Arc<PolicyCore>,
     /// Renders `/metrics`.
     pub prometheus: PrometheusHandle,
+    /// The body limit (`--max-body-bytes`), named in 413 answers.
+    pub max_body_bytes: usize,
 }
 
 /// Body format of a request and its answer.
@@ -455,10 +457,12 @@ fn msgpack_to_json(v: &Value) -> Result<serde_json::Value, ServeError> {
     })
 }
 
-fn body_bytes(body: Result<Bytes, BytesRejection>) -> Result<Bytes, ServeError> {
+fn body_bytes(body: Result<Bytes, BytesRejection>, limit: usize) -> Result<Bytes, ServeError> {
     body.map_err(|rej| {
         if rej.status() == StatusCode::PAYLOAD_TOO_LARGE {
-            ServeError::PayloadTooLarge(rej.body_text())
+            ServeError::PayloadTooLarge(format!(
+                "the body is larger than the limit of {limit} bytes (--max-body-bytes)"
+            ))
         } else {
             ServeError::InvalidArgument(format!(
                 "cannot read the request body: {}",
@@ -656,7 +660,7 @@ async fn create_session(
             Err(e) => return err(Format::Json, &e),
         };
         let r = async {
-            let bytes = body_bytes(body)?;
+            let bytes = body_bytes(body, st.max_body_bytes)?;
             let req = create_from_body(format, &bytes)?;
             st.core.create_session(&caller, req).await
         }
@@ -715,7 +719,7 @@ async fn act(
         };
         let r = async {
             let deadline = deadline(&headers)?;
-            let bytes = body_bytes(body)?;
+            let bytes = body_bytes(body, st.max_body_bytes)?;
             let obs = match format {
                 Format::Json => act_from_json(&bytes)?,
                 Format::Msgpack => act_from_msgpack(&bytes)?,
@@ -975,7 +979,8 @@ async fn authorize(
 }
 
 /// The router with every route, and the body limit.
-pub fn router(state: HttpState, max_body_bytes: usize) -> Router {
+pub fn router(state: HttpState) -> Router {
+    let max_body_bytes = state.max_body_bytes;
     let api = Router::new()
         .route("/v1/sessions", post(create_session))
         .route("/v1/sessions/{id}", get(get_session).delete(close_session))

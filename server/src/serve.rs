@@ -261,13 +261,11 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
     let http_handle = axum_server::Handle::new();
     let http = serve_axum(
         http_listener,
-        router(
-            HttpState {
-                core: Arc::clone(&core),
-                prometheus,
-            },
-            args.max_body_bytes,
-        ),
+        router(HttpState {
+            core: Arc::clone(&core),
+            prometheus,
+            max_body_bytes: args.max_body_bytes,
+        }),
         tls.as_ref().map(TlsIdentity::http).transpose()?,
         http_handle.clone(),
     );
