@@ -140,14 +140,6 @@ impl Rope {
         Self::from_angles(angles)
     }
 
-    /// The first `len` tokens' table.
-    pub fn narrow(&self, len: i64) -> Rope {
-        Rope {
-            cos: self.cos.narrow(0, 0, len),
-            sin: self.sin.narrow(0, 0, len),
-        }
-    }
-
     /// Rotates `x` `[B, L, heads·head_dim]`, in float64, back to `x`'s dtype.
     pub fn apply(&self, x: &Tensor, heads: i64) -> Tensor {
         let (b, l, width) = x.size3().unwrap_or((0, 0, 0));
@@ -180,14 +172,6 @@ impl KeyValue {
         KeyValue {
             k: self.k.narrow(2, 0, len),
             v: self.v.narrow(2, 0, len),
-        }
-    }
-
-    /// Rows `rows` of the batch, in that order.
-    pub fn select_rows(&self, rows: &Tensor) -> KeyValue {
-        KeyValue {
-            k: self.k.index_select(0, rows),
-            v: self.v.index_select(0, rows),
         }
     }
 }

@@ -64,14 +64,6 @@ impl VideoCache {
             },
         }
     }
-
-    /// The rows `rows` of the batch (for regrouping sessions).
-    pub fn select_rows(&self, rows: &Tensor) -> VideoCache {
-        VideoCache {
-            layers: self.layers.iter().map(|kv| kv.select_rows(rows)).collect(),
-            visible: self.visible,
-        }
-    }
 }
 
 /// The action side's step-invariant part of one chunk: the RoPE of the H
