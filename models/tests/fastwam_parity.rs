@@ -157,6 +157,15 @@ fn first_frame_and_idm_chunks_match_the_reference_in_f32() {
     assert_close("idm actions", &idm.actions, &c["output.idm.actions"], TOL);
     // The caller's noise is not changed by the dream.
     assert!(vnoise.equal(&c["input.video_noise"]));
+    // A dream run a few flow steps at a time is the same dream.
+    let ctx = m.chunk_context(text, state).unwrap();
+    let mut pass = m.dream_begin(first, vnoise).unwrap();
+    assert_eq!(pass.remaining(), 10);
+    assert_eq!(m.dream_advance(&mut pass, &ctx, 3).unwrap(), 7);
+    assert_eq!(m.dream_advance(&mut pass, &ctx, 1).unwrap(), 6);
+    assert_eq!(m.dream_advance(&mut pass, &ctx, 100).unwrap(), 0);
+    let staged = m.dream_finish(pass);
+    assert_close("staged dream", &staged, &c["output.idm.video"], TOL);
 }
 
 #[test]

@@ -55,5 +55,7 @@ pub(crate) fn at_least_one(
     }
 }
 
-pub use model::{ChunkContext, ChunkMode, ChunkOutput, FastWam, FastWamConfig, PipelineConfig};
+pub use model::{
+    ChunkContext, ChunkMode, ChunkOutput, DreamPass, FastWam, FastWamConfig, PipelineConfig,
+};
 pub use policy::{FastWamPolicy, NoiseSpec, PolicyInput, PolicyOutput};

@@ -187,6 +187,22 @@ pub struct ChunkContext {
     pub action: ActionContext,
 }
 
+/// A dream in progress: the latents after the steps run so far.
+#[derive(Debug)]
+pub struct DreamPass {
+    x: Tensor,
+    first: Tensor,
+    schedule: FlowSchedule,
+    next: usize,
+}
+
+impl DreamPass {
+    /// Flow steps still to run.
+    pub fn remaining(&self) -> usize {
+        self.schedule.steps() - self.next
+    }
+}
+
 /// What one chunk produced, for a batch of B.
 #[derive(Debug)]
 pub struct ChunkOutput {
@@ -341,28 +357,65 @@ impl FastWam {
 
     /// Denoises the future latent frames (IDM stage 1): `video_noise`
     /// `[B, C, 1 + K, h, w]`, with frame 0 replaced by `first_frame`
-    /// `[B, C, 1, h, w]` before and after every step.
+    /// `[B, C, 1, h, w]` before and after every step. The same as
+    /// [`dream_begin`](Self::dream_begin), every [`dream_advance`](Self::dream_advance)
+    /// step and [`dream_finish`](Self::dream_finish) in order.
     pub fn dream(
         &self,
         first_frame: &Tensor,
         video_noise: &Tensor,
         ctx: &ChunkContext,
     ) -> Result<Tensor, ModelError> {
-        let sched = FlowSchedule::new(&self.config.flow);
+        let mut pass = self.dream_begin(first_frame, video_noise)?;
+        self.dream_advance(&mut pass, ctx, usize::MAX)?;
+        Ok(self.dream_finish(pass))
+    }
+
+    /// Starts a dream that runs one flow step at a time, so that a
+    /// scheduler can run other work between the steps of a long pass.
+    pub fn dream_begin(
+        &self,
+        first_frame: &Tensor,
+        video_noise: &Tensor,
+    ) -> Result<DreamPass, ModelError> {
         guarded(|| {
             let first = self.input(first_frame);
             // A copy: the caller's noise must not change under it.
-            let mut x = self.input(video_noise).copy();
-            let b = x.size()[0];
+            let x = self.input(video_noise).copy();
             x.narrow(2, 0, 1).copy_(&first);
-            for i in 0..sched.steps() {
-                let t = sched.timestep(i, b, self.kind, self.device);
-                let v = self.video.velocity(&x, &t, &ctx.video);
-                x = sched.euler(i, &x, &v);
-                x.narrow(2, 0, 1).copy_(&first);
-            }
-            Ok(x)
+            Ok(DreamPass {
+                x,
+                first,
+                schedule: FlowSchedule::new(&self.config.flow),
+                next: 0,
+            })
         })
+    }
+
+    /// Runs up to `steps` more flow steps of `pass`; returns how many remain.
+    pub fn dream_advance(
+        &self,
+        pass: &mut DreamPass,
+        ctx: &ChunkContext,
+        steps: usize,
+    ) -> Result<usize, ModelError> {
+        guarded(|| {
+            let b = pass.x.size()[0];
+            let end = pass.schedule.steps().min(pass.next.saturating_add(steps));
+            for i in pass.next..end {
+                let t = pass.schedule.timestep(i, b, self.kind, self.device);
+                let v = self.video.velocity(&pass.x, &t, &ctx.video);
+                pass.x = pass.schedule.euler(i, &pass.x, &v);
+                pass.x.narrow(2, 0, 1).copy_(&pass.first);
+            }
+            pass.next = end;
+            Ok(pass.remaining())
+        })
+    }
+
+    /// The dreamed latents of a pass (whatever steps it has run).
+    pub fn dream_finish(&self, pass: DreamPass) -> Tensor {
+        pass.x
     }
 
     /// The video K/V that conditions the actions: a prefill of clean
