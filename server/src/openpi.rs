@@ -4,7 +4,9 @@
 //!
 //! - The server speaks first: one binary frame, `msgpack(metadata)`.
 //! - Then lockstep: a binary `msgpack(observation)` in, a binary
-//!   `msgpack({"actions": ndarray[H, A], "server_timing", "policy_timing"})` out.
+//!   `msgpack({"actions": ndarray[H, A], "server_timing", "policy_timing"})` out
+//!   (`server_timing.infer_ms` is the policy call as the reference server
+//!   measures it, `queue_ms` the scheduler queue, `request_ms` both).
 //! - An error is a text frame with the message, then close code 1011; only
 //!   that connection is affected.
 //! - `GET /healthz` answers `OK` on the same port.
@@ -572,8 +574,18 @@ async fn step(
     let obs = observation(map, &st.cfg.keys, &cameras)?;
     let infer_start = Instant::now();
     let chunk = st.core.act(tenant, &session_id, obs, None).await?;
-    let infer_ms = millis(infer_start.elapsed());
-    let mut server_timing = vec![(Value::from("infer_ms"), Value::from(infer_ms))];
+    let request = infer_start.elapsed();
+    // `infer_ms` as the reference server means it: the policy call, without
+    // the time this request waited in the scheduler queue behind other
+    // robots; `request_ms` is the whole wait, queue included.
+    let mut server_timing = vec![
+        (
+            Value::from("infer_ms"),
+            Value::from(millis(request.saturating_sub(chunk.queue))),
+        ),
+        (Value::from("queue_ms"), Value::from(millis(chunk.queue))),
+        (Value::from("request_ms"), Value::from(millis(request))),
+    ];
     if let Some(p) = prev_total {
         server_timing.push((Value::from("prev_total_ms"), Value::from(p)));
     }

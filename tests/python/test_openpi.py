@@ -35,6 +35,10 @@ def test_episode_loop_with_client_policy_and_broker(server):
     assert first["actions"].shape == (16, 7) and first["actions"].dtype == np.float32
     assert np.isfinite(first["actions"]).all()
     assert first["server_timing"]["infer_ms"] > 0 and "prev_total_ms" not in first["server_timing"]
+    timing = first["server_timing"]
+    assert timing["queue_ms"] >= 0
+    assert abs(timing["request_ms"] - (timing["infer_ms"] + timing["queue_ms"])) < 1e-6
+    assert timing["infer_ms"] >= first["policy_timing"]["infer_ms"]
     second = policy.infer(libero_obs(rng))
     assert "prev_total_ms" in second["server_timing"]
     assert second["policy_timing"]["infer_ms"] > 0
