@@ -488,7 +488,25 @@ impl PolicyCore {
                 deadline,
             )
             .await?;
-        let chunk = result.output.chunk;
+        let mut chunk = result.output.chunk;
+        // The reply is made in full before anything is committed, so a
+        // failed dream encoding leaves the session as it was. PNG encoding
+        // is CPU work: off the async workers.
+        let frames = std::mem::take(&mut chunk.dreams);
+        let dreams = tokio::task::spawn_blocking(move || {
+            frames
+                .iter()
+                .map(|d| {
+                    Ok(DreamPng {
+                        future: d.future,
+                        camera: d.camera.clone(),
+                        png: encode_png(&d.image)?,
+                    })
+                })
+                .collect::<Result<Vec<_>, ServeError>>()
+        })
+        .await
+        .map_err(|e| ServeError::Internal(format!("dream encoding: {e}")))??;
         self.commit(
             session_id,
             start.permit,
@@ -497,17 +515,6 @@ impl PolicyCore {
             result.output.episode,
         )
         .await?;
-        let dreams = chunk
-            .dreams
-            .iter()
-            .map(|d| {
-                Ok(DreamPng {
-                    future: d.future,
-                    camera: d.camera.clone(),
-                    png: encode_png(&d.image)?,
-                })
-            })
-            .collect::<Result<Vec<_>, ServeError>>()?;
         Ok(ChunkView {
             session_id: session_id.to_string(),
             step: chunk.step,
