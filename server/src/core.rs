@@ -230,6 +230,11 @@ impl PolicyCore {
     /// key is checked and one request is counted against its rate limit.
     /// Every session call starts here.
     pub fn authorize(&self, authorization: Option<&str>) -> Result<Tenant, ServeError> {
+        // Every API route answers 503 until the warm-up is done (it calls
+        // the core directly, without authorizing).
+        if !self.ready.load(Ordering::Acquire) && !self.draining.load(Ordering::Acquire) {
+            return Err(ServeError::WarmingUp);
+        }
         let tenant = self.cfg.keys.authenticate(authorization)?;
         self.rate_limit(&tenant)?;
         Ok(tenant)
@@ -621,5 +626,49 @@ impl PolicyCore {
     /// Queue depth now.
     pub fn queue_depth(&self) -> usize {
         self.scheduler.depth()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use adawam_models::{AdaWam, RuntimeOptions};
+
+    #[test]
+    fn api_calls_are_refused_until_the_warm_up_is_done() {
+        let model = AdaWam::load_embedded(&RuntimeOptions::default()).unwrap();
+        let info = ModelInfo {
+            config: model.config().clone(),
+            version: String::new(),
+            origin: String::new(),
+            parameters: 0,
+            device: String::new(),
+            dtype: String::new(),
+        };
+        let (scheduler, _executor) = crate::scheduler::Scheduler::start(
+            model,
+            crate::scheduler::SchedulerConfig {
+                max_batch: 1,
+                max_wait: Duration::ZERO,
+                idle_spin: Duration::ZERO,
+                queue_capacity: 1,
+                video_max_wait: Duration::ZERO,
+                video_yield_share: 0.0,
+            },
+        )
+        .unwrap();
+        let core = PolicyCore::new(
+            SessionStore::new(4, Duration::from_secs(60)),
+            None,
+            scheduler,
+            info,
+            CoreConfig::default(),
+        );
+        let e = core.authorize(None).unwrap_err();
+        assert!(matches!(e, ServeError::WarmingUp));
+        assert_eq!(e.http_status(), axum::http::StatusCode::SERVICE_UNAVAILABLE);
+        assert_eq!(e.retry_after_secs(), Some(1));
+        core.set_ready(true);
+        assert!(core.authorize(None).is_ok());
     }
 }

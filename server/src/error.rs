@@ -49,6 +49,9 @@ pub enum ServeError {
     /// The server is draining for shutdown.
     #[error("the server is shutting down and accepts no new work")]
     ShuttingDown,
+    /// The model is still warming up; the server is not ready yet.
+    #[error("the server is warming up and not ready yet; retry shortly")]
+    WarmingUp,
     /// The body is larger than the configured limit.
     #[error("payload too large: {0}")]
     PayloadTooLarge(String),
@@ -91,7 +94,7 @@ impl ServeError {
             | ServeError::QueueFull(_) => StatusCode::TOO_MANY_REQUESTS,
             ServeError::Unauthenticated(_) => StatusCode::UNAUTHORIZED,
             ServeError::DeadlineExceeded(_) => StatusCode::GATEWAY_TIMEOUT,
-            ServeError::ShuttingDown => StatusCode::SERVICE_UNAVAILABLE,
+            ServeError::ShuttingDown | ServeError::WarmingUp => StatusCode::SERVICE_UNAVAILABLE,
             ServeError::PayloadTooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
             ServeError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ServeError::Conflict { .. } => StatusCode::CONFLICT,
@@ -115,7 +118,9 @@ impl ServeError {
             | ServeError::PayloadTooLarge(_) => tonic::Code::ResourceExhausted,
             ServeError::Unauthenticated(_) => tonic::Code::Unauthenticated,
             ServeError::DeadlineExceeded(_) => tonic::Code::DeadlineExceeded,
-            ServeError::ShuttingDown | ServeError::StoreUnavailable(_) => tonic::Code::Unavailable,
+            ServeError::ShuttingDown | ServeError::WarmingUp | ServeError::StoreUnavailable(_) => {
+                tonic::Code::Unavailable
+            }
             ServeError::Conflict { .. } => tonic::Code::Aborted,
             ServeError::Internal(_) => tonic::Code::Internal,
         }
@@ -146,7 +151,8 @@ impl ServeError {
             ServeError::QueueFull(_)
             | ServeError::TooManySessions(_)
             | ServeError::TooManySessionsForKey { .. }
-            | ServeError::StoreUnavailable(_) => Some(1),
+            | ServeError::StoreUnavailable(_)
+            | ServeError::WarmingUp => Some(1),
             ServeError::RateLimited { retry_after, .. } => {
                 Some(retry_after.as_secs() + u64::from(retry_after.subsec_nanos() > 0))
                     .map(|s| s.max(1))
@@ -219,6 +225,7 @@ mod tests {
                 tonic::Code::DeadlineExceeded,
             ),
             (ServeError::ShuttingDown, 503, tonic::Code::Unavailable),
+            (ServeError::WarmingUp, 503, tonic::Code::Unavailable),
             (
                 ServeError::PayloadTooLarge("b".into()),
                 413,
