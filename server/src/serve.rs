@@ -316,10 +316,14 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
     let reaper_core = Arc::clone(&core);
     let period =
         (args.session_ttl() / 4).clamp(Duration::from_millis(100), Duration::from_secs(10));
-    tokio::spawn(async move {
+    let mut reaper_stop = stop_rx.clone();
+    let reaper_task = tokio::spawn(async move {
         let mut tick = tokio::time::interval(period);
         loop {
-            tick.tick().await;
+            tokio::select! {
+                _ = tick.tick() => {}
+                _ = reaper_stop.wait_for(|s| *s) => break,
+            }
             let n = reaper_core.reap();
             if n > 0 {
                 tracing::info!(expired = n, "expired idle sessions");
@@ -363,6 +367,8 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
     let _ = http_task.await;
     let _ = openpi_task.await;
     let _ = grpc_task.await;
+    // The background tasks end with the listeners.
+    let _ = reaper_task.await;
     core.close_scheduler();
     tokio::task::block_in_place(|| executor.join());
     tracing::info!("stopped");
