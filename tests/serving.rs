@@ -21,6 +21,19 @@ fn act_body(fill: u8) -> Json {
     json!({"images": {"front": raw_image(64, 64, 3, fill), "wrist": raw_image(64, 64, 3, fill / 2)}, "state": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8]})
 }
 
+/// A msgpack-numpy uint8 array, as openpi's msgpack_numpy writes it.
+fn u8_ndarray(shape: &[u64], data: Vec<u8>) -> Value {
+    Value::Map(vec![
+        (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
+        (Value::Binary(b"data".to_vec()), Value::Binary(data)),
+        (Value::Binary(b"dtype".to_vec()), Value::from("|u1")),
+        (
+            Value::Binary(b"shape".to_vec()),
+            Value::Array(shape.iter().map(|&d| d.into()).collect()),
+        ),
+    ])
+}
+
 fn pb_observation(fill: u8) -> pb::Observation {
     let img = |cam: &str, f: u8| pb::Image {
         camera: cam.into(),
@@ -769,18 +782,7 @@ async fn bad_inputs_get_specific_errors_and_leave_sessions_intact() {
     for bad in [f32::NAN, f32::INFINITY] {
         let mut state = [0.0f32; 8];
         state[2] = bad;
-        let front = Value::Map(vec![
-            (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
-            (
-                Value::Binary(b"data".to_vec()),
-                Value::Binary(vec![3; 64 * 64 * 3]),
-            ),
-            (Value::Binary(b"dtype".to_vec()), Value::from("|u1")),
-            (
-                Value::Binary(b"shape".to_vec()),
-                Value::Array(vec![64.into(), 64.into(), 3.into()]),
-            ),
-        ]);
+        let front = u8_ndarray(&[64, 64, 3], vec![3; 64 * 64 * 3]);
         let m = Value::Map(vec![
             (
                 Value::from("images"),
@@ -1211,27 +1213,8 @@ async fn zero_size_images_are_refused_on_every_api_naming_the_camera() {
         check("json", b["error"]["message"].as_str().unwrap_or_default());
     }
     // HTTP msgpack-numpy.
-    let empty = Value::Map(vec![
-        (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
-        (Value::Binary(b"data".to_vec()), Value::Binary(Vec::new())),
-        (Value::Binary(b"dtype".to_vec()), Value::from("|u1")),
-        (
-            Value::Binary(b"shape".to_vec()),
-            Value::Array(vec![0.into(), 64.into(), 3.into()]),
-        ),
-    ]);
-    let wrist = Value::Map(vec![
-        (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
-        (
-            Value::Binary(b"data".to_vec()),
-            Value::Binary(vec![3; 64 * 64 * 3]),
-        ),
-        (Value::Binary(b"dtype".to_vec()), Value::from("|u1")),
-        (
-            Value::Binary(b"shape".to_vec()),
-            Value::Array(vec![64.into(), 64.into(), 3.into()]),
-        ),
-    ]);
+    let empty = u8_ndarray(&[0, 64, 3], Vec::new());
+    let wrist = u8_ndarray(&[64, 64, 3], vec![3; 64 * 64 * 3]);
     let m = Value::Map(vec![
         (
             Value::from("images"),
