@@ -62,12 +62,7 @@ impl ActionDitConfig {
                 ("ffn_dim", self.ffn_dim),
             ],
         )?;
-        if self.freq_dim < 2 || self.freq_dim % 2 != 0 {
-            return Err(ConfigError::invalid(
-                f("freq_dim"),
-                "must be even and at least 2",
-            ));
-        }
+        super::check_time_and_eps("action_dit", self.freq_dim, self.eps)?;
         for (name, mine, theirs) in [
             ("num_heads", self.num_heads, video.num_heads),
             ("attn_head_dim", self.attn_head_dim, video.attn_head_dim),
@@ -79,9 +74,6 @@ impl ActionDitConfig {
                     format!("{mine} differs from video_dit.{name} = {theirs}: the mixture of transformers shares each layer's attention"),
                 ));
             }
-        }
-        if self.eps.is_nan() || self.eps <= 0.0 {
-            return Err(ConfigError::invalid(f("eps"), "must be positive"));
         }
         Ok(())
     }

@@ -55,6 +55,28 @@ pub(crate) fn at_least_one(
     }
 }
 
+/// The sinusoid width and the norm epsilon every Wan expert has, checked
+/// under `section`.
+pub(crate) fn check_time_and_eps(
+    section: &str,
+    freq_dim: i64,
+    eps: f64,
+) -> Result<(), crate::error::ConfigError> {
+    if freq_dim < 2 || freq_dim % 2 != 0 {
+        return Err(crate::error::ConfigError::invalid(
+            format!("{section}.freq_dim"),
+            "must be even and at least 2",
+        ));
+    }
+    if eps.is_nan() || eps <= 0.0 {
+        return Err(crate::error::ConfigError::invalid(
+            format!("{section}.eps"),
+            "must be positive",
+        ));
+    }
+    Ok(())
+}
+
 pub use model::{
     ChunkContext, ChunkMode, ChunkOutput, DreamPass, FastWam, FastWamConfig, PipelineConfig,
 };

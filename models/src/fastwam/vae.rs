@@ -306,6 +306,15 @@ fn per_frame(x: &Tensor, f: impl FnOnce(&Tensor) -> Tensor) -> Tensor {
     y.view([b, t, ys[1], ys[2], ys[3]]).permute([0, 2, 1, 3, 4])
 }
 
+/// The 3×3 convolution of a resampler (`resample.1`), `dim → dim`.
+fn resample_conv(src: &mut TensorSource, dim: i64) -> (Tensor, Tensor) {
+    src.scoped("resample", |s| {
+        s.scoped(1, |s| {
+            (s.take("weight", &[dim, dim, 3, 3]), s.take("bias", &[dim]))
+        })
+    })
+}
+
 /// `ZeroPad2d((0, 1, 0, 1))` + a stride-2 3×3 convolution per frame; the
 /// temporal `time_conv` of a 3-D downsampler is loaded but, on a first
 /// chunk, not run.
@@ -318,11 +327,10 @@ struct Downsample {
 
 impl Downsample {
     fn take(src: &mut TensorSource, dim: i64, temporal: bool) -> Self {
+        let (weight, bias) = resample_conv(src, dim);
         Downsample {
-            weight: src.scoped("resample", |s| {
-                s.scoped(1, |s| s.take("weight", &[dim, dim, 3, 3]))
-            }),
-            bias: src.scoped("resample", |s| s.scoped(1, |s| s.take("bias", &[dim]))),
+            weight,
+            bias,
             _time_conv: temporal.then(|| {
                 src.scoped("time_conv", |s| {
                     (
@@ -582,11 +590,10 @@ struct Upsample {
 
 impl Upsample {
     fn take(src: &mut TensorSource, dim: i64, temporal: bool) -> Self {
+        let (weight, bias) = resample_conv(src, dim);
         Upsample {
-            weight: src.scoped("resample", |s| {
-                s.scoped(1, |s| s.take("weight", &[dim, dim, 3, 3]))
-            }),
-            bias: src.scoped("resample", |s| s.scoped(1, |s| s.take("bias", &[dim]))),
+            weight,
+            bias,
             time_conv: temporal
                 .then(|| CausalConv3d::take_temporal(src, "time_conv", dim, 2 * dim)),
         }

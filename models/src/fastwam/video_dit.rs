@@ -77,12 +77,7 @@ impl VideoDitConfig {
                 ("num_layers", self.num_layers),
             ],
         )?;
-        if self.freq_dim < 2 || self.freq_dim % 2 != 0 {
-            return Err(ConfigError::invalid(
-                f("freq_dim"),
-                "must be even and at least 2",
-            ));
-        }
+        super::check_time_and_eps("video_dit", self.freq_dim, self.eps)?;
         let d = self.attn_head_dim;
         if d < 6 || d % 2 != 0 || (d / 3) % 2 != 0 {
             return Err(ConfigError::invalid(
@@ -95,9 +90,6 @@ impl VideoDitConfig {
                 f("patch_size"),
                 "every entry must be at least 1",
             ));
-        }
-        if self.eps.is_nan() || self.eps <= 0.0 {
-            return Err(ConfigError::invalid(f("eps"), "must be positive"));
         }
         Ok(())
     }
