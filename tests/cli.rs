@@ -412,17 +412,17 @@ fn convert_fastwam_then_run_gives_the_reference_actions_and_dumps_every_stage() 
 }
 
 #[test]
-fn init_model_needs_an_explicit_out_and_leaves_the_embedded_model_alone() {
-    let default = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../models/default/model.safetensors");
-    let before = std::fs::metadata(&default).unwrap().modified().unwrap();
-    let out = adawam(&["init-model"]);
+fn init_model_needs_an_explicit_out_and_writes_nothing_without_it() {
+    // Run where the old default (`models/default`) would have landed.
+    let tmp = tempfile::tempdir().unwrap();
+    let out = std::process::Command::new(common::adawam_bin())
+        .arg("init-model")
+        .current_dir(tmp.path())
+        .output()
+        .unwrap();
     assert!(!out.status.success());
     assert!(stderr(&out).contains("--out"), "{}", stderr(&out));
-    assert_eq!(
-        std::fs::metadata(&default).unwrap().modified().unwrap(),
-        before
-    );
+    assert!(!tmp.path().join("models").exists());
 }
 
 #[test]

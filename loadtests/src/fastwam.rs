@@ -126,16 +126,12 @@ fn median_ms(iters: usize, mut f: impl FnMut()) -> f64 {
 }
 
 /// Dense FLOPs of one Wan block over `s` query tokens attending `kv` keys
-/// with `lc` context tokens, width `d`, attention width `w`, FFN `f`.
-fn block_flops(s: f64, kv: f64, lc: f64, d: f64, w: f64, f: f64, ctx_cached: bool) -> f64 {
+/// and `lc` context tokens, width `d`, attention width `w`, FFN `f`.
+fn block_flops(s: f64, kv: f64, lc: f64, d: f64, w: f64, f: f64) -> f64 {
+    // The context's cross-attention K/V is cached per chunk, so not counted.
     let proj = 2.0 * s * d * w * 4.0 + 2.0 * s * d * w * 2.0; // self q,k,v,o + cross q,o
-    let ctx = if ctx_cached {
-        0.0
-    } else {
-        2.0 * lc * d * w * 2.0
-    };
     let attn = 4.0 * s * kv * w + 4.0 * s * lc * w;
-    proj + ctx + attn + 2.0 * s * d * f * 2.0
+    proj + attn + 2.0 * s * d * f * 2.0
 }
 
 fn sync(device: tch::Device) {
@@ -231,29 +227,35 @@ pub fn run(a: &FastWamArgs) -> Result<Report> {
         };
         let bf = b as f64;
         let steps = cfg.flow.steps as f64;
-        let prefill_gflop = bf
-            * full_layers
-            * block_flops(tpf, tpf, lc, v.hidden_dim as f64, w, v.ffn_dim as f64, true)
-            / 1e9;
+        let hf = h as f64;
+        // GFLOP of one pass of an expert over the batch, at full depth: the
+        // video expert over `tokens` clean or noisy tokens, the action
+        // expert over its H tokens attending `video_keys` video tokens.
+        let video_pass = |tokens: f64| {
+            bf * full_layers
+                * block_flops(tokens, tokens, lc, v.hidden_dim as f64, w, v.ffn_dim as f64)
+                / 1e9
+        };
+        let action_pass = |video_keys: f64| {
+            bf * full_layers
+                * block_flops(
+                    hf,
+                    video_keys + hf,
+                    lc,
+                    ac.hidden_dim as f64,
+                    w,
+                    ac.ffn_dim as f64,
+                )
+                / 1e9
+        };
+        let prefill_gflop = video_pass(tpf);
         let ms = median_ms(a.iters, || {
             let _ = tch::no_grad(|| m.prefill(&first, &ctx, ChunkMode::FirstFrame));
             sync(a.device);
         });
         record("video_prefill", ms, prefill_gflop, video_params);
         let cache = m.prefill(&first, &ctx, ChunkMode::FirstFrame)?;
-        let act_gflop = bf
-            * steps
-            * full_layers
-            * block_flops(
-                h as f64,
-                tpf + h as f64,
-                lc,
-                ac.hidden_dim as f64,
-                w,
-                ac.ffn_dim as f64,
-                true,
-            )
-            / 1e9;
+        let act_gflop = steps * action_pass(tpf);
         let cached_ms = median_ms(a.iters, || {
             let _ = m.sample_actions(&cache, &ctx, &noise);
             sync(a.device);
@@ -282,19 +284,7 @@ pub fn run(a: &FastWamArgs) -> Result<Report> {
             chunks.push((b, 0.0, bf / chunk_ff * 1e3));
             continue;
         }
-        let dream_gflop = bf
-            * steps
-            * full_layers
-            * block_flops(
-                3.0 * tpf,
-                3.0 * tpf,
-                lc,
-                v.hidden_dim as f64,
-                w,
-                v.ffn_dim as f64,
-                true,
-            )
-            / 1e9;
+        let dream_gflop = steps * video_pass(3.0 * tpf);
         let dream_ms = median_ms(a.iters.min(2), || {
             let _ = m.dream(&first, &vnoise, &ctx);
             sync(a.device);
@@ -305,18 +295,7 @@ pub fn run(a: &FastWamArgs) -> Result<Report> {
             let _ = m.prefill(&video, &ctx, ChunkMode::Idm);
             sync(a.device);
         });
-        let idm_prefill_gflop = bf
-            * full_layers
-            * block_flops(
-                3.0 * tpf,
-                3.0 * tpf,
-                lc,
-                v.hidden_dim as f64,
-                w,
-                v.ffn_dim as f64,
-                true,
-            )
-            / 1e9;
+        let idm_prefill_gflop = video_pass(3.0 * tpf);
         record(
             "idm_prefill",
             idm_prefill_ms,
@@ -328,19 +307,7 @@ pub fn run(a: &FastWamArgs) -> Result<Report> {
             let _ = m.sample_actions(&idm_cache, &ctx, &noise);
             sync(a.device);
         });
-        let idm_act_gflop = bf
-            * steps
-            * full_layers
-            * block_flops(
-                h as f64,
-                3.0 * tpf + h as f64,
-                lc,
-                ac.hidden_dim as f64,
-                w,
-                ac.ffn_dim as f64,
-                true,
-            )
-            / 1e9;
+        let idm_act_gflop = steps * action_pass(3.0 * tpf);
         record(
             "idm_action_steps",
             idm_act_ms,

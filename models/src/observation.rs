@@ -94,6 +94,21 @@ impl PreparedObservation {
     }
 }
 
+/// The proprio state has `expected` values, all finite; the error names
+/// the field (and the first bad index).
+pub fn check_state(state: &[f32], expected: usize) -> Result<(), ObservationError> {
+    if state.len() != expected {
+        return Err(ObservationError::StateLength {
+            len: state.len(),
+            expected,
+        });
+    }
+    if let Some((index, &value)) = state.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+        return Err(ObservationError::NonFinite { index, value });
+    }
+    Ok(())
+}
+
 /// Checks `obs` against the spec of `cfg` and converts it.
 pub fn prepare(
     cfg: &ModelConfig,
@@ -160,15 +175,7 @@ pub fn prepare(
             }
         }
     }
-    if obs.state.len() != spec.state_dim {
-        return Err(ObservationError::StateLength {
-            len: obs.state.len(),
-            expected: spec.state_dim,
-        });
-    }
-    if let Some((index, &value)) = obs.state.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-        return Err(ObservationError::NonFinite { index, value });
-    }
+    check_state(&obs.state, spec.state_dim)?;
     let n = &cfg.normalization;
     let state: Vec<f32> = obs
         .state

@@ -19,7 +19,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::fs::File;
 use std::path::Path;
 
-use safetensors::tensor::{Dtype, Metadata};
+use safetensors::tensor::{Dtype, TensorInfo};
 use safetensors::SafeTensors;
 use tch::{Device, Kind, Tensor};
 
@@ -29,7 +29,9 @@ enum Backend {
     File {
         map: memmap2::Mmap,
         data_start: usize,
-        header: Metadata,
+        /// The header, by name (built once: `Metadata::tensors` makes a
+        /// new map on every call).
+        index: BTreeMap<String, TensorInfo>,
     },
     Random {
         seed: i64,
@@ -58,6 +60,10 @@ impl std::fmt::Debug for TensorSource {
     }
 }
 
+fn dims(info: &TensorInfo) -> Vec<i64> {
+    info.shape.iter().map(|&d| d as i64).collect()
+}
+
 fn kind_of(dtype: Dtype) -> Option<Kind> {
     match dtype {
         Dtype::F32 => Some(Kind::Float),
@@ -80,10 +86,15 @@ impl TensorSource {
         let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| ModelError::io(path, e))?;
         let (header_len, header) = SafeTensors::read_metadata(&map)
             .map_err(|e| WeightError::Format(format!("{}: {e:?}", path.display())))?;
+        let index = header
+            .tensors()
+            .into_iter()
+            .map(|(name, info)| (name, info.clone()))
+            .collect();
         let backend = Backend::File {
             map,
             data_start: 8 + header_len,
-            header,
+            index,
         };
         Ok(Self::with_backend(
             backend,
@@ -122,15 +133,12 @@ impl TensorSource {
     /// (read from its header only).
     pub fn shapes(path: &Path) -> Result<Vec<(String, Vec<i64>)>, ModelError> {
         let src = Self::open(path, Device::Cpu, Kind::Float)?;
-        let mut v: Vec<(String, Vec<i64>)> = match &src.backend {
-            Backend::File { header, .. } => header
-                .tensors()
-                .into_iter()
-                .map(|(n, i)| (n, i.shape.iter().map(|&d| d as i64).collect()))
-                .collect(),
+        let v: Vec<(String, Vec<i64>)> = match &src.backend {
+            Backend::File { index, .. } => {
+                index.iter().map(|(n, i)| (n.clone(), dims(i))).collect()
+            }
             Backend::Random { .. } => Vec::new(),
         };
-        v.sort();
         Ok(v)
     }
 
@@ -187,14 +195,13 @@ impl TensorSource {
             Backend::File {
                 map,
                 data_start,
-                header,
+                index,
             } => {
-                let tensors = header.tensors();
-                let info = tensors.get(full).ok_or_else(|| WeightError::Missing {
+                let info = index.get(full).ok_or_else(|| WeightError::Missing {
                     name: full.to_string(),
                     expected: shape.to_vec(),
                 })?;
-                let found: Vec<i64> = info.shape.iter().map(|&d| d as i64).collect();
+                let found = dims(info);
                 if found != shape {
                     return Err(WeightError::Shape {
                         name: full.to_string(),
@@ -227,18 +234,14 @@ impl TensorSource {
     /// no module took; succeeds only for an exact match.
     pub fn finish(self) -> Result<(), ModelError> {
         let mut problems = self.problems.into_inner();
-        if let Backend::File { header, .. } = &self.backend {
+        if let Backend::File { index, .. } = &self.backend {
             let taken = self.taken.into_inner();
-            let left: BTreeMap<String, Vec<i64>> = header
-                .tensors()
-                .into_iter()
-                .filter(|(name, _)| !taken.contains(name))
-                .map(|(name, info)| (name, info.shape.iter().map(|&d| d as i64).collect()))
-                .collect();
-            problems.extend(
-                left.into_iter()
-                    .map(|(name, shape)| WeightError::Unexpected { name, shape }),
-            );
+            problems.extend(index.iter().filter(|(name, _)| !taken.contains(*name)).map(
+                |(name, info)| WeightError::Unexpected {
+                    name: name.clone(),
+                    shape: dims(info),
+                },
+            ));
         }
         if problems.is_empty() {
             Ok(())

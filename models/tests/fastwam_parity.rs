@@ -255,30 +255,37 @@ fn a_wrong_checkpoint_names_every_bad_tensor() {
 fn a_bad_config_names_its_field() {
     let (_tmp, dir) = reference();
     let path = dir.join("config.json");
-    let text = std::fs::read_to_string(&path).unwrap();
-    let mut json: serde_json::Value = serde_json::from_str(&text).unwrap();
-    json["action_dit"]["num_layers"] = 3.into();
-    std::fs::write(&path, json.to_string()).unwrap();
-    let err = FastWam::load(&dir, &RuntimeOptions::default())
-        .unwrap_err()
-        .to_string();
-    assert!(err.contains("action_dit.num_layers"), "{err}");
-    json["action_dit"]["num_layers"] = 2.into();
-    json["video_dit"]["attn_head_dim"] = 16.into();
-    json["action_dit"]["attn_head_dim"] = 16.into();
-    std::fs::write(&path, json.to_string()).unwrap();
-    let err = FastWam::load(&dir, &RuntimeOptions::default())
-        .unwrap_err()
-        .to_string();
-    assert!(err.contains("video_dit.attn_head_dim"), "{err}");
-    json["video_dit"]["attn_head_dim"] = 24.into();
-    json["action_dit"]["attn_head_dim"] = 24.into();
-    json["video_dit"]["heads"] = 2.into();
-    std::fs::write(&path, json.to_string()).unwrap();
-    let err = FastWam::load(&dir, &RuntimeOptions::default())
-        .unwrap_err()
-        .to_string();
-    assert!(err.contains("video_dit") && err.contains("heads"), "{err}");
+    let good: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    type Edit = fn(&mut serde_json::Value);
+    let cases: [(Edit, &[&str]); 3] = [
+        (
+            |j| j["action_dit"]["num_layers"] = 3.into(),
+            &["action_dit.num_layers"],
+        ),
+        (
+            |j| {
+                j["video_dit"]["attn_head_dim"] = 16.into();
+                j["action_dit"]["attn_head_dim"] = 16.into();
+            },
+            &["video_dit.attn_head_dim"],
+        ),
+        (
+            |j| j["video_dit"]["heads"] = 2.into(),
+            &["video_dit", "heads"],
+        ),
+    ];
+    for (edit, wants) in cases {
+        let mut json = good.clone();
+        edit(&mut json);
+        std::fs::write(&path, json.to_string()).unwrap();
+        let err = FastWam::load(&dir, &RuntimeOptions::default())
+            .unwrap_err()
+            .to_string();
+        for want in wants {
+            assert!(err.contains(want), "`{want}` not in {err}");
+        }
+    }
 }
 
 #[test]
@@ -488,6 +495,17 @@ fn a_release_in_the_published_layout_converts_loads_and_matches_upstream_actions
             assert!((a - b).abs() < 1e-3, "action {a} vs {b}");
         }
     }
+    // A short state is refused, naming the field.
+    let short = [0.0f32; 3];
+    let bad = [PolicyInput {
+        state: &short,
+        ..batch[0].clone()
+    }];
+    let err = policy
+        .act(&bad, ChunkMode::FirstFrame)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("observation.state: has 3 values"), "{err}");
     // Noise given in a file (here: upstream's seed-42 draw) gives the same chunk.
     tch::manual_seed(42);
     let noise = Tensor::randn([32, 7], (Kind::Float, tch::Device::Cpu));

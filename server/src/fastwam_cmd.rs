@@ -102,22 +102,8 @@ fn chunk_mode(mode: ReasoningMode) -> Result<ChunkMode> {
 
 fn images(args: &RunArgs, layout: Layout, step: usize) -> Result<Vec<(String, ImageU8)>> {
     let mut out = Vec::new();
-    for spec in &args.images {
-        let (cam, path) = spec
-            .split_once('=')
-            .with_context(|| format!("--image {spec}: expected CAMERA=FILE"))?;
-        let img = image::open(path)
-            .with_context(|| format!("reading image {path}"))?
-            .to_rgb8();
-        out.push((
-            cam.to_string(),
-            ImageU8 {
-                height: img.height() as usize,
-                width: img.width() as usize,
-                channels: 3,
-                data: img.into_raw(),
-            },
-        ));
+    for (cam, path) in crate::camera_files(&args.images)? {
+        out.push((cam, crate::to_image_u8(crate::read_rgb(&path)?)));
     }
     for (i, view) in layout.views().iter().enumerate() {
         if !out.iter().any(|(c, _)| c == view.camera) {
@@ -141,11 +127,7 @@ fn write_frames(
 ) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     for (t, f) in frames.iter().enumerate() {
-        let img = image::RgbImage::from_raw(f.width as u32, f.height as u32, f.data.clone())
-            .context("dream frame buffer")?;
-        let p = dir.join(format!("s{sample}_step{step}_f{t}.png"));
-        img.save(&p)
-            .with_context(|| format!("writing {}", p.display()))?;
+        crate::save_png(&dir.join(format!("s{sample}_step{step}_f{t}.png")), f)?;
     }
     Ok(())
 }

@@ -168,10 +168,45 @@ fn main() -> Result<()> {
     }
 }
 
-fn load_image(path: &str, h: usize, w: usize) -> Result<ImageU8> {
-    let img = image::open(path)
+/// The `--image CAMERA=FILE` arguments, split.
+fn camera_files(specs: &[String]) -> Result<Vec<(String, String)>> {
+    specs
+        .iter()
+        .map(|spec| {
+            spec.split_once('=')
+                .map(|(c, p)| (c.to_string(), p.to_string()))
+                .with_context(|| format!("--image {spec}: expected CAMERA=FILE"))
+        })
+        .collect()
+}
+
+/// A PNG or JPEG file as RGB, at its own size.
+fn read_rgb(path: &str) -> Result<image::RgbImage> {
+    Ok(image::open(path)
         .with_context(|| format!("reading image {path}"))?
-        .to_rgb8();
+        .to_rgb8())
+}
+
+/// An RGB image as the models take it.
+fn to_image_u8(img: image::RgbImage) -> ImageU8 {
+    ImageU8 {
+        height: img.height() as usize,
+        width: img.width() as usize,
+        channels: 3,
+        data: img.into_raw(),
+    }
+}
+
+/// Writes an RGB image as a PNG file.
+fn save_png(path: &std::path::Path, img: &ImageU8) -> Result<()> {
+    image::RgbImage::from_raw(img.width as u32, img.height as u32, img.data.clone())
+        .context("image buffer")?
+        .save(path)
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+fn load_image(path: &str, h: usize, w: usize) -> Result<ImageU8> {
+    let img = read_rgb(path)?;
     let img = if img.height() as usize != h || img.width() as usize != w {
         image::imageops::resize(
             &img,
@@ -182,23 +217,12 @@ fn load_image(path: &str, h: usize, w: usize) -> Result<ImageU8> {
     } else {
         img
     };
-    Ok(ImageU8 {
-        height: h,
-        width: w,
-        channels: 3,
-        data: img.into_raw(),
-    })
+    Ok(to_image_u8(img))
 }
 
 fn observation(cfg: &ModelConfig, args: &RunArgs, step: usize) -> Result<Observation> {
     let spec = &cfg.observation;
-    let mut files = Vec::new();
-    for spec_arg in &args.images {
-        let (cam, path) = spec_arg
-            .split_once('=')
-            .with_context(|| format!("--image {spec_arg}: expected CAMERA=FILE"))?;
-        files.push((cam.to_string(), path.to_string()));
-    }
+    let files = camera_files(&args.images)?;
     let mut images = Vec::new();
     for (cam, path) in &files {
         images.push((
@@ -355,18 +379,11 @@ fn print_chunk(
 fn write_dreams(dir: &std::path::Path, sample: usize, c: &ActionChunk) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     for d in &c.dreams {
-        let img = image::RgbImage::from_raw(
-            d.image.width as u32,
-            d.image.height as u32,
-            d.image.data.clone(),
-        )
-        .context("dream frame buffer")?;
         let p = dir.join(format!(
             "s{sample}_step{}_t+{}_{}.png",
             c.step, d.future, d.camera
         ));
-        img.save(&p)
-            .with_context(|| format!("writing {}", p.display()))?;
+        save_png(&p, &d.image)?;
     }
     Ok(())
 }

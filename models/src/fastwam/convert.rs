@@ -181,9 +181,11 @@ fn vae_part(
     path: &Path,
     stats: Option<(Vec<f64>, Vec<f64>)>,
 ) -> Result<(Raw, VaeConfig, usize), ModelError> {
+    // Some releases wrap the state dict as `{"model_state": ...}`; when
+    // neither form reads, the plain form's error is the one reported.
     let raw = match read_tensors(path, None) {
         Ok(r) => r,
-        Err(_) => read_tensors(path, Some("model_state"))?,
+        Err(plain) => read_tensors(path, Some("model_state")).map_err(|_| plain)?,
     };
     let total = raw.len();
     let kept: Raw = raw

@@ -20,10 +20,10 @@ use super::model::{ChunkMode, FastWam, FastWamConfig, PipelineConfig};
 use super::text_encoder::UmT5Encoder;
 use super::tokenizer::{prompt, PromptTokenizer};
 use super::vae::{WanVaeDecoder, WanVaeEncoder};
-use crate::error::{ConfigError, ModelError, ObservationError};
+use crate::error::{ConfigError, ModelError};
 use crate::flow::{seeded_noise, NoiseStream};
 use crate::model::{CONFIG_FILE, TOKENIZER_FILE, WEIGHTS_FILE};
-use crate::observation::ImageU8;
+use crate::observation::{check_state, ImageU8};
 use crate::runtime::{guarded, lock_global_rng, RuntimeOptions};
 use crate::tensor_source::TensorSource;
 
@@ -126,7 +126,9 @@ pub struct PolicyInput<'a> {
     pub noise: NoiseSpec,
 }
 
-/// Every stage's output for one session, float32 on the CPU.
+/// Every stage's output for one session: views of the batch's tensors, in
+/// the model's dtype and on its device (nothing is copied per chunk;
+/// [`write_stages`] converts to float32 on the CPU when it writes them).
 #[derive(Debug)]
 pub struct StageOutputs {
     /// The VAE latent of the current canvas `[48, 1, h, w]`.
@@ -145,23 +147,15 @@ impl StageOutputs {
     /// The named tensors `{prefix}.vae_latent`, `.text_embedding`,
     /// `.action_velocity0`, `.actions_normalized` and (IDM) `.video_latents`.
     fn named(&self, prefix: &str) -> Vec<(String, Tensor)> {
+        let host = |t: &Tensor| t.to_kind(Kind::Float).to_device(Device::Cpu).contiguous();
         let mut v = vec![
-            (format!("{prefix}.vae_latent"), self.latent.shallow_clone()),
-            (
-                format!("{prefix}.text_embedding"),
-                self.text.shallow_clone(),
-            ),
-            (
-                format!("{prefix}.action_velocity0"),
-                self.velocity0.shallow_clone(),
-            ),
-            (
-                format!("{prefix}.actions_normalized"),
-                self.chunk.shallow_clone(),
-            ),
+            (format!("{prefix}.vae_latent"), host(&self.latent)),
+            (format!("{prefix}.text_embedding"), host(&self.text)),
+            (format!("{prefix}.action_velocity0"), host(&self.velocity0)),
+            (format!("{prefix}.actions_normalized"), host(&self.chunk)),
         ];
         if let Some(video) = &self.video {
-            v.push((format!("{prefix}.video_latents"), video.shallow_clone()));
+            v.push((format!("{prefix}.video_latents"), host(video)));
         }
         v
     }
@@ -309,21 +303,6 @@ impl FastWamPolicy {
         Ok(emb)
     }
 
-    fn check_state(&self, state: &[f32]) -> Result<(), ModelError> {
-        let want = self.config().proprio_dim as usize;
-        if state.len() != want {
-            return Err(ObservationError::StateLength {
-                len: state.len(),
-                expected: want,
-            }
-            .into());
-        }
-        if let Some((index, &value)) = state.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-            return Err(ObservationError::NonFinite { index, value }.into());
-        }
-        Ok(())
-    }
-
     fn noise(
         &self,
         spec: &NoiseSpec,
@@ -410,7 +389,7 @@ impl FastWamPolicy {
         let mut texts = Vec::with_capacity(batch.len());
         let mut states = Vec::with_capacity(batch.len());
         for input in batch {
-            self.check_state(input.state)?;
+            check_state(input.state, self.config().proprio_dim as usize)?;
             canvases.push(self.pipeline.layout.canvas_tensor(input.images)?);
             texts.push(self.text_embedding(input.task)?);
             states.push(Tensor::from_slice(
@@ -468,11 +447,11 @@ impl FastWamPolicy {
                 horizon: h as usize,
                 action_dim: a as usize,
                 stages: StageOutputs {
-                    latent: latent.get(i).to_kind(Kind::Float).to_device(Device::Cpu),
-                    text: text.get(i).to_kind(Kind::Float).to_device(Device::Cpu),
-                    velocity0: out.first_velocity.get(i).to_device(Device::Cpu),
-                    chunk: chunk.to_device(Device::Cpu),
-                    video: out.video.as_ref().map(|v| v.get(i).to_device(Device::Cpu)),
+                    latent: latent.get(i),
+                    text: text.get(i),
+                    velocity0: out.first_velocity.get(i),
+                    chunk,
+                    video: out.video.as_ref().map(|v| v.get(i)),
                 },
             });
         }
