@@ -259,53 +259,12 @@ fn an_unreachable_session_store_stops_start_up_without_leaking_its_password() {
     assert!(!err.contains("hunter2"), "the password leaked: {err}");
 }
 
-/// A tiny random Fast-WAM release in the published file layouts
-/// (`models/tests/fastwam/release.py`, run with the project's Python).
-fn fastwam_release() -> (tempfile::TempDir, std::path::PathBuf) {
-    let tmp = tempfile::tempdir().unwrap();
-    let rel = tmp.path().join("release");
-    let python = std::env::var_os("VIRTUAL_ENV")
-        .map(|v| std::path::Path::new(&v).join("bin/python"))
-        .unwrap_or_else(|| "python3".into());
-    let script =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/tests/fastwam/release.py");
-    let out = std::process::Command::new(python)
-        .arg(script)
-        .arg(&rel)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "release.py: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    (tmp, rel)
-}
-
 #[test]
 fn convert_fastwam_then_run_gives_the_reference_actions_and_dumps_every_stage() {
-    let (_tmp, rel) = fastwam_release();
+    let (_tmp, rel) = common::fastwam_release();
     let p = |name: &str| rel.join(name).display().to_string();
-    let model = p("model");
-    let out = adawam(&[
-        "convert-fastwam",
-        "--checkpoint",
-        &p("checkpoint.pt"),
-        "--stats",
-        &p("dataset_stats.json"),
-        "--vae",
-        &p("vae.pth"),
-        "--text-encoder",
-        &p("t5.pth"),
-        "--tokenizer",
-        &p("tokenizer.json"),
-        "--layout",
-        "libero",
-        "--attn-head-dim",
-        "24",
-        "--out",
-        &model,
-    ]);
+    let (out, model) = common::convert_fastwam(&rel);
+    let model = model.display().to_string();
     assert!(out.status.success(), "convert: {}", stderr(&out));
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(

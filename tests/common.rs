@@ -207,3 +207,50 @@ pub fn raw_image(h: usize, w: usize, c: usize, fill: u8) -> serde_json::Value {
     use base64::Engine;
     serde_json::json!({"shape": [h, w, c], "data": base64::engine::general_purpose::STANDARD.encode(vec![fill; h * w * c])})
 }
+
+/// A tiny random Fast-WAM release in the published file layouts
+/// (`models/tests/fastwam/release.py`, run with the project's Python), in
+/// `release/` of a temporary directory.
+pub fn fastwam_release() -> (tempfile::TempDir, PathBuf) {
+    let tmp = tempfile::tempdir().unwrap();
+    let rel = tmp.path().join("release");
+    let python = std::env::var_os("VIRTUAL_ENV")
+        .map(|v| std::path::Path::new(&v).join("bin/python"))
+        .unwrap_or_else(|| "python3".into());
+    let script =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/tests/fastwam/release.py");
+    let out = Command::new(python).arg(script).arg(&rel).output().unwrap();
+    assert!(
+        out.status.success(),
+        "release.py: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    (tmp, rel)
+}
+
+/// `adawam convert-fastwam` of a [`fastwam_release`] into `rel/model`:
+/// the command's output and the model directory.
+pub fn convert_fastwam(rel: &std::path::Path) -> (Output, PathBuf) {
+    let p = |name: &str| rel.join(name).display().to_string();
+    let model = rel.join("model");
+    let out = adawam(&[
+        "convert-fastwam",
+        "--checkpoint",
+        &p("checkpoint.pt"),
+        "--stats",
+        &p("dataset_stats.json"),
+        "--vae",
+        &p("vae.pth"),
+        "--text-encoder",
+        &p("t5.pth"),
+        "--tokenizer",
+        &p("tokenizer.json"),
+        "--layout",
+        "libero",
+        "--attn-head-dim",
+        "24",
+        "--out",
+        &model.display().to_string(),
+    ]);
+    (out, model)
+}

@@ -3,7 +3,7 @@
 
 use std::time::{Duration, Instant};
 
-use adawam_models::{AdaWam, Observation, ReasoningMode, RuntimeOptions, StepRequest};
+use adawam_models::{AdaWam, Observation, ReasoningMode, RuntimeOptions, StagedModel, StepRequest};
 use anyhow::Context;
 use serde::Serialize;
 

@@ -16,7 +16,7 @@
 
 use std::cell::Cell;
 
-use adawam_models::{AdaWam, Observation, ReasoningMode, RuntimeOptions, StepRequest};
+use adawam_models::{AdaWam, Observation, ReasoningMode, RuntimeOptions, StagedModel, StepRequest};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 
 const BATCHES: [usize; 4] = [1, 4, 16, 32];

@@ -332,6 +332,44 @@ impl EpisodeState {
     }
 }
 
+impl crate::staged::Episode for EpisodeState {
+    fn task(&self) -> &str {
+        &self.task
+    }
+
+    fn subtask(&self) -> &str {
+        &self.subtask
+    }
+
+    fn step(&self) -> u64 {
+        self.step
+    }
+
+    fn seed(&self) -> u64 {
+        self.seed
+    }
+
+    fn history_frames(&self) -> usize {
+        self.history.len()
+    }
+
+    fn to_snapshot(&self) -> Result<Vec<u8>, ModelError> {
+        EpisodeState::to_snapshot(self)
+    }
+
+    fn restart(&self) -> crate::staged::BoxedEpisode {
+        Box::new(EpisodeState::restart(self))
+    }
+
+    fn clone_boxed(&self) -> crate::staged::BoxedEpisode {
+        Box::new(self.clone())
+    }
+
+    fn as_any(&self) -> &dyn std::any::Any {
+        self
+    }
+}
+
 /// The shapes an episode of one model has; a snapshot must match them.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct SnapshotShape {

@@ -3,7 +3,7 @@
 //! Every module of the paper (§3.2) as a tch module with a typed config, the
 //! model directory format, and the batched adaptive step (§3.4). This crate
 //! has no sockets and no async: the `server` crate owns I/O, sessions and
-//! scheduling, and calls [`AdaWam::step`] with a batch.
+//! scheduling, and drives any [`StagedModel`] stage by stage.
 //!
 //! ## Layout, in the order data flows through one step
 //!
@@ -19,6 +19,7 @@
 //! | ActionDiT π_φ, a_{t:t+H} | [`action_dit`] |
 //! | flow matching, Euler sampler | [`flow`] |
 //! | the batched adaptive step and its modes | [`pipeline`] |
+//! | the staged step every family implements (perceive, reason, imagine, act; episodes) | [`staged`] |
 //! | shared layers (attention, adaLN DiT block) | [`nn`] |
 //! | `config.json`, presets, weights, loading | [`config`], [`presets`], [`weights`], [`model`] |
 //! | device and dtype | [`runtime`] |
@@ -29,7 +30,7 @@
 //! ## A first step
 //!
 //! ```no_run
-//! use adawam_models::{AdaWam, RuntimeOptions, ReasoningMode, StepRequest};
+//! use adawam_models::{AdaWam, RuntimeOptions, ReasoningMode, StagedModel, StepRequest};
 //! # fn main() -> Result<(), adawam_models::ModelError> {
 //! let model = AdaWam::load_embedded(&RuntimeOptions::default())?;
 //! let episode = model.new_episode("put the red cube in the basket", 7)?;
@@ -55,6 +56,7 @@ pub mod pipeline;
 pub mod presets;
 pub mod router;
 pub mod runtime;
+pub mod staged;
 pub mod tensor_source;
 pub mod text_encoder;
 pub mod text_reasoner;
@@ -74,3 +76,7 @@ pub use pipeline::{
     RouterDecision, StepOutput, StepRequest,
 };
 pub use runtime::{DType, RuntimeOptions};
+pub use staged::{
+    BoxedEpisode, Capabilities, Episode, Imagined, ModelSpec, ObservationPreparer, Perceived,
+    StagedModel,
+};

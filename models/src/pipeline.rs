@@ -9,26 +9,37 @@
 //!                  ActionDiT π_φ (all B: one call without foresight, one with) ─► a_{t:t+H}
 //! ```
 //!
+//! The stages are this family's [`StagedModel`] implementation; the
+//! trait's [`StagedModel::step`] runs them in order.
+//!
 //! Each sample draws its noise from `(seed, step)` alone, so its outputs do not
 //! depend on which other samples share the batch (up to float reduction order).
 
 use std::fmt;
 use std::str::FromStr;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
 use crate::action_dit::ActionConditioning;
+use crate::config::ModelConfig;
 use crate::episode::{EpisodeState, LatentHistory};
 use crate::error::ModelError;
 use crate::flow::{seeded_noise, FlowSampler, NoiseStream};
 use crate::model::{AdaWam, Module};
 use crate::observation::{prepare, ImageU8, Observation, PreparedObservation};
 use crate::router;
-use crate::runtime::guarded;
+use crate::runtime::{guarded, stopwatch};
+use crate::staged::{
+    Capabilities, Imagined, ModelSpec, ObservationPreparer, Perceived, StagedModel,
+};
 use crate::text_encoder::TextEmbedding;
 use crate::text_reasoner::ReasonerInput;
+
+/// The tiny architecture's family name (its `config.json` has no `family`).
+pub const FAMILY: &str = "tiny";
 
 /// How a sample's `<TR>` and `<VR>` bits are decided.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -129,11 +140,11 @@ impl FromStr for ReasoningMode {
     }
 }
 
-/// One sample of a step.
+/// One sample of a step, for a model whose episodes are `E`.
 #[derive(Debug)]
-pub struct StepRequest<'a> {
+pub struct StepRequest<'a, E = EpisodeState> {
     /// The session's episode context (not modified).
-    pub episode: &'a EpisodeState,
+    pub episode: &'a E,
     /// The new observation, already validated.
     pub observation: &'a PreparedObservation,
     /// How the bits are decided.
@@ -211,17 +222,17 @@ pub struct ActionChunk {
 
 /// A chunk and the episode state to keep for the next step.
 #[derive(Debug)]
-pub struct StepOutput {
+pub struct StepOutput<E = EpisodeState> {
     /// The chunk.
     pub chunk: ActionChunk,
     /// The next episode state (history, subtask and step advanced).
-    pub episode: EpisodeState,
+    pub episode: E,
 }
 
 /// Stage-1 result for one row: the encoded observation, the history window,
-/// the router's bits and the subtask in force after text reasoning. Visual
-/// reasoning ([`AdaWam::imagine`]) and action sampling ([`AdaWam::act`])
-/// consume it; it lives on the model's device.
+/// the router's bits and the subtask in force (rewritten by
+/// [`StagedModel::reason`] when `<TR>` fired). Visual reasoning and action
+/// sampling consume it; it lives on the model's device.
 #[derive(Debug)]
 pub struct Perception {
     episode: EpisodeState,
@@ -238,23 +249,18 @@ pub struct Perception {
 }
 
 impl Perception {
-    /// Whether `<VR>` fired: this row needs [`AdaWam::imagine`] before [`AdaWam::act`].
-    pub fn wants_foresight(&self) -> bool {
-        self.router.visual
-    }
-
-    /// The router's probabilities and the applied bits.
-    pub fn router(&self) -> RouterDecision {
-        self.router
-    }
-
     /// The subtask in force for this chunk.
     pub fn subtask(&self) -> &str {
         &self.subtask
     }
+}
 
-    /// Stage-1 module times (encoder, router, text reasoner).
-    pub fn timings(&self) -> ModuleTimings {
+impl Perceived for Perception {
+    fn router(&self) -> RouterDecision {
+        self.router
+    }
+
+    fn timings(&self) -> ModuleTimings {
         self.timings
     }
 }
@@ -275,7 +281,7 @@ pub struct Foresight {
     time: Duration,
 }
 
-/// A VideoDiT pass in progress (see [`AdaWam::imagine_begin`]).
+/// A VideoDiT pass in progress (see [`StagedModel::imagine_begin`]).
 #[derive(Debug)]
 pub struct Imagining {
     rows: usize,
@@ -287,29 +293,16 @@ pub struct Imagining {
     time: Duration,
 }
 
-impl Imagining {
-    /// Every flow step has run.
-    pub fn done(&self) -> bool {
-        self.next >= self.steps
-    }
-
-    /// Flow steps still to run.
-    pub fn steps_left(&self) -> usize {
+impl Imagined for Imagining {
+    fn steps_left(&self) -> usize {
         self.steps - self.next.min(self.steps)
-    }
-
-    /// Rows in the pass.
-    pub fn rows(&self) -> usize {
-        self.rows
     }
 }
 
-fn stopwatch(device: Device) -> impl Fn(Instant) -> Duration {
-    move |start| {
-        if let Device::Cuda(i) = device {
-            tch::Cuda::synchronize(i as i64);
-        }
-        start.elapsed()
+impl Imagining {
+    /// Rows in the pass.
+    pub fn rows(&self) -> usize {
+        self.rows
     }
 }
 
@@ -360,145 +353,6 @@ impl AdaWam {
     /// Validates an observation against this model's spec.
     pub fn prepare(&self, obs: &Observation) -> Result<PreparedObservation, ModelError> {
         Ok(prepare(&self.config, obs)?)
-    }
-
-    /// Runs the adaptive step on a batch: [`perceive`](Self::perceive) all
-    /// rows, [`imagine`](Self::imagine) the `<VR>` rows, [`act`](Self::act) on
-    /// all. Returns one output per request, in order. Inputs are never
-    /// modified; a libtorch failure anywhere is returned as
-    /// [`ModelError::Internal`] and no output is produced.
-    pub fn step(&self, batch: &[StepRequest<'_>]) -> Result<Vec<StepOutput>, ModelError> {
-        let perceptions = self.perceive(batch)?;
-        let vr: Vec<&Perception> = perceptions.iter().filter(|p| p.wants_foresight()).collect();
-        let mut foresight = self.imagine(&vr)?.into_iter();
-        let rows: Vec<(Perception, Option<Foresight>)> = perceptions
-            .into_iter()
-            .map(|p| {
-                let f = if p.wants_foresight() {
-                    foresight.next()
-                } else {
-                    None
-                };
-                (p, f)
-            })
-            .collect();
-        self.act(rows)
-    }
-
-    /// Stage 1, on all rows: the visual encoder, the router (one call for the
-    /// batch) and, for the rows whose `<TR>` fired, one batched text-reasoner
-    /// decode. The returned perceptions carry the decided bits.
-    pub fn perceive(&self, batch: &[StepRequest<'_>]) -> Result<Vec<Perception>, ModelError> {
-        if batch.is_empty() {
-            return Ok(Vec::new());
-        }
-        guarded(|| self.perceive_inner(batch))
-    }
-
-    /// Stage 2: one batched VideoDiT sampling over `rows` (normally the
-    /// perceptions whose `<VR>` fired, possibly gathered from several stage-1
-    /// batches). Returns their foresight in order.
-    pub fn imagine(&self, rows: &[&Perception]) -> Result<Vec<Foresight>, ModelError> {
-        if rows.is_empty() {
-            return Ok(Vec::new());
-        }
-        let mut pass = self.imagine_begin(rows)?;
-        self.imagine_advance(&mut pass, usize::MAX)?;
-        self.imagine_finish(pass, rows)
-    }
-
-    /// Stage 2 in pieces, so a caller can pause a VideoDiT pass between flow
-    /// steps and run other work (the scheduler answers action-only rows that
-    /// arrive meanwhile): the VideoDiT prefill and the seeded noise of
-    /// `rows`. Then [`imagine_advance`](Self::imagine_advance) until
-    /// [`Imagining::done`], then [`imagine_finish`](Self::imagine_finish)
-    /// with the same rows. The result equals [`imagine`](Self::imagine)'s.
-    pub fn imagine_begin(&self, rows: &[&Perception]) -> Result<Imagining, ModelError> {
-        guarded(|| {
-            let cfg = &self.config;
-            let elapsed = stopwatch(self.device);
-            let t0 = Instant::now();
-            let (n, c) = (
-                cfg.tokens_per_frame() as i64,
-                cfg.visual_encoder.latent_channels as i64,
-            );
-            let k = cfg.video_dit.future_frames as i64;
-            let history = Tensor::stack(&rows.iter().map(|p| &p.history).collect::<Vec<_>>(), 0);
-            let history_mask =
-                Tensor::stack(&rows.iter().map(|p| &p.history_mask).collect::<Vec<_>>(), 0);
-            let subtask = TextEmbedding::stack(
-                &rows
-                    .iter()
-                    .map(|p| &p.subtask_embedding)
-                    .collect::<Vec<_>>(),
-            );
-            let ctx = self.video_dit.prefill(&history, &history_mask, &subtask);
-            let x = self.batch_noise(
-                rows.iter().map(|p| &p.episode),
-                NoiseStream::Video,
-                &[k * n, c],
-            );
-            Ok(Imagining {
-                rows: rows.len(),
-                ctx,
-                x,
-                schedule: self.video_sampler.schedule(),
-                next: 0,
-                steps: self.video_sampler.steps,
-                time: elapsed(t0),
-            })
-        })
-    }
-
-    /// Runs up to `steps` more flow steps of a VideoDiT pass.
-    pub fn imagine_advance(&self, pass: &mut Imagining, steps: usize) -> Result<(), ModelError> {
-        guarded(|| {
-            let elapsed = stopwatch(self.device);
-            let t0 = Instant::now();
-            let end = pass.steps.min(pass.next.saturating_add(steps));
-            while pass.next < end {
-                let ctx = &pass.ctx;
-                FlowSampler::euler_step(&pass.schedule, pass.next, &mut pass.x, |x, tau| {
-                    self.video_dit.velocity_at(ctx, x, tau)
-                });
-                pass.next += 1;
-            }
-            pass.time += elapsed(t0);
-            Ok(())
-        })
-    }
-
-    /// Ends a VideoDiT pass: the foresight of each row of `rows` (the rows
-    /// given to [`imagine_begin`](Self::imagine_begin)), with decoded dream
-    /// frames for the rows that asked for them.
-    pub fn imagine_finish(
-        &self,
-        pass: Imagining,
-        rows: &[&Perception],
-    ) -> Result<Vec<Foresight>, ModelError> {
-        if !pass.done() || pass.rows != rows.len() {
-            return Err(ModelError::InvalidRequest(format!(
-                "imagine_finish: the pass has {} of {} flow steps done for {} rows; given {} rows",
-                pass.next,
-                pass.steps,
-                pass.rows,
-                rows.len()
-            )));
-        }
-        guarded(|| self.imagine_inner(pass, rows))
-    }
-
-    /// Stage 3: the ActionDiT over every row, one call for the rows without
-    /// foresight and one for the rows with it. Returns the chunks and the next
-    /// episode states, in order.
-    pub fn act(
-        &self,
-        rows: Vec<(Perception, Option<Foresight>)>,
-    ) -> Result<Vec<StepOutput>, ModelError> {
-        if rows.is_empty() {
-            return Ok(Vec::new());
-        }
-        guarded(|| self.act_inner(rows))
     }
 
     /// The seeded noise of `episodes`, stacked: `[rows, shape…]` on the model's
@@ -612,76 +466,8 @@ impl AdaWam {
             })
             .collect();
 
-        // Text reasoner on the <TR> rows only: one batched greedy decode.
-        let mut subtasks: Vec<String> = batch.iter().map(|r| r.episode.subtask.clone()).collect();
-        let mut sub_emb: Vec<TextEmbedding> = batch
-            .iter()
-            .map(|r| r.episode.subtask_embedding.shallow_clone())
-            .collect();
-        let tr_rows: Vec<usize> = (0..b).filter(|&i| decisions[i].text).collect();
-        let mut t_text = Duration::ZERO;
-        if !tr_rows.is_empty() {
-            let t0 = Instant::now();
-            let idx = index_tensor(&tr_rows, dev);
-            let rows = tr_rows.len() as i64;
-            let task_ids: Vec<i64> = tr_rows
-                .iter()
-                .flat_map(|&i| batch[i].episode.task_ids.0.iter().copied())
-                .collect();
-            let task_mask: Vec<bool> = tr_rows
-                .iter()
-                .flat_map(|&i| batch[i].episode.task_ids.1.iter().copied())
-                .collect();
-            let task_ids = Tensor::from_slice(&task_ids)
-                .view([rows, -1])
-                .to_device(dev);
-            let task_mask = Tensor::from_slice(&task_mask)
-                .view([rows, -1])
-                .to_kind(Kind::Bool)
-                .to_device(dev);
-            let pooled_history = history.index_select(0, &idx).mean_dim(2, false, None); // [b, T, C]
-            let generated = self.text_reasoner.generate(&ReasonerInput {
-                latents: &z.index_select(0, &idx),
-                history: &pooled_history,
-                history_mask: &history_mask.index_select(0, &idx),
-                task_ids: &task_ids,
-                task_mask: &task_mask,
-            })?;
-            self.invocations.record(Module::TextReasoner, tr_rows.len());
-            // A generation that decodes to no text keeps the previous subtask.
-            let updated: Vec<(usize, Vec<i64>, String)> = tr_rows
-                .iter()
-                .zip(generated)
-                .map(|(&i, ids)| {
-                    let text = self.tokenizer.decode(&ids);
-                    (i, ids, text)
-                })
-                .filter(|(_, _, text)| !text.trim().is_empty())
-                .collect();
-            if !updated.is_empty() {
-                let padded: Vec<(Vec<i64>, Vec<bool>)> = updated
-                    .iter()
-                    .map(|(_, ids, _)| self.tokenizer.padded(ids))
-                    .collect();
-                let emb = self.text_encoder.embed_rows(&padded, dev);
-                for (j, (i, _, text)) in updated.into_iter().enumerate() {
-                    subtasks[i] = text;
-                    let row = emb.row(j as i64);
-                    sub_emb[i] = TextEmbedding {
-                        tokens: row.tokens.copy(),
-                        mask: row.mask.copy(),
-                        pooled: row.pooled.copy(),
-                    };
-                }
-            }
-            t_text = elapsed(t0);
-        }
-
         let mut out = Vec::with_capacity(b);
-        for (i, ((r, latents), subtask_embedding)) in
-            batch.iter().zip(current).zip(sub_emb).enumerate()
-        {
-            let d = decisions[i];
+        for (i, (r, latents)) in batch.iter().zip(current).enumerate() {
             out.push(Perception {
                 episode: r.episode.clone(),
                 latents,
@@ -689,19 +475,85 @@ impl AdaWam {
                 history: history.get(i as i64),
                 history_mask: history_mask.get(i as i64),
                 state: r.observation.state.to_device(dev).to_kind(kind),
-                router: d,
-                subtask: std::mem::take(&mut subtasks[i]),
-                subtask_embedding,
+                router: decisions[i],
+                subtask: r.episode.subtask.clone(),
+                subtask_embedding: r.episode.subtask_embedding.shallow_clone(),
                 return_dreams: r.return_dreams,
                 timings: ModuleTimings {
                     encoder: t_encoder,
                     router: t_router,
-                    text_reasoner: if d.text { t_text } else { Duration::ZERO },
                     ..ModuleTimings::default()
                 },
             });
         }
         Ok(out)
+    }
+
+    /// The text stage: one batched greedy decode over `rows`, then their new
+    /// subtasks embedded in one call. A generation that decodes to no text
+    /// keeps the previous subtask.
+    fn reason_inner(&self, rows: &mut [&mut Perception]) -> Result<(), ModelError> {
+        let dev = self.device;
+        let elapsed = stopwatch(dev);
+        let t0 = Instant::now();
+        let n = rows.len() as i64;
+        let task_ids: Vec<i64> = rows
+            .iter()
+            .flat_map(|p| p.episode.task_ids.0.iter().copied())
+            .collect();
+        let task_mask: Vec<bool> = rows
+            .iter()
+            .flat_map(|p| p.episode.task_ids.1.iter().copied())
+            .collect();
+        let task_ids = Tensor::from_slice(&task_ids).view([n, -1]).to_device(dev);
+        let task_mask = Tensor::from_slice(&task_mask)
+            .view([n, -1])
+            .to_kind(Kind::Bool)
+            .to_device(dev);
+        let stack = |f: fn(&Perception) -> &Tensor| {
+            Tensor::stack(&rows.iter().map(|p| f(p)).collect::<Vec<_>>(), 0)
+        };
+        let latents = stack(|p| &p.latents);
+        let history_mask = stack(|p| &p.history_mask);
+        let pooled_history = stack(|p| &p.history).mean_dim(2, false, None); // [n, T, C]
+        let generated = self.text_reasoner.generate(&ReasonerInput {
+            latents: &latents,
+            history: &pooled_history,
+            history_mask: &history_mask,
+            task_ids: &task_ids,
+            task_mask: &task_mask,
+        })?;
+        self.invocations.record(Module::TextReasoner, rows.len());
+        let updated: Vec<(usize, Vec<i64>, String)> = generated
+            .into_iter()
+            .enumerate()
+            .map(|(i, ids)| {
+                let text = self.tokenizer.decode(&ids);
+                (i, ids, text)
+            })
+            .filter(|(_, _, text)| !text.trim().is_empty())
+            .collect();
+        if !updated.is_empty() {
+            let padded: Vec<(Vec<i64>, Vec<bool>)> = updated
+                .iter()
+                .map(|(_, ids, _)| self.tokenizer.padded(ids))
+                .collect();
+            let emb = self.text_encoder.embed_rows(&padded, dev);
+            for (j, (i, _, text)) in updated.into_iter().enumerate() {
+                let row = emb.row(j as i64);
+                rows[i].subtask = text;
+                rows[i].subtask_embedding = TextEmbedding {
+                    tokens: row.tokens.copy(),
+                    mask: row.mask.copy(),
+                    pooled: row.pooled.copy(),
+                };
+            }
+        }
+        let took = elapsed(t0);
+        for p in rows.iter_mut() {
+            p.timings.text_reasoner = took;
+        }
+        Ok(())
     }
 
     fn imagine_inner(
@@ -884,6 +736,168 @@ impl AdaWam {
             outputs.push(StepOutput { chunk, episode });
         }
         Ok(outputs)
+    }
+}
+
+impl StagedModel for AdaWam {
+    type Episode = EpisodeState;
+    type Perception = Perception;
+    type Imagining = Imagining;
+    type Foresight = Foresight;
+
+    fn spec(&self) -> ModelSpec {
+        let c = &self.config;
+        ModelSpec {
+            family: FAMILY.to_string(),
+            name: c.name.clone(),
+            observation: c.observation.clone(),
+            action: c.action.clone(),
+            capabilities: Capabilities {
+                router: true,
+                text_reasoner: true,
+                visual_reasoner: true,
+                dream_frames: true,
+            },
+            config: serde_json::to_value(c).unwrap_or_default(),
+            origin: self.origin().to_string(),
+            parameters: self.parameter_count() as u64,
+            device: format!("{:?}", self.device),
+            dtype: format!("{:?}", self.kind),
+        }
+    }
+
+    fn preparer(&self) -> Arc<dyn ObservationPreparer> {
+        Arc::new(Preparer(self.config.clone()))
+    }
+
+    fn new_episode(&self, task: &str, seed: u64) -> Result<EpisodeState, ModelError> {
+        AdaWam::new_episode(self, task, seed)
+    }
+
+    fn restore_episode(&self, snapshot: &[u8]) -> Result<EpisodeState, ModelError> {
+        AdaWam::restore_episode(self, snapshot)
+    }
+
+    /// Stage 1, on all rows: the visual encoder and the router (one call
+    /// each for the batch). The returned perceptions carry the decided bits
+    /// and the episode's subtask; [`reason`](StagedModel::reason) rewrites
+    /// it on the `<TR>` rows.
+    fn perceive(&self, batch: &[StepRequest<'_>]) -> Result<Vec<Perception>, ModelError> {
+        if batch.is_empty() {
+            return Ok(Vec::new());
+        }
+        guarded(|| self.perceive_inner(batch))
+    }
+
+    /// The text reasoner on `rows`: one batched greedy decode, then the new
+    /// subtasks embedded.
+    fn reason(&self, rows: &mut [&mut Perception]) -> Result<(), ModelError> {
+        if rows.is_empty() {
+            return Ok(());
+        }
+        guarded(|| self.reason_inner(rows))
+    }
+
+    /// Stage 2 in pieces, so a caller can pause a VideoDiT pass between flow
+    /// steps and run other work (the scheduler answers action-only rows that
+    /// arrive meanwhile): the VideoDiT prefill and the seeded noise of
+    /// `rows` (possibly gathered from several stage-1 batches). Then
+    /// [`imagine_advance`](StagedModel::imagine_advance) until
+    /// [`Imagined::done`], then [`imagine_finish`](StagedModel::imagine_finish)
+    /// with the same rows.
+    fn imagine_begin(&self, rows: &[&Perception]) -> Result<Imagining, ModelError> {
+        guarded(|| {
+            let cfg = &self.config;
+            let elapsed = stopwatch(self.device);
+            let t0 = Instant::now();
+            let (n, c) = (
+                cfg.tokens_per_frame() as i64,
+                cfg.visual_encoder.latent_channels as i64,
+            );
+            let k = cfg.video_dit.future_frames as i64;
+            let history = Tensor::stack(&rows.iter().map(|p| &p.history).collect::<Vec<_>>(), 0);
+            let history_mask =
+                Tensor::stack(&rows.iter().map(|p| &p.history_mask).collect::<Vec<_>>(), 0);
+            let subtask = TextEmbedding::stack(
+                &rows
+                    .iter()
+                    .map(|p| &p.subtask_embedding)
+                    .collect::<Vec<_>>(),
+            );
+            let ctx = self.video_dit.prefill(&history, &history_mask, &subtask);
+            let x = self.batch_noise(
+                rows.iter().map(|p| &p.episode),
+                NoiseStream::Video,
+                &[k * n, c],
+            );
+            Ok(Imagining {
+                rows: rows.len(),
+                ctx,
+                x,
+                schedule: self.video_sampler.schedule(),
+                next: 0,
+                steps: self.video_sampler.steps,
+                time: elapsed(t0),
+            })
+        })
+    }
+
+    fn imagine_advance(&self, pass: &mut Imagining, steps: usize) -> Result<(), ModelError> {
+        guarded(|| {
+            let elapsed = stopwatch(self.device);
+            let t0 = Instant::now();
+            let end = pass.steps.min(pass.next.saturating_add(steps));
+            while pass.next < end {
+                let ctx = &pass.ctx;
+                FlowSampler::euler_step(&pass.schedule, pass.next, &mut pass.x, |x, tau| {
+                    self.video_dit.velocity_at(ctx, x, tau)
+                });
+                pass.next += 1;
+            }
+            pass.time += elapsed(t0);
+            Ok(())
+        })
+    }
+
+    /// Ends a VideoDiT pass: the foresight of each row of `rows`, with
+    /// decoded dream frames for the rows that asked for them.
+    fn imagine_finish(
+        &self,
+        pass: Imagining,
+        rows: &[&Perception],
+    ) -> Result<Vec<Foresight>, ModelError> {
+        if !pass.done() || pass.rows != rows.len() {
+            return Err(ModelError::InvalidRequest(format!(
+                "imagine_finish: the pass has {} of {} flow steps done for {} rows; given {} rows",
+                pass.next,
+                pass.steps,
+                pass.rows,
+                rows.len()
+            )));
+        }
+        guarded(|| self.imagine_inner(pass, rows))
+    }
+
+    /// Stage 3: the ActionDiT over every row, one call for the rows without
+    /// foresight and one for the rows with it.
+    fn act(
+        &self,
+        rows: Vec<(Perception, Option<Foresight>)>,
+    ) -> Result<Vec<StepOutput>, ModelError> {
+        if rows.is_empty() {
+            return Ok(Vec::new());
+        }
+        guarded(|| self.act_inner(rows))
+    }
+}
+
+/// The tiny family's observation converter: [`prepare`] against its config.
+#[derive(Debug)]
+struct Preparer(ModelConfig);
+
+impl ObservationPreparer for Preparer {
+    fn prepare(&self, observation: &Observation) -> Result<PreparedObservation, ModelError> {
+        Ok(prepare(&self.0, observation)?)
     }
 }
 

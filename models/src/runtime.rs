@@ -120,6 +120,17 @@ impl RuntimeOptions {
 
 /// Runs `f` without autograd, turning a libtorch exception (raised as a
 /// panic by tch's infallible calls) into [`crate::error::ModelError::Internal`].
+/// Wall time since a start, after the device's queued work is done (CUDA
+/// runs asynchronously; a CPU clock alone would time the launches).
+pub(crate) fn stopwatch(device: tch::Device) -> impl Fn(std::time::Instant) -> std::time::Duration {
+    move |start| {
+        if let tch::Device::Cuda(i) = device {
+            tch::Cuda::synchronize(i as i64);
+        }
+        start.elapsed()
+    }
+}
+
 pub(crate) fn guarded<T>(
     f: impl FnOnce() -> Result<T, crate::error::ModelError>,
 ) -> Result<T, crate::error::ModelError> {

@@ -6,8 +6,8 @@
 
 use adawam_models::model::Module;
 use adawam_models::{
-    AdaWam, ImageU8, ModelSource, Observation, PreparedObservation, ReasoningMode, RuntimeOptions,
-    StepOutput, StepRequest,
+    AdaWam, ImageU8, Imagined, ModelSource, Observation, Perceived, PreparedObservation,
+    ReasoningMode, RuntimeOptions, StagedModel, StepOutput, StepRequest,
 };
 
 fn model() -> AdaWam {
@@ -569,13 +569,15 @@ fn staged_execution_across_batches_equals_the_step() {
     let second: Vec<_> = (4..8).map(request).collect();
     let mut perceptions: Vec<_> = m.perceive(&first).unwrap();
     perceptions.extend(m.perceive(&second).unwrap());
+    // The text stage on the <TR> rows of both batches together.
+    let mut text: Vec<_> = perceptions.iter_mut().filter(|p| p.wants_text()).collect();
+    assert!(!text.is_empty());
+    m.reason(&mut text).unwrap();
     let (seeing, plain): (Vec<_>, Vec<_>) = perceptions
         .into_iter()
         .enumerate()
         .partition(|(_, p)| p.wants_foresight());
-    let imagined = m
-        .imagine(&seeing.iter().map(|(_, p)| p).collect::<Vec<_>>())
-        .unwrap();
+    let imagined = imagine(&m, &seeing.iter().map(|(_, p)| p).collect::<Vec<_>>());
     let mut staged: Vec<(usize, adawam_models::StepOutput)> = Vec::new();
     let plain_idx: Vec<usize> = plain.iter().map(|(i, _)| *i).collect();
     let plain_out = m
@@ -681,7 +683,7 @@ fn a_video_dit_pass_run_one_flow_step_at_a_time_equals_one_pass() {
     };
 
     let p1 = perceive();
-    let whole = m.imagine(&p1.iter().collect::<Vec<_>>()).unwrap();
+    let whole = imagine(&m, &p1.iter().collect::<Vec<_>>());
     let out1 = act(p1, whole);
 
     let p2 = perceive();
@@ -745,4 +747,11 @@ fn a_config_without_keypoints_builds_the_earlier_architecture_and_steps() {
         let out = run(&plain, &eps, &obs, &[mode], false);
         assert!(out[0].chunk.actions.iter().all(|v| v.is_finite()));
     }
+}
+
+/// One uninterrupted VideoDiT pass over `rows`.
+fn imagine(m: &AdaWam, rows: &[&adawam_models::Perception]) -> Vec<adawam_models::Foresight> {
+    let mut pass = m.imagine_begin(rows).unwrap();
+    m.imagine_advance(&mut pass, usize::MAX).unwrap();
+    m.imagine_finish(pass, rows).unwrap()
 }

@@ -8,7 +8,9 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use adawam_models::config::VocabConfig;
-use adawam_models::{presets, tokenizer, AdaWam, ImageU8, Observation, ReasoningMode, StepRequest};
+use adawam_models::{
+    presets, tokenizer, AdaWam, ImageU8, Observation, ReasoningMode, StagedModel, StepRequest,
+};
 
 #[test]
 fn real_scale_widths_run_a_full_step() {

@@ -5,6 +5,7 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
+use adawam_models::fastwam::FastWamPolicy;
 use adawam_models::{AdaWam, DType, RuntimeOptions};
 use anyhow::Context;
 
@@ -61,7 +62,17 @@ impl ModelArgs {
         })
     }
 
-    /// Loads the model.
+    /// Loads a Fast-WAM model directory (see [`is_fastwam`](Self::is_fastwam)).
+    pub fn load_fastwam(&self) -> anyhow::Result<FastWamPolicy> {
+        let dir = self
+            .model_dir
+            .as_ref()
+            .context("a Fast-WAM model needs --model-dir")?;
+        FastWamPolicy::load(dir, &self.runtime())
+            .with_context(|| format!("loading Fast-WAM model directory {}", dir.display()))
+    }
+
+    /// Loads the model of the project's own (tiny) architecture.
     pub fn load(&self) -> anyhow::Result<AdaWam> {
         let opts = self.runtime();
         match &self.model_dir {
@@ -116,6 +127,14 @@ pub struct ServeArgs {
     /// no preemption). A dream then takes at most about 1 + this times its compute.
     #[arg(long, env = "ADAWAM_VIDEO_YIELD_SHARE", default_value_t = 4.0)]
     pub video_yield_share: f64,
+    /// Most `<VR>` rows waiting for a video pass (the visual backlog); a
+    /// `<VR>` row past it is degraded or refused (--visual-overload).
+    #[arg(long, env = "ADAWAM_VISUAL_BACKLOG", default_value_t = 64)]
+    pub visual_backlog: usize,
+    /// What a `<VR>` row gets when the visual backlog is full: `degrade`
+    /// (an action-only chunk, its `visual` bit off) or `refuse` (429).
+    #[arg(long, env = "ADAWAM_VISUAL_OVERLOAD", value_enum, default_value_t = crate::scheduler::VisualOverload::Degrade)]
+    pub visual_overload: crate::scheduler::VisualOverload,
     /// Requests that may wait in the scheduler queue; past it: 429 / RESOURCE_EXHAUSTED.
     #[arg(long, env = "ADAWAM_QUEUE_CAPACITY", default_value_t = 256)]
     pub queue_capacity: usize,
@@ -135,9 +154,10 @@ pub struct ServeArgs {
     /// CAMERA=KEY.PATH[:chw],…,state=KEY[+KEY…].
     #[arg(long, env = "ADAWAM_OPENPI_KEY_MAP")]
     pub openpi_key_map: Option<String>,
-    /// Reasoning mode of openpi sessions.
-    #[arg(long, env = "ADAWAM_OPENPI_MODE", default_value = "adaptive")]
-    pub openpi_mode: adawam_models::ReasoningMode,
+    /// Reasoning mode of openpi sessions (default: the model's, adaptive
+    /// where it has a router, action_only where not).
+    #[arg(long, env = "ADAWAM_OPENPI_MODE")]
+    pub openpi_mode: Option<adawam_models::ReasoningMode>,
     /// Task for openpi observations without a "prompt" (e.g. ALOHA).
     #[arg(long, env = "ADAWAM_OPENPI_DEFAULT_PROMPT")]
     pub openpi_default_prompt: Option<String>,

@@ -13,7 +13,9 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use adawam_models::{EpisodeState, ModelConfig, ModuleTimings, ReasoningMode, RouterDecision};
+use adawam_models::{
+    BoxedEpisode, ModelSpec, ModuleTimings, ObservationPreparer, ReasoningMode, RouterDecision,
+};
 
 use crate::auth::{ApiKeys, RateLimit, Tenant};
 use crate::error::ServeError;
@@ -33,8 +35,9 @@ pub fn millis(d: Duration) -> f64 {
 pub struct CreateSession {
     /// Task instruction l.
     pub task: String,
-    /// How the bits are decided.
-    pub mode: ReasoningMode,
+    /// How the bits are decided (`None`: the model's default, adaptive
+    /// where it has a router, action-only where not).
+    pub mode: Option<ReasoningMode>,
     /// Episode seed.
     pub seed: u64,
     /// Return dream frames when `<VR>` fires.
@@ -105,18 +108,11 @@ pub struct ChunkView {
 /// What the model-info API reports.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ModelInfo {
-    /// The config.
-    pub config: ModelConfig,
+    /// The model: family, name, observation and action specs, stages,
+    /// config, origin, size, device and dtype.
+    pub spec: ModelSpec,
     /// Server version.
     pub version: String,
-    /// Where the weights came from.
-    pub origin: String,
-    /// Parameter count.
-    pub parameters: u64,
-    /// Device, e.g. `Cpu` or `Cuda(0)`.
-    pub device: String,
-    /// Dtype.
-    pub dtype: String,
 }
 
 /// Limits and switches of the core.
@@ -156,6 +152,7 @@ pub struct PolicyCore {
     store: Option<RedisStore>,
     scheduler: Scheduler,
     info: ModelInfo,
+    preparer: Arc<dyn ObservationPreparer>,
     cfg: CoreConfig,
     rate: Option<RateLimit>,
     ready: AtomicBool,
@@ -173,12 +170,14 @@ impl Drop for InFlight {
 }
 
 impl PolicyCore {
-    /// A core over a started scheduler, with a shared store or without.
+    /// A core over a started scheduler, with a shared store or without;
+    /// `preparer` is the model's observation converter.
     pub fn new(
         sessions: SessionStore,
         store: Option<RedisStore>,
         scheduler: Scheduler,
         info: ModelInfo,
+        preparer: Arc<dyn ObservationPreparer>,
         cfg: CoreConfig,
     ) -> Self {
         PolicyCore {
@@ -186,6 +185,7 @@ impl PolicyCore {
             store,
             scheduler,
             info,
+            preparer,
             rate: RateLimit::new(cfg.key_rate.0, cfg.key_rate.1),
             cfg,
             ready: AtomicBool::new(false),
@@ -249,6 +249,16 @@ impl PolicyCore {
         }
     }
 
+    /// Refuses a mode that forces a stage the model lacks (e.g. `<TR>` on a
+    /// model without a text reasoner).
+    pub fn check_mode(&self, mode: ReasoningMode) -> Result<(), ServeError> {
+        self.info
+            .spec
+            .capabilities
+            .check_mode(mode)
+            .map_err(ServeError::InvalidArgument)
+    }
+
     /// Checks a task instruction against the prompt limit; `field` names it.
     pub fn check_prompt(&self, field: &str, prompt: &str) -> Result<(), ServeError> {
         let n = prompt.chars().count();
@@ -273,13 +283,13 @@ impl PolicyCore {
     fn view(s: &Session) -> SessionView {
         SessionView {
             session_id: s.id.clone(),
-            task: s.episode.task.clone(),
-            subtask: s.episode.subtask.clone(),
-            step: s.episode.step,
-            seed: s.episode.seed,
+            task: s.episode.task().to_string(),
+            subtask: s.episode.subtask().to_string(),
+            step: s.episode.step(),
+            seed: s.episode.seed(),
             mode: s.options.mode,
             return_dreams: s.options.return_dreams,
-            history_frames: s.episode.history().len(),
+            history_frames: s.episode.history_frames(),
             idle_seconds: s.last_active.elapsed().as_secs_f64(),
         }
     }
@@ -290,7 +300,7 @@ impl PolicyCore {
 
     /// The episode snapshot to persist, when a shared store is configured.
     /// (Encoded before any await: an episode's tensors are not `Sync`.)
-    fn snapshot_of(&self, episode: &EpisodeState) -> Result<Option<Vec<u8>>, ServeError> {
+    fn snapshot_of(&self, episode: &BoxedEpisode) -> Result<Option<Vec<u8>>, ServeError> {
         match &self.store {
             Some(_) => Ok(Some(episode.to_snapshot()?)),
             None => Ok(None),
@@ -426,7 +436,7 @@ impl PolicyCore {
         permit: StepPermit,
         options: SessionOptions,
         version: u64,
-        next: EpisodeState,
+        next: BoxedEpisode,
     ) -> Result<(), ServeError> {
         let snapshot = self.snapshot_of(&next)?;
         self.persist(session_id, Some(version), options.clone(), snapshot)
@@ -443,12 +453,16 @@ impl PolicyCore {
     ) -> Result<SessionView, ServeError> {
         let _g = self.admit()?;
         self.check_prompt("task", &req.task)?;
+        let mode = req
+            .mode
+            .unwrap_or_else(|| self.info.spec.capabilities.default_mode());
+        self.check_mode(mode)?;
         let slot = self.sessions.reserve(caller)?;
         let episode = self.scheduler.new_episode(req.task, req.seed).await?;
         let id = uuid::Uuid::new_v4().simple().to_string();
         let options = SessionOptions {
             owner: caller.clone(),
-            mode: req.mode,
+            mode,
             return_dreams: req.return_dreams,
         };
         let snapshot = self.snapshot_of(&episode)?;
@@ -477,11 +491,13 @@ impl PolicyCore {
         let client_timestamp = obs.client_timestamp;
         let observation = to_model(
             obs,
-            &self.info.config.observation,
+            &self.info.spec.observation,
             self.cfg.resize_images,
             self.cfg.max_image_dim,
         )?;
-        let prepared = adawam_models::observation::prepare(&self.info.config, &observation)
+        let prepared = self
+            .preparer
+            .prepare(&observation)
             .map_err(|e| ServeError::InvalidArgument(e.to_string()))?;
         let result = self
             .scheduler
@@ -632,19 +648,16 @@ impl PolicyCore {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use adawam_models::{AdaWam, RuntimeOptions};
+    use adawam_models::{AdaWam, RuntimeOptions, StagedModel};
 
     #[test]
     fn api_calls_are_refused_until_the_warm_up_is_done() {
         let model = AdaWam::load_embedded(&RuntimeOptions::default()).unwrap();
         let info = ModelInfo {
-            config: model.config().clone(),
+            spec: model.spec(),
             version: String::new(),
-            origin: String::new(),
-            parameters: 0,
-            device: String::new(),
-            dtype: String::new(),
         };
+        let preparer = model.preparer();
         let (scheduler, _executor) = crate::scheduler::Scheduler::start(
             model,
             crate::scheduler::SchedulerConfig {
@@ -654,6 +667,8 @@ mod tests {
                 queue_capacity: 1,
                 video_max_wait: Duration::ZERO,
                 video_yield_share: 0.0,
+                visual_backlog: 1,
+                visual_overload: crate::scheduler::VisualOverload::Degrade,
             },
         )
         .unwrap();
@@ -662,6 +677,7 @@ mod tests {
             None,
             scheduler,
             info,
+            preparer,
             CoreConfig::default(),
         );
         let e = core.authorize(None).unwrap_err();

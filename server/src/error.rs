@@ -43,6 +43,10 @@ pub enum ServeError {
     /// The scheduler queue is full.
     #[error("the scheduler queue is full ({0} requests waiting); retry later")]
     QueueFull(usize),
+    /// `<VR>` fired but the visual backlog is full, and the server refuses
+    /// rather than degrades (`--visual-overload refuse`).
+    #[error("the <VR> backlog is full ({0} rows wait for a video pass); retry later (with --visual-overload degrade the server answers such rows action-only instead)")]
+    VisualBacklogFull(usize),
     /// The request's deadline passed before its chunk was ready.
     #[error("deadline exceeded after {0} ms")]
     DeadlineExceeded(u64),
@@ -91,7 +95,8 @@ impl ServeError {
             ServeError::TooManySessions(_)
             | ServeError::TooManySessionsForKey { .. }
             | ServeError::RateLimited { .. }
-            | ServeError::QueueFull(_) => StatusCode::TOO_MANY_REQUESTS,
+            | ServeError::QueueFull(_)
+            | ServeError::VisualBacklogFull(_) => StatusCode::TOO_MANY_REQUESTS,
             ServeError::Unauthenticated(_) => StatusCode::UNAUTHORIZED,
             ServeError::DeadlineExceeded(_) => StatusCode::GATEWAY_TIMEOUT,
             ServeError::ShuttingDown | ServeError::WarmingUp => StatusCode::SERVICE_UNAVAILABLE,
@@ -115,6 +120,7 @@ impl ServeError {
             | ServeError::TooManySessionsForKey { .. }
             | ServeError::RateLimited { .. }
             | ServeError::QueueFull(_)
+            | ServeError::VisualBacklogFull(_)
             | ServeError::PayloadTooLarge(_) => tonic::Code::ResourceExhausted,
             ServeError::Unauthenticated(_) => tonic::Code::Unauthenticated,
             ServeError::DeadlineExceeded(_) => tonic::Code::DeadlineExceeded,
@@ -149,6 +155,7 @@ impl ServeError {
     pub fn retry_after_secs(&self) -> Option<u64> {
         match self {
             ServeError::QueueFull(_)
+            | ServeError::VisualBacklogFull(_)
             | ServeError::TooManySessions(_)
             | ServeError::TooManySessionsForKey { .. }
             | ServeError::StoreUnavailable(_)

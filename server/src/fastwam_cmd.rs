@@ -9,7 +9,7 @@ use std::time::Instant;
 use adawam_models::fastwam::convert::{convert, Sources};
 use adawam_models::fastwam::layout::Layout;
 use adawam_models::fastwam::policy::write_stages;
-use adawam_models::fastwam::{ChunkMode, FastWamPolicy, NoiseSpec, PolicyInput, PolicyOutput};
+use adawam_models::fastwam::{ChunkMode, NoiseSpec, PolicyInput, PolicyOutput};
 use adawam_models::{ImageU8, ReasoningMode};
 use anyhow::{bail, Context, Result};
 
@@ -134,15 +134,9 @@ fn write_frames(
 
 /// `adawam run` on a Fast-WAM model directory.
 pub fn run(args: &RunArgs) -> Result<()> {
-    let opts = args.model.runtime();
-    let dir = args
-        .model
-        .model_dir
-        .as_ref()
-        .context("--model-dir is required")?;
     let t0 = Instant::now();
-    let policy = FastWamPolicy::load(dir, &opts)
-        .with_context(|| format!("loading Fast-WAM model directory {}", dir.display()))?;
+    let policy = args.model.load_fastwam()?;
+    let dir = std::path::Path::new(policy.origin());
     let load_ms = t0.elapsed().as_secs_f64() * 1e3;
     let mode = chunk_mode(args.mode)?;
     if args.batch == 0 {
@@ -251,12 +245,8 @@ pub fn inspect(model: &adawam_server::config::ModelArgs, markdown: bool) -> Resu
     use adawam_models::fastwam::policy::{TEXT_ENCODER_FILE, VAE_FILE};
     use adawam_models::model::WEIGHTS_FILE;
     use adawam_models::tensor_source::TensorSource;
-    let dir = model
-        .model_dir
-        .as_ref()
-        .context("--model-dir is required")?;
-    let policy = FastWamPolicy::load(dir, &model.runtime())
-        .with_context(|| format!("loading Fast-WAM model directory {}", dir.display()))?;
+    let policy = model.load_fastwam()?;
+    let dir = std::path::Path::new(policy.origin());
     let c = policy.config();
     if !markdown {
         out!("Fast-WAM ({:?}) from {}", policy.layout(), dir.display())?;

@@ -100,11 +100,16 @@ fn deadline<T>(req: &Request<T>) -> Option<Instant> {
     parse_grpc_timeout(v).and_then(|d| Instant::now().checked_add(d))
 }
 
-fn mode_from_pb(mode: i32, forced: Option<pb::ForcedBits>) -> Result<ReasoningMode, ServeError> {
+/// The mode a request names; `None` for `MODE_UNSPECIFIED` (the model's default).
+fn mode_from_pb(
+    mode: i32,
+    forced: Option<pb::ForcedBits>,
+) -> Result<Option<ReasoningMode>, ServeError> {
     let m = pb::Mode::try_from(mode)
         .map_err(|_| ServeError::InvalidArgument(format!("mode: unknown value {mode}")))?;
-    Ok(match m {
-        pb::Mode::Unspecified | pb::Mode::Adaptive => ReasoningMode::Adaptive,
+    Ok(Some(match m {
+        pb::Mode::Unspecified => return Ok(None),
+        pb::Mode::Adaptive => ReasoningMode::Adaptive,
         pb::Mode::AlwaysVisual => ReasoningMode::AlwaysVisual,
         pb::Mode::ActionOnly => ReasoningMode::ActionOnly,
         pb::Mode::NoTextReasoning => ReasoningMode::NoTextReasoning,
@@ -118,7 +123,7 @@ fn mode_from_pb(mode: i32, forced: Option<pb::ForcedBits>) -> Result<ReasoningMo
                 visual: f.visual,
             }
         }
-    })
+    }))
 }
 
 fn mode_to_pb(mode: ReasoningMode) -> (pb::Mode, Option<pb::ForcedBits>) {
@@ -385,11 +390,11 @@ impl PolicyService for GrpcPolicy {
 }
 
 fn model_info_to_pb(i: &crate::core::ModelInfo) -> pb::ModelInfo {
-    let c = &i.config;
+    let c = &i.spec;
     pb::ModelInfo {
         name: c.name.clone(),
         version: i.version.clone(),
-        origin: i.origin.clone(),
+        origin: c.origin.clone(),
         observation: Some(pb::ObservationSpec {
             cameras: c.observation.cameras.clone(),
             image_height: c.observation.image_height as u32,
@@ -400,10 +405,10 @@ fn model_info_to_pb(i: &crate::core::ModelInfo) -> pb::ModelInfo {
             action_dim: c.action.action_dim as u32,
             chunk_len: c.action.chunk_len as u32,
         }),
-        config_json: c.to_json(),
-        parameters: i.parameters,
-        device: i.device.clone(),
-        dtype: i.dtype.clone(),
+        config_json: c.config.to_string(),
+        parameters: c.parameters,
+        device: c.device.clone(),
+        dtype: c.dtype.clone(),
     }
 }
 
@@ -437,6 +442,7 @@ mod tests {
                 visual: false,
             }),
         )
+        .unwrap()
         .unwrap();
         assert_eq!(
             m,
@@ -446,5 +452,10 @@ mod tests {
             }
         );
         assert_eq!(mode_to_pb(m).0, pb::Mode::Forced);
+        // An unspecified mode is the model's default, decided by the core.
+        assert_eq!(
+            mode_from_pb(pb::Mode::Unspecified as i32, None).unwrap(),
+            None
+        );
     }
 }

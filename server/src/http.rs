@@ -292,6 +292,8 @@ impl From<ChunkView> for ChunkBody {
 #[derive(Debug, Serialize, ToSchema)]
 pub struct ModelBody {
     name: String,
+    /// The model family (`tiny`, `fastwam`).
+    family: String,
     version: String,
     origin: String,
     cameras: Vec<String>,
@@ -685,8 +687,8 @@ pub fn create_from_body(format: Format, bytes: &[u8]) -> Result<CreateSession, S
         }
     };
     let mode = match req.mode.as_deref() {
-        None | Some("") => adawam_models::ReasoningMode::Adaptive,
-        Some(m) => m.parse().map_err(bad)?,
+        None | Some("") => None,
+        Some(m) => Some(m.parse().map_err(bad)?),
     };
     Ok(CreateSession {
         task: req.task,
@@ -817,24 +819,25 @@ async fn close_session(
     responses((status = 200, body = ModelBody), (status = 401, body = ErrorBody, description = "missing or unknown API key (when keys are configured)", headers(("www-authenticate" = String))), (status = 429, body = ErrorBody, description = "a limit: queue, sessions, the key's session count or its request rate", headers(("retry-after" = u64))), (status = 503, body = ErrorBody, description = "draining for shutdown, or the session store is unavailable", headers(("retry-after" = u64)))))]
 async fn model(State(st): State<HttpState>, headers: HeaderMap) -> Reply {
     let i = st.core.model_info();
-    let c = &i.config;
+    let c = &i.spec;
     ok(
         StatusCode::OK,
         Format::from_accept(&headers),
         ModelBody {
             name: c.name.clone(),
+            family: c.family.clone(),
             version: i.version.clone(),
-            origin: i.origin.clone(),
+            origin: c.origin.clone(),
             cameras: c.observation.cameras.clone(),
             image_height: c.observation.image_height,
             image_width: c.observation.image_width,
             state_dim: c.observation.state_dim,
             action_dim: c.action.action_dim,
             chunk_len: c.action.chunk_len,
-            parameters: i.parameters,
-            device: i.device.clone(),
-            dtype: i.dtype.clone(),
-            config: serde_json::to_value(c).unwrap_or_default(),
+            parameters: c.parameters,
+            device: c.device.clone(),
+            dtype: c.dtype.clone(),
+            config: c.config.clone(),
         },
     )
 }

@@ -18,7 +18,7 @@ use std::time::Instant;
 
 use adawam_models::{
     presets, tokenizer, ActionChunk, AdaWam, ImageU8, ModelConfig, Observation, ReasoningMode,
-    StepRequest,
+    StagedModel, StepRequest,
 };
 use adawam_server::config::ModelArgs;
 use anyhow::{bail, Context, Result};

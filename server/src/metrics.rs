@@ -52,6 +52,8 @@ pub const STORE_OPS: &str = "adawam_store_ops_total";
 pub const STORE_SECONDS: &str = "adawam_store_seconds";
 /// Sessions loaded from the store because this replica lacked them or held an old version.
 pub const SESSION_RESTORES: &str = "adawam_session_restores_total";
+/// `<VR>` rows that found the visual backlog full, by decision.
+pub const VISUAL_OVERLOAD: &str = "adawam_visual_overload_total";
 /// Queued steps dropped before their next stage because the client went away.
 pub const ABANDONED: &str = "adawam_steps_abandoned_total";
 
@@ -92,7 +94,7 @@ fn register() {
         let _ = histogram!(MODULE_SECONDS, "module" => module);
         counter!(MODULE_SAMPLES, "module" => module).absolute(0);
     }
-    for stage in ["perceive", "imagine", "act"] {
+    for stage in ["perceive", "reason", "imagine", "act"] {
         let _ = histogram!(BATCH_SIZE, "stage" => stage);
     }
     for bit in ["text", "visual"] {
@@ -104,6 +106,9 @@ fn register() {
     }
     for reason in ["missing", "stale"] {
         counter!(SESSION_RESTORES, "reason" => reason).absolute(0);
+    }
+    for decision in ["degrade", "refuse"] {
+        counter!(VISUAL_OVERLOAD, "decision" => decision).absolute(0);
     }
     for name in [CHUNKS, PREEMPTIONS, ABANDONED] {
         counter!(name).absolute(0);
@@ -132,7 +137,10 @@ fn describe() {
         "Compute time per batched module call."
     );
     describe_counter!(MODULE_SAMPLES, "Rows processed per module.");
-    describe_histogram!(BATCH_SIZE, "Rows per stage call (perceive, imagine, act).");
+    describe_histogram!(
+        BATCH_SIZE,
+        "Rows per stage call (perceive, reason, imagine, act)."
+    );
     describe_counter!(ROUTER_FIRES, "Chunks whose <TR> or <VR> fired.");
     describe_counter!(CHUNKS, "Action chunks produced.");
     describe_gauge!(ACTIVE_SESSIONS, "Sessions held.");
@@ -140,6 +148,10 @@ fn describe() {
     describe_counter!(
         PREEMPTIONS,
         "Fast-path batches run between the flow steps of a VideoDiT pass."
+    );
+    describe_counter!(
+        VISUAL_OVERLOAD,
+        "<VR> rows that found the visual backlog full: degraded to action-only, or refused."
     );
     describe_counter!(STORE_OPS, "Session-store (Redis) calls by op and outcome.");
     describe_histogram!(
@@ -188,6 +200,7 @@ pub const ALL: &[&str] = &[
     QUEUE_DEPTH,
     READY,
     PREEMPTIONS,
+    VISUAL_OVERLOAD,
     STORE_OPS,
     STORE_SECONDS,
     SESSION_RESTORES,

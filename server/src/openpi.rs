@@ -230,7 +230,7 @@ async fn upgrade(
 }
 
 fn metadata(core: &PolicyCore, cfg: &OpenPiConfig) -> Value {
-    let c = &core.model_info().config;
+    let c = &core.model_info().spec;
     let o = &c.observation;
     Value::Map(vec![
         (Value::from("server"), Value::from("adawam-serve")),
@@ -554,7 +554,7 @@ async fn step(
                 tenant,
                 CreateSession {
                     task: prompt.clone(),
-                    mode: st.cfg.mode,
+                    mode: Some(st.cfg.mode),
                     seed: 0,
                     return_dreams: false,
                 },
@@ -570,7 +570,7 @@ async fn step(
         .as_ref()
         .map(|e| e.session_id.clone())
         .unwrap_or_default();
-    let cameras = st.core.model_info().config.observation.cameras.clone();
+    let cameras = st.core.model_info().spec.observation.cameras.clone();
     let obs = observation(map, &st.cfg.keys, &cameras)?;
     let infer_start = Instant::now();
     let chunk = st.core.act(tenant, &session_id, obs, None).await?;

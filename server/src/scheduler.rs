@@ -9,19 +9,21 @@
 //!    from the queue, waiting at most `max_wait` after the first one (only when
 //!    the previous batch had more than one row: a lone robot is not made to
 //!    wait for company that is not coming), and runs
-//!    [`AdaWam::perceive`] on them together (visual encoder, router, text
-//!    reasoner for the `<TR>` rows). The rows whose `<VR>` did not fire go
-//!    straight to [`AdaWam::act`] and are answered; they never wait for a
-//!    VideoDiT pass. The `<VR>` rows join the *visual queue*.
+//!    [`StagedModel::perceive`] on them together (visual encoder, router).
+//!    The rows whose bits are both off go straight to [`StagedModel::act`]
+//!    and are answered: they never wait for a text decode or a VideoDiT
+//!    pass. Then the `<TR>` rows run the text stage
+//!    ([`StagedModel::reason`], one batched decode); those without `<VR>`
+//!    are answered next. The `<VR>` rows join the *visual queue*.
 //! 2. **Visual reasoning.** The visual queue is run as one batch — the
-//!    VideoDiT pass, then [`AdaWam::act`] with foresight — when no new
+//!    VideoDiT pass, then [`StagedModel::act`] with foresight — when no new
 //!    request is waiting, when it holds `max_batch` rows, or when its oldest
 //!    row has waited `video_max_wait`. So `<VR>` rows from several stage-1
 //!    batches share one VideoDiT call, action-only rows get priority, and the
 //!    bound keeps visual rows from starving under load.
 //! 3. **Preemption.** The VideoDiT pass runs one flow step at a time
-//!    ([`AdaWam::imagine_begin`], [`AdaWam::imagine_advance`],
-//!    [`AdaWam::imagine_finish`]). Between two steps, requests that arrived
+//!    ([`StagedModel::imagine_begin`], [`StagedModel::imagine_advance`],
+//!    [`StagedModel::imagine_finish`]). Between two steps, requests that arrived
 //!    meanwhile go through the fast path (1.), one batch per step, so an
 //!    action-only request waits about one flow step for another robot's
 //!    dream, not the whole pass. The pass yields only while the time given
@@ -34,6 +36,11 @@
 //!    its reply, and a step that starts on a core that has just slept runs
 //!    about 40% slower on the project's VM (docs/performance.md, Tuning).
 //!
+//! The executor is generic over the model ([`Scheduler::start`] takes any
+//! [`StagedModel`]); the handle is not: episodes travel as
+//! [`BoxedEpisode`]s and are turned back into the family's type on the
+//! executor, so the API layers never name a model family.
+//!
 //! Admission is `try_send` on the bounded queue: past `queue_capacity` a
 //! request gets [`ServeError::QueueFull`] at once. A request whose deadline
 //! has passed, or whose client went away (its reply channel is closed), is
@@ -44,8 +51,9 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+use adawam_models::staged::downcast_episode;
 use adawam_models::{
-    AdaWam, EpisodeState, Foresight, Perception, PreparedObservation, ReasoningMode, StepOutput,
+    BoxedEpisode, Imagined, Perceived, PreparedObservation, ReasoningMode, StagedModel, StepOutput,
     StepRequest,
 };
 use crossbeam_channel::{Receiver, Sender, TryRecvError, TrySendError};
@@ -71,19 +79,32 @@ pub struct SchedulerConfig {
     /// of its own compute time: a dream takes at most about `1 + share`
     /// times its compute, and action-only rows wait for it only past that.
     pub video_yield_share: f64,
+    /// Most `<VR>` rows waiting for a video pass.
+    pub visual_backlog: usize,
+    /// What a `<VR>` row past the backlog gets.
+    pub visual_overload: VisualOverload,
+}
+
+/// What a `<VR>` row gets when the visual backlog is full.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum VisualOverload {
+    /// An action-only chunk now (its `visual` bit reported off).
+    Degrade,
+    /// [`ServeError::VisualBacklogFull`] (429).
+    Refuse,
 }
 
 /// A finished step.
 #[derive(Debug)]
 pub struct StepResult {
     /// The chunk and the next episode state.
-    pub output: StepOutput,
+    pub output: StepOutput<BoxedEpisode>,
     /// Time from admission to the start of the first stage.
     pub queue: Duration,
 }
 
 struct StepJob {
-    episode: EpisodeState,
+    episode: BoxedEpisode,
     observation: PreparedObservation,
     mode: ReasoningMode,
     return_dreams: bool,
@@ -94,13 +115,15 @@ struct StepJob {
 }
 
 /// A stage-1 row waiting for visual reasoning.
-struct VisualRow {
-    perception: Perception,
+struct VisualRow<M: StagedModel> {
+    perception: M::Perception,
     job: StepMeta,
 }
 
 /// What a job needs after stage 1.
 struct StepMeta {
+    /// `<VR>` fired but the row was answered without foresight (backlog full).
+    degraded: bool,
     deadline: Option<Instant>,
     admitted: Instant,
     queue: Duration,
@@ -131,11 +154,11 @@ enum Job {
     NewEpisode {
         task: String,
         seed: u64,
-        reply: oneshot::Sender<Result<EpisodeState, ServeError>>,
+        reply: oneshot::Sender<Result<BoxedEpisode, ServeError>>,
     },
     RestoreEpisode {
         snapshot: Vec<u8>,
-        reply: oneshot::Sender<Result<EpisodeState, ServeError>>,
+        reply: oneshot::Sender<Result<BoxedEpisode, ServeError>>,
     },
     /// Finish what is queued, then exit.
     Shutdown,
@@ -166,7 +189,10 @@ impl Executor {
 
 impl Scheduler {
     /// Starts the executor thread, which takes ownership of `model`.
-    pub fn start(model: AdaWam, cfg: SchedulerConfig) -> std::io::Result<(Scheduler, Executor)> {
+    pub fn start<M: StagedModel>(
+        model: M,
+        cfg: SchedulerConfig,
+    ) -> std::io::Result<(Scheduler, Executor)> {
         let (tx, rx) = crossbeam_channel::bounded(cfg.queue_capacity.max(1));
         let depth = Arc::new(AtomicUsize::new(0));
         let d = Arc::clone(&depth);
@@ -222,7 +248,7 @@ impl Scheduler {
     /// the queue refuses it. Dropping the future (client gone) drops the work.
     pub async fn step(
         &self,
-        episode: EpisodeState,
+        episode: BoxedEpisode,
         observation: PreparedObservation,
         mode: ReasoningMode,
         return_dreams: bool,
@@ -258,26 +284,26 @@ impl Scheduler {
     }
 
     /// Starts an episode (embeds the task on the executor).
-    pub async fn new_episode(&self, task: String, seed: u64) -> Result<EpisodeState, ServeError> {
+    pub async fn new_episode(&self, task: String, seed: u64) -> Result<BoxedEpisode, ServeError> {
         let (reply, rx) = oneshot::channel();
         self.submit(Job::NewEpisode { task, seed, reply })?;
         rx.await.unwrap_or(Err(ServeError::ShuttingDown))
     }
 
     /// Restores an episode from its snapshot onto the model's device.
-    pub async fn restore_episode(&self, snapshot: Vec<u8>) -> Result<EpisodeState, ServeError> {
+    pub async fn restore_episode(&self, snapshot: Vec<u8>) -> Result<BoxedEpisode, ServeError> {
         let (reply, rx) = oneshot::channel();
         self.submit(Job::RestoreEpisode { snapshot, reply })?;
         rx.await.unwrap_or(Err(ServeError::ShuttingDown))
     }
 }
 
-struct ExecutorLoop {
-    model: AdaWam,
+struct ExecutorLoop<M: StagedModel> {
+    model: M,
     rx: Receiver<Job>,
     cfg: SchedulerConfig,
     depth: Arc<AtomicUsize>,
-    visual: Vec<VisualRow>,
+    visual: Vec<VisualRow<M>>,
     visual_since: Option<Instant>,
     /// Rows of the last fast-path batch (0 before the first): more than one
     /// means sessions are arriving together, so the next batch waits
@@ -295,13 +321,8 @@ fn record_module(module: &'static str, d: Duration, rows: usize) {
     metrics::counter!(m::MODULE_SAMPLES, "module" => module).increment(rows as u64);
 }
 
-impl ExecutorLoop {
-    fn new(
-        model: AdaWam,
-        rx: Receiver<Job>,
-        cfg: SchedulerConfig,
-        depth: Arc<AtomicUsize>,
-    ) -> Self {
+impl<M: StagedModel> ExecutorLoop<M> {
+    fn new(model: M, rx: Receiver<Job>, cfg: SchedulerConfig, depth: Arc<AtomicUsize>) -> Self {
         ExecutorLoop {
             model,
             rx,
@@ -410,6 +431,7 @@ impl ExecutorLoop {
                 let r = self
                     .model
                     .new_episode(&task, seed)
+                    .map(|e| Box::new(e) as BoxedEpisode)
                     .map_err(ServeError::from);
                 let _ = reply.send(r);
             }
@@ -419,6 +441,7 @@ impl ExecutorLoop {
                 let r = self
                     .model
                     .restore_episode(&snapshot)
+                    .map(|e| Box::new(e) as BoxedEpisode)
                     .map_err(|e| ServeError::Internal(format!("restoring a stored session: {e}")));
                 let _ = reply.send(r);
             }
@@ -443,21 +466,30 @@ impl ExecutorLoop {
         let mut inputs = Vec::with_capacity(jobs.len());
         for j in jobs {
             let meta = StepMeta {
+                degraded: false,
                 deadline: j.deadline,
                 admitted: j.admitted,
                 queue: start.saturating_duration_since(j.admitted),
                 reply: j.reply,
                 span: j.span,
             };
-            if let Some(meta) = meta.still_wanted() {
-                live.push(meta);
-                inputs.push((j.episode, j.observation, j.mode, j.return_dreams));
+            let Some(meta) = meta.still_wanted() else {
+                continue;
+            };
+            match downcast_episode::<M::Episode>(&j.episode) {
+                Ok(e) => {
+                    live.push(meta);
+                    inputs.push((e.clone(), j.observation, j.mode, j.return_dreams));
+                }
+                Err(e) => {
+                    let _ = meta.reply.send(Err(e.into()));
+                }
             }
         }
         if live.is_empty() {
             return;
         }
-        let requests: Vec<StepRequest<'_>> = inputs
+        let requests: Vec<StepRequest<'_, M::Episode>> = inputs
             .iter()
             .map(|(e, o, mode, dreams)| StepRequest {
                 episode: e,
@@ -477,33 +509,102 @@ impl ExecutorLoop {
             record_module("encoder", t.encoder, perceptions.len());
             record_module("router", t.router, perceptions.len());
         }
-        let text_rows = perceptions.iter().filter(|p| p.router().text).count();
-        if text_rows > 0 {
-            if let Some(p) = perceptions.iter().find(|p| p.router().text) {
-                record_module("text_reasoner", p.timings().text_reasoner, text_rows);
+        // The bits count where they are decided, whether or not the row is
+        // computed to the end.
+        for (bit, n) in [
+            (
+                "text",
+                perceptions.iter().filter(|p| p.wants_text()).count(),
+            ),
+            (
+                "visual",
+                perceptions.iter().filter(|p| p.wants_foresight()).count(),
+            ),
+        ] {
+            if n > 0 {
+                metrics::counter!(m::ROUTER_FIRES, "bit" => bit).increment(n as u64);
             }
-            metrics::counter!(m::ROUTER_FIRES, "bit" => "text").increment(text_rows as u64);
+        }
+        // Rows that need neither module are answered first; the text stage
+        // then runs on the <TR> rows alone.
+        let mut plain = Vec::new();
+        let mut text = Vec::new();
+        for (p, meta) in perceptions.into_iter().zip(live) {
+            if p.wants_text() {
+                text.push((p, meta));
+            } else {
+                self.route(p, meta, &mut plain);
+            }
+        }
+        self.act_and_reply(plain);
+        if text.is_empty() {
+            return;
+        }
+        let (mut rows, metas): (Vec<M::Perception>, Vec<StepMeta>) = text.into_iter().unzip();
+        record_stage("reason", rows.len());
+        let reasoned = {
+            let mut refs: Vec<&mut M::Perception> = rows.iter_mut().collect();
+            self.model.reason(&mut refs)
+        };
+        if let Err(e) = reasoned {
+            return fail_all(metas, e.into());
+        }
+        if let Some(p) = rows.first() {
+            record_module("text_reasoner", p.timings().text_reasoner, rows.len());
         }
         let mut plain = Vec::new();
-        let mut plain_meta = Vec::new();
-        for (p, meta) in perceptions.into_iter().zip(live) {
-            if p.wants_foresight() {
-                self.visual_since.get_or_insert_with(Instant::now);
-                self.visual.push(VisualRow {
-                    perception: p,
-                    job: meta,
-                });
-            } else {
-                plain.push((p, None));
-                plain_meta.push(meta);
-            }
+        for (p, meta) in rows.into_iter().zip(metas) {
+            self.route(p, meta, &mut plain);
         }
-        self.act_and_reply(plain, plain_meta);
+        self.act_and_reply(plain);
+    }
+
+    /// Sends a row whose text stage is done to the visual queue (`<VR>`)
+    /// or to `plain`. Past the visual backlog a `<VR>` row is degraded to
+    /// `plain` (its chunk reports `visual` off) or refused.
+    #[allow(clippy::type_complexity)]
+    fn route(
+        &mut self,
+        p: M::Perception,
+        mut meta: StepMeta,
+        plain: &mut Vec<((M::Perception, Option<M::Foresight>), StepMeta)>,
+    ) {
+        if p.wants_foresight() && self.visual.len() >= self.cfg.visual_backlog {
+            let decision = match self.cfg.visual_overload {
+                VisualOverload::Degrade => "degrade",
+                VisualOverload::Refuse => "refuse",
+            };
+            metrics::counter!(m::VISUAL_OVERLOAD, "decision" => decision).increment(1);
+            let _enter = meta.span.enter();
+            tracing::debug!(backlog = self.visual.len(), decision, "<VR> backlog full");
+            drop(_enter);
+            match self.cfg.visual_overload {
+                VisualOverload::Degrade => {
+                    meta.degraded = true;
+                    plain.push(((p, None), meta));
+                }
+                VisualOverload::Refuse => {
+                    let _ = meta
+                        .reply
+                        .send(Err(ServeError::VisualBacklogFull(self.visual.len())));
+                }
+            }
+            return;
+        }
+        if p.wants_foresight() {
+            self.visual_since.get_or_insert_with(Instant::now);
+            self.visual.push(VisualRow {
+                perception: p,
+                job: meta,
+            });
+        } else {
+            plain.push(((p, None), meta));
+        }
     }
 
     fn visual_path(&mut self) {
         let take = self.visual.len().min(self.cfg.max_batch);
-        let rows: Vec<VisualRow> = self.visual.drain(..take).collect();
+        let rows: Vec<VisualRow<M>> = self.visual.drain(..take).collect();
         self.visual_since = if self.visual.is_empty() {
             None
         } else {
@@ -521,19 +622,16 @@ impl ExecutorLoop {
             return;
         }
         record_stage("imagine", perceptions.len());
-        metrics::counter!(m::ROUTER_FIRES, "bit" => "visual").increment(perceptions.len() as u64);
-        let foresight: Vec<Foresight> = match self.imagine_preemptibly(&perceptions) {
+        let foresight = match self.imagine_preemptibly(&perceptions) {
             Ok(f) => f,
             Err(e) => return fail_all(metas, e.into()),
         };
-        if let Some(f) = foresight.first() {
-            record_module("video_dit", f.time(), foresight.len());
-        }
         let rows = perceptions
             .into_iter()
             .zip(foresight.into_iter().map(Some))
+            .zip(metas)
             .collect();
-        self.act_and_reply(rows, metas);
+        self.act_and_reply(rows);
     }
 
     /// The VideoDiT pass over `rows`, one flow step at a time. Between two
@@ -547,9 +645,10 @@ impl ExecutorLoop {
     /// time and never starves. The foresight equals one uninterrupted pass.
     fn imagine_preemptibly(
         &mut self,
-        rows: &[Perception],
-    ) -> Result<Vec<Foresight>, adawam_models::ModelError> {
-        let refs: Vec<&Perception> = rows.iter().collect();
+        rows: &[M::Perception],
+    ) -> Result<Vec<M::Foresight>, adawam_models::ModelError> {
+        let refs: Vec<&M::Perception> = rows.iter().collect();
+        let started = Instant::now();
         let mut pass = self.model.imagine_begin(&refs)?;
         let (mut dreaming, mut yielded) = (Duration::ZERO, Duration::ZERO);
         while !pass.done() {
@@ -572,13 +671,22 @@ impl ExecutorLoop {
                 metrics::counter!(m::PREEMPTIONS).increment(1);
             }
         }
-        self.model.imagine_finish(pass, &refs)
+        let foresight = self.model.imagine_finish(pass, &refs)?;
+        // The pass's own compute: its wall time less what it yielded.
+        record_module(
+            "video_dit",
+            started.elapsed().saturating_sub(yielded),
+            rows.len(),
+        );
+        Ok(foresight)
     }
 
-    fn act_and_reply(&self, rows: Vec<(Perception, Option<Foresight>)>, metas: Vec<StepMeta>) {
+    #[allow(clippy::type_complexity)]
+    fn act_and_reply(&self, rows: Vec<((M::Perception, Option<M::Foresight>), StepMeta)>) {
         if rows.is_empty() {
             return;
         }
+        let (rows, metas): (Vec<_>, Vec<_>) = rows.into_iter().unzip();
         record_stage("act", rows.len());
         let n = rows.len();
         let outputs = match self.model.act(rows) {
@@ -598,6 +706,15 @@ impl ExecutorLoop {
                 "chunk ready"
             );
             metrics::histogram!(m::QUEUE_SECONDS).record(meta.queue.as_secs_f64());
+            let mut chunk = output.chunk;
+            if meta.degraded {
+                // The applied bits: no foresight was computed.
+                chunk.router.visual = false;
+            }
+            let output = StepOutput {
+                chunk,
+                episode: Box::new(output.episode) as BoxedEpisode,
+            };
             let _ = meta.reply.send(Ok(StepResult {
                 output,
                 queue: meta.queue,
@@ -610,5 +727,500 @@ fn fail_all(metas: Vec<StepMeta>, e: ServeError) {
     tracing::error!(error = %e, rows = metas.len(), "stage failed");
     for meta in metas {
         let _ = meta.reply.send(Err(e.clone()));
+    }
+}
+
+/// The scheduling policy on a fake model: every stage logs its call and
+/// computes nothing, gates block the executor at chosen points, so the
+/// tests fix which jobs share a batch and check the order of the stages
+/// (no sleeps, no timing).
+#[cfg(test)]
+mod tests {
+    use std::sync::mpsc;
+    use std::sync::Mutex;
+
+    use adawam_models::config::{ActionSpec, ObservationSpec};
+    use adawam_models::pipeline::{ActionChunk, ModuleTimings, RouterDecision};
+    use adawam_models::{
+        Capabilities, Episode, ModelError, ModelSpec, Observation, ObservationPreparer,
+    };
+
+    use super::*;
+
+    #[derive(Debug, Clone)]
+    struct FakeEpisode {
+        task: String,
+        step: u64,
+    }
+
+    impl Episode for FakeEpisode {
+        fn task(&self) -> &str {
+            &self.task
+        }
+        fn subtask(&self) -> &str {
+            &self.task
+        }
+        fn step(&self) -> u64 {
+            self.step
+        }
+        fn seed(&self) -> u64 {
+            0
+        }
+        fn history_frames(&self) -> usize {
+            0
+        }
+        fn to_snapshot(&self) -> Result<Vec<u8>, ModelError> {
+            Ok(self.task.clone().into_bytes())
+        }
+        fn restart(&self) -> BoxedEpisode {
+            Box::new(FakeEpisode {
+                step: 0,
+                ..self.clone()
+            })
+        }
+        fn clone_boxed(&self) -> BoxedEpisode {
+            Box::new(self.clone())
+        }
+        fn as_any(&self) -> &dyn std::any::Any {
+            self
+        }
+    }
+
+    struct FakePerception {
+        episode: FakeEpisode,
+        router: RouterDecision,
+        subtask: String,
+    }
+
+    impl Perceived for FakePerception {
+        fn router(&self) -> RouterDecision {
+            self.router
+        }
+        fn timings(&self) -> ModuleTimings {
+            ModuleTimings::default()
+        }
+    }
+
+    struct FakePass {
+        rows: usize,
+        left: usize,
+    }
+
+    impl Imagined for FakePass {
+        fn steps_left(&self) -> usize {
+            self.left
+        }
+    }
+
+    #[derive(Debug)]
+    struct NoPreparer;
+
+    impl ObservationPreparer for NoPreparer {
+        fn prepare(&self, _: &Observation) -> Result<PreparedObservation, ModelError> {
+            Err(ModelError::InvalidRequest("unused".into()))
+        }
+    }
+
+    /// Logs every stage call; `new_episode` waits for `episode_gate` once,
+    /// the first flow step of a pass waits for `dream_gate` once.
+    struct FakeModel {
+        log: Arc<Mutex<Vec<String>>>,
+        episode_gate: Mutex<Option<mpsc::Receiver<()>>>,
+        dream_gate: Mutex<Option<mpsc::Receiver<()>>>,
+        flow_steps: usize,
+    }
+
+    impl FakeModel {
+        fn note(&self, s: String) {
+            self.log.lock().unwrap().push(s);
+        }
+    }
+
+    fn wait(gate: &Mutex<Option<mpsc::Receiver<()>>>) {
+        let rx = gate.lock().unwrap().take();
+        if let Some(rx) = rx {
+            let _ = rx.recv_timeout(Duration::from_secs(30));
+        }
+    }
+
+    impl StagedModel for FakeModel {
+        type Episode = FakeEpisode;
+        type Perception = FakePerception;
+        type Imagining = FakePass;
+        type Foresight = ();
+
+        fn spec(&self) -> ModelSpec {
+            ModelSpec {
+                family: "fake".into(),
+                name: "fake".into(),
+                observation: ObservationSpec {
+                    cameras: vec![],
+                    image_height: 1,
+                    image_width: 1,
+                    state_dim: 0,
+                },
+                action: ActionSpec {
+                    action_dim: 1,
+                    chunk_len: 1,
+                },
+                capabilities: Capabilities {
+                    router: true,
+                    text_reasoner: true,
+                    visual_reasoner: true,
+                    dream_frames: false,
+                },
+                config: serde_json::Value::Null,
+                origin: String::new(),
+                parameters: 0,
+                device: String::new(),
+                dtype: String::new(),
+            }
+        }
+        fn preparer(&self) -> Arc<dyn ObservationPreparer> {
+            Arc::new(NoPreparer)
+        }
+        fn new_episode(&self, task: &str, _seed: u64) -> Result<FakeEpisode, ModelError> {
+            self.note("new_episode".into());
+            wait(&self.episode_gate);
+            Ok(FakeEpisode {
+                task: task.into(),
+                step: 0,
+            })
+        }
+        fn restore_episode(&self, _: &[u8]) -> Result<FakeEpisode, ModelError> {
+            Err(ModelError::InvalidRequest("unused".into()))
+        }
+        fn perceive(
+            &self,
+            batch: &[StepRequest<'_, FakeEpisode>],
+        ) -> Result<Vec<FakePerception>, ModelError> {
+            self.note(format!("perceive:{}", batch.len()));
+            Ok(batch
+                .iter()
+                .map(|r| {
+                    let (text, visual) = r.mode.decide(false, false);
+                    FakePerception {
+                        episode: r.episode.clone(),
+                        router: RouterDecision {
+                            text_prob: 0.0,
+                            visual_prob: 0.0,
+                            text,
+                            visual,
+                        },
+                        subtask: r.episode.task.clone(),
+                    }
+                })
+                .collect())
+        }
+        fn reason(&self, rows: &mut [&mut FakePerception]) -> Result<(), ModelError> {
+            self.note(format!("reason:{}", rows.len()));
+            for p in rows.iter_mut() {
+                p.subtask = format!("{} (reasoned)", p.episode.task);
+            }
+            Ok(())
+        }
+        fn imagine_begin(&self, rows: &[&FakePerception]) -> Result<FakePass, ModelError> {
+            self.note(format!("imagine:{}", rows.len()));
+            Ok(FakePass {
+                rows: rows.len(),
+                left: self.flow_steps,
+            })
+        }
+        fn imagine_advance(&self, pass: &mut FakePass, steps: usize) -> Result<(), ModelError> {
+            wait(&self.dream_gate);
+            self.note("advance".into());
+            pass.left = pass.left.saturating_sub(steps);
+            Ok(())
+        }
+        fn imagine_finish(
+            &self,
+            pass: FakePass,
+            rows: &[&FakePerception],
+        ) -> Result<Vec<()>, ModelError> {
+            assert_eq!(pass.rows, rows.len());
+            Ok(vec![(); rows.len()])
+        }
+        fn act(
+            &self,
+            rows: Vec<(FakePerception, Option<()>)>,
+        ) -> Result<Vec<StepOutput<FakeEpisode>>, ModelError> {
+            self.note(format!("act:{}", rows.len()));
+            Ok(rows
+                .into_iter()
+                .map(|(p, f)| {
+                    // Foresight only where <VR> fired (a degraded row has none).
+                    assert!(f.is_none() || p.router.visual);
+                    let router = p.router;
+                    StepOutput {
+                        chunk: ActionChunk {
+                            step: p.episode.step,
+                            horizon: 1,
+                            action_dim: 1,
+                            actions: vec![p.episode.step as f32],
+                            router,
+                            subtask: p.subtask,
+                            dreams: Vec::new(),
+                            timings: ModuleTimings::default(),
+                        },
+                        episode: FakeEpisode {
+                            step: p.episode.step + 1,
+                            ..p.episode
+                        },
+                    }
+                })
+                .collect())
+        }
+    }
+
+    struct Harness {
+        scheduler: Arc<Scheduler>,
+        log: Arc<Mutex<Vec<String>>>,
+        episode_gate: mpsc::Sender<()>,
+        dream_gate: mpsc::Sender<()>,
+        _executor: Executor,
+    }
+
+    fn harness(cfg: SchedulerConfig, flow_steps: usize) -> Harness {
+        let log = Arc::new(Mutex::new(Vec::new()));
+        let (episode_gate, erx) = mpsc::channel();
+        let (dream_gate, drx) = mpsc::channel();
+        let model = FakeModel {
+            log: Arc::clone(&log),
+            episode_gate: Mutex::new(Some(erx)),
+            dream_gate: Mutex::new(Some(drx)),
+            flow_steps,
+        };
+        let (scheduler, executor) = Scheduler::start(model, cfg).unwrap();
+        Harness {
+            scheduler: Arc::new(scheduler),
+            log,
+            episode_gate,
+            dream_gate,
+            _executor: executor,
+        }
+    }
+
+    fn config() -> SchedulerConfig {
+        SchedulerConfig {
+            max_batch: 8,
+            max_wait: Duration::ZERO,
+            idle_spin: Duration::ZERO,
+            queue_capacity: 16,
+            video_max_wait: Duration::from_secs(60),
+            video_yield_share: 4.0,
+            visual_backlog: 8,
+            visual_overload: VisualOverload::Degrade,
+        }
+    }
+
+    const PLAIN: ReasoningMode = ReasoningMode::Forced {
+        text: false,
+        visual: false,
+    };
+    const TEXT: ReasoningMode = ReasoningMode::Forced {
+        text: true,
+        visual: false,
+    };
+    const VISUAL: ReasoningMode = ReasoningMode::Forced {
+        text: false,
+        visual: true,
+    };
+    const BOTH: ReasoningMode = ReasoningMode::Forced {
+        text: true,
+        visual: true,
+    };
+
+    impl Harness {
+        async fn until_depth(&self, n: usize) {
+            for _ in 0..5000 {
+                if self.scheduler.depth() == n {
+                    return;
+                }
+                tokio::time::sleep(Duration::from_millis(1)).await;
+            }
+            panic!("the queue never held {n} jobs");
+        }
+
+        /// Blocks the executor on a session creation, queues `modes` as one
+        /// step each behind it, then lets it go: the steps form one batch.
+        async fn one_batch(
+            &self,
+            modes: &[ReasoningMode],
+        ) -> Vec<tokio::task::JoinHandle<Result<StepResult, ServeError>>> {
+            let s = Arc::clone(&self.scheduler);
+            let creating = tokio::spawn(async move { s.new_episode("gate".into(), 0).await });
+            self.until_logged("new_episode").await;
+            let steps = self.submit(modes);
+            self.until_depth(modes.len()).await;
+            self.episode_gate.send(()).unwrap();
+            creating.await.unwrap().unwrap();
+            steps
+        }
+
+        fn submit(
+            &self,
+            modes: &[ReasoningMode],
+        ) -> Vec<tokio::task::JoinHandle<Result<StepResult, ServeError>>> {
+            modes
+                .iter()
+                .enumerate()
+                .map(|(i, &mode)| {
+                    let s = Arc::clone(&self.scheduler);
+                    let tiny = adawam_models::presets::tiny();
+                    let o = adawam_models::observation::prepare(
+                        &tiny,
+                        &Observation::synthetic(&tiny.observation, i),
+                    )
+                    .unwrap();
+                    tokio::spawn(async move {
+                        let e: BoxedEpisode = Box::new(FakeEpisode {
+                            task: format!("row {i}"),
+                            step: 0,
+                        });
+                        s.step(e, o, mode, false, None).await
+                    })
+                })
+                .collect()
+        }
+
+        /// The stage calls so far (session creations left out).
+        fn log(&self) -> Vec<String> {
+            let log = self.log.lock().unwrap();
+            log.iter()
+                .filter(|l| *l != "new_episode")
+                .cloned()
+                .collect()
+        }
+
+        async fn until_logged(&self, entry: &str) {
+            for _ in 0..5000 {
+                if self.log.lock().unwrap().iter().any(|l| l == entry) {
+                    return;
+                }
+                tokio::time::sleep(Duration::from_millis(1)).await;
+            }
+            panic!("`{entry}` never happened");
+        }
+    }
+
+    async fn chunks(
+        steps: Vec<tokio::task::JoinHandle<Result<StepResult, ServeError>>>,
+    ) -> Vec<Result<ActionChunk, ServeError>> {
+        let mut out = Vec::new();
+        for s in steps {
+            out.push(s.await.unwrap().map(|r| r.output.chunk));
+        }
+        out
+    }
+
+    #[tokio::test]
+    async fn action_only_rows_are_answered_before_the_text_stage_and_the_dream() {
+        let h = harness(config(), 3);
+        h.dream_gate.send(()).unwrap();
+        let steps = h.one_batch(&[PLAIN, TEXT, VISUAL, BOTH]).await;
+        let got = chunks(steps).await;
+        assert_eq!(
+            h.log(),
+            [
+                "perceive:4",
+                "act:1",     // the plain row, before any other stage
+                "reason:2",  // the two <TR> rows in one decode
+                "act:1",     // the <TR>-only row
+                "imagine:2", // the two <VR> rows in one pass
+                "advance",
+                "advance",
+                "advance",
+                "act:2",
+            ]
+        );
+        let sub: Vec<String> = got.iter().map(|c| c.clone().unwrap().subtask).collect();
+        assert_eq!(
+            sub,
+            ["row 0", "row 1 (reasoned)", "row 2", "row 3 (reasoned)"]
+        );
+        let visual: Vec<bool> = got
+            .iter()
+            .map(|c| c.clone().unwrap().router.visual)
+            .collect();
+        assert_eq!(visual, [false, false, true, true]);
+    }
+
+    #[tokio::test]
+    async fn a_dream_yields_to_action_only_rows_between_its_flow_steps() {
+        let h = harness(config(), 4);
+        let dreaming = h.submit(&[VISUAL]);
+        // The pass is stopped in its first flow step; a plain row arrives.
+        h.until_logged("imagine:1").await;
+        let plain = h.submit(&[PLAIN]);
+        h.until_depth(1).await;
+        h.dream_gate.send(()).unwrap();
+        let plain = chunks(plain).await;
+        let dreaming = chunks(dreaming).await;
+        assert!(plain[0].is_ok() && dreaming[0].is_ok());
+        assert_eq!(
+            h.log(),
+            [
+                "perceive:1",
+                "imagine:1",
+                "advance",
+                "perceive:1", // the plain row, between two flow steps
+                "act:1",
+                "advance",
+                "advance",
+                "advance",
+                "act:1",
+            ]
+        );
+    }
+
+    #[tokio::test]
+    async fn a_full_visual_backlog_degrades_the_rows_past_it() {
+        let h = harness(
+            SchedulerConfig {
+                visual_backlog: 1,
+                ..config()
+            },
+            1,
+        );
+        h.dream_gate.send(()).unwrap();
+        let got = chunks(h.one_batch(&[VISUAL, VISUAL, VISUAL]).await).await;
+        assert_eq!(
+            h.log(),
+            ["perceive:3", "act:2", "imagine:1", "advance", "act:1"]
+        );
+        let visual: Vec<bool> = got
+            .iter()
+            .map(|c| c.clone().unwrap().router.visual)
+            .collect();
+        assert_eq!(
+            visual,
+            [true, false, false],
+            "degraded rows report the applied bit"
+        );
+    }
+
+    #[tokio::test]
+    async fn a_full_visual_backlog_refuses_the_rows_past_it_when_asked() {
+        let h = harness(
+            SchedulerConfig {
+                visual_backlog: 1,
+                visual_overload: VisualOverload::Refuse,
+                ..config()
+            },
+            1,
+        );
+        h.dream_gate.send(()).unwrap();
+        let got = chunks(h.one_batch(&[VISUAL, VISUAL, PLAIN]).await).await;
+        assert!(got[0].as_ref().is_ok_and(|c| c.router.visual));
+        assert_eq!(got[1], Err(ServeError::VisualBacklogFull(1)));
+        assert_eq!(
+            got[1].as_ref().unwrap_err().http_status(),
+            axum::http::StatusCode::TOO_MANY_REQUESTS
+        );
+        assert!(got[2].is_ok());
+        assert_eq!(
+            h.log(),
+            ["perceive:3", "act:1", "imagine:1", "advance", "act:1"]
+        );
     }
 }

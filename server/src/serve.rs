@@ -10,7 +10,7 @@ use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use adawam_models::ReasoningMode;
+use adawam_models::{ObservationPreparer, ReasoningMode, StagedModel};
 use adawam_proto::v1::policy_service_server::PolicyServiceServer;
 use anyhow::{Context, Result};
 use axum_server::accept::NoDelayAcceptor;
@@ -46,7 +46,7 @@ pub fn init_logging(format: LogFormat) {
 
 /// One synthetic observation of the model's spec, for warm-up.
 fn warmup_observation(info: &ModelInfo) -> WireObservation {
-    let o = &info.config.observation;
+    let o = &info.spec.observation;
     WireObservation {
         images: o
             .cameras
@@ -66,23 +66,26 @@ fn warmup_observation(info: &ModelInfo) -> WireObservation {
     }
 }
 
-/// Runs each path of the step once (action-only and with both reasoning
-/// modules), so the first client request does not pay libtorch's lazy set-up.
+/// Runs each path of the step once (action-only and with every reasoning
+/// module the model has), so the first client request does not pay
+/// libtorch's lazy set-up.
 async fn warm_up(core: &PolicyCore) -> Result<()> {
-    for mode in [
-        ReasoningMode::ActionOnly,
-        ReasoningMode::Forced {
-            text: true,
-            visual: true,
-        },
-    ] {
+    let caps = core.model_info().spec.capabilities;
+    let mut modes = vec![ReasoningMode::ActionOnly];
+    if caps.text_reasoner || caps.visual_reasoner {
+        modes.push(ReasoningMode::Forced {
+            text: caps.text_reasoner,
+            visual: caps.visual_reasoner,
+        });
+    }
+    for mode in modes {
         let warm = crate::auth::Tenant::warm_up();
         let s = core
             .create_session(
                 &warm,
                 CreateSession {
                     task: "warm up".into(),
-                    mode,
+                    mode: Some(mode),
                     seed: 0,
                     return_dreams: false,
                 },
@@ -151,6 +154,31 @@ async fn serve_axum(
     }
 }
 
+/// A model handed to its executor, and what the API layers need of it.
+struct Started {
+    scheduler: Scheduler,
+    executor: crate::scheduler::Executor,
+    info: ModelInfo,
+    preparer: Arc<dyn ObservationPreparer>,
+}
+
+/// Starts the executor on any family's model.
+fn start_model<M: StagedModel>(model: M, cfg: SchedulerConfig) -> Result<Started> {
+    let info = ModelInfo {
+        spec: model.spec(),
+        version: env!("CARGO_PKG_VERSION").to_string(),
+    };
+    let preparer = model.preparer();
+    let (scheduler, executor) =
+        Scheduler::start(model, cfg).context("starting the executor thread")?;
+    Ok(Started {
+        scheduler,
+        executor,
+        info,
+        preparer,
+    })
+}
+
 /// Serves until SIGTERM/SIGINT.
 pub async fn serve(args: ServeArgs) -> Result<()> {
     let keys = args.api_keys(std::env::var("ADAWAM_API_KEYS").ok().as_deref())?;
@@ -160,28 +188,38 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
     } else if args.host != "127.0.0.1" && args.host != "localhost" && args.host != "::1" {
         tracing::warn!(host = %args.host, "serving beyond localhost without API keys: anyone who can reach this port can drive the robot (see docs/security.md)");
     }
-    let model = tokio::task::block_in_place(|| args.model.load())?;
-    let info = ModelInfo {
-        config: model.config().clone(),
-        version: env!("CARGO_PKG_VERSION").to_string(),
-        origin: model.origin().to_string(),
-        parameters: model.parameter_count() as u64,
-        device: format!("{:?}", model.device()),
-        dtype: format!("{:?}", model.kind()),
+    let scheduling = SchedulerConfig {
+        max_batch: args.max_batch.max(1),
+        max_wait: Duration::from_micros(args.max_wait_us),
+        idle_spin: Duration::from_micros(args.idle_spin_us),
+        queue_capacity: args.queue_capacity.max(1),
+        video_max_wait: Duration::from_micros(args.video_max_wait_us),
+        video_yield_share: args.video_yield_share.max(0.0),
+        visual_backlog: args.visual_backlog.max(1),
+        visual_overload: args.visual_overload,
     };
+    let started = tokio::task::block_in_place(|| {
+        if args.model.is_fastwam() {
+            start_model(args.model.load_fastwam()?, scheduling)
+        } else {
+            start_model(args.model.load()?, scheduling)
+        }
+    })?;
+    let Started {
+        scheduler,
+        executor,
+        info,
+        preparer,
+    } = started;
+    let openpi_mode = args
+        .openpi_mode
+        .unwrap_or_else(|| info.spec.capabilities.default_mode());
+    info.spec
+        .capabilities
+        .check_mode(openpi_mode)
+        .map_err(|e| anyhow::anyhow!("--openpi-mode: {e}"))?;
+    tracing::info!(family = %info.spec.family, model = %info.spec.name, origin = %info.spec.origin, "model loaded");
     let prometheus = crate::metrics::install().context("installing the Prometheus recorder")?;
-    let (scheduler, executor) = Scheduler::start(
-        model,
-        SchedulerConfig {
-            max_batch: args.max_batch.max(1),
-            max_wait: Duration::from_micros(args.max_wait_us),
-            idle_spin: Duration::from_micros(args.idle_spin_us),
-            queue_capacity: args.queue_capacity.max(1),
-            video_max_wait: Duration::from_micros(args.video_max_wait_us),
-            video_yield_share: args.video_yield_share.max(0.0),
-        },
-    )
-    .context("starting the executor thread")?;
     let store = match &args.redis_url {
         Some(url) => {
             let store = RedisStore::connect(StoreConfig {
@@ -203,6 +241,7 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
         store,
         scheduler,
         info,
+        preparer,
         CoreConfig {
             resize_images: !args.no_resize,
             max_image_dim: args.max_image_dim.max(1),
@@ -226,7 +265,7 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
                 args.host, args.openpi_port
             )
         })?;
-    let cameras = core.model_info().config.observation.cameras.clone();
+    let cameras = core.model_info().spec.observation.cameras.clone();
     let openpi_keys = match &args.openpi_key_map {
         Some(spec) => crate::openpi::KeyMap::parse(spec, &cameras),
         None => crate::openpi::KeyMap::preset(&args.openpi_preset, cameras.len()),
@@ -302,7 +341,7 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
             crate::openpi::OpenPiConfig {
                 keys: openpi_keys,
                 max_message_bytes: args.max_body_bytes,
-                mode: args.openpi_mode,
+                mode: openpi_mode,
                 default_prompt: args.openpi_default_prompt.clone(),
             },
         ),

@@ -22,7 +22,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use adawam_models::{EpisodeState, ReasoningMode};
+use adawam_models::{BoxedEpisode, ReasoningMode};
 use dashmap::DashMap;
 
 use crate::auth::Tenant;
@@ -47,7 +47,7 @@ pub struct Session {
     /// Mode and options.
     pub options: SessionOptions,
     /// The current episode.
-    pub episode: EpisodeState,
+    pub episode: BoxedEpisode,
     /// Last time a request used it.
     pub last_active: Instant,
     /// Write counter: 1 at creation, +1 on every committed step or reset.
@@ -57,7 +57,7 @@ pub struct Session {
 
 impl Session {
     /// A new session at step 0, version 1.
-    pub fn new(id: String, options: SessionOptions, episode: EpisodeState) -> Self {
+    pub fn new(id: String, options: SessionOptions, episode: BoxedEpisode) -> Self {
         Self::restored(id, options, episode, 1)
     }
 
@@ -65,7 +65,7 @@ impl Session {
     pub fn restored(
         id: String,
         options: SessionOptions,
-        episode: EpisodeState,
+        episode: BoxedEpisode,
         version: u64,
     ) -> Self {
         Session {
@@ -327,7 +327,7 @@ pub struct StepStart {
     /// The right to commit.
     pub permit: StepPermit,
     /// The episode the step starts from.
-    pub episode: EpisodeState,
+    pub episode: BoxedEpisode,
     /// The session's options.
     pub options: SessionOptions,
     /// The version the step starts from.
@@ -344,7 +344,7 @@ pub struct StepPermit {
 impl StepPermit {
     /// Stores the episode state the step produced, with its options and
     /// version.
-    pub fn commit(self, next: EpisodeState, options: SessionOptions, version: u64) {
+    pub fn commit(self, next: BoxedEpisode, options: SessionOptions, version: u64) {
         let mut s = lock(&self.entry);
         s.episode = next;
         s.options = options;
@@ -366,9 +366,13 @@ mod tests {
     use super::*;
     use adawam_models::{AdaWam, RuntimeOptions};
 
-    fn episode() -> EpisodeState {
+    fn concrete() -> adawam_models::EpisodeState {
         let m = AdaWam::load_embedded(&RuntimeOptions::default()).unwrap();
         m.new_episode("put the red cube in the basket", 1).unwrap()
+    }
+
+    fn episode() -> BoxedEpisode {
+        Box::new(concrete())
     }
 
     fn anon() -> Tenant {
@@ -399,12 +403,18 @@ mod tests {
         let ep = first.episode.clone();
         drop(first);
         let again = store.begin_step("a", &anon()).unwrap();
-        let mut next = ep.clone();
+        let mut next = concrete();
         next.step = 5;
-        again.permit.commit(next, opts(), again.version + 1);
+        again
+            .permit
+            .commit(Box::new(next), opts(), again.version + 1);
         assert_eq!(
             store
-                .with("a", &anon(), |s| (s.episode.step, s.version, s.in_flight()))
+                .with("a", &anon(), |s| (
+                    s.episode.step(),
+                    s.version,
+                    s.in_flight()
+                ))
                 .unwrap(),
             (5, 2, false)
         );

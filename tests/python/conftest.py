@@ -64,3 +64,30 @@ def server():
 
 def metric(text: str, prefix: str) -> float:
     return sum(float(l.rsplit(" ", 1)[1]) for l in text.splitlines() if l.startswith(prefix))
+
+
+def run_robots(robot, n: int, timeout: float):
+    """Runs `robot(i)` for i < n on threads at once; raises the first error."""
+    import threading
+    errors = []
+
+    def guarded(i):
+        try:
+            robot(i)
+        except Exception as e:  # noqa: BLE001 - reported below
+            errors.append(e)
+
+    threads = [threading.Thread(target=guarded, args=(i,)) for i in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=timeout)
+    assert not errors, errors
+
+
+def perceive_batches(before: str, after: str) -> tuple:
+    """Rows and batches of the perceive stage between two scrapes."""
+    key = 'adawam_batch_size_sum{stage="perceive"}'
+    rows = metric(after, key) - metric(before, key)
+    count = key.replace("_sum", "_count")
+    return rows, metric(after, count) - metric(before, count)

@@ -1,6 +1,5 @@
 """The unchanged PyPI openpi-client (0.1.2) against AdaWAM Serve's openpi endpoint."""
 
-import threading
 import urllib.request
 
 import msgpack
@@ -9,7 +8,7 @@ import pytest
 import websockets.sync.client
 from openpi_client import action_chunk_broker, msgpack_numpy, websocket_client_policy
 
-from conftest import metric
+from conftest import metric, perceive_batches, run_robots
 
 PROMPT = "put the red cube in the basket"
 
@@ -54,28 +53,17 @@ def test_episode_loop_with_client_policy_and_broker(server):
 
 def test_several_clients_at_once_are_batched(server):
     before = server.metrics()
-    errors = []
 
     def robot(i: int):
-        try:
-            policy = websocket_client_policy.WebsocketClientPolicy(host=server.host, port=server.openpi_port)
-            rng = np.random.default_rng(i)
-            for _ in range(6):
-                out = policy.infer(libero_obs(rng))
-                assert out["actions"].shape == (16, 7)
-        except Exception as e:  # noqa: BLE001 - reported below
-            errors.append(e)
+        policy = websocket_client_policy.WebsocketClientPolicy(host=server.host, port=server.openpi_port)
+        rng = np.random.default_rng(i)
+        for _ in range(6):
+            out = policy.infer(libero_obs(rng))
+            assert out["actions"].shape == (16, 7)
 
-    threads = [threading.Thread(target=robot, args=(i,)) for i in range(8)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(timeout=120)
-    assert not errors, errors
+    run_robots(robot, 8, timeout=120)
     after = server.metrics()
-    key = 'adawam_batch_size_sum{stage="perceive"}'
-    rows = metric(after, key) - metric(before, key)
-    batches = metric(after, key.replace("_sum", "_count")) - metric(before, key.replace("_sum", "_count"))
+    rows, batches = perceive_batches(before, after)
     assert rows == 48
     assert rows / batches > 1.2, f"{rows} rows in {batches} batches"
     assert metric(after, 'adawam_requests_total{api="openpi",method="infer",outcome="OK"}') >= 48

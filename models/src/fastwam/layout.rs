@@ -88,6 +88,39 @@ impl Layout {
         }
     }
 
+    /// The layout's name in `config.json` (`libero`, `robotwin`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Layout::Libero => "libero",
+            Layout::Robotwin => "robotwin",
+        }
+    }
+
+    /// Cuts a canvas (e.g. a decoded dream frame) back into its views, each
+    /// at its slot's size and turned back the way its camera sees.
+    pub fn split_canvas(self, canvas: &ImageU8) -> Vec<(String, ImageU8)> {
+        self.views()
+            .iter()
+            .map(|v| {
+                let (top, left) = (v.at.0 as usize, v.at.1 as usize);
+                let (h, w) = (v.size.0 as usize, v.size.1 as usize);
+                let image = ImageU8::from_fn(h, w, |r, c| {
+                    let (r, c) = if v.rotate_180 {
+                        (h - 1 - r, w - 1 - c)
+                    } else {
+                        (r, c)
+                    };
+                    let at = ((top + r) * canvas.width + left + c) * canvas.channels;
+                    match canvas.data.get(at..at + 3) {
+                        Some(px) => [px[0], px[1], px[2]],
+                        None => [0, 0, 0],
+                    }
+                });
+                (v.camera.to_string(), image)
+            })
+            .collect()
+    }
+
     /// Canvas (height, width).
     pub fn canvas(self) -> (u32, u32) {
         match self {

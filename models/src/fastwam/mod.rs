@@ -23,11 +23,9 @@
 //! | config, loader, proprio encoder, one chunk | [`model`] | `proprio_encoder.*` |
 //! | LIBERO / RoboTwin views, canvas, normalization, gripper | [`layout`] | `dataset_stats.json` |
 //! | observation → actions: prompt cache, VAE, chunk, de-normalization | [`policy`] | |
+//! | the staged step the scheduler serves (perceive, imagine, act; episodes) | [`staged`] | |
 //! | the released files → a model directory | [`convert`] | `*.pt`, `*.pth`, `*.safetensors` |
 //!
-//! Not yet here (issue #15): the serving path, which waits for the
-//! engine's model-agnostic staged-model trait (issue #16).
-
 pub mod action_dit;
 pub mod convert;
 pub mod flow;
@@ -36,6 +34,7 @@ pub mod layout;
 pub mod model;
 pub mod mot;
 pub mod policy;
+pub mod staged;
 pub mod text_encoder;
 pub mod tokenizer;
 pub mod vae;
@@ -81,3 +80,4 @@ pub use model::{
     ChunkContext, ChunkMode, ChunkOutput, DreamPass, FastWam, FastWamConfig, PipelineConfig,
 };
 pub use policy::{FastWamPolicy, NoiseSpec, PolicyInput, PolicyOutput};
+pub use staged::FastWamEpisode;

@@ -15,16 +15,19 @@ use std::sync::Mutex;
 use lru::LruCache;
 use tch::{Device, Kind, Tensor};
 
-use super::layout::{libero_gripper, Layout};
+use super::layout::Layout;
 use super::model::{ChunkMode, FastWam, FastWamConfig, PipelineConfig};
+use super::staged::FastWamEpisode;
 use super::text_encoder::UmT5Encoder;
 use super::tokenizer::{prompt, PromptTokenizer};
 use super::vae::{WanVaeDecoder, WanVaeEncoder};
 use crate::error::{ConfigError, ModelError};
 use crate::flow::{seeded_noise, NoiseStream};
 use crate::model::{CONFIG_FILE, TOKENIZER_FILE, WEIGHTS_FILE};
-use crate::observation::{check_state, ImageU8};
+use crate::observation::{ImageU8, Observation};
+use crate::pipeline::ReasoningMode;
 use crate::runtime::{guarded, lock_global_rng, RuntimeOptions};
+use crate::staged::StagedModel;
 use crate::tensor_source::TensorSource;
 
 /// The VAE encoder's weights in a Fast-WAM model directory.
@@ -201,6 +204,8 @@ pub struct FastWamPolicy {
     vae: WanVaeEncoder,
     decoder: Option<WanVaeDecoder>,
     prompts: Mutex<LruCache<String, Tensor>>,
+    origin: String,
+    parameters: u64,
 }
 
 impl FastWamPolicy {
@@ -223,6 +228,12 @@ impl FastWamPolicy {
         let tok_bytes = std::fs::read(&tok_path).map_err(|e| ModelError::io(&tok_path, e))?;
         let tokenizer =
             PromptTokenizer::from_json(&tok_bytes, pipeline.text_encoder.max_len as usize)?;
+        let mut parameters = 0u64;
+        for file in [WEIGHTS_FILE, VAE_FILE, TEXT_ENCODER_FILE] {
+            for (_, shape) in TensorSource::shapes(&dir.join(file))? {
+                parameters += shape.iter().product::<i64>().max(0) as u64;
+            }
+        }
         guarded(|| {
             let core = FastWam::from_source(
                 config.clone(),
@@ -248,6 +259,8 @@ impl FastWamPolicy {
                 prompts: Mutex::new(LruCache::new(
                     NonZeroUsize::MIN.saturating_add(PROMPT_CACHE - 1),
                 )),
+                origin: dir.display().to_string(),
+                parameters,
             })
         })
     }
@@ -265,6 +278,31 @@ impl FastWamPolicy {
     /// The embodiment.
     pub fn layout(&self) -> Layout {
         self.pipeline.layout
+    }
+
+    /// The observation side of the config.
+    pub fn pipeline(&self) -> &PipelineConfig {
+        &self.pipeline
+    }
+
+    /// The VAE encoder.
+    pub fn vae(&self) -> &WanVaeEncoder {
+        &self.vae
+    }
+
+    /// Whether the directory's VAE has its decoder (dreams can be shown).
+    pub fn has_decoder(&self) -> bool {
+        self.decoder.is_some()
+    }
+
+    /// The model directory it was loaded from.
+    pub fn origin(&self) -> &str {
+        &self.origin
+    }
+
+    /// Parameters of every file (experts, VAE, text encoder).
+    pub fn parameter_count(&self) -> u64 {
+        self.parameters
     }
 
     /// Prompts whose embeddings are cached now.
@@ -303,7 +341,8 @@ impl FastWamPolicy {
         Ok(emb)
     }
 
-    fn noise(
+    /// A row's initial noise `shape` (leading 1) from its spec, on the CPU.
+    pub(crate) fn noise(
         &self,
         spec: &NoiseSpec,
         shape: &[i64],
@@ -377,84 +416,52 @@ impl FastWamPolicy {
         })
     }
 
-    /// One chunk for each session of the batch, in `mode`.
+    /// One chunk for each session of the batch, in `mode`, through the
+    /// same stages the scheduler runs ([`StagedModel`]), with every stage's
+    /// output kept.
     pub fn act(
         &self,
         batch: &[PolicyInput<'_>],
         mode: ChunkMode,
     ) -> Result<Vec<PolicyOutput>, ModelError> {
-        let cfg = self.config().clone();
-        let (h, a) = (cfg.action_horizon, cfg.action_dit.action_dim);
-        let mut canvases = Vec::with_capacity(batch.len());
-        let mut texts = Vec::with_capacity(batch.len());
-        let mut states = Vec::with_capacity(batch.len());
-        for input in batch {
-            check_state(input.state, self.config().proprio_dim as usize)?;
-            canvases.push(self.pipeline.layout.canvas_tensor(input.images)?);
-            texts.push(self.text_embedding(input.task)?);
-            states.push(Tensor::from_slice(
-                &self.pipeline.normalization.normalize_state(input.state),
-            ));
-        }
-        let kind = self.core.kind();
-        let device = self.core.device();
-        let latent = guarded(|| {
-            let pixels = Tensor::cat(&canvases, 0).to_device(device).to_kind(kind);
-            Ok(self.vae.encode(&pixels))
-        })?;
-        let text = Tensor::stack(&texts, 0);
-        let state = Tensor::stack(&states, 0);
-        let action_noise = Tensor::cat(
-            &batch
-                .iter()
-                .map(|x| self.noise(&x.noise, &[1, h, a], NoiseStream::Action))
-                .collect::<Result<Vec<_>, _>>()?,
-            0,
-        );
-        let lat = latent.size();
-        let video_noise = if mode == ChunkMode::Idm {
-            let frames = 1 + 2; // Fast-WAM's IDM: the current latent frame and two future ones
-            let shape = [1, lat[1], frames, lat[3], lat[4]];
-            let rows = batch
-                .iter()
-                .map(|x| self.noise(&x.noise, &shape, NoiseStream::Video))
-                .collect::<Result<Vec<_>, _>>()?;
-            Some(Tensor::cat(&rows, 0))
-        } else {
-            None
+        let preparer = self.preparer();
+        let prepared = batch
+            .iter()
+            .map(|input| {
+                preparer.prepare(&Observation {
+                    images: input.images.to_vec(),
+                    state: input.state.to_vec(),
+                })
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let mode = ReasoningMode::Forced {
+            text: false,
+            visual: mode == ChunkMode::Idm,
         };
-        let out = self.core.chunk(
-            mode,
-            &latent,
-            &text,
-            &state,
-            &action_noise,
-            video_noise.as_ref(),
+        let rows = self.perceive_rows(
+            batch
+                .iter()
+                .zip(&prepared)
+                .map(|(input, obs)| {
+                    let episode = FastWamEpisode {
+                        task: input.task.to_string(),
+                        step: 0,
+                        seed: 0,
+                    };
+                    (episode, obs, input.noise.clone(), mode, false)
+                })
+                .collect(),
         )?;
-        let mut results = Vec::with_capacity(batch.len());
-        for i in 0..batch.len() as i64 {
-            let chunk = out.actions.get(i);
-            let normalized: Vec<f32> =
-                Vec::<f32>::try_from(chunk.flatten(0, -1)).map_err(ModelError::Torch)?;
-            let mut actions = self.pipeline.normalization.denormalize_action(&normalized);
-            if self.pipeline.layout == Layout::Libero {
-                for row in actions.chunks_mut(a as usize) {
-                    libero_gripper(row);
-                }
-            }
-            results.push(PolicyOutput {
-                actions,
-                horizon: h as usize,
-                action_dim: a as usize,
-                stages: StageOutputs {
-                    latent: latent.get(i),
-                    text: text.get(i),
-                    velocity0: out.first_velocity.get(i),
-                    chunk,
-                    video: out.video.as_ref().map(|v| v.get(i)),
-                },
-            });
-        }
-        Ok(results)
+        let rows = self.reason_and_imagine(rows)?;
+        Ok(self
+            .act_rows(rows)?
+            .into_iter()
+            .map(|r| PolicyOutput {
+                horizon: r.output.chunk.horizon,
+                action_dim: r.output.chunk.action_dim,
+                actions: r.output.chunk.actions,
+                stages: r.stages,
+            })
+            .collect())
     }
 }
