@@ -7,12 +7,13 @@
 //! each module's achieved TFLOP/s beside a roofline given by `--peak-tflops`
 //! and `--bandwidth-gbs`. With `--compare-reference`, also the action
 //! sampling as the reference computes it (the context's cross-attention
-//! K/V recomputed at every step), against the cached one.
+//! K/V recomputed, and `[video K/V ‖ action K/V]` concatenated, at every
+//! step), against the cached and preallocated one.
 
 use std::time::Instant;
 
 use adawam_models::fastwam::flow::FlowSchedule;
-use adawam_models::fastwam::mot::{action_velocity, ActionContext};
+use adawam_models::fastwam::mot::{action_velocity, ActionContext, VideoCache};
 use adawam_models::fastwam::{ChunkMode, FastWam, FastWamConfig};
 use adawam_models::{DType, RuntimeOptions};
 use anyhow::{bail, Context, Result};
@@ -263,6 +264,17 @@ pub fn run(a: &FastWamArgs) -> Result<Report> {
         record("action_steps", cached_ms, act_gflop, steps * action_params);
         if a.compare_reference {
             let sched = FlowSchedule::new(&cfg.flow);
+            // As the reference: no room for the actions in the video K/V,
+            // so every step of every layer concatenates [video ‖ action].
+            let ref_cache = tch::no_grad(|| {
+                VideoCache::prefill(
+                    m.video(),
+                    &first.to_device(a.device).to_kind(kind),
+                    &ctx.video,
+                    false,
+                    None,
+                )
+            });
             let ref_ms = median_ms(a.iters, || {
                 tch::no_grad(|| {
                     let mut x = noise.to_device(a.device).to_kind(kind);
@@ -271,7 +283,7 @@ pub fn run(a: &FastWamArgs) -> Result<Report> {
                         // cross-attention K/V at every step.
                         let actx = ActionContext::new(m.action(), &ctx.context, h);
                         let t = sched.timestep(i, b, kind, a.device);
-                        let vel = action_velocity(m.action(), &cache, &actx, &x, &t);
+                        let vel = action_velocity(m.action(), &ref_cache, &actx, &x, &t);
                         x = sched.euler(i, &x, &vel);
                     }
                 });

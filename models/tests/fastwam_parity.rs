@@ -23,6 +23,7 @@ use std::process::Command;
 
 use adawam_models::fastwam::convert::{convert, Sources};
 use adawam_models::fastwam::layout::Layout;
+use adawam_models::fastwam::mot::{action_velocity, VideoCache};
 use adawam_models::fastwam::text_encoder::{TextEncoderConfig, UmT5Encoder};
 use adawam_models::fastwam::tokenizer::PromptTokenizer;
 use adawam_models::fastwam::vae::{VaeConfig, WanVaeDecoder, WanVaeEncoder};
@@ -190,6 +191,48 @@ fn a_session_gets_the_same_chunk_alone_or_in_a_batch() {
             ChunkMode::Idm => "output.idm.actions",
         };
         assert_close(&format!("{mode:?} alone"), &alone.actions, &row(key), TOL);
+    }
+}
+
+#[test]
+fn the_preallocated_video_kv_gives_the_concatenating_velocity() {
+    // The tail of the preallocated buffers is rewritten at every step: two
+    // steps at different times must each equal the reference's
+    // concatenation (`horizon: None`).
+    let (_tmp, dir) = reference();
+    let c = case(&dir);
+    let m = FastWam::load(&dir, &RuntimeOptions::default()).unwrap();
+    let ctx = m
+        .chunk_context(&c["input.text_context"], &c["input.state"])
+        .unwrap();
+    let first = &c["input.first_frame_latents"];
+    let noise = &c["input.action_noise"];
+    let b = noise.size()[0];
+    let h = noise.size()[1];
+    for see_all in [false, true] {
+        let latents = if see_all {
+            m.dream(first, &c["input.video_noise"], &ctx).unwrap()
+        } else {
+            first.shallow_clone()
+        };
+        let (pre, cat) = tch::no_grad(|| {
+            (
+                VideoCache::prefill(m.video(), &latents, &ctx.video, see_all, Some(h)),
+                VideoCache::prefill(m.video(), &latents, &ctx.video, see_all, None),
+            )
+        });
+        assert_eq!(pre.horizon, h);
+        for t in [1000.0, 371.0] {
+            let t = Tensor::full([b], t, (Kind::Float, tch::Device::Cpu));
+            let (a, z) = tch::no_grad(|| {
+                (
+                    action_velocity(m.action(), &pre, &ctx.action, noise, &t),
+                    action_velocity(m.action(), &cat, &ctx.action, noise, &t),
+                )
+            });
+            assert!(mean_abs(&z) > 1e-3, "a velocity that moves");
+            assert_close(&format!("see_all={see_all} t={t:?}"), &a, &z, 1e-6);
+        }
     }
 }
 

@@ -4,7 +4,10 @@
 //! `dataset_stats.json`), and LIBERO's gripper channel.
 //!
 //! - **LIBERO** (`libero_uncond_2cam224`): views `agentview` and `wrist`,
-//!   each rotated 180° and resized to 224×224, side by side (224×448);
+//!   upright, each resized to 224×224, side by side (224×448). LIBERO's
+//!   simulator renders its cameras upside down; Fast-WAM's evaluation and
+//!   openpi's LIBERO client both turn them 180° before the policy sees them,
+//!   so this server takes the views as openpi's client sends them: upright;
 //!   8-D state and 7-D actions, min/max normalization; the gripper channel
 //!   is mapped `g·2 − 1`, inverted and binarized to ±1, as Fast-WAM's LIBERO
 //!   client does.
@@ -41,8 +44,6 @@ pub struct View {
     pub at: (u32, u32),
     /// Size on the canvas, (height, width).
     pub size: (u32, u32),
-    /// Rotated 180° before resizing.
-    pub rotate_180: bool,
 }
 
 impl Layout {
@@ -53,13 +54,11 @@ impl Layout {
                 camera: "agentview",
                 at: (0, 0),
                 size: (224, 224),
-                rotate_180: true,
             },
             View {
                 camera: "wrist",
                 at: (0, 224),
                 size: (224, 224),
-                rotate_180: true,
             },
         ];
         const ROBOTWIN: [View; 3] = [
@@ -67,19 +66,16 @@ impl Layout {
                 camera: "head",
                 at: (0, 0),
                 size: (256, 320),
-                rotate_180: false,
             },
             View {
                 camera: "left",
                 at: (256, 0),
                 size: (128, 160),
-                rotate_180: false,
             },
             View {
                 camera: "right",
                 at: (256, 160),
                 size: (128, 160),
-                rotate_180: false,
             },
         ];
         match self {
@@ -97,7 +93,7 @@ impl Layout {
     }
 
     /// Cuts a canvas (e.g. a decoded dream frame) back into its views, each
-    /// at its slot's size and turned back the way its camera sees.
+    /// at its slot's size.
     pub fn split_canvas(self, canvas: &ImageU8) -> Vec<(String, ImageU8)> {
         self.views()
             .iter()
@@ -105,11 +101,6 @@ impl Layout {
                 let (top, left) = (v.at.0 as usize, v.at.1 as usize);
                 let (h, w) = (v.size.0 as usize, v.size.1 as usize);
                 let image = ImageU8::from_fn(h, w, |r, c| {
-                    let (r, c) = if v.rotate_180 {
-                        (h - 1 - r, w - 1 - c)
-                    } else {
-                        (r, c)
-                    };
                     let at = ((top + r) * canvas.width + left + c) * canvas.channels;
                     match canvas.data.get(at..at + 3) {
                         Some(px) => [px[0], px[1], px[2]],
@@ -205,11 +196,6 @@ impl Layout {
                     width: img.width,
                     channels: 3,
                 })?;
-            let rgb = if view.rotate_180 {
-                imageops::rotate180(&rgb)
-            } else {
-                rgb
-            };
             let (h, w) = view.size;
             let rgb = if rgb.dimensions() == (w, h) {
                 rgb
@@ -466,7 +452,7 @@ mod tests {
     }
 
     #[test]
-    fn the_canvas_is_rotated_and_placed() {
+    fn the_canvas_places_the_views_upright_and_splits_back() {
         let a = ImageU8::from_fn(224, 224, |r, c| {
             if r == 0 && c == 0 {
                 [255, 0, 0]
@@ -476,16 +462,25 @@ mod tests {
         });
         let b = ImageU8::from_fn(224, 224, |_, _| [255, 255, 255]);
         let t = Layout::Libero
-            .canvas_tensor(&[("agentview".into(), a), ("wrist".into(), b.clone())])
+            .canvas_tensor(&[("agentview".into(), a.clone()), ("wrist".into(), b.clone())])
             .unwrap();
         assert_eq!(t.size(), [1, 3, 224, 448]);
-        // The red corner moved to the bottom right of the left view.
+        // The red corner stays at the top left of the left view.
+        assert_eq!(f64::try_from(t.get(0).get(0).get(0).get(0)).unwrap(), 1.0);
         assert_eq!(
             f64::try_from(t.get(0).get(0).get(223).get(223)).unwrap(),
-            1.0
+            -1.0
         );
-        assert_eq!(f64::try_from(t.get(0).get(0).get(0).get(0)).unwrap(), -1.0);
         assert_eq!(f64::try_from(t.get(0).get(2).get(5).get(300)).unwrap(), 1.0);
+        // A canvas (a decoded dream frame) splits back into the same views.
+        let canvas = ImageU8::from_fn(224, 448, |r, c| {
+            let (img, c) = if c < 224 { (&a, c) } else { (&b, c - 224) };
+            let at = (r * 224 + c) * 3;
+            [img.data[at], img.data[at + 1], img.data[at + 2]]
+        });
+        let views = Layout::Libero.split_canvas(&canvas);
+        assert_eq!(views[0], ("agentview".to_string(), a.clone()));
+        assert_eq!(views[1], ("wrist".to_string(), b.clone()));
         let empty = ImageU8 {
             height: 0,
             width: 224,

@@ -432,6 +432,7 @@ impl FastWam {
                 &self.input(latents),
                 &ctx.video,
                 mode == ChunkMode::Idm,
+                Some(self.config.action_horizon),
             ))
         })
     }

@@ -9,6 +9,13 @@
 //! the actions may see is the only difference between the modes: the first
 //! latent frame (base Fast-WAM, `first_frame`) or every frame of the
 //! denoised video (`idm`).
+//!
+//! The video K/V lives in a buffer preallocated per layer for the whole
+//! joint sequence, `[B, heads, visible + H, head_dim]`: the prefill writes
+//! the visible video K/V at its front once, and each action step writes its
+//! own K/V into the tail, so no step copies the video K/V again (the
+//! reference concatenates `[video K/V ‖ action K/V]` at every step of every
+//! layer).
 
 use tch::Tensor;
 
@@ -19,11 +26,16 @@ use super::video_dit::{first_frame_causal, WanVideoDit};
 /// The video side of one chunk, per layer.
 #[derive(Debug)]
 pub struct VideoCache {
-    /// Each layer's video keys (after RMSNorm and RoPE) and values,
-    /// `[B, heads, S_video, head_dim]`.
+    /// Each layer's keys (after RMSNorm and RoPE) and values: the visible
+    /// video tokens, then (when preallocated) room for the H action tokens,
+    /// `[B, heads, visible (+ H), head_dim]`. The tail is scratch space for
+    /// the step in progress: one sampler uses a cache at a time.
     pub layers: Vec<KeyValue>,
-    /// How many of the video tokens the action queries attend to.
+    /// How many video tokens the action queries attend to.
     pub visible: i64,
+    /// Action tokens the buffers have room for (0: not preallocated; each
+    /// step concatenates, as the reference does).
+    pub horizon: i64,
 }
 
 impl VideoCache {
@@ -32,12 +44,14 @@ impl VideoCache {
     /// each layer's K/V. The last layer stops after its K/V: nothing reads
     /// its output. `ctx` holds the video blocks' context K/V.
     /// `actions_see_all` picks the IDM visibility (every frame) over the
-    /// base one (the first frame).
+    /// base one (the first frame). With `horizon`, the buffers are
+    /// preallocated for that many action tokens.
     pub fn prefill(
         video: &WanVideoDit,
         latents: &Tensor,
         ctx: &[KeyValue],
         actions_see_all: bool,
+        horizon: Option<i64>,
     ) -> VideoCache {
         let tokens = video.patchify(latents);
         let (b, kind, device) = (latents.size()[0], latents.kind(), latents.device());
@@ -45,6 +59,12 @@ impl VideoCache {
         let mask = first_frame_causal(tokens.grid.0, tokens.per_frame(), device);
         let blocks = video.blocks();
         let mut x = tokens.x.shallow_clone();
+        let visible = if actions_see_all {
+            tokens.len()
+        } else {
+            tokens.per_frame()
+        };
+        let horizon = horizon.unwrap_or(0);
         let mut layers = Vec::with_capacity(blocks.len());
         for (i, (block, ctx_kv)) in blocks.iter().zip(ctx).enumerate() {
             let m = block.modulation(&t_mod);
@@ -53,15 +73,52 @@ impl VideoCache {
                 let a = block.heads().attend(&q, &kv, mask.as_ref());
                 x = block.finish(&x, &a, &m, ctx_kv);
             }
-            layers.push(kv);
+            let seen = kv.narrow(visible);
+            layers.push(if horizon > 0 {
+                let joint = |t: &Tensor| {
+                    let mut size = t.size();
+                    size[2] = visible + horizon;
+                    let buf = Tensor::empty(size.as_slice(), (t.kind(), t.device()));
+                    buf.narrow(2, 0, visible).copy_(t);
+                    buf
+                };
+                KeyValue {
+                    k: joint(&seen.k),
+                    v: joint(&seen.v),
+                }
+            } else {
+                KeyValue {
+                    k: seen.k.contiguous(),
+                    v: seen.v.contiguous(),
+                }
+            });
         }
         VideoCache {
             layers,
-            visible: if actions_see_all {
-                tokens.len()
-            } else {
-                tokens.per_frame()
-            },
+            visible,
+            horizon,
+        }
+    }
+
+    /// Each layer's `[video ‖ action]` K/V for one step: written into the
+    /// preallocated tail, or concatenated when there is none (or its size
+    /// differs from the actions').
+    fn joint(&self, layer: usize, own: &KeyValue) -> KeyValue {
+        let cached = &self.layers[layer];
+        let h = own.k.size()[2];
+        if self.horizon == h {
+            cached.k.narrow(2, self.visible, h).copy_(&own.k);
+            cached.v.narrow(2, self.visible, h).copy_(&own.v);
+            KeyValue {
+                k: cached.k.shallow_clone(),
+                v: cached.v.shallow_clone(),
+            }
+        } else {
+            let seen = cached.narrow(self.visible);
+            KeyValue {
+                k: Tensor::cat(&[&seen.k, &own.k], 2),
+                v: Tensor::cat(&[&seen.v, &own.v], 2),
+            }
         }
     }
 }
@@ -101,14 +158,10 @@ pub fn action_velocity(
 ) -> Tensor {
     let mut h = action.encode(x);
     let t_mod = action.time(timestep);
-    for ((block, cached), ctx_kv) in action.blocks().iter().zip(&video.layers).zip(&ctx.layers) {
+    for (layer, (block, ctx_kv)) in action.blocks().iter().zip(&ctx.layers).enumerate() {
         let m = block.modulation(&t_mod);
         let (q, own) = block.query_key_value(&h, &m, &ctx.rope);
-        let seen = cached.narrow(video.visible);
-        let kv = KeyValue {
-            k: Tensor::cat(&[&seen.k, &own.k], 2),
-            v: Tensor::cat(&[&seen.v, &own.v], 2),
-        };
+        let kv = video.joint(layer, &own);
         let a = block.heads().attend(&q, &kv, None);
         h = block.finish(&h, &a, &m, ctx_kv);
     }

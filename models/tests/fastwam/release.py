@@ -110,9 +110,13 @@ def main():
     torch.save({P.t5_name(k): v.to(torch.bfloat16) for k, v in t5.state_dict().items() if k != "shared.weight"},
                os.path.join(out, "t5.pth"))
 
-    # Two LIBERO observations: 224x224 views (no resize), rotated 180 degrees, side by side.
+    # Two LIBERO observations: 224x224 views (no resize) as LIBERO renders
+    # them (upside down), turned 180 degrees as Fast-WAM's evaluation and
+    # openpi's LIBERO client do, side by side. The saved inputs are the
+    # upright views, as a client sends them.
     g = torch.Generator().manual_seed(5)
-    views = torch.randint(0, 256, (2, 2, 224, 224, 3), generator=g, dtype=torch.uint8)
+    renders = torch.randint(0, 256, (2, 2, 224, 224, 3), generator=g, dtype=torch.uint8)
+    views = renders.flip(2, 3)
     states = (torch.rand(2, R.CONFIG["proprio_dim"], generator=g) * 4 - 2)
     from PIL import Image
 
@@ -122,7 +126,7 @@ def main():
 
     sd = f32(mot)
     with torch.no_grad():
-        canvas = torch.cat([views[:, 0].flip(1, 2), views[:, 1].flip(1, 2)], dim=2)  # B, 224, 448, 3
+        canvas = torch.cat([views[:, 0], views[:, 1]], dim=2)  # B, 224, 448, 3
         pixels = canvas.permute(0, 3, 1, 2).float() * (2 / 255) - 1
         mu = vae.encode(pixels.unsqueeze(2)).latent_dist.mean
         latent = (mu - torch.tensor(WAN22_MEAN).view(1, 48, 1, 1, 1)) / torch.tensor(WAN22_STD).view(1, 48, 1, 1, 1)
