@@ -691,3 +691,56 @@ async fn clients_that_vanish_leave_no_session_work_behind() {
         );
     }
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn slow_clients_cannot_hold_the_listeners() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let server = Server::start(&["--max-connections", "3", "--header-read-timeout-ms", "1500"]);
+    let addr = server.http.trim_start_matches("http://").to_string();
+    // Three clients that never finish their headers take every slot.
+    let mut slow = Vec::new();
+    for _ in 0..3 {
+        let mut s = tokio::net::TcpStream::connect(&addr).await.unwrap();
+        s.write_all(b"GET /healthz HTTP/1.1\r\nHost: adawam\r\n")
+            .await
+            .unwrap();
+        slow.push(s);
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    // A fourth connection is closed at once, unanswered.
+    let mut extra = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    let _ = extra
+        .write_all(b"GET /healthz HTTP/1.1\r\nHost: adawam\r\n\r\n")
+        .await;
+    let mut reply = Vec::new();
+    let read = tokio::time::timeout(Duration::from_secs(10), extra.read_to_end(&mut reply)).await;
+    assert!(read.is_ok(), "the connection past the cap stays open");
+    assert!(
+        !String::from_utf8_lossy(&reply).contains("200 OK"),
+        "the connection past the cap was served"
+    );
+    // The header deadline closes the slow ones, unanswered.
+    for mut s in slow {
+        let mut got = Vec::new();
+        let read = tokio::time::timeout(Duration::from_secs(20), s.read_to_end(&mut got)).await;
+        assert!(read.is_ok(), "a client that never ends its headers is kept");
+        assert!(!String::from_utf8_lossy(&got).contains("200 OK"));
+    }
+    // Then the listener serves again, and the refusal was counted.
+    let c = reqwest::Client::new();
+    let health = c
+        .get(format!("{}/healthz", server.http))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(health.status(), 200);
+    let text = c
+        .get(format!("{}/metrics", server.http))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(metric(&text, "adawam_connections_refused_total{listener=\"http\"}") >= 1.0);
+}

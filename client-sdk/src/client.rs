@@ -51,6 +51,9 @@ pub struct Router {
     pub text: bool,
     /// The VideoDiT ran.
     pub visual: bool,
+    /// `<VR>` fired but the server skipped the dream (its visual backlog
+    /// was full): the chunk is action-only.
+    pub visual_skipped: bool,
 }
 
 /// One action chunk.
@@ -275,6 +278,7 @@ fn chunk_from_pb(c: pb::ActionChunk) -> ActionChunk {
             visual_prob: r.visual_prob,
             text: r.text,
             visual: r.visual,
+            visual_skipped: r.visual_skipped,
         },
         subtask: c.subtask,
         queue_ms: c.queue_ms,
@@ -305,6 +309,7 @@ fn chunk_from_json(v: &serde_json::Value) -> Result<ActionChunk, ClientError> {
             visual_prob: num("/router/visual_prob").unwrap_or(0.0) as f32,
             text: v["router"]["text"].as_bool().unwrap_or(false),
             visual: v["router"]["visual"].as_bool().unwrap_or(false),
+            visual_skipped: v["router"]["visual_skipped"].as_bool().unwrap_or(false),
         },
         subtask: v["subtask"].as_str().unwrap_or_default().to_string(),
         queue_ms: num("/queue_ms").unwrap_or(0.0),

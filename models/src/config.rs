@@ -54,6 +54,24 @@ pub struct ObservationSpec {
     pub image_width: usize,
     /// Length of the proprio state vector.
     pub state_dim: usize,
+    /// Per-camera `[height, width]`, in `cameras` order, where the cameras
+    /// differ (Fast-WAM's RoboTwin views); absent: every camera is
+    /// `image_height × image_width`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera_sizes: Option<Vec<[usize; 2]>>,
+}
+
+impl ObservationSpec {
+    /// The (height, width) images of `camera` are resized to.
+    pub fn size_of(&self, camera: &str) -> (usize, usize) {
+        self.camera_sizes
+            .as_ref()
+            .and_then(|sizes| {
+                let i = self.cameras.iter().position(|c| c == camera)?;
+                sizes.get(i).map(|&[h, w]| (h, w))
+            })
+            .unwrap_or((self.image_height, self.image_width))
+    }
 }
 
 /// Action dimension and chunk length.
@@ -331,6 +349,12 @@ impl ModelConfig {
             }
         }
         positive("observation.state_dim", obs.state_dim)?;
+        if obs.camera_sizes.is_some() {
+            return Err(bad(
+                "observation.camera_sizes",
+                "this architecture encodes every camera at image_height x image_width; remove it",
+            ));
+        }
         positive("action.action_dim", self.action.action_dim)?;
         positive("action.chunk_len", self.action.chunk_len)?;
 
@@ -545,6 +569,10 @@ mod tests {
             (
                 "observation.image_height",
                 Box::new(|c| c.observation.image_height = 50),
+            ),
+            (
+                "observation.camera_sizes",
+                Box::new(|c| c.observation.camera_sizes = Some(vec![[64, 64], [32, 32]])),
             ),
             (
                 "normalization.action_std[2]",

@@ -27,6 +27,7 @@ pub fn tiny() -> ModelConfig {
             image_height: 64,
             image_width: 64,
             state_dim: 8,
+            camera_sizes: None,
         },
         action: ActionSpec {
             action_dim: 7,
@@ -116,6 +117,7 @@ pub fn real_scale_libero() -> ModelConfig {
             image_height: 224,
             image_width: 224,
             state_dim: 8,
+            camera_sizes: None,
         },
         action: ActionSpec {
             action_dim: 7,

@@ -164,6 +164,18 @@ pub struct ServeArgs {
     /// Largest HTTP body and gRPC message, in bytes.
     #[arg(long, env = "ADAWAM_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]
     pub max_body_bytes: usize,
+    /// Most connections open at once on each listener (HTTP, gRPC, openpi);
+    /// past it a new connection is closed at once.
+    #[arg(long, env = "ADAWAM_MAX_CONNECTIONS", default_value_t = 1024)]
+    pub max_connections: usize,
+    /// Longest a client may take to send a request's headers (HTTP/1, the
+    /// HTTP and openpi listeners), in milliseconds; then the connection closes.
+    #[arg(long, env = "ADAWAM_HEADER_READ_TIMEOUT_MS", default_value_t = 10_000)]
+    pub header_read_timeout_ms: u64,
+    /// Longest a client may take to send an HTTP request's body, in
+    /// milliseconds; then 408.
+    #[arg(long, env = "ADAWAM_BODY_READ_TIMEOUT_MS", default_value_t = 30_000)]
+    pub body_read_timeout_ms: u64,
     /// Longest image side accepted, in pixels; checked from the image header
     /// before decoding, and for raw pixel arrays.
     #[arg(long, env = "ADAWAM_MAX_IMAGE_DIM", default_value_t = crate::observation::DEFAULT_MAX_IMAGE_DIM)]

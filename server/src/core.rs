@@ -93,6 +93,8 @@ pub struct ChunkView {
     pub actions: Vec<f32>,
     /// Router output and applied bits.
     pub router: RouterDecision,
+    /// `<VR>` fired but the dream was skipped (the visual backlog was full).
+    pub visual_skipped: bool,
     /// Subtask in force.
     pub subtask: String,
     /// Queue time.
@@ -205,9 +207,11 @@ impl PolicyCore {
         metrics::gauge!(m::READY).set(if ready { 1.0 } else { 0.0 });
     }
 
-    /// Ready: loaded, warmed up and not draining.
+    /// Ready: loaded, warmed up, not draining, and its executor alive.
     pub fn is_ready(&self) -> bool {
-        self.ready.load(Ordering::Acquire) && !self.draining.load(Ordering::Acquire)
+        self.ready.load(Ordering::Acquire)
+            && !self.draining.load(Ordering::Acquire)
+            && self.scheduler.died().is_none()
     }
 
     /// Stops accepting work; in-flight requests continue.
@@ -543,6 +547,7 @@ impl PolicyCore {
             action_dim: chunk.action_dim,
             actions: chunk.actions,
             router: chunk.router,
+            visual_skipped: result.visual_skipped,
             subtask: chunk.subtask,
             queue: result.queue,
             compute: chunk.timings,
@@ -637,6 +642,11 @@ impl PolicyCore {
     /// Stops the executor after its queued work.
     pub fn close_scheduler(&self) {
         self.scheduler.close();
+    }
+
+    /// Why the model executor died, if it did (see [`Scheduler::died`]).
+    pub fn executor_died(&self) -> Option<String> {
+        self.scheduler.died().map(str::to_string)
     }
 
     /// Queue depth now.

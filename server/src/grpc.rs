@@ -169,6 +169,7 @@ fn chunk_to_pb(c: ChunkView) -> pb::ActionChunk {
             visual_prob: c.router.visual_prob,
             text: c.router.text,
             visual: c.router.visual,
+            visual_skipped: c.visual_skipped,
         }),
         subtask: c.subtask,
         queue_ms: ms(c.queue),

@@ -208,6 +208,9 @@ pub struct RouterBody {
     visual_prob: f32,
     text: bool,
     visual: bool,
+    /// `<VR>` fired but the dream was skipped: the visual backlog was full
+    /// (`--visual-overload degrade`) and the chunk is action-only.
+    visual_skipped: bool,
 }
 
 /// Per-module compute, milliseconds.
@@ -264,6 +267,7 @@ impl From<ChunkView> for ChunkBody {
                 visual_prob: c.router.visual_prob,
                 text: c.router.text,
                 visual: c.router.visual,
+                visual_skipped: c.visual_skipped,
             },
             subtask: c.subtask,
             queue_ms: ms(c.queue),
@@ -299,6 +303,9 @@ pub struct ModelBody {
     cameras: Vec<String>,
     image_height: usize,
     image_width: usize,
+    /// Per-camera `[height, width]` where the cameras differ (in `cameras` order).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    camera_sizes: Option<Vec<[usize; 2]>>,
     state_dim: usize,
     action_dim: usize,
     chunk_len: usize,
@@ -831,6 +838,7 @@ async fn model(State(st): State<HttpState>, headers: HeaderMap) -> Reply {
             cameras: c.observation.cameras.clone(),
             image_height: c.observation.image_height,
             image_width: c.observation.image_width,
+            camera_sizes: c.observation.camera_sizes.clone(),
             state_dim: c.observation.state_dim,
             action_dim: c.action.action_dim,
             chunk_len: c.action.chunk_len,

@@ -9,11 +9,11 @@
 //! |---|---|
 //! | [`grpc`], [`http`], [`openpi`] | the front ends: `adawam.v1.PolicyService` (tonic, with health and reflection), the HTTP API (axum, JSON or msgpack), and the openpi WebSocket protocol |
 //! | [`msgpack_numpy`], [`observation`] | wire decoding: numpy arrays in msgpack, PNG/JPEG/raw images, resizing |
-//! | [`auth`], [`tls`] | API keys (who a request acts for), the per-key rate limit, and rustls for every listener |
+//! | [`auth`], [`tls`], [`listener`] | API keys (who a request acts for), the per-key rate limit, rustls, and the connection and read-time limits of every listener |
 //! | [`core`] | the API-agnostic service both front ends call: one code path |
 //! | [`session`] | per-session state in a dashmap, one step in flight per session, TTL, limits, ownership by API key |
 //! | [`store`] | the optional shared session store: versioned snapshots in Redis, compare-and-set, for failover across replicas |
-//! | [`scheduler`] | the executor thread that owns the model: bounded queue, cross-session batching, staged visual reasoning |
+//! | [`scheduler`] | the executor thread that owns the model (any `StagedModel`): bounded queue, cross-session batching, the text stage, staged visual reasoning, the `<VR>` backlog |
 //! | [`metrics`] | Prometheus names and recording |
 //! | [`error`] | [`error::ServeError`] and its HTTP / gRPC mapping |
 //! | [`config`], [`serve`] | command-line flags (also `ADAWAM_*` env vars), start-up, warm-up, graceful shutdown |
@@ -27,6 +27,7 @@ pub mod core;
 pub mod error;
 pub mod grpc;
 pub mod http;
+pub mod listener;
 pub mod metrics;
 pub mod msgpack_numpy;
 pub mod observation;

@@ -54,6 +54,8 @@ pub const STORE_SECONDS: &str = "adawam_store_seconds";
 pub const SESSION_RESTORES: &str = "adawam_session_restores_total";
 /// `<VR>` rows that found the visual backlog full, by decision.
 pub const VISUAL_OVERLOAD: &str = "adawam_visual_overload_total";
+/// Connections closed at once because their listener was at its cap.
+pub const CONNECTIONS_REFUSED: &str = "adawam_connections_refused_total";
 /// Queued steps dropped before their next stage because the client went away.
 pub const ABANDONED: &str = "adawam_steps_abandoned_total";
 
@@ -107,6 +109,9 @@ fn register() {
     for reason in ["missing", "stale"] {
         counter!(SESSION_RESTORES, "reason" => reason).absolute(0);
     }
+    for listener in ["http", "grpc", "openpi"] {
+        counter!(CONNECTIONS_REFUSED, "listener" => listener).absolute(0);
+    }
     for decision in ["degrade", "refuse"] {
         counter!(VISUAL_OVERLOAD, "decision" => decision).absolute(0);
     }
@@ -148,6 +153,10 @@ fn describe() {
     describe_counter!(
         PREEMPTIONS,
         "Fast-path batches run between the flow steps of a VideoDiT pass."
+    );
+    describe_counter!(
+        CONNECTIONS_REFUSED,
+        "Connections closed at once because their listener held --max-connections."
     );
     describe_counter!(
         VISUAL_OVERLOAD,
@@ -201,6 +210,7 @@ pub const ALL: &[&str] = &[
     READY,
     PREEMPTIONS,
     VISUAL_OVERLOAD,
+    CONNECTIONS_REFUSED,
     STORE_OPS,
     STORE_SECONDS,
     SESSION_RESTORES,

@@ -134,9 +134,9 @@ pub fn to_model(
     resize_images: bool,
     max_dim: u32,
 ) -> Result<Observation, ServeError> {
-    let (h, w) = (spec.image_height, spec.image_width);
     let mut images = Vec::with_capacity(wire.images.len());
     for img in wire.images {
+        let (h, w) = spec.size_of(&img.camera);
         let converted = match img.data {
             WireImageData::Encoded(bytes) => {
                 let rgb = decode_image(&img.camera, &bytes, max_dim)?;
@@ -224,6 +224,34 @@ mod tests {
         let mut out = Cursor::new(Vec::new());
         img.write_to(&mut out, image::ImageFormat::Png).unwrap();
         out.into_inner()
+    }
+    #[test]
+    fn each_camera_is_resized_to_its_own_size() {
+        let spec = ObservationSpec {
+            cameras: vec!["head".into(), "left".into()],
+            image_height: 256,
+            image_width: 320,
+            state_dim: 0,
+            camera_sizes: Some(vec![[256, 320], [128, 160]]),
+        };
+        let wire = WireObservation {
+            images: ["head", "left"]
+                .iter()
+                .map(|c| WireImage {
+                    camera: c.to_string(),
+                    data: WireImageData::Encoded(png(40, 30)),
+                })
+                .collect(),
+            state: vec![],
+            client_timestamp: None,
+        };
+        let obs = to_model(wire, &spec, true, 4096).unwrap();
+        let sizes: Vec<(usize, usize)> = obs
+            .images
+            .iter()
+            .map(|(_, i)| (i.height, i.width))
+            .collect();
+        assert_eq!(sizes, [(256, 320), (128, 160)]);
     }
 
     fn wire(data: WireImageData) -> WireObservation {

@@ -99,6 +99,8 @@ pub enum VisualOverload {
 pub struct StepResult {
     /// The chunk and the next episode state.
     pub output: StepOutput<BoxedEpisode>,
+    /// `<VR>` fired but the dream was skipped (visual backlog full, degrade).
+    pub visual_skipped: bool,
     /// Time from admission to the start of the first stage.
     pub queue: Duration,
 }
@@ -170,6 +172,7 @@ pub struct Scheduler {
     tx: Sender<Job>,
     depth: Arc<AtomicUsize>,
     capacity: usize,
+    died: Arc<std::sync::OnceLock<String>>,
 }
 
 /// The executor thread; join it after dropping every [`Scheduler`] handle.
@@ -196,19 +199,40 @@ impl Scheduler {
         let (tx, rx) = crossbeam_channel::bounded(cfg.queue_capacity.max(1));
         let depth = Arc::new(AtomicUsize::new(0));
         let d = Arc::clone(&depth);
+        let died = Arc::new(std::sync::OnceLock::new());
+        let death = Arc::clone(&died);
         let thread = std::thread::Builder::new()
             .name("adawam-executor".into())
-            .spawn(move || ExecutorLoop::new(model, rx, cfg, d).run())?;
+            .spawn(move || {
+                let run =
+                    std::panic::AssertUnwindSafe(|| ExecutorLoop::new(model, rx, cfg, d).run());
+                if let Err(panic) = std::panic::catch_unwind(run) {
+                    let what = panic
+                        .downcast_ref::<&str>()
+                        .map(|s| s.to_string())
+                        .or_else(|| panic.downcast_ref::<String>().cloned())
+                        .unwrap_or_else(|| "a panic".to_string());
+                    tracing::error!(panic = %what, "the model executor died");
+                    let _ = death.set(what);
+                }
+            })?;
         Ok((
             Scheduler {
                 tx,
                 depth,
                 capacity: cfg.queue_capacity,
+                died,
             },
             Executor {
                 thread: Some(thread),
             },
         ))
+    }
+
+    /// Why the executor died (it panicked), if it did. Nothing is computed
+    /// after that: the server stops being ready and exits.
+    pub fn died(&self) -> Option<&str> {
+        self.died.get().map(String::as_str)
     }
 
     /// Requests waiting in the queue.
@@ -228,6 +252,11 @@ impl Scheduler {
     }
 
     fn submit(&self, job: Job) -> Result<(), ServeError> {
+        if let Some(why) = self.died() {
+            return Err(ServeError::Internal(format!(
+                "the model executor died ({why}); this server is exiting"
+            )));
+        }
         self.depth.fetch_add(1, Ordering::Relaxed);
         match self.tx.try_send(job) {
             Ok(()) => {
@@ -266,7 +295,7 @@ impl Scheduler {
             reply,
             span: tracing::Span::current(),
         })))?;
-        let wait = async { rx.await.unwrap_or(Err(ServeError::ShuttingDown)) };
+        let wait = async { rx.await.unwrap_or_else(|_| Err(self.gone())) };
         match deadline {
             Some(d) => match tokio::time::timeout_at(d.into(), wait).await {
                 Ok(r) => r,
@@ -275,6 +304,16 @@ impl Scheduler {
                 )),
             },
             None => wait.await,
+        }
+    }
+
+    /// The answer to a job whose executor went away without replying.
+    fn gone(&self) -> ServeError {
+        match self.died() {
+            Some(why) => ServeError::Internal(format!(
+                "the model executor died ({why}); this server is exiting"
+            )),
+            None => ServeError::ShuttingDown,
         }
     }
 
@@ -287,14 +326,14 @@ impl Scheduler {
     pub async fn new_episode(&self, task: String, seed: u64) -> Result<BoxedEpisode, ServeError> {
         let (reply, rx) = oneshot::channel();
         self.submit(Job::NewEpisode { task, seed, reply })?;
-        rx.await.unwrap_or(Err(ServeError::ShuttingDown))
+        rx.await.unwrap_or_else(|_| Err(self.gone()))
     }
 
     /// Restores an episode from its snapshot onto the model's device.
     pub async fn restore_episode(&self, snapshot: Vec<u8>) -> Result<BoxedEpisode, ServeError> {
         let (reply, rx) = oneshot::channel();
         self.submit(Job::RestoreEpisode { snapshot, reply })?;
-        rx.await.unwrap_or(Err(ServeError::ShuttingDown))
+        rx.await.unwrap_or_else(|_| Err(self.gone()))
     }
 }
 
@@ -717,6 +756,7 @@ impl<M: StagedModel> ExecutorLoop<M> {
             };
             let _ = meta.reply.send(Ok(StepResult {
                 output,
+                visual_skipped: meta.degraded,
                 queue: meta.queue,
             }));
         }
@@ -858,6 +898,7 @@ mod tests {
                     image_height: 1,
                     image_width: 1,
                     state_dim: 0,
+                    camera_sizes: None,
                 },
                 action: ActionSpec {
                     action_dim: 1,
@@ -945,6 +986,9 @@ mod tests {
             rows: Vec<(FakePerception, Option<()>)>,
         ) -> Result<Vec<StepOutput<FakeEpisode>>, ModelError> {
             self.note(format!("act:{}", rows.len()));
+            if rows.iter().any(|(p, _)| p.episode.task == "boom") {
+                panic!("boom: a model bug");
+            }
             Ok(rows
                 .into_iter()
                 .map(|(p, f)| {
@@ -1066,12 +1110,7 @@ mod tests {
                 .enumerate()
                 .map(|(i, &mode)| {
                     let s = Arc::clone(&self.scheduler);
-                    let tiny = adawam_models::presets::tiny();
-                    let o = adawam_models::observation::prepare(
-                        &tiny,
-                        &Observation::synthetic(&tiny.observation, i),
-                    )
-                    .unwrap();
+                    let o = observation(i);
                     tokio::spawn(async move {
                         let e: BoxedEpisode = Box::new(FakeEpisode {
                             task: format!("row {i}"),
@@ -1103,14 +1142,32 @@ mod tests {
         }
     }
 
+    fn observation(variant: usize) -> PreparedObservation {
+        let tiny = adawam_models::presets::tiny();
+        adawam_models::observation::prepare(
+            &tiny,
+            &Observation::synthetic(&tiny.observation, variant),
+        )
+        .unwrap()
+    }
+
     async fn chunks(
         steps: Vec<tokio::task::JoinHandle<Result<StepResult, ServeError>>>,
     ) -> Vec<Result<ActionChunk, ServeError>> {
-        let mut out = Vec::new();
+        results(steps).await.0
+    }
+
+    /// The chunks, and whether each skipped its dream.
+    async fn results(
+        steps: Vec<tokio::task::JoinHandle<Result<StepResult, ServeError>>>,
+    ) -> (Vec<Result<ActionChunk, ServeError>>, Vec<bool>) {
+        let (mut out, mut skipped) = (Vec::new(), Vec::new());
         for s in steps {
-            out.push(s.await.unwrap().map(|r| r.output.chunk));
+            let r = s.await.unwrap();
+            skipped.push(r.as_ref().is_ok_and(|r| r.visual_skipped));
+            out.push(r.map(|r| r.output.chunk));
         }
-        out
+        (out, skipped)
     }
 
     #[tokio::test]
@@ -1183,7 +1240,7 @@ mod tests {
             1,
         );
         h.dream_gate.send(()).unwrap();
-        let got = chunks(h.one_batch(&[VISUAL, VISUAL, VISUAL]).await).await;
+        let (got, skipped) = results(h.one_batch(&[VISUAL, VISUAL, VISUAL]).await).await;
         assert_eq!(
             h.log(),
             ["perceive:3", "act:2", "imagine:1", "advance", "act:1"]
@@ -1196,6 +1253,11 @@ mod tests {
             visual,
             [true, false, false],
             "degraded rows report the applied bit"
+        );
+        assert_eq!(
+            skipped,
+            [false, true, true],
+            "and that the dream was skipped"
         );
     }
 
@@ -1222,5 +1284,35 @@ mod tests {
             h.log(),
             ["perceive:3", "act:1", "imagine:1", "advance", "act:1"]
         );
+    }
+
+    #[tokio::test]
+    async fn a_panicking_model_marks_the_executor_dead_and_refuses_new_work() {
+        let h = harness(config(), 1);
+        assert_eq!(h.scheduler.died(), None);
+        let boom: BoxedEpisode = Box::new(FakeEpisode {
+            task: "boom".into(),
+            step: 0,
+        });
+        let first = h
+            .scheduler
+            .step(boom, observation(0), PLAIN, false, None)
+            .await;
+        assert!(
+            first.is_err(),
+            "the step in flight gets an error, not a hang"
+        );
+        for _ in 0..5000 {
+            if h.scheduler.died().is_some() {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(1)).await;
+        }
+        assert!(h.scheduler.died().unwrap().contains("boom"));
+        let later = chunks(h.submit(&[PLAIN])).await;
+        match &later[0] {
+            Err(ServeError::Internal(m)) => assert!(m.contains("executor died"), "{m}"),
+            other => panic!("{other:?}"),
+        }
     }
 }

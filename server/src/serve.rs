@@ -17,12 +17,12 @@ use axum_server::accept::NoDelayAcceptor;
 use axum_server::tls_rustls::{RustlsAcceptor, RustlsConfig};
 use tokio::net::TcpListener;
 use tokio::sync::watch;
-use tokio_stream::StreamExt;
 
 use crate::config::{LogFormat, ServeArgs};
 use crate::core::{CoreConfig, CreateSession, ModelInfo, PolicyCore};
 use crate::grpc::GrpcPolicy;
 use crate::http::{router, HttpState};
+use crate::listener::{grpc_incoming, ConnectionLimit, ListenerLimits};
 use crate::observation::{WireImage, WireImageData, WireObservation};
 use crate::scheduler::{Scheduler, SchedulerConfig};
 use crate::session::SessionStore;
@@ -127,30 +127,47 @@ async fn shutdown_signal() {
     }
 }
 
-/// Serves an axum app on `listener` with axum-server: TCP_NODELAY on every
-/// connection (replies are small writes that Nagle's algorithm would hold
-/// back for the client's delayed ACK, ~40 ms), and TLS when `tls` is set,
-/// with handshakes run concurrently under [`HANDSHAKE_TIMEOUT`].
+/// Serves an axum app on `listener` with axum-server: at most
+/// `limits.max_connections` open connections, the request headers within
+/// `limits.header_read_timeout`, TCP_NODELAY on every connection (replies
+/// are small writes that Nagle's algorithm would hold back for the client's
+/// delayed ACK, ~40 ms), and TLS when `tls` is set, with handshakes run
+/// concurrently under [`HANDSHAKE_TIMEOUT`]. `name` labels the metrics.
 async fn serve_axum(
     listener: TcpListener,
     app: axum::Router,
     tls: Option<RustlsConfig>,
     handle: axum_server::Handle<SocketAddr>,
+    limits: ListenerLimits,
+    name: &'static str,
 ) -> std::io::Result<()> {
-    let server = axum_server::from_tcp(listener.into_std()?)?.handle(handle);
+    let mut server = axum_server::from_tcp(listener.into_std()?)?.handle(handle);
+    server
+        .http_builder()
+        .http1()
+        .timer(hyper_util::rt::TokioTimer::new())
+        .header_read_timeout(limits.header_read_timeout);
     let app = app.into_make_service();
+    let max = limits.max_connections;
     match tls {
         Some(cfg) => {
             server
-                .acceptor(
+                .acceptor(ConnectionLimit::new(
                     RustlsAcceptor::new(cfg)
                         .handshake_timeout(HANDSHAKE_TIMEOUT)
                         .acceptor(NoDelayAcceptor::new()),
-                )
+                    max,
+                    name,
+                ))
                 .serve(app)
                 .await
         }
-        None => server.acceptor(NoDelayAcceptor::new()).serve(app).await,
+        None => {
+            server
+                .acceptor(ConnectionLimit::new(NoDelayAcceptor::new(), max, name))
+                .serve(app)
+                .await
+        }
     }
 }
 
@@ -297,6 +314,11 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
     let wait_stop = |mut rx: watch::Receiver<bool>| async move {
         let _ = rx.wait_for(|s| *s).await;
     };
+    let limits = ListenerLimits {
+        max_connections: args.max_connections.max(1),
+        header_read_timeout: Duration::from_millis(args.header_read_timeout_ms.max(1)),
+        body_read_timeout: Duration::from_millis(args.body_read_timeout_ms.max(1)),
+    };
     let http_handle = axum_server::Handle::new();
     let http = serve_axum(
         http_listener,
@@ -304,9 +326,14 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
             core: Arc::clone(&core),
             prometheus,
             max_body_bytes: args.max_body_bytes,
-        }),
+        })
+        .layer(tower_http::timeout::RequestBodyTimeoutLayer::new(
+            limits.body_read_timeout,
+        )),
         tls.as_ref().map(TlsIdentity::http).transpose()?,
         http_handle.clone(),
+        limits,
+        "http",
     );
     let policy = tonic::service::interceptor::InterceptedService::new(
         PolicyServiceServer::new(GrpcPolicy::new(Arc::clone(&core)))
@@ -314,7 +341,11 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
             .max_encoding_message_size(args.max_body_bytes),
         crate::grpc::authorize(Arc::clone(&core)),
     );
-    let mut grpc_builder = tonic::transport::Server::builder();
+    // gRPC is HTTP/2: an idle or vanished peer is found by keep-alive pings
+    // and its connection closed; the connection cap bounds how many exist.
+    let mut grpc_builder = tonic::transport::Server::builder()
+        .http2_keepalive_interval(Some(Duration::from_secs(30)))
+        .http2_keepalive_timeout(Some(limits.header_read_timeout));
     if let Some(id) = &tls {
         grpc_builder = grpc_builder
             .tls_config(id.grpc())
@@ -326,11 +357,7 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
         .add_service(reflection_alpha)
         .add_service(policy)
         .serve_with_incoming_shutdown(
-            tokio_stream::wrappers::TcpListenerStream::new(grpc_listener).map(|conn| {
-                conn.inspect(|tcp| {
-                    let _ = tcp.set_nodelay(true);
-                })
-            }),
+            grpc_incoming(grpc_listener, limits.max_connections),
             wait_stop(stop_rx.clone()),
         );
     let openpi_handle = axum_server::Handle::new();
@@ -347,6 +374,8 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
         ),
         tls.as_ref().map(TlsIdentity::websocket).transpose()?,
         openpi_handle.clone(),
+        limits,
+        "openpi",
     );
     let http_task = tokio::spawn(http);
     let openpi_task = tokio::spawn(openpi);
@@ -381,7 +410,16 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
     let scheme = if tls.is_some() { " tls" } else { "" };
     println!("adawam: listening http={http_addr} grpc={grpc_addr} openpi={openpi_addr}{scheme}");
 
-    shutdown_signal().await;
+    // Until SIGTERM / SIGINT, or until the executor dies: then the server
+    // is no longer ready, drains like a shutdown and exits non-zero, so an
+    // orchestrator restarts it.
+    let died = tokio::select! {
+        _ = shutdown_signal() => None,
+        why = executor_death(&core) => Some(why),
+    };
+    if let Some(why) = &died {
+        tracing::error!(panic = %why, "the model executor died: not ready, exiting");
+    }
     tracing::info!(in_flight = core.in_flight(), "shutting down: draining");
     core.start_drain();
     health_reporter
@@ -411,5 +449,19 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
     core.close_scheduler();
     tokio::task::block_in_place(|| executor.join());
     tracing::info!("stopped");
-    Ok(())
+    match died {
+        Some(why) => anyhow::bail!("the model executor died ({why})"),
+        None => Ok(()),
+    }
+}
+
+/// Resolves once the model executor has died (checked every 100 ms).
+async fn executor_death(core: &PolicyCore) -> String {
+    let mut tick = tokio::time::interval(Duration::from_millis(100));
+    loop {
+        tick.tick().await;
+        if let Some(why) = core.executor_died() {
+            return why;
+        }
+    }
 }

@@ -29,6 +29,8 @@ class ActionChunk:
     compute_ms: Dict[str, float]
     dreams: Dict[str, bytes]
     client_timestamp: Optional[float] = None
+    #: <VR> fired but the server skipped the dream (its visual backlog was full).
+    visual_skipped: bool = False
 
 
 #: Header carrying the session id on every session-scoped request, so a
@@ -177,6 +179,7 @@ class Session:
             compute_ms=c["compute_ms"],
             dreams={f"{d['camera']}+{d['future']}": base64.b64decode(d["png"]) for d in c["dreams"]},
             client_timestamp=c.get("client_timestamp"),
+            visual_skipped=c["router"].get("visual_skipped", False),
         )
 
     def info(self) -> dict:

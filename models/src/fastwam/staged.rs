@@ -377,7 +377,8 @@ impl StagedModel for FastWamPolicy {
     fn spec(&self) -> ModelSpec {
         let cfg = self.config();
         let layout = self.layout();
-        let first = layout.views()[0];
+        let views = layout.views();
+        let first = views[0];
         ModelSpec {
             family: FAMILY.to_string(),
             name: format!("fastwam-{}", layout.name()),
@@ -386,6 +387,12 @@ impl StagedModel for FastWamPolicy {
                 image_height: first.size.0 as usize,
                 image_width: first.size.1 as usize,
                 state_dim: cfg.proprio_dim as usize,
+                camera_sizes: views.iter().any(|v| v.size != first.size).then(|| {
+                    views
+                        .iter()
+                        .map(|v| [v.size.0 as usize, v.size.1 as usize])
+                        .collect()
+                }),
             },
             action: ActionSpec {
                 action_dim: cfg.action_dit.action_dim as usize,
