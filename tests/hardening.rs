@@ -744,3 +744,68 @@ async fn slow_clients_cannot_hold_the_listeners() {
         .unwrap();
     assert!(metric(&text, "adawam_connections_refused_total{listener=\"http\"}") >= 1.0);
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn hundreds_of_images_claiming_huge_sizes_are_refused_before_decoding() {
+    use adawam_proto::v1 as pb;
+    use adawam_proto::v1::policy_service_client::PolicyServiceClient;
+    let server = Server::start(&[]);
+    let mut grpc = PolicyServiceClient::connect(server.grpc.clone())
+        .await
+        .unwrap()
+        .max_decoding_message_size(64 << 20)
+        .max_encoding_message_size(64 << 20);
+    let id = grpc
+        .create_session(pb::CreateSessionRequest {
+            task: TASK.into(),
+            seed: 1,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .session_id;
+    // 300 small PNGs that each claim 4096 x 4096 pixels (about 15 GB once
+    // decoded), all for the model's cameras: one of them twice is enough to
+    // refuse the body without decoding any.
+    let bomb = png_claiming(4096, 4096);
+    let images: Vec<pb::Image> = (0..300)
+        .map(|i| pb::Image {
+            camera: if i % 2 == 0 { "front" } else { "wrist" }.into(),
+            data: Some(pb::image::Data::Encoded(bomb.clone())),
+        })
+        .collect();
+    let act = grpc.act(pb::ActRequest {
+        session_id: id.clone(),
+        observation: Some(pb::Observation {
+            images,
+            state: vec![0.0; 8],
+            client_timestamp: None,
+        }),
+    });
+    // The liveness probe answers while the body is refused.
+    let http = server.http.clone();
+    let probe = tokio::spawn(async move {
+        let c = reqwest::Client::new();
+        for _ in 0..20 {
+            let r = c.get(format!("{http}/healthz")).send().await.unwrap();
+            assert_eq!(r.status(), 200);
+        }
+    });
+    let e = act.await.unwrap_err();
+    probe.await.unwrap();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    assert!(
+        e.message()
+            .contains("camera `front` appears more than once"),
+        "{}",
+        e.message()
+    );
+    // The session is as it was.
+    let s = grpc
+        .get_session(pb::GetSessionRequest { session_id: id })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(s.step, 0);
+}

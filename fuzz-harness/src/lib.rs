@@ -94,13 +94,25 @@ pub fn proto_observation(data: &[u8]) {
 pub fn image_decode(data: &[u8]) {
     let _ = decode_image("front", data, MAX_DIM);
     let cfg = config();
-    let camera = cfg.observation.cameras[0].clone();
+    let o = &cfg.observation;
+    // The fuzzed image as the first camera, valid raw images for the others
+    // (the camera set is checked before anything is decoded).
     let with = |data: WireImageData| WireObservation {
-        images: vec![WireImage {
-            camera: camera.clone(),
+        images: std::iter::once(WireImage {
+            camera: o.cameras[0].clone(),
             data,
-        }],
-        state: vec![0.0; cfg.observation.state_dim],
+        })
+        .chain(o.cameras[1..].iter().map(|c| WireImage {
+            camera: c.clone(),
+            data: WireImageData::Raw {
+                height: o.image_height,
+                width: o.image_width,
+                channels: 3,
+                data: vec![7; o.image_height * o.image_width * 3],
+            },
+        }))
+        .collect(),
+        state: vec![0.0; o.state_dim],
         client_timestamp: None,
     };
     check_observation(with(WireImageData::Encoded(data.to_vec())));

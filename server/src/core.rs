@@ -20,7 +20,7 @@ use adawam_models::{
 use crate::auth::{ApiKeys, RateLimit, Tenant};
 use crate::error::ServeError;
 use crate::metrics as m;
-use crate::observation::{encode_png, to_model, WireObservation};
+use crate::observation::{check_cameras, encode_png, to_model, WireObservation};
 use crate::scheduler::Scheduler;
 use crate::session::{Session, SessionOptions, SessionStore, StepPermit, StepStart};
 use crate::store::{RedisStore, SessionSnapshot};
@@ -155,6 +155,7 @@ pub struct PolicyCore {
     scheduler: Scheduler,
     info: ModelInfo,
     preparer: Arc<dyn ObservationPreparer>,
+    decode_permits: tokio::sync::Semaphore,
     cfg: CoreConfig,
     rate: Option<RateLimit>,
     ready: AtomicBool,
@@ -188,6 +189,9 @@ impl PolicyCore {
             scheduler,
             info,
             preparer,
+            decode_permits: tokio::sync::Semaphore::new(
+                std::thread::available_parallelism().map_or(1, |n| n.get()),
+            ),
             rate: RateLimit::new(cfg.key_rate.0, cfg.key_rate.1),
             cfg,
             ready: AtomicBool::new(false),
@@ -493,16 +497,26 @@ impl PolicyCore {
         self.scheduler.check_room()?;
         let start = self.checkout(session_id, caller).await?;
         let client_timestamp = obs.client_timestamp;
-        let observation = to_model(
-            obs,
-            &self.info.spec.observation,
-            self.cfg.resize_images,
-            self.cfg.max_image_dim,
-        )?;
-        let prepared = self
-            .preparer
-            .prepare(&observation)
-            .map_err(|e| ServeError::InvalidArgument(e.to_string()))?;
+        // The cheap structural checks on this worker; decoding, resizing and
+        // preparing on the blocking pool, a bounded number at a time.
+        check_cameras(&obs, &self.info.spec.observation)?;
+        let _decoding = self
+            .decode_permits
+            .acquire()
+            .await
+            .map_err(|_| ServeError::ShuttingDown)?;
+        let spec = self.info.spec.observation.clone();
+        let (resize, max_dim) = (self.cfg.resize_images, self.cfg.max_image_dim);
+        let preparer = Arc::clone(&self.preparer);
+        let prepared = tokio::task::spawn_blocking(move || {
+            let observation = to_model(obs, &spec, resize, max_dim)?;
+            preparer
+                .prepare(&observation)
+                .map_err(|e| ServeError::InvalidArgument(e.to_string()))
+        })
+        .await
+        .map_err(|e| ServeError::Internal(format!("observation decoding: {e}")))??;
+        drop(_decoding);
         let result = self
             .scheduler
             .step(

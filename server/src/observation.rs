@@ -125,15 +125,51 @@ fn resize(img: image::RgbImage, h: usize, w: usize) -> ImageU8 {
     }
 }
 
-/// Converts to the model's observation. With `resize`, images of another
-/// resolution are resized to the spec's; without, they pass through and the
-/// model rejects them by size. No image side may exceed `max_dim` pixels.
+/// The structural checks, before any pixel is decoded: every image names
+/// a camera of the spec, once, and every camera of the spec has an image.
+/// So a request holds at most one image per camera, and (with the
+/// per-image `max_dim` checked from each header) at most `cameras ×
+/// max_dim²` pixels: a body of hundreds of small images that each claim a
+/// huge size is refused here, without decoding one.
+pub fn check_cameras(wire: &WireObservation, spec: &ObservationSpec) -> Result<(), ServeError> {
+    let bad = |e: adawam_models::ObservationError| ServeError::InvalidArgument(e.to_string());
+    for (i, img) in wire.images.iter().enumerate() {
+        if !spec.cameras.contains(&img.camera) {
+            return Err(bad(adawam_models::ObservationError::UnknownCamera {
+                camera: img.camera.clone(),
+                expected: spec.cameras.clone(),
+            }));
+        }
+        if wire.images[..i].iter().any(|o| o.camera == img.camera) {
+            return Err(bad(adawam_models::ObservationError::DuplicateCamera {
+                camera: img.camera.clone(),
+            }));
+        }
+    }
+    if let Some(missing) = spec
+        .cameras
+        .iter()
+        .find(|c| !wire.images.iter().any(|i| &i.camera == *c))
+    {
+        return Err(bad(adawam_models::ObservationError::MissingCamera {
+            camera: missing.clone(),
+            expected: spec.cameras.clone(),
+        }));
+    }
+    Ok(())
+}
+
+/// Converts to the model's observation, after [`check_cameras`]. With
+/// `resize`, images of another resolution are resized to the spec's;
+/// without, they pass through and the model rejects them by size. No image
+/// side may exceed `max_dim` pixels. CPU work: call it off the async workers.
 pub fn to_model(
     wire: WireObservation,
     spec: &ObservationSpec,
     resize_images: bool,
     max_dim: u32,
 ) -> Result<Observation, ServeError> {
+    check_cameras(&wire, spec)?;
     let mut images = Vec::with_capacity(wire.images.len());
     for img in wire.images {
         let (h, w) = spec.size_of(&img.camera);
@@ -216,7 +252,11 @@ mod tests {
     use super::*;
 
     fn spec() -> ObservationSpec {
-        adawam_models::presets::tiny().observation
+        // The tiny model's spec with its first camera only: the tests
+        // below send one image.
+        let mut spec = adawam_models::presets::tiny().observation;
+        spec.cameras.truncate(1);
+        spec
     }
 
     fn png(w: u32, h: u32) -> Vec<u8> {
@@ -225,6 +265,36 @@ mod tests {
         img.write_to(&mut out, image::ImageFormat::Png).unwrap();
         out.into_inner()
     }
+
+    #[test]
+    fn the_camera_set_is_checked_before_any_image_is_decoded() {
+        let spec = adawam_models::presets::tiny().observation;
+        let img = |camera: &str| WireImage {
+            camera: camera.into(),
+            // Not an image at all: decoding it would fail with another error.
+            data: WireImageData::Encoded(b"not a png".to_vec()),
+        };
+        let obs = |cams: &[&str]| WireObservation {
+            images: cams.iter().map(|c| img(c)).collect(),
+            state: vec![],
+            client_timestamp: None,
+        };
+        for (cams, want) in [
+            (
+                &["front", "front"][..],
+                "camera `front` appears more than once",
+            ),
+            (&["front", "side"][..], "side"),
+            (&["front"][..], "wrist"),
+        ] {
+            let e = to_model(obs(cams), &spec, true, 64)
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(want), "{cams:?}: {e}");
+            assert!(!e.contains("cannot"), "{cams:?} was decoded: {e}");
+        }
+    }
+
     #[test]
     fn each_camera_is_resized_to_its_own_size() {
         let spec = ObservationSpec {
