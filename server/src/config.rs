@@ -135,6 +135,12 @@ pub struct ServeArgs {
     /// (an action-only chunk, its `visual` bit off) or `refuse` (429).
     #[arg(long, env = "ADAWAM_VISUAL_OVERLOAD", value_enum, default_value_t = crate::scheduler::VisualOverload::Degrade)]
     pub visual_overload: crate::scheduler::VisualOverload,
+    /// The most steps one API key may have waiting, as a fraction of
+    /// --queue-capacity (1 = no per-key bound); steps are also taken into
+    /// batches one key at a time in turn. Keyless requests are one tenant
+    /// and not bounded by it.
+    #[arg(long, env = "ADAWAM_KEY_QUEUE_SHARE", default_value_t = 0.5)]
+    pub key_queue_share: f64,
     /// Requests that may wait in the scheduler queue; past it: 429 / RESOURCE_EXHAUSTED.
     #[arg(long, env = "ADAWAM_QUEUE_CAPACITY", default_value_t = 256)]
     pub queue_capacity: usize,

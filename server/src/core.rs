@@ -494,7 +494,7 @@ impl PolicyCore {
         deadline: Option<Instant>,
     ) -> Result<ChunkView, ServeError> {
         let _g = self.admit()?;
-        self.scheduler.check_room()?;
+        self.scheduler.check_room(caller)?;
         let start = self.checkout(session_id, caller).await?;
         let client_timestamp = obs.client_timestamp;
         // The cheap structural checks on this worker; decoding, resizing and
@@ -520,6 +520,7 @@ impl PolicyCore {
         let result = self
             .scheduler
             .step(
+                caller.clone(),
                 start.episode,
                 prepared,
                 start.options.mode,
@@ -693,6 +694,7 @@ mod tests {
                 video_yield_share: 0.0,
                 visual_backlog: 1,
                 visual_overload: crate::scheduler::VisualOverload::Degrade,
+                key_queue_share: 1.0,
             },
         )
         .unwrap();

@@ -43,6 +43,14 @@ pub enum ServeError {
     /// The scheduler queue is full.
     #[error("the scheduler queue is full ({0} requests waiting); retry later")]
     QueueFull(usize),
+    /// The API key holds its share of the scheduler queue.
+    #[error("the API key `{tenant}` holds its share of the scheduler queue ({max} steps waiting, --key-queue-share); retry later")]
+    KeyQueueFull {
+        /// The key's name.
+        tenant: String,
+        /// Its share, in steps.
+        max: usize,
+    },
     /// `<VR>` fired but the visual backlog is full, and the server refuses
     /// rather than degrades (`--visual-overload refuse`).
     #[error("the <VR> backlog is full ({0} rows wait for a video pass); retry later (with --visual-overload degrade the server answers such rows action-only instead)")]
@@ -96,6 +104,7 @@ impl ServeError {
             | ServeError::TooManySessionsForKey { .. }
             | ServeError::RateLimited { .. }
             | ServeError::QueueFull(_)
+            | ServeError::KeyQueueFull { .. }
             | ServeError::VisualBacklogFull(_) => StatusCode::TOO_MANY_REQUESTS,
             ServeError::Unauthenticated(_) => StatusCode::UNAUTHORIZED,
             ServeError::DeadlineExceeded(_) => StatusCode::GATEWAY_TIMEOUT,
@@ -120,6 +129,7 @@ impl ServeError {
             | ServeError::TooManySessionsForKey { .. }
             | ServeError::RateLimited { .. }
             | ServeError::QueueFull(_)
+            | ServeError::KeyQueueFull { .. }
             | ServeError::VisualBacklogFull(_)
             | ServeError::PayloadTooLarge(_) => tonic::Code::ResourceExhausted,
             ServeError::Unauthenticated(_) => tonic::Code::Unauthenticated,
@@ -155,6 +165,7 @@ impl ServeError {
     pub fn retry_after_secs(&self) -> Option<u64> {
         match self {
             ServeError::QueueFull(_)
+            | ServeError::KeyQueueFull { .. }
             | ServeError::VisualBacklogFull(_)
             | ServeError::TooManySessions(_)
             | ServeError::TooManySessionsForKey { .. }

@@ -56,9 +56,13 @@ use adawam_models::{
     BoxedEpisode, Imagined, Perceived, PreparedObservation, ReasoningMode, StagedModel, StepOutput,
     StepRequest,
 };
+use std::collections::{HashMap, VecDeque};
+use std::sync::Mutex;
+
 use crossbeam_channel::{Receiver, Sender, TryRecvError, TrySendError};
 use tokio::sync::oneshot;
 
+use crate::auth::Tenant;
 use crate::error::ServeError;
 use crate::metrics as m;
 
@@ -83,6 +87,10 @@ pub struct SchedulerConfig {
     pub visual_backlog: usize,
     /// What a `<VR>` row past the backlog gets.
     pub visual_overload: VisualOverload,
+    /// The most steps one API key may have queued, as a fraction of
+    /// `queue_capacity` (1: no per-key bound). Keyless requests (one
+    /// tenant) are not bounded by it.
+    pub key_queue_share: f64,
 }
 
 /// What a `<VR>` row gets when the visual backlog is full.
@@ -106,6 +114,7 @@ pub struct StepResult {
 }
 
 struct StepJob {
+    tenant: Tenant,
     episode: BoxedEpisode,
     observation: PreparedObservation,
     mode: ReasoningMode,
@@ -172,6 +181,9 @@ pub struct Scheduler {
     tx: Sender<Job>,
     depth: Arc<AtomicUsize>,
     capacity: usize,
+    /// Steps queued per API key, and the most one key may have queued.
+    per_key: Arc<Mutex<HashMap<Tenant, usize>>>,
+    key_capacity: usize,
     died: Arc<std::sync::OnceLock<String>>,
 }
 
@@ -199,13 +211,15 @@ impl Scheduler {
         let (tx, rx) = crossbeam_channel::bounded(cfg.queue_capacity.max(1));
         let depth = Arc::new(AtomicUsize::new(0));
         let d = Arc::clone(&depth);
+        let per_key = Arc::new(Mutex::new(HashMap::new()));
+        let pk = Arc::clone(&per_key);
         let died = Arc::new(std::sync::OnceLock::new());
         let death = Arc::clone(&died);
         let thread = std::thread::Builder::new()
             .name("adawam-executor".into())
             .spawn(move || {
                 let run =
-                    std::panic::AssertUnwindSafe(|| ExecutorLoop::new(model, rx, cfg, d).run());
+                    std::panic::AssertUnwindSafe(|| ExecutorLoop::new(model, rx, cfg, d, pk).run());
                 if let Err(panic) = std::panic::catch_unwind(run) {
                     let what = panic
                         .downcast_ref::<&str>()
@@ -221,6 +235,10 @@ impl Scheduler {
                 tx,
                 depth,
                 capacity: cfg.queue_capacity,
+                per_key,
+                key_capacity: ((cfg.queue_capacity as f64 * cfg.key_queue_share.clamp(0.0, 1.0))
+                    .ceil() as usize)
+                    .max(1),
                 died,
             },
             Executor {
@@ -244,27 +262,72 @@ impl Scheduler {
     /// be refused costs no decoding: under overload, refusals stay cheap
     /// and the admitted requests keep the CPU. (Advisory: the queue itself
     /// is the bound; a request admitted here may still be refused there.)
-    pub fn check_room(&self) -> Result<(), ServeError> {
-        if self.tx.is_full() {
+    pub fn check_room(&self, tenant: &Tenant) -> Result<(), ServeError> {
+        if self.depth() >= self.capacity {
             return Err(ServeError::QueueFull(self.capacity));
+        }
+        self.check_key(tenant, &lock_map(&self.per_key))
+    }
+
+    /// The key's share of the queue (keyless and warm-up requests are one
+    /// tenant each, not bounded by it).
+    fn check_key(
+        &self,
+        tenant: &Tenant,
+        per_key: &HashMap<Tenant, usize>,
+    ) -> Result<(), ServeError> {
+        let bounded = *tenant != Tenant::anonymous() && *tenant != Tenant::warm_up();
+        let held = per_key.get(tenant).copied().unwrap_or(0);
+        if bounded && held >= self.key_capacity {
+            return Err(ServeError::KeyQueueFull {
+                tenant: tenant.to_string(),
+                max: self.key_capacity,
+            });
         }
         Ok(())
     }
 
+    /// Queues a job: the queue (steps waiting in the channel and in the
+    /// executor's per-key lists) holds at most `queue_capacity`, and a
+    /// step's key at most its share.
     fn submit(&self, job: Job) -> Result<(), ServeError> {
         if let Some(why) = self.died() {
             return Err(ServeError::Internal(format!(
                 "the model executor died ({why}); this server is exiting"
             )));
         }
-        self.depth.fetch_add(1, Ordering::Relaxed);
+        let capacity = self.capacity;
+        if self
+            .depth
+            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |d| {
+                (d < capacity).then_some(d + 1)
+            })
+            .is_err()
+        {
+            return Err(ServeError::QueueFull(capacity));
+        }
+        let tenant = match &job {
+            Job::Step(s) => Some(s.tenant.clone()),
+            _ => None,
+        };
+        if let Some(t) = &tenant {
+            let mut per_key = lock_map(&self.per_key);
+            if let Err(e) = self.check_key(t, &per_key) {
+                self.depth.fetch_sub(1, Ordering::AcqRel);
+                return Err(e);
+            }
+            *per_key.entry(t.clone()).or_insert(0) += 1;
+        }
         match self.tx.try_send(job) {
             Ok(()) => {
                 metrics::gauge!(m::QUEUE_DEPTH).set(self.depth() as f64);
                 Ok(())
             }
             Err(e) => {
-                self.depth.fetch_sub(1, Ordering::Relaxed);
+                self.depth.fetch_sub(1, Ordering::AcqRel);
+                if let Some(t) = &tenant {
+                    release_key(&self.per_key, t);
+                }
                 Err(match e {
                     TrySendError::Full(_) => ServeError::QueueFull(self.capacity),
                     TrySendError::Disconnected(_) => ServeError::ShuttingDown,
@@ -277,6 +340,7 @@ impl Scheduler {
     /// the queue refuses it. Dropping the future (client gone) drops the work.
     pub async fn step(
         &self,
+        tenant: Tenant,
         episode: BoxedEpisode,
         observation: PreparedObservation,
         mode: ReasoningMode,
@@ -286,6 +350,7 @@ impl Scheduler {
         let (reply, rx) = oneshot::channel();
         let admitted = Instant::now();
         self.submit(Job::Step(Box::new(StepJob {
+            tenant,
             episode,
             observation,
             mode,
@@ -342,6 +407,10 @@ struct ExecutorLoop<M: StagedModel> {
     rx: Receiver<Job>,
     cfg: SchedulerConfig,
     depth: Arc<AtomicUsize>,
+    per_key: Arc<Mutex<HashMap<Tenant, usize>>>,
+    /// Steps taken off the channel, per key, in the order the keys are
+    /// served: a batch takes one step of each key in turn.
+    waiting: VecDeque<(Tenant, VecDeque<StepJob>)>,
     visual: Vec<VisualRow<M>>,
     visual_since: Option<Instant>,
     /// Rows of the last fast-path batch (0 before the first): more than one
@@ -361,12 +430,20 @@ fn record_module(module: &'static str, d: Duration, rows: usize) {
 }
 
 impl<M: StagedModel> ExecutorLoop<M> {
-    fn new(model: M, rx: Receiver<Job>, cfg: SchedulerConfig, depth: Arc<AtomicUsize>) -> Self {
+    fn new(
+        model: M,
+        rx: Receiver<Job>,
+        cfg: SchedulerConfig,
+        depth: Arc<AtomicUsize>,
+        per_key: Arc<Mutex<HashMap<Tenant, usize>>>,
+    ) -> Self {
         ExecutorLoop {
             model,
             rx,
             cfg,
             depth,
+            per_key,
+            waiting: VecDeque::new(),
             visual: Vec::new(),
             visual_since: None,
             last_batch: 0,
@@ -379,10 +456,14 @@ impl<M: StagedModel> ExecutorLoop<M> {
         metrics::gauge!(m::QUEUE_DEPTH).set(d as f64);
     }
 
+    fn waiting_steps(&self) -> usize {
+        self.waiting.iter().map(|(_, q)| q.len()).sum()
+    }
+
     fn run(mut self) {
         loop {
-            // Block for work only when no visual rows wait.
-            let first = if self.visual.is_empty() {
+            // Block for work only when no step and no visual row waits.
+            let first = if self.visual.is_empty() && self.waiting.is_empty() {
                 match self.recv_by(None) {
                     Some(j) => Some(j),
                     None => break, // every handle dropped and the queue drained
@@ -390,8 +471,7 @@ impl<M: StagedModel> ExecutorLoop<M> {
             } else {
                 self.rx.try_recv().ok()
             };
-            if let Some(first) = first {
-                self.dequeued();
+            if first.is_some() || !self.waiting.is_empty() {
                 let batch = self.gather(first);
                 self.fast_path(batch);
             }
@@ -402,7 +482,11 @@ impl<M: StagedModel> ExecutorLoop<M> {
                 break;
             }
         }
-        // Drain: any visual rows left are computed before exiting.
+        // Drain: the steps and visual rows left are computed before exiting.
+        while !self.waiting.is_empty() {
+            let batch = self.gather(None);
+            self.fast_path(batch);
+        }
         while !self.visual.is_empty() {
             self.visual_path();
         }
@@ -435,26 +519,45 @@ impl<M: StagedModel> ExecutorLoop<M> {
         }
     }
 
-    /// The first job plus whatever is queued, up to `max_batch` steps; when
-    /// the last batch had more than one row, also whatever arrives within
-    /// `max_wait`.
-    fn gather(&mut self, first: Job) -> Vec<StepJob> {
-        let mut steps = Vec::with_capacity(self.cfg.max_batch);
-        self.accept(first, &mut steps);
+    /// The next batch: `first` and whatever is queued join the per-key
+    /// lists (when the last batch had more than one row, also whatever
+    /// arrives within `max_wait`), then up to `max_batch` steps are taken,
+    /// one per key in turn, so a key with many queued steps cannot crowd
+    /// out the others.
+    fn gather(&mut self, first: Option<Job>) -> Vec<StepJob> {
+        if let Some(first) = first {
+            self.accept(first);
+        }
         // Only a step waits for company; a session being created does not.
-        let wait = if self.last_batch > 1 && !steps.is_empty() {
+        let wait = if self.last_batch > 1 && !self.waiting.is_empty() {
             self.cfg.max_wait
         } else {
             Duration::ZERO
         };
         let until = Instant::now() + wait;
-        while steps.len() < self.cfg.max_batch {
+        while self.waiting_steps() < self.cfg.max_batch {
             match self.recv_by(Some(until)) {
-                Some(j) => {
-                    self.dequeued();
-                    self.accept(j, &mut steps);
-                }
+                Some(j) => self.accept(j),
                 None => break,
+            }
+        }
+        // Whatever else is already queued joins its key's list, so the turn
+        // order sees every key that is waiting.
+        while let Ok(j) = self.rx.try_recv() {
+            self.accept(j);
+        }
+        let mut steps = Vec::with_capacity(self.cfg.max_batch);
+        while steps.len() < self.cfg.max_batch {
+            let Some((tenant, mut queue)) = self.waiting.pop_front() else {
+                break;
+            };
+            if let Some(job) = queue.pop_front() {
+                release_key(&self.per_key, &tenant);
+                self.dequeued();
+                steps.push(job);
+            }
+            if !queue.is_empty() {
+                self.waiting.push_back((tenant, queue));
             }
         }
         if !steps.is_empty() {
@@ -463,9 +566,18 @@ impl<M: StagedModel> ExecutorLoop<M> {
         steps
     }
 
-    fn accept(&mut self, job: Job, steps: &mut Vec<StepJob>) {
+    fn accept(&mut self, job: Job) {
+        if !matches!(job, Job::Step(_)) {
+            self.dequeued();
+        }
         match job {
-            Job::Step(s) => steps.push(*s),
+            Job::Step(s) => match self.waiting.iter_mut().find(|(t, _)| *t == s.tenant) {
+                Some((_, queue)) => queue.push_back(*s),
+                None => {
+                    let tenant = s.tenant.clone();
+                    self.waiting.push_back((tenant, VecDeque::from([*s])));
+                }
+            },
             Job::NewEpisode { task, seed, reply } => {
                 let r = self
                     .model
@@ -492,7 +604,7 @@ impl<M: StagedModel> ExecutorLoop<M> {
         match self.visual_since {
             None => false,
             Some(since) => {
-                self.rx.is_empty()
+                (self.rx.is_empty() && self.waiting.is_empty())
                     || self.visual.len() >= self.cfg.max_batch
                     || since.elapsed() >= self.cfg.video_max_wait
             }
@@ -701,9 +813,9 @@ impl<M: StagedModel> ExecutorLoop<M> {
             {
                 continue;
             }
-            if let Ok(job) = self.rx.try_recv() {
+            let job = self.rx.try_recv().ok();
+            if job.is_some() || !self.waiting.is_empty() {
                 let t = Instant::now();
-                self.dequeued();
                 let batch = self.gather(job);
                 self.fast_path(batch);
                 yielded += t.elapsed();
@@ -759,6 +871,24 @@ impl<M: StagedModel> ExecutorLoop<M> {
                 visual_skipped: meta.degraded,
                 queue: meta.queue,
             }));
+        }
+    }
+}
+
+fn lock_map(
+    m: &Mutex<HashMap<Tenant, usize>>,
+) -> std::sync::MutexGuard<'_, HashMap<Tenant, usize>> {
+    // Counters only: a panic elsewhere cannot leave one half-updated.
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// One queued step of `tenant` left the queue.
+fn release_key(m: &Mutex<HashMap<Tenant, usize>>, tenant: &Tenant) {
+    let mut per_key = lock_map(m);
+    if let Some(n) = per_key.get_mut(tenant) {
+        *n = n.saturating_sub(1);
+        if *n == 0 {
+            per_key.remove(tenant);
         }
     }
 }
@@ -936,6 +1066,8 @@ mod tests {
             batch: &[StepRequest<'_, FakeEpisode>],
         ) -> Result<Vec<FakePerception>, ModelError> {
             self.note(format!("perceive:{}", batch.len()));
+            let tasks: Vec<&str> = batch.iter().map(|r| r.episode.task.as_str()).collect();
+            self.note(format!("tasks:{}", tasks.join(",")));
             Ok(batch
                 .iter()
                 .map(|r| {
@@ -1054,6 +1186,7 @@ mod tests {
             video_yield_share: 4.0,
             visual_backlog: 8,
             visual_overload: VisualOverload::Degrade,
+            key_queue_share: 1.0,
         }
     }
 
@@ -1105,18 +1238,29 @@ mod tests {
             &self,
             modes: &[ReasoningMode],
         ) -> Vec<tokio::task::JoinHandle<Result<StepResult, ServeError>>> {
-            modes
+            let rows: Vec<(String, ReasoningMode)> = modes
                 .iter()
                 .enumerate()
-                .map(|(i, &mode)| {
+                .map(|(i, &m)| (format!("row {i}"), m))
+                .collect();
+            self.submit_as(&Tenant::anonymous(), &rows)
+        }
+
+        /// Steps of `tenant`, each `(task, mode)`, queued in order.
+        fn submit_as(
+            &self,
+            tenant: &Tenant,
+            rows: &[(String, ReasoningMode)],
+        ) -> Vec<tokio::task::JoinHandle<Result<StepResult, ServeError>>> {
+            rows.iter()
+                .enumerate()
+                .map(|(i, (task, mode))| {
                     let s = Arc::clone(&self.scheduler);
                     let o = observation(i);
+                    let (tenant, task, mode) = (tenant.clone(), task.clone(), *mode);
                     tokio::spawn(async move {
-                        let e: BoxedEpisode = Box::new(FakeEpisode {
-                            task: format!("row {i}"),
-                            step: 0,
-                        });
-                        s.step(e, o, mode, false, None).await
+                        let e: BoxedEpisode = Box::new(FakeEpisode { task, step: 0 });
+                        s.step(tenant, e, o, mode, false, None).await
                     })
                 })
                 .collect()
@@ -1126,7 +1270,7 @@ mod tests {
         fn log(&self) -> Vec<String> {
             let log = self.log.lock().unwrap();
             log.iter()
-                .filter(|l| *l != "new_episode")
+                .filter(|l| *l != "new_episode" && !l.starts_with("tasks:"))
                 .cloned()
                 .collect()
         }
@@ -1296,7 +1440,14 @@ mod tests {
         });
         let first = h
             .scheduler
-            .step(boom, observation(0), PLAIN, false, None)
+            .step(
+                Tenant::anonymous(),
+                boom,
+                observation(0),
+                PLAIN,
+                false,
+                None,
+            )
             .await;
         assert!(
             first.is_err(),
@@ -1314,5 +1465,98 @@ mod tests {
             Err(ServeError::Internal(m)) => assert!(m.contains("executor died"), "{m}"),
             other => panic!("{other:?}"),
         }
+    }
+
+    fn rows(prefix: &str, n: usize) -> Vec<(String, ReasoningMode)> {
+        (0..n).map(|i| (format!("{prefix}{i}"), PLAIN)).collect()
+    }
+
+    #[tokio::test]
+    async fn batches_take_one_step_of_each_key_in_turn() {
+        let h = harness(
+            SchedulerConfig {
+                max_batch: 4,
+                ..config()
+            },
+            1,
+        );
+        let (a, b) = (Tenant::named("lab-a"), Tenant::named("lab-b"));
+        // Behind the gate: six steps of one key, then two of another.
+        let s = Arc::clone(&h.scheduler);
+        let creating = tokio::spawn(async move { s.new_episode("gate".into(), 0).await });
+        h.until_logged("new_episode").await;
+        let mut steps = h.submit_as(&a, &rows("a", 6));
+        h.until_depth(6).await;
+        steps.extend(h.submit_as(&b, &rows("b", 2)));
+        h.until_depth(8).await;
+        h.episode_gate.send(()).unwrap();
+        creating.await.unwrap().unwrap();
+        assert!(chunks(steps).await.iter().all(|c| c.is_ok()));
+        let batches: Vec<String> = h
+            .log
+            .lock()
+            .unwrap()
+            .iter()
+            .filter_map(|l| l.strip_prefix("tasks:").map(str::to_string))
+            .collect();
+        assert_eq!(batches, ["a0,b0,a1,b1", "a2,a3,a4,a5"]);
+    }
+
+    #[tokio::test]
+    async fn one_key_cannot_fill_the_queue() {
+        let h = harness(
+            SchedulerConfig {
+                queue_capacity: 8,
+                key_queue_share: 0.5,
+                ..config()
+            },
+            1,
+        );
+        let (a, b) = (Tenant::named("lab-a"), Tenant::named("lab-b"));
+        let s = Arc::clone(&h.scheduler);
+        let creating = tokio::spawn(async move { s.new_episode("gate".into(), 0).await });
+        h.until_logged("new_episode").await;
+        let first = h.submit_as(&a, &rows("a", 4));
+        h.until_depth(4).await;
+        // The key holds its share (4 of 8): its next step is refused at once,
+        // another key's is queued, and keyless requests are not bounded.
+        assert_eq!(
+            h.scheduler.check_room(&a),
+            Err(ServeError::KeyQueueFull {
+                tenant: "lab-a".into(),
+                max: 4
+            })
+        );
+        let fifth = chunks(h.submit_as(&a, &rows("a-extra", 1))).await;
+        assert!(matches!(
+            fifth[0],
+            Err(ServeError::KeyQueueFull { max: 4, .. })
+        ));
+        assert_eq!(
+            fifth[0].as_ref().unwrap_err().http_status(),
+            axum::http::StatusCode::TOO_MANY_REQUESTS
+        );
+        assert!(h.scheduler.check_room(&b).is_ok());
+        let other = h.submit_as(&b, &rows("b", 2));
+        let keyless = h.submit(&[PLAIN, PLAIN]);
+        h.until_depth(8).await;
+        // The whole queue is full now, for every key.
+        assert_eq!(
+            h.scheduler.check_room(&Tenant::anonymous()),
+            Err(ServeError::QueueFull(8))
+        );
+        h.episode_gate.send(()).unwrap();
+        creating.await.unwrap().unwrap();
+        for c in [
+            chunks(first).await,
+            chunks(other).await,
+            chunks(keyless).await,
+        ]
+        .concat()
+        {
+            assert!(c.is_ok(), "{c:?}");
+        }
+        // Served and released: the key may queue again.
+        assert!(h.scheduler.check_room(&a).is_ok());
     }
 }

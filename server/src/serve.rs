@@ -214,6 +214,7 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
         video_yield_share: args.video_yield_share.max(0.0),
         visual_backlog: args.visual_backlog.max(1),
         visual_overload: args.visual_overload,
+        key_queue_share: args.key_queue_share,
     };
     let started = tokio::task::block_in_place(|| {
         if args.model.is_fastwam() {
