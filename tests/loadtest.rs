@@ -151,3 +151,28 @@ fn in_process_and_memory_measurements_run() {
         .and_then(|l| l.rsplit(' ').next()?.parse::<f64>().ok());
     assert_eq!(active, Some(0.0), "every session was closed");
 }
+
+#[test]
+fn a_random_fastwam_checkpoint_is_written_in_the_real_layout_and_loads_strictly() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("fastwam-tiny");
+    let model_s = model.to_str().unwrap();
+    let run = |args: &[&str]| -> serde_json::Value {
+        let out = Command::new(load_bin()).args(args).output().unwrap();
+        assert!(
+            out.status.success(),
+            "adawam-load {args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_slice(&out.stdout).unwrap()
+    };
+    let saved = run(&["fastwam", "--config", "tiny", "--save", model_s]);
+    assert!(saved["save_s"].as_f64().unwrap() > 0.0);
+    let drawn = saved["parameters"].as_f64().unwrap();
+    assert!(drawn > 1e5, "{saved}");
+    // The strict loader takes every tensor of the file: the layout is the real one.
+    let loaded = run(&["fastwam", "--model-dir", model_s, "--load-only"]);
+    assert_eq!(loaded["parameters"].as_f64().unwrap(), drawn);
+    assert_eq!(loaded["weights"], model_s);
+    assert!(loaded["peak_rss_mib"].as_f64().unwrap() > 0.0);
+}

@@ -15,6 +15,7 @@ use std::time::Instant;
 use adawam_models::fastwam::flow::FlowSchedule;
 use adawam_models::fastwam::mot::{action_velocity, ActionContext, VideoCache};
 use adawam_models::fastwam::{ChunkMode, FastWam, FastWamConfig};
+use adawam_models::tensor_source::TensorSource;
 use adawam_models::{DType, RuntimeOptions};
 use anyhow::{bail, Context, Result};
 use serde::Serialize;
@@ -60,6 +61,18 @@ pub struct FastWamArgs {
     /// libtorch threads (0: libtorch's default).
     #[arg(long, default_value_t = 0)]
     torch_threads: i32,
+    /// Write the random weights as a model directory of the experts
+    /// (`config.json`, `model.safetensors`) and stop: a checkpoint of the
+    /// real size and layout to time `--model-dir` on.
+    #[arg(long)]
+    save: Option<std::path::PathBuf>,
+    /// Load the experts from this directory (strict, read tensor by tensor) instead
+    /// of building random weights; `build_s` is then the load time.
+    #[arg(long)]
+    model_dir: Option<std::path::PathBuf>,
+    /// Stop after building or loading the weights (time and peak RSS only).
+    #[arg(long)]
+    load_only: bool,
 }
 
 /// One module at one batch size.
@@ -88,10 +101,14 @@ pub struct Report {
     pub device: String,
     /// Parameters of the two experts (full depth).
     pub parameters: f64,
-    /// Seconds to build the random weights.
+    /// Seconds to build the random weights, or to load `--model-dir`.
     pub build_s: f64,
-    /// Peak resident memory after building, MiB (Linux).
+    /// Where the weights came from.
+    pub weights: String,
+    /// Peak resident memory after building or loading, MiB (Linux).
     pub peak_rss_mib: f64,
+    /// Seconds to write `--save` (0 without).
+    pub save_s: f64,
     /// Per module.
     pub modules: Vec<ModuleTime>,
     /// Chunks/s per (batch, `<VR>` fraction).
@@ -178,9 +195,62 @@ pub fn run(a: &FastWamArgs) -> Result<Report> {
         dtype: a.dtype,
     };
     let t0 = Instant::now();
-    let m = FastWam::random(cfg.clone(), 7, &opts).context("building random weights")?;
+    let (m, weights, recorded) = match &a.model_dir {
+        Some(dir) => {
+            let m =
+                FastWam::load(dir, &opts).with_context(|| format!("loading {}", dir.display()))?;
+            cfg = m.config().clone();
+            (m, dir.display().to_string(), None)
+        }
+        None if a.save.is_some() => {
+            let (src, recorded) = TensorSource::random_recorded(7, opts.device, opts.dtype.kind());
+            let m = tch::no_grad(|| FastWam::from_source(cfg.clone(), src))
+                .context("building random weights")?;
+            (m, "random (seed 7)".to_string(), Some(recorded))
+        }
+        None => {
+            let m = FastWam::random(cfg.clone(), 7, &opts).context("building random weights")?;
+            (m, "random (seed 7)".to_string(), None)
+        }
+    };
     let build_s = t0.elapsed().as_secs_f64();
     let peak = peak_rss_mib();
+    let (mut save_s, mut saved) = (0.0, 0.0);
+    if let (Some(dir), Some(recorded)) = (&a.save, recorded) {
+        let t = Instant::now();
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        std::fs::write(
+            dir.join(adawam_models::model::CONFIG_FILE),
+            serde_json::to_string_pretty(&cfg)?,
+        )?;
+        let tensors = recorded.borrow();
+        saved = tensors.iter().map(|(_, t)| t.numel() as f64).sum();
+        Tensor::write_safetensors(&tensors, dir.join(adawam_models::model::WEIGHTS_FILE))
+            .context("writing model.safetensors")?;
+        save_s = t.elapsed().as_secs_f64();
+    }
+    if a.save.is_some() || a.load_only {
+        // Every tensor of the file (or drawn), embeddings and norms included.
+        let tensors: f64 = match &a.model_dir {
+            Some(dir) => TensorSource::shapes(&dir.join(adawam_models::model::WEIGHTS_FILE))?
+                .iter()
+                .map(|(_, s)| s.iter().product::<i64>() as f64)
+                .sum(),
+            None => saved,
+        };
+        return Ok(Report {
+            config: a.config.clone(),
+            device: format!("{:?} {}", a.device, a.dtype),
+            parameters: tensors,
+            build_s,
+            weights,
+            peak_rss_mib: peak,
+            save_s,
+            modules: Vec::new(),
+            chunks_per_s: Vec::new(),
+            cache_ratio: Vec::new(),
+        });
+    }
     let (v, ac) = (&cfg.video_dit, &cfg.action_dit);
     let (h, adim) = (cfg.action_horizon, ac.action_dim);
     let (lat_h, lat_w) = (14, 28); // LIBERO: 224x448 through the VAE's stride 16
@@ -338,7 +408,9 @@ pub fn run(a: &FastWamArgs) -> Result<Report> {
         device: format!("{:?} {}", a.device, a.dtype),
         parameters: params,
         build_s,
+        weights,
         peak_rss_mib: peak,
+        save_s,
         modules,
         chunks_per_s: chunks,
         cache_ratio: ratios,

@@ -25,7 +25,7 @@
 //! | device and dtype | [`runtime`] |
 //! | stage-1 / stage-2 objectives (§3.3): L_FM + λ Σ L_BCE, L_NLL | [`training`] |
 //! | Fast-WAM (the real backbone): video expert, action expert, mixture-of-transformers attention | [`fastwam`] |
-//! | checkpoint tensors by name, strict, memory-mapped | [`tensor_source`] |
+//! | checkpoint tensors by name, strict, read one at a time | [`tensor_source`] |
 //!
 //! ## A first step
 //!

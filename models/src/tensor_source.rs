@@ -10,33 +10,49 @@
 //! file that no module took, so one load attempt reports everything that is
 //! wrong with a checkpoint.
 //!
-//! Two backends: a safetensors file, memory-mapped ([`TensorSource::open`]),
-//! and seeded random tensors of the real shapes ([`TensorSource::random`]),
-//! for benchmarks at real scale without a checkpoint.
+//! Two backends: a safetensors file ([`TensorSource::open`]), whose header
+//! is read once and whose tensors are read one at a time with positioned
+//! reads straight into their destination, so loading a checkpoint needs
+//! its size in memory plus one tensor (a memory map kept every page it had
+//! touched resident as well: 23 GB peak for the 12 GB LIBERO checkpoint,
+//! docs/performance.md); and seeded random tensors of the real shapes
+//! ([`TensorSource::random`]), for benchmarks at real scale without a
+//! checkpoint.
 
 use std::cell::RefCell;
 use std::collections::{BTreeMap, BTreeSet};
 use std::fs::File;
 use std::path::Path;
 
-use safetensors::tensor::{Dtype, TensorInfo};
-use safetensors::SafeTensors;
+use std::os::unix::fs::FileExt;
+
+use safetensors::tensor::{Dtype, Metadata, TensorInfo};
+
+/// The largest header accepted (safetensors' own limit).
+const MAX_HEADER_BYTES: u64 = 100_000_000;
 use tch::{Device, Kind, Tensor};
 
 use crate::error::{ModelError, WeightError};
 
 enum Backend {
     File {
-        map: memmap2::Mmap,
-        data_start: usize,
+        file: File,
+        len: u64,
+        data_start: u64,
         /// The header, by name (built once: `Metadata::tensors` makes a
         /// new map on every call).
         index: BTreeMap<String, TensorInfo>,
     },
     Random {
         seed: i64,
+        /// Where every drawn tensor is also kept, by name (to write a
+        /// random checkpoint of the real layout).
+        keep: Option<Recorded>,
     },
 }
+
+/// The tensors a recording random source drew, by full name.
+pub type Recorded = std::rc::Rc<RefCell<Vec<(String, Tensor)>>>;
 
 /// Tensors by name, for one model load. Not shared across threads.
 pub struct TensorSource {
@@ -74,25 +90,35 @@ fn kind_of(dtype: Dtype) -> Option<Kind> {
 }
 
 impl TensorSource {
-    /// Memory-maps a safetensors file. Tensors are copied out of the map
-    /// into `kind` on `device` as modules take them.
+    /// Opens a safetensors file and reads its header. Tensors are read from
+    /// the file into `kind` on `device` as modules take them.
     pub fn open(path: &Path, device: Device, kind: Kind) -> Result<Self, ModelError> {
         let file = File::open(path).map_err(|e| ModelError::io(path, e))?;
-        // SAFETY: the map is read-only and lives as long as this source; the
-        // file is a checkpoint that nothing in this process writes. A file
-        // truncated by another process while mapped would fault, as it would
-        // for any reader of a memory-mapped checkpoint (safetensors, candle).
-        #[allow(unsafe_code)]
-        let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| ModelError::io(path, e))?;
-        let (header_len, header) = SafeTensors::read_metadata(&map)
-            .map_err(|e| WeightError::Format(format!("{}: {e:?}", path.display())))?;
-        let index = header
+        let len = file.metadata().map_err(|e| ModelError::io(path, e))?.len();
+        let bad = |what: String| WeightError::Format(format!("{}: {what}", path.display()));
+        let mut n = [0u8; 8];
+        file.read_exact_at(&mut n, 0)
+            .map_err(|_| bad("too short for a safetensors header".into()))?;
+        let header_len = u64::from_le_bytes(n);
+        if header_len > MAX_HEADER_BYTES || 8 + header_len > len {
+            return Err(bad(format!(
+                "header of {header_len} bytes in a file of {len} bytes"
+            ))
+            .into());
+        }
+        let mut header = vec![0u8; header_len as usize];
+        file.read_exact_at(&mut header, 8)
+            .map_err(|e| ModelError::io(path, e))?;
+        let metadata: Metadata =
+            serde_json::from_slice(&header).map_err(|e| bad(format!("header: {e}")))?;
+        let index = metadata
             .tensors()
             .into_iter()
             .map(|(name, info)| (name, info.clone()))
             .collect();
         let backend = Backend::File {
-            map,
+            file,
+            len,
             data_start: 8 + header_len,
             index,
         };
@@ -122,11 +148,28 @@ impl TensorSource {
     /// 1-D tensors near 1 (norm scales). For benchmarks, never for serving.
     pub fn random(seed: i64, device: Device, kind: Kind) -> Self {
         Self::with_backend(
-            Backend::Random { seed },
+            Backend::Random { seed, keep: None },
             format!("random(seed {seed})"),
             device,
             kind,
         )
+    }
+
+    /// [`random`](Self::random), also keeping every tensor it draws under
+    /// its full name (shared with the module that took it: no copy), so a
+    /// benchmark can write a random checkpoint in the real layout.
+    pub fn random_recorded(seed: i64, device: Device, kind: Kind) -> (Self, Recorded) {
+        let keep = Recorded::default();
+        let src = Self::with_backend(
+            Backend::Random {
+                seed,
+                keep: Some(keep.clone()),
+            },
+            format!("random(seed {seed})"),
+            device,
+            kind,
+        );
+        (src, keep)
     }
 
     /// The tensor names and shapes of a safetensors file, sorted by name
@@ -193,7 +236,8 @@ impl TensorSource {
     fn load(&self, full: &str, shape: &[i64]) -> Result<Tensor, WeightError> {
         match &self.backend {
             Backend::File {
-                map,
+                file,
+                len,
                 data_start,
                 index,
             } => {
@@ -213,19 +257,31 @@ impl TensorSource {
                     name: full.to_string(),
                     dtype: format!("{:?}", info.dtype),
                 })?;
-                let (a, b) = info.data_offsets;
-                let bytes = map.get(data_start + a..data_start + b).ok_or_else(|| {
-                    WeightError::Format(format!("tensor `{full}` lies outside the file"))
-                })?;
-                let t = Tensor::f_from_data_size(bytes, shape, kind)
+                let (a, b) = (info.data_offsets.0 as u64, info.data_offsets.1 as u64);
+                let want = shape.iter().product::<i64>().max(0) as u64 * info.dtype.size() as u64;
+                if b < a || b - a != want || data_start + b > *len {
+                    return Err(WeightError::Format(format!(
+                        "tensor `{full}`: bytes {a}..{b} of the data, expected {want} bytes within the file"
+                    )));
+                }
+                let mut bytes = vec![0u8; want as usize];
+                file.read_exact_at(&mut bytes, data_start + a)
+                    .map_err(|e| WeightError::Format(format!("tensor `{full}`: {e}")))?;
+                let t = Tensor::f_from_data_size(&bytes, shape, kind)
                     .map_err(|e| WeightError::Format(format!("tensor `{full}`: {e}")))?;
                 Ok(t.to_device(self.device).to_kind(self.kind))
             }
-            Backend::Random { seed } => {
+            Backend::Random { seed, keep } => {
                 let mut drawn = self.drawn.borrow_mut();
                 *drawn += 1;
-                let t = random_tensor(seed.wrapping_mul(1_000_003).wrapping_add(*drawn), shape);
-                Ok(t.to_device(self.device).to_kind(self.kind))
+                let t = random_tensor(seed.wrapping_mul(1_000_003).wrapping_add(*drawn), shape)
+                    .to_device(self.device)
+                    .to_kind(self.kind);
+                if let Some(keep) = keep {
+                    keep.borrow_mut()
+                        .push((full.to_string(), t.shallow_clone()));
+                }
+                Ok(t)
             }
         }
     }

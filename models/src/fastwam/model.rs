@@ -253,7 +253,7 @@ impl FastWam {
         })
     }
 
-    /// Loads `config.json` and `model.safetensors` (memory-mapped) from a
+    /// Loads `config.json` and `model.safetensors` (read tensor by tensor) from a
     /// model directory.
     pub fn load(dir: &Path, opts: &RuntimeOptions) -> Result<Self, ModelError> {
         opts.check().map_err(ModelError::InvalidRequest)?;
