@@ -301,6 +301,7 @@ pub fn convert(src: &Sources, out: &Path) -> Result<Report, ModelError> {
         },
         pipeline: Some(PipelineConfig {
             layout: src.layout,
+            turn_views_180: false,
             text_encoder: t5_cfg,
             vae: vae_cfg,
             normalization,

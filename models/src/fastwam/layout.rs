@@ -135,8 +135,13 @@ impl Layout {
 
     /// Composes the canvas from `images` (camera → image) as `[1, 3, H, W]`
     /// float32 in [−1, 1]. Views are resized (bilinear, antialiased) when
-    /// their size differs from the canvas slot.
-    pub fn canvas_tensor(self, images: &[(String, ImageU8)]) -> Result<Tensor, ModelError> {
+    /// their size differs from the canvas slot, and turned 180° first with
+    /// `turn_180` (LIBERO's raw renders).
+    pub fn canvas_tensor(
+        self,
+        images: &[(String, ImageU8)],
+        turn_180: bool,
+    ) -> Result<Tensor, ModelError> {
         let expected = self.cameras();
         for (name, img) in images {
             if !expected.contains(name) {
@@ -196,6 +201,11 @@ impl Layout {
                     width: img.width,
                     channels: 3,
                 })?;
+            let rgb = if turn_180 {
+                imageops::rotate180(&rgb)
+            } else {
+                rgb
+            };
             let (h, w) = view.size;
             let rgb = if rgb.dimensions() == (w, h) {
                 rgb
@@ -462,7 +472,10 @@ mod tests {
         });
         let b = ImageU8::from_fn(224, 224, |_, _| [255, 255, 255]);
         let t = Layout::Libero
-            .canvas_tensor(&[("agentview".into(), a.clone()), ("wrist".into(), b.clone())])
+            .canvas_tensor(
+                &[("agentview".into(), a.clone()), ("wrist".into(), b.clone())],
+                false,
+            )
             .unwrap();
         assert_eq!(t.size(), [1, 3, 224, 448]);
         // The red corner stays at the top left of the left view.
@@ -472,6 +485,22 @@ mod tests {
             -1.0
         );
         assert_eq!(f64::try_from(t.get(0).get(2).get(5).get(300)).unwrap(), 1.0);
+        // Raw LIBERO renders are turned when the config says so: the red
+        // corner moves to the bottom right of the left view.
+        let turned = Layout::Libero
+            .canvas_tensor(
+                &[("agentview".into(), a.clone()), ("wrist".into(), b.clone())],
+                true,
+            )
+            .unwrap();
+        assert_eq!(
+            f64::try_from(turned.get(0).get(0).get(223).get(223)).unwrap(),
+            1.0
+        );
+        assert_eq!(
+            f64::try_from(turned.get(0).get(0).get(0).get(0)).unwrap(),
+            -1.0
+        );
         // A canvas (a decoded dream frame) splits back into the same views.
         let canvas = ImageU8::from_fn(224, 448, |r, c| {
             let (img, c) = if c < 224 { (&a, c) } else { (&b, c - 224) };
@@ -488,12 +517,15 @@ mod tests {
             data: Vec::new(),
         };
         let err = Layout::Libero
-            .canvas_tensor(&[("agentview".into(), b.clone()), ("wrist".into(), empty)])
+            .canvas_tensor(
+                &[("agentview".into(), b.clone()), ("wrist".into(), empty)],
+                false,
+            )
             .unwrap_err()
             .to_string();
         assert!(err.contains("wrist") && err.contains("0x224"), "{err}");
         let err = Layout::Libero
-            .canvas_tensor(&[("agentview".into(), b)])
+            .canvas_tensor(&[("agentview".into(), b.clone())], false)
             .unwrap_err()
             .to_string();
         assert!(err.contains("wrist"), "{err}");

@@ -65,6 +65,11 @@ pub struct PipelineConfig {
     pub vae: VaeConfig,
     /// State and action statistics.
     pub normalization: Normalization,
+    /// Turn every view 180° before placing it: for clients that send
+    /// LIBERO's raw renders (upside down). Off by default: openpi's LIBERO
+    /// client, like Fast-WAM's evaluation, turns them before sending.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub turn_views_180: bool,
 }
 
 impl FastWamConfig {

@@ -114,6 +114,7 @@ impl Episode for FastWamEpisode {
 #[derive(Debug)]
 struct Preparer {
     layout: Layout,
+    turn_views_180: bool,
     normalization: Normalization,
     proprio_dim: usize,
 }
@@ -122,7 +123,9 @@ impl ObservationPreparer for Preparer {
     fn prepare(&self, observation: &Observation) -> Result<PreparedObservation, ModelError> {
         check_state(&observation.state, self.proprio_dim)?;
         Ok(PreparedObservation {
-            images: self.layout.canvas_tensor(&observation.images)?,
+            images: self
+                .layout
+                .canvas_tensor(&observation.images, self.turn_views_180)?,
             state: Tensor::from_slice(&self.normalization.normalize_state(&observation.state)),
         })
     }
@@ -415,6 +418,7 @@ impl StagedModel for FastWamPolicy {
     fn preparer(&self) -> Arc<dyn ObservationPreparer> {
         Arc::new(Preparer {
             layout: self.layout(),
+            turn_views_180: self.pipeline().turn_views_180,
             normalization: self.pipeline().normalization.clone(),
             proprio_dim: self.config().proprio_dim as usize,
         })
