@@ -54,6 +54,9 @@ pub struct Router {
     /// `<VR>` fired but the server skipped the dream (its visual backlog
     /// was full): the chunk is action-only.
     pub visual_skipped: bool,
+    /// `<TR>` fired but the server skipped the text stage (its text backlog
+    /// was full): the subtask is unchanged.
+    pub text_skipped: bool,
 }
 
 /// One action chunk.
@@ -279,6 +282,7 @@ fn chunk_from_pb(c: pb::ActionChunk) -> ActionChunk {
             text: r.text,
             visual: r.visual,
             visual_skipped: r.visual_skipped,
+            text_skipped: r.text_skipped,
         },
         subtask: c.subtask,
         queue_ms: c.queue_ms,
@@ -310,6 +314,7 @@ fn chunk_from_json(v: &serde_json::Value) -> Result<ActionChunk, ClientError> {
             text: v["router"]["text"].as_bool().unwrap_or(false),
             visual: v["router"]["visual"].as_bool().unwrap_or(false),
             visual_skipped: v["router"]["visual_skipped"].as_bool().unwrap_or(false),
+            text_skipped: v["router"]["text_skipped"].as_bool().unwrap_or(false),
         },
         subtask: v["subtask"].as_str().unwrap_or_default().to_string(),
         queue_ms: num("/queue_ms").unwrap_or(0.0),

@@ -133,8 +133,20 @@ pub struct ServeArgs {
     pub visual_backlog: usize,
     /// What a `<VR>` row gets when the visual backlog is full: `degrade`
     /// (an action-only chunk, its `visual` bit off) or `refuse` (429).
-    #[arg(long, env = "ADAWAM_VISUAL_OVERLOAD", value_enum, default_value_t = crate::scheduler::VisualOverload::Degrade)]
-    pub visual_overload: crate::scheduler::VisualOverload,
+    #[arg(long, env = "ADAWAM_VISUAL_OVERLOAD", value_enum, default_value_t = crate::scheduler::Overload::Degrade)]
+    pub visual_overload: crate::scheduler::Overload,
+    /// Longest a `<TR>` row waits for its text-stage batch under load, in
+    /// microseconds (`<TR>` rows of several batches decode together).
+    #[arg(long, env = "ADAWAM_TEXT_MAX_WAIT_US", default_value_t = 5_000)]
+    pub text_max_wait_us: u64,
+    /// Most `<TR>` rows waiting for the text stage; a `<TR>` row past it is
+    /// degraded or refused (--text-overload).
+    #[arg(long, env = "ADAWAM_TEXT_BACKLOG", default_value_t = 64)]
+    pub text_backlog: usize,
+    /// What a `<TR>` row gets when the text backlog is full: `degrade` (the
+    /// chunk without a new subtask) or `refuse` (429).
+    #[arg(long, env = "ADAWAM_TEXT_OVERLOAD", value_enum, default_value_t = crate::scheduler::Overload::Degrade)]
+    pub text_overload: crate::scheduler::Overload,
     /// The most steps one API key may have waiting, as a fraction of
     /// --queue-capacity (1 = no per-key bound); steps are also taken into
     /// batches one key at a time in turn. Keyless requests are one tenant
@@ -175,8 +187,9 @@ pub struct ServeArgs {
     #[arg(long, env = "ADAWAM_MAX_CONNECTIONS", default_value_t = 1024)]
     pub max_connections: usize,
     /// Longest a client may take to send a request's headers (HTTP/1, the
-    /// HTTP and openpi listeners), in milliseconds; then the connection closes.
-    #[arg(long, env = "ADAWAM_HEADER_READ_TIMEOUT_MS", default_value_t = 10_000)]
+    /// HTTP and openpi listeners), in milliseconds; then the connection
+    /// closes. It also bounds how long a keep-alive connection may sit idle.
+    #[arg(long, env = "ADAWAM_HEADER_READ_TIMEOUT_MS", default_value_t = 30_000)]
     pub header_read_timeout_ms: u64,
     /// Longest a client may take to send an HTTP request's body, in
     /// milliseconds; then 408.

@@ -95,6 +95,8 @@ pub struct ChunkView {
     pub router: RouterDecision,
     /// `<VR>` fired but the dream was skipped (the visual backlog was full).
     pub visual_skipped: bool,
+    /// `<TR>` fired but the text stage was skipped (the text backlog was full).
+    pub text_skipped: bool,
     /// Subtask in force.
     pub subtask: String,
     /// Queue time.
@@ -563,6 +565,7 @@ impl PolicyCore {
             actions: chunk.actions,
             router: chunk.router,
             visual_skipped: result.visual_skipped,
+            text_skipped: result.text_skipped,
             subtask: chunk.subtask,
             queue: result.queue,
             compute: chunk.timings,
@@ -693,7 +696,10 @@ mod tests {
                 video_max_wait: Duration::ZERO,
                 video_yield_share: 0.0,
                 visual_backlog: 1,
-                visual_overload: crate::scheduler::VisualOverload::Degrade,
+                visual_overload: crate::scheduler::Overload::Degrade,
+                text_max_wait: Duration::ZERO,
+                text_backlog: 1,
+                text_overload: crate::scheduler::Overload::Degrade,
                 key_queue_share: 1.0,
             },
         )

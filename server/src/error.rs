@@ -55,6 +55,10 @@ pub enum ServeError {
     /// rather than degrades (`--visual-overload refuse`).
     #[error("the <VR> backlog is full ({0} rows wait for a video pass); retry later (with --visual-overload degrade the server answers such rows action-only instead)")]
     VisualBacklogFull(usize),
+    /// `<TR>` fired but the text backlog is full, and the server refuses
+    /// rather than degrades (`--text-overload refuse`).
+    #[error("the <TR> backlog is full ({0} rows wait for the text stage); retry later (with --text-overload degrade the server answers such rows without a new subtask instead)")]
+    TextBacklogFull(usize),
     /// The request's deadline passed before its chunk was ready.
     #[error("deadline exceeded after {0} ms")]
     DeadlineExceeded(u64),
@@ -105,7 +109,8 @@ impl ServeError {
             | ServeError::RateLimited { .. }
             | ServeError::QueueFull(_)
             | ServeError::KeyQueueFull { .. }
-            | ServeError::VisualBacklogFull(_) => StatusCode::TOO_MANY_REQUESTS,
+            | ServeError::VisualBacklogFull(_)
+            | ServeError::TextBacklogFull(_) => StatusCode::TOO_MANY_REQUESTS,
             ServeError::Unauthenticated(_) => StatusCode::UNAUTHORIZED,
             ServeError::DeadlineExceeded(_) => StatusCode::GATEWAY_TIMEOUT,
             ServeError::ShuttingDown | ServeError::WarmingUp => StatusCode::SERVICE_UNAVAILABLE,
@@ -131,6 +136,7 @@ impl ServeError {
             | ServeError::QueueFull(_)
             | ServeError::KeyQueueFull { .. }
             | ServeError::VisualBacklogFull(_)
+            | ServeError::TextBacklogFull(_)
             | ServeError::PayloadTooLarge(_) => tonic::Code::ResourceExhausted,
             ServeError::Unauthenticated(_) => tonic::Code::Unauthenticated,
             ServeError::DeadlineExceeded(_) => tonic::Code::DeadlineExceeded,
@@ -167,6 +173,7 @@ impl ServeError {
             ServeError::QueueFull(_)
             | ServeError::KeyQueueFull { .. }
             | ServeError::VisualBacklogFull(_)
+            | ServeError::TextBacklogFull(_)
             | ServeError::TooManySessions(_)
             | ServeError::TooManySessionsForKey { .. }
             | ServeError::StoreUnavailable(_)

@@ -170,6 +170,7 @@ fn chunk_to_pb(c: ChunkView) -> pb::ActionChunk {
             text: c.router.text,
             visual: c.router.visual,
             visual_skipped: c.visual_skipped,
+            text_skipped: c.text_skipped,
         }),
         subtask: c.subtask,
         queue_ms: ms(c.queue),

@@ -211,6 +211,9 @@ pub struct RouterBody {
     /// `<VR>` fired but the dream was skipped: the visual backlog was full
     /// (`--visual-overload degrade`) and the chunk is action-only.
     visual_skipped: bool,
+    /// `<TR>` fired but the text stage was skipped: the text backlog was
+    /// full (`--text-overload degrade`) and the subtask is unchanged.
+    text_skipped: bool,
 }
 
 /// Per-module compute, milliseconds.
@@ -268,6 +271,7 @@ impl From<ChunkView> for ChunkBody {
                 text: c.router.text,
                 visual: c.router.visual,
                 visual_skipped: c.visual_skipped,
+                text_skipped: c.text_skipped,
             },
             subtask: c.subtask,
             queue_ms: ms(c.queue),

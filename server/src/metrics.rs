@@ -52,6 +52,8 @@ pub const STORE_OPS: &str = "adawam_store_ops_total";
 pub const STORE_SECONDS: &str = "adawam_store_seconds";
 /// Sessions loaded from the store because this replica lacked them or held an old version.
 pub const SESSION_RESTORES: &str = "adawam_session_restores_total";
+/// `<TR>` rows that found the text backlog full, by decision.
+pub const TEXT_OVERLOAD: &str = "adawam_text_overload_total";
 /// `<VR>` rows that found the visual backlog full, by decision.
 pub const VISUAL_OVERLOAD: &str = "adawam_visual_overload_total";
 /// Connections closed at once because their listener was at its cap.
@@ -114,6 +116,7 @@ fn register() {
     }
     for decision in ["degrade", "refuse"] {
         counter!(VISUAL_OVERLOAD, "decision" => decision).absolute(0);
+        counter!(TEXT_OVERLOAD, "decision" => decision).absolute(0);
     }
     for name in [CHUNKS, PREEMPTIONS, ABANDONED] {
         counter!(name).absolute(0);
@@ -157,6 +160,10 @@ fn describe() {
     describe_counter!(
         CONNECTIONS_REFUSED,
         "Connections closed at once because their listener held --max-connections."
+    );
+    describe_counter!(
+        TEXT_OVERLOAD,
+        "<TR> rows that found the text backlog full: answered without a new subtask, or refused."
     );
     describe_counter!(
         VISUAL_OVERLOAD,
@@ -210,6 +217,7 @@ pub const ALL: &[&str] = &[
     READY,
     PREEMPTIONS,
     VISUAL_OVERLOAD,
+    TEXT_OVERLOAD,
     CONNECTIONS_REFUSED,
     STORE_OPS,
     STORE_SECONDS,

@@ -86,20 +86,37 @@ pub struct SchedulerConfig {
     /// Most `<VR>` rows waiting for a video pass.
     pub visual_backlog: usize,
     /// What a `<VR>` row past the backlog gets.
-    pub visual_overload: VisualOverload,
+    pub visual_overload: Overload,
+    /// Longest a `<TR>` row waits for its text-stage batch while new
+    /// requests keep arriving.
+    pub text_max_wait: Duration,
+    /// Most `<TR>` rows waiting for the text stage.
+    pub text_backlog: usize,
+    /// What a `<TR>` row past the text backlog gets.
+    pub text_overload: Overload,
     /// The most steps one API key may have queued, as a fraction of
     /// `queue_capacity` (1: no per-key bound). Keyless requests (one
     /// tenant) are not bounded by it.
     pub key_queue_share: f64,
 }
 
-/// What a `<VR>` row gets when the visual backlog is full.
+/// What a `<VR>` (or `<TR>`) row gets when its backlog is full.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum VisualOverload {
-    /// An action-only chunk now (its `visual` bit reported off).
+pub enum Overload {
+    /// The chunk without that module now (its bit reported off, and
+    /// `visual_skipped` / `text_skipped` on).
     Degrade,
-    /// [`ServeError::VisualBacklogFull`] (429).
+    /// [`ServeError::VisualBacklogFull`] / [`ServeError::TextBacklogFull`] (429).
     Refuse,
+}
+
+impl Overload {
+    fn name(self) -> &'static str {
+        match self {
+            Overload::Degrade => "degrade",
+            Overload::Refuse => "refuse",
+        }
+    }
 }
 
 /// A finished step.
@@ -109,6 +126,9 @@ pub struct StepResult {
     pub output: StepOutput<BoxedEpisode>,
     /// `<VR>` fired but the dream was skipped (visual backlog full, degrade).
     pub visual_skipped: bool,
+    /// `<TR>` fired but the text stage was skipped (text backlog full,
+    /// degrade): the subtask stays as it was.
+    pub text_skipped: bool,
     /// Time from admission to the start of the first stage.
     pub queue: Duration,
 }
@@ -125,16 +145,60 @@ struct StepJob {
     span: tracing::Span,
 }
 
-/// A stage-1 row waiting for visual reasoning.
-struct VisualRow<M: StagedModel> {
-    perception: M::Perception,
-    job: StepMeta,
+/// Stage-1 rows waiting for a later stage (the text stage, or visual
+/// reasoning), from any number of batches, and since when.
+struct StageQueue<M: StagedModel> {
+    rows: Vec<(M::Perception, StepMeta)>,
+    since: Option<Instant>,
+}
+
+impl<M: StagedModel> StageQueue<M> {
+    fn new() -> Self {
+        StageQueue {
+            rows: Vec::new(),
+            since: None,
+        }
+    }
+
+    fn len(&self) -> usize {
+        self.rows.len()
+    }
+
+    fn is_empty(&self) -> bool {
+        self.rows.is_empty()
+    }
+
+    fn push(&mut self, perception: M::Perception, job: StepMeta) {
+        self.since.get_or_insert_with(Instant::now);
+        self.rows.push((perception, job));
+    }
+
+    /// The stage is due when no new request waits (`idle`), when the queue
+    /// holds `max_batch` rows, or when its oldest row has waited `max_wait`.
+    fn due(&self, idle: bool, max_batch: usize, max_wait: Duration) -> bool {
+        self.since
+            .is_some_and(|since| idle || self.len() >= max_batch || since.elapsed() >= max_wait)
+    }
+
+    /// Up to `max_batch` rows whose clients still want them (the others
+    /// are answered or dropped), oldest first.
+    fn take(&mut self, max_batch: usize) -> (Vec<M::Perception>, Vec<StepMeta>) {
+        let n = self.len().min(max_batch);
+        let taken: Vec<_> = self.rows.drain(..n).collect();
+        self.since = (!self.rows.is_empty()).then(Instant::now);
+        taken
+            .into_iter()
+            .filter_map(|(p, job)| job.still_wanted().map(|job| (p, job)))
+            .unzip()
+    }
 }
 
 /// What a job needs after stage 1.
 struct StepMeta {
     /// `<VR>` fired but the row was answered without foresight (backlog full).
     degraded: bool,
+    /// `<TR>` fired but the row skipped the text stage (backlog full).
+    text_skipped: bool,
     deadline: Option<Instant>,
     admitted: Instant,
     queue: Duration,
@@ -411,8 +475,10 @@ struct ExecutorLoop<M: StagedModel> {
     /// Steps taken off the channel, per key, in the order the keys are
     /// served: a batch takes one step of each key in turn.
     waiting: VecDeque<(Tenant, VecDeque<StepJob>)>,
-    visual: Vec<VisualRow<M>>,
-    visual_since: Option<Instant>,
+    /// `<VR>` rows waiting for a VideoDiT pass.
+    visual: StageQueue<M>,
+    /// `<TR>` rows waiting for the text stage.
+    text: StageQueue<M>,
     /// Rows of the last fast-path batch (0 before the first): more than one
     /// means sessions are arriving together, so the next batch waits
     /// `max_wait` for company.
@@ -444,8 +510,8 @@ impl<M: StagedModel> ExecutorLoop<M> {
             depth,
             per_key,
             waiting: VecDeque::new(),
-            visual: Vec::new(),
-            visual_since: None,
+            visual: StageQueue::new(),
+            text: StageQueue::new(),
             last_batch: 0,
             closing: false,
         }
@@ -462,8 +528,9 @@ impl<M: StagedModel> ExecutorLoop<M> {
 
     fn run(mut self) {
         loop {
-            // Block for work only when no step and no visual row waits.
-            let first = if self.visual.is_empty() && self.waiting.is_empty() {
+            // Block for work only when no step and no row of a later stage waits.
+            let first = if self.visual.is_empty() && self.text.is_empty() && self.waiting.is_empty()
+            {
                 match self.recv_by(None) {
                     Some(j) => Some(j),
                     None => break, // every handle dropped and the queue drained
@@ -475,6 +542,9 @@ impl<M: StagedModel> ExecutorLoop<M> {
                 let batch = self.gather(first);
                 self.fast_path(batch);
             }
+            if self.text_due() {
+                self.text_path();
+            }
             if self.visual_due() {
                 self.visual_path();
             }
@@ -482,10 +552,14 @@ impl<M: StagedModel> ExecutorLoop<M> {
                 break;
             }
         }
-        // Drain: the steps and visual rows left are computed before exiting.
+        // Drain: the steps and the rows of later stages left are computed
+        // before exiting.
         while !self.waiting.is_empty() {
             let batch = self.gather(None);
             self.fast_path(batch);
+        }
+        while !self.text.is_empty() {
+            self.text_path();
         }
         while !self.visual.is_empty() {
             self.visual_path();
@@ -600,15 +674,19 @@ impl<M: StagedModel> ExecutorLoop<M> {
         }
     }
 
+    fn idle(&self) -> bool {
+        self.rx.is_empty() && self.waiting.is_empty()
+    }
+
+    /// `<TR>` rows of several stage-1 batches decode together.
+    fn text_due(&self) -> bool {
+        self.text
+            .due(self.idle(), self.cfg.max_batch, self.cfg.text_max_wait)
+    }
+
     fn visual_due(&self) -> bool {
-        match self.visual_since {
-            None => false,
-            Some(since) => {
-                (self.rx.is_empty() && self.waiting.is_empty())
-                    || self.visual.len() >= self.cfg.max_batch
-                    || since.elapsed() >= self.cfg.video_max_wait
-            }
-        }
+        self.visual
+            .due(self.idle(), self.cfg.max_batch, self.cfg.video_max_wait)
     }
 
     fn fast_path(&mut self, jobs: Vec<StepJob>) {
@@ -618,6 +696,7 @@ impl<M: StagedModel> ExecutorLoop<M> {
         for j in jobs {
             let meta = StepMeta {
                 degraded: false,
+                text_skipped: false,
                 deadline: j.deadline,
                 admitted: j.admitted,
                 queue: start.saturating_duration_since(j.admitted),
@@ -676,22 +755,40 @@ impl<M: StagedModel> ExecutorLoop<M> {
                 metrics::counter!(m::ROUTER_FIRES, "bit" => bit).increment(n as u64);
             }
         }
-        // Rows that need neither module are answered first; the text stage
-        // then runs on the <TR> rows alone.
+        // Rows that need neither module are answered now; the <TR> rows
+        // join the text queue (past its backlog: degraded or refused).
         let mut plain = Vec::new();
-        let mut text = Vec::new();
-        for (p, meta) in perceptions.into_iter().zip(live) {
-            if p.wants_text() {
-                text.push((p, meta));
-            } else {
+        for (p, mut meta) in perceptions.into_iter().zip(live) {
+            if !p.wants_text() {
                 self.route(p, meta, &mut plain);
+            } else if self.text.len() < self.cfg.text_backlog {
+                self.text.push(p, meta);
+            } else {
+                let policy = self.cfg.text_overload;
+                metrics::counter!(m::TEXT_OVERLOAD, "decision" => policy.name()).increment(1);
+                match policy {
+                    Overload::Degrade => {
+                        meta.text_skipped = true;
+                        self.route(p, meta, &mut plain);
+                    }
+                    Overload::Refuse => {
+                        let _ = meta
+                            .reply
+                            .send(Err(ServeError::TextBacklogFull(self.text.len())));
+                    }
+                }
             }
         }
         self.act_and_reply(plain);
-        if text.is_empty() {
+    }
+
+    /// The text stage: one batched decode over up to `max_batch` queued
+    /// `<TR>` rows, then each goes on to the visual queue or is answered.
+    fn text_path(&mut self) {
+        let (mut rows, metas) = self.text.take(self.cfg.max_batch);
+        if rows.is_empty() {
             return;
         }
-        let (mut rows, metas): (Vec<M::Perception>, Vec<StepMeta>) = text.into_iter().unzip();
         record_stage("reason", rows.len());
         let reasoned = {
             let mut refs: Vec<&mut M::Perception> = rows.iter_mut().collect();
@@ -721,20 +818,17 @@ impl<M: StagedModel> ExecutorLoop<M> {
         plain: &mut Vec<((M::Perception, Option<M::Foresight>), StepMeta)>,
     ) {
         if p.wants_foresight() && self.visual.len() >= self.cfg.visual_backlog {
-            let decision = match self.cfg.visual_overload {
-                VisualOverload::Degrade => "degrade",
-                VisualOverload::Refuse => "refuse",
-            };
+            let decision = self.cfg.visual_overload.name();
             metrics::counter!(m::VISUAL_OVERLOAD, "decision" => decision).increment(1);
             let _enter = meta.span.enter();
             tracing::debug!(backlog = self.visual.len(), decision, "<VR> backlog full");
             drop(_enter);
             match self.cfg.visual_overload {
-                VisualOverload::Degrade => {
+                Overload::Degrade => {
                     meta.degraded = true;
                     plain.push(((p, None), meta));
                 }
-                VisualOverload::Refuse => {
+                Overload::Refuse => {
                     let _ = meta
                         .reply
                         .send(Err(ServeError::VisualBacklogFull(self.visual.len())));
@@ -743,32 +837,14 @@ impl<M: StagedModel> ExecutorLoop<M> {
             return;
         }
         if p.wants_foresight() {
-            self.visual_since.get_or_insert_with(Instant::now);
-            self.visual.push(VisualRow {
-                perception: p,
-                job: meta,
-            });
+            self.visual.push(p, meta);
         } else {
             plain.push(((p, None), meta));
         }
     }
 
     fn visual_path(&mut self) {
-        let take = self.visual.len().min(self.cfg.max_batch);
-        let rows: Vec<VisualRow<M>> = self.visual.drain(..take).collect();
-        self.visual_since = if self.visual.is_empty() {
-            None
-        } else {
-            Some(Instant::now())
-        };
-        let mut perceptions = Vec::with_capacity(rows.len());
-        let mut metas = Vec::with_capacity(rows.len());
-        for r in rows {
-            if let Some(meta) = r.job.still_wanted() {
-                perceptions.push(r.perception);
-                metas.push(meta);
-            }
-        }
+        let (perceptions, metas) = self.visual.take(self.cfg.max_batch);
         if perceptions.is_empty() {
             return;
         }
@@ -818,6 +894,9 @@ impl<M: StagedModel> ExecutorLoop<M> {
                 let t = Instant::now();
                 let batch = self.gather(job);
                 self.fast_path(batch);
+                if self.text_due() {
+                    self.text_path();
+                }
                 yielded += t.elapsed();
                 metrics::counter!(m::PREEMPTIONS).increment(1);
             }
@@ -858,9 +937,12 @@ impl<M: StagedModel> ExecutorLoop<M> {
             );
             metrics::histogram!(m::QUEUE_SECONDS).record(meta.queue.as_secs_f64());
             let mut chunk = output.chunk;
+            // The applied bits: no foresight or no new subtask was computed.
             if meta.degraded {
-                // The applied bits: no foresight was computed.
                 chunk.router.visual = false;
+            }
+            if meta.text_skipped {
+                chunk.router.text = false;
             }
             let output = StepOutput {
                 chunk,
@@ -869,6 +951,7 @@ impl<M: StagedModel> ExecutorLoop<M> {
             let _ = meta.reply.send(Ok(StepResult {
                 output,
                 visual_skipped: meta.degraded,
+                text_skipped: meta.text_skipped,
                 queue: meta.queue,
             }));
         }
@@ -1185,7 +1268,10 @@ mod tests {
             video_max_wait: Duration::from_secs(60),
             video_yield_share: 4.0,
             visual_backlog: 8,
-            visual_overload: VisualOverload::Degrade,
+            visual_overload: Overload::Degrade,
+            text_max_wait: Duration::from_secs(60),
+            text_backlog: 8,
+            text_overload: Overload::Degrade,
             key_queue_share: 1.0,
         }
     }
@@ -1410,7 +1496,7 @@ mod tests {
         let h = harness(
             SchedulerConfig {
                 visual_backlog: 1,
-                visual_overload: VisualOverload::Refuse,
+                visual_overload: Overload::Refuse,
                 ..config()
             },
             1,
@@ -1558,5 +1644,72 @@ mod tests {
         }
         // Served and released: the key may queue again.
         assert!(h.scheduler.check_room(&a).is_ok());
+    }
+
+    #[tokio::test]
+    async fn text_rows_of_several_batches_decode_together() {
+        let h = harness(
+            SchedulerConfig {
+                max_batch: 2,
+                ..config()
+            },
+            1,
+        );
+        let got = chunks(h.one_batch(&[TEXT, PLAIN, TEXT, PLAIN]).await).await;
+        // Two stage-1 batches answer their plain rows; the <TR> rows wait
+        // while requests are queued, then share one decode.
+        assert_eq!(
+            h.log(),
+            [
+                "perceive:2",
+                "act:1",
+                "perceive:2",
+                "act:1",
+                "reason:2",
+                "act:2"
+            ]
+        );
+        let sub: Vec<String> = got.iter().map(|c| c.clone().unwrap().subtask).collect();
+        assert_eq!(
+            sub,
+            ["row 0 (reasoned)", "row 1", "row 2 (reasoned)", "row 3"]
+        );
+    }
+
+    #[tokio::test]
+    async fn a_full_text_backlog_skips_the_text_stage_or_refuses() {
+        for policy in [Overload::Degrade, Overload::Refuse] {
+            let h = harness(
+                SchedulerConfig {
+                    text_backlog: 1,
+                    text_overload: policy,
+                    ..config()
+                },
+                1,
+            );
+            let steps = h.one_batch(&[TEXT, TEXT]).await;
+            let mut results = Vec::new();
+            for s in steps {
+                results.push(s.await.unwrap());
+            }
+            let first = results[0].as_ref().unwrap();
+            assert!(first.output.chunk.router.text && !first.text_skipped);
+            assert_eq!(first.output.chunk.subtask, "row 0 (reasoned)");
+            match policy {
+                Overload::Degrade => {
+                    let second = results[1].as_ref().unwrap();
+                    assert!(!second.output.chunk.router.text && second.text_skipped);
+                    assert_eq!(second.output.chunk.subtask, "row 1", "the subtask in force");
+                    assert_eq!(h.log(), ["perceive:2", "act:1", "reason:1", "act:1"]);
+                }
+                Overload::Refuse => {
+                    assert_eq!(
+                        results[1].as_ref().unwrap_err(),
+                        &ServeError::TextBacklogFull(1)
+                    );
+                    assert_eq!(h.log(), ["perceive:2", "reason:1", "act:1"]);
+                }
+            }
+        }
     }
 }

@@ -214,6 +214,9 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
         video_yield_share: args.video_yield_share.max(0.0),
         visual_backlog: args.visual_backlog.max(1),
         visual_overload: args.visual_overload,
+        text_max_wait: Duration::from_micros(args.text_max_wait_us),
+        text_backlog: args.text_backlog.max(1),
+        text_overload: args.text_overload,
         key_queue_share: args.key_queue_share,
     };
     let started = tokio::task::block_in_place(|| {

@@ -31,6 +31,8 @@ class ActionChunk:
     client_timestamp: Optional[float] = None
     #: <VR> fired but the server skipped the dream (its visual backlog was full).
     visual_skipped: bool = False
+    #: <TR> fired but the server skipped the text stage (its text backlog was full).
+    text_skipped: bool = False
 
 
 #: Header carrying the session id on every session-scoped request, so a
@@ -180,6 +182,7 @@ class Session:
             dreams={f"{d['camera']}+{d['future']}": base64.b64decode(d["png"]) for d in c["dreams"]},
             client_timestamp=c.get("client_timestamp"),
             visual_skipped=c["router"].get("visual_skipped", False),
+            text_skipped=c["router"].get("text_skipped", False),
         )
 
     def info(self) -> dict:
