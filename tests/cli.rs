@@ -239,17 +239,9 @@ fn an_unreachable_session_store_stops_start_up_without_leaking_its_password() {
         .unwrap()
         .port(); // nothing listens there once the listener is dropped
     let url = format!("redis://:hunter2@127.0.0.1:{port}");
-    let out = adawam(&[
-        "serve",
-        "--http-port",
-        "0",
-        "--grpc-port",
-        "0",
-        "--openpi-port",
-        "0",
-        "--redis-url",
-        &url,
-    ]);
+    let out = common::serve_command(&["--redis-url", &url])
+        .output()
+        .unwrap();
     assert!(!out.status.success());
     let err = stderr(&out);
     assert!(
@@ -406,4 +398,23 @@ fn run_exits_quietly_when_its_reader_goes_away() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{:?}: {err}", out.status);
     assert!(!err.contains("panicked"), "{err}");
+}
+
+#[test]
+fn key_weights_must_name_configured_keys() {
+    for (weights, want) in [
+        (
+            "nobody=2",
+            "`nobody` is not the name of a configured API key",
+        ),
+        ("lab-a=0", "at least 1"),
+        ("lab-a", "NAME=WEIGHT"),
+    ] {
+        let out = common::serve_command(&["--key-weights", weights])
+            .env("ADAWAM_API_KEYS", "lab-a:k3y-of-lab-a-0123456789abcdef")
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{weights} was accepted");
+        assert!(stderr(&out).contains(want), "{weights}: {}", stderr(&out));
+    }
 }

@@ -25,6 +25,27 @@ pub fn adawam_bin() -> PathBuf {
     bin
 }
 
+/// `adawam serve` on 127.0.0.1 with free ports, then `args`: a command to
+/// run (its environment without ADAWAM_MODEL_DIR and ADAWAM_API_KEYS).
+pub fn serve_command(args: &[&str]) -> Command {
+    let mut c = Command::new(adawam_bin());
+    c.args([
+        "serve",
+        "--host",
+        "127.0.0.1",
+        "--http-port",
+        "0",
+        "--grpc-port",
+        "0",
+        "--openpi-port",
+        "0",
+    ])
+    .args(args)
+    .env_remove("ADAWAM_MODEL_DIR")
+    .env_remove("ADAWAM_API_KEYS");
+    c
+}
+
 /// Runs `adawam` with `args` and returns its output.
 pub fn adawam(args: &[&str]) -> Output {
     Command::new(adawam_bin())
@@ -62,22 +83,8 @@ impl Server {
         use std::io::BufRead;
         let dir = tempfile::tempdir().unwrap();
         let log = dir.path().join("server.log");
-        let mut child = Command::new(adawam_bin())
-            .args([
-                "serve",
-                "--host",
-                "127.0.0.1",
-                "--http-port",
-                "0",
-                "--grpc-port",
-                "0",
-                "--openpi-port",
-                "0",
-            ])
-            .args(args)
-            .env_remove("ADAWAM_MODEL_DIR")
+        let mut child = serve_command(args)
             .env("RUST_LOG", "warn")
-            .env_remove("ADAWAM_API_KEYS")
             .envs(envs.iter().copied())
             .stdout(std::process::Stdio::piped())
             .stderr(std::fs::File::create(&log).unwrap())

@@ -116,6 +116,11 @@ impl ApiKeys {
         !self.by_digest.is_empty()
     }
 
+    /// Whether a key of this name is configured.
+    pub fn has_name(&self, name: &str) -> bool {
+        self.by_digest.values().any(|t| t.name() == name)
+    }
+
     /// How many keys are configured.
     pub fn len(&self) -> usize {
         self.by_digest.len()

@@ -153,6 +153,11 @@ pub struct ServeArgs {
     /// and not bounded by it.
     #[arg(long, env = "ADAWAM_KEY_QUEUE_SHARE", default_value_t = 0.5)]
     pub key_queue_share: f64,
+    /// Weights of the fair turns, `NAME=W,...` (API key names, W ≥ 1;
+    /// unlisted keys weigh 1): at its turn a key puts up to W waiting
+    /// steps into a batch.
+    #[arg(long, env = "ADAWAM_KEY_WEIGHTS", default_value = "")]
+    pub key_weights: String,
     /// Requests that may wait in the scheduler queue; past it: 429 / RESOURCE_EXHAUSTED.
     #[arg(long, env = "ADAWAM_QUEUE_CAPACITY", default_value_t = 256)]
     pub queue_capacity: usize,
@@ -266,6 +271,33 @@ impl ServeArgs {
             None => ApiKeys::none(),
         };
         Ok(file.merge(env)?)
+    }
+
+    /// `--key-weights`, each name checked against the configured keys.
+    pub fn key_weights(
+        &self,
+        keys: &crate::auth::ApiKeys,
+    ) -> anyhow::Result<std::collections::HashMap<crate::auth::Tenant, usize>> {
+        let mut weights = std::collections::HashMap::new();
+        for entry in self
+            .key_weights
+            .split(',')
+            .map(str::trim)
+            .filter(|e| !e.is_empty())
+        {
+            let (name, w) = entry
+                .split_once('=')
+                .with_context(|| format!("--key-weights: `{entry}` is not NAME=WEIGHT"))?;
+            let w: usize = w.trim().parse().ok().filter(|&w| w >= 1).with_context(|| {
+                format!("--key-weights: `{entry}`: the weight must be a whole number of at least 1")
+            })?;
+            let name = name.trim();
+            if !keys.has_name(name) {
+                anyhow::bail!("--key-weights: `{name}` is not the name of a configured API key");
+            }
+            weights.insert(crate::auth::Tenant::named(name), w);
+        }
+        Ok(weights)
     }
 
     /// The per-key rate: requests a second and the burst.

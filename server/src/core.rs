@@ -701,6 +701,7 @@ mod tests {
                 text_backlog: 1,
                 text_overload: crate::scheduler::Overload::Degrade,
                 key_queue_share: 1.0,
+                key_weights: Default::default(),
             },
         )
         .unwrap();

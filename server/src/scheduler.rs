@@ -67,7 +67,7 @@ use crate::error::ServeError;
 use crate::metrics as m;
 
 /// Batching limits.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct SchedulerConfig {
     /// Most rows per stage call.
     pub max_batch: usize,
@@ -98,6 +98,9 @@ pub struct SchedulerConfig {
     /// `queue_capacity` (1: no per-key bound). Keyless requests (one
     /// tenant) are not bounded by it.
     pub key_queue_share: f64,
+    /// Steps a key may put into a batch at its turn (absent: 1), so that a
+    /// key of weight 2 gets twice the share of a contended executor.
+    pub key_weights: Arc<HashMap<Tenant, usize>>,
 }
 
 /// What a `<VR>` (or `<TR>`) row gets when its backlog is full.
@@ -273,6 +276,9 @@ impl Scheduler {
         cfg: SchedulerConfig,
     ) -> std::io::Result<(Scheduler, Executor)> {
         let (tx, rx) = crossbeam_channel::bounded(cfg.queue_capacity.max(1));
+        let capacity = cfg.queue_capacity;
+        let key_capacity =
+            ((capacity as f64 * cfg.key_queue_share.clamp(0.0, 1.0)).ceil() as usize).max(1);
         let depth = Arc::new(AtomicUsize::new(0));
         let d = Arc::clone(&depth);
         let per_key = Arc::new(Mutex::new(HashMap::new()));
@@ -298,11 +304,9 @@ impl Scheduler {
             Scheduler {
                 tx,
                 depth,
-                capacity: cfg.queue_capacity,
+                capacity,
                 per_key,
-                key_capacity: ((cfg.queue_capacity as f64 * cfg.key_queue_share.clamp(0.0, 1.0))
-                    .ceil() as usize)
-                    .max(1),
+                key_capacity,
                 died,
             },
             Executor {
@@ -625,7 +629,20 @@ impl<M: StagedModel> ExecutorLoop<M> {
             let Some((tenant, mut queue)) = self.waiting.pop_front() else {
                 break;
             };
-            if let Some(job) = queue.pop_front() {
+            let turn = self
+                .cfg
+                .key_weights
+                .get(&tenant)
+                .copied()
+                .unwrap_or(1)
+                .max(1);
+            for _ in 0..turn {
+                if steps.len() >= self.cfg.max_batch {
+                    break;
+                }
+                let Some(job) = queue.pop_front() else {
+                    break;
+                };
                 release_key(&self.per_key, &tenant);
                 self.dequeued();
                 steps.push(job);
@@ -1273,6 +1290,7 @@ mod tests {
             text_backlog: 8,
             text_overload: Overload::Degrade,
             key_queue_share: 1.0,
+            key_weights: Default::default(),
         }
     }
 
@@ -1557,6 +1575,29 @@ mod tests {
         (0..n).map(|i| (format!("{prefix}{i}"), PLAIN)).collect()
     }
 
+    impl Harness {
+        /// Queues `n` plain steps of each key in order behind the gate, lets
+        /// them go, and returns each stage-1 batch's tasks.
+        async fn batches_of(&self, keys: &[(&Tenant, &str, usize)]) -> Vec<String> {
+            let s = Arc::clone(&self.scheduler);
+            let creating = tokio::spawn(async move { s.new_episode("gate".into(), 0).await });
+            self.until_logged("new_episode").await;
+            let (mut steps, mut queued) = (Vec::new(), 0);
+            for (tenant, prefix, n) in keys {
+                steps.extend(self.submit_as(tenant, &rows(prefix, *n)));
+                queued += n;
+                self.until_depth(queued).await;
+            }
+            self.episode_gate.send(()).unwrap();
+            creating.await.unwrap().unwrap();
+            assert!(chunks(steps).await.iter().all(|c| c.is_ok()));
+            let log = self.log.lock().unwrap();
+            log.iter()
+                .filter_map(|l| l.strip_prefix("tasks:").map(str::to_string))
+                .collect()
+        }
+    }
+
     #[tokio::test]
     async fn batches_take_one_step_of_each_key_in_turn() {
         let h = harness(
@@ -1568,23 +1609,7 @@ mod tests {
         );
         let (a, b) = (Tenant::named("lab-a"), Tenant::named("lab-b"));
         // Behind the gate: six steps of one key, then two of another.
-        let s = Arc::clone(&h.scheduler);
-        let creating = tokio::spawn(async move { s.new_episode("gate".into(), 0).await });
-        h.until_logged("new_episode").await;
-        let mut steps = h.submit_as(&a, &rows("a", 6));
-        h.until_depth(6).await;
-        steps.extend(h.submit_as(&b, &rows("b", 2)));
-        h.until_depth(8).await;
-        h.episode_gate.send(()).unwrap();
-        creating.await.unwrap().unwrap();
-        assert!(chunks(steps).await.iter().all(|c| c.is_ok()));
-        let batches: Vec<String> = h
-            .log
-            .lock()
-            .unwrap()
-            .iter()
-            .filter_map(|l| l.strip_prefix("tasks:").map(str::to_string))
-            .collect();
+        let batches = h.batches_of(&[(&a, "a", 6), (&b, "b", 2)]).await;
         assert_eq!(batches, ["a0,b0,a1,b1", "a2,a3,a4,a5"]);
     }
 
@@ -1711,5 +1736,20 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[tokio::test]
+    async fn a_key_of_weight_two_gets_two_steps_per_turn() {
+        let (a, b) = (Tenant::named("lab-a"), Tenant::named("lab-b"));
+        let h = harness(
+            SchedulerConfig {
+                max_batch: 6,
+                key_weights: Arc::new(HashMap::from([(a.clone(), 2)])),
+                ..config()
+            },
+            1,
+        );
+        let batches = h.batches_of(&[(&a, "a", 6), (&b, "b", 3)]).await;
+        assert_eq!(batches, ["a0,a1,b0,a2,a3,b1", "a4,a5,b2"]);
     }
 }

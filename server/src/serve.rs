@@ -218,6 +218,7 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
         text_backlog: args.text_backlog.max(1),
         text_overload: args.text_overload,
         key_queue_share: args.key_queue_share,
+        key_weights: Arc::new(args.key_weights(&keys)?),
     };
     let started = tokio::task::block_in_place(|| {
         if args.model.is_fastwam() {
