@@ -12,9 +12,7 @@ use adawam_models::ModelConfig;
 use adawam_proto::v1 as pb;
 use adawam_server::http::{act_from_json, act_from_msgpack, create_from_body, Format};
 use adawam_server::msgpack_numpy as mpn;
-use adawam_server::observation::{
-    decode_image, to_model, WireImage, WireImageData, WireObservation,
-};
+use adawam_server::observation::{decode_image, to_model, WireImageData, WireObservation};
 use adawam_server::openpi::{observation, KeyMap};
 use prost::Message;
 
@@ -94,26 +92,12 @@ pub fn proto_observation(data: &[u8]) {
 pub fn image_decode(data: &[u8]) {
     let _ = decode_image("front", data, MAX_DIM);
     let cfg = config();
-    let o = &cfg.observation;
     // The fuzzed image as the first camera, valid raw images for the others
     // (the camera set is checked before anything is decoded).
-    let with = |data: WireImageData| WireObservation {
-        images: std::iter::once(WireImage {
-            camera: o.cameras[0].clone(),
-            data,
-        })
-        .chain(o.cameras[1..].iter().map(|c| WireImage {
-            camera: c.clone(),
-            data: WireImageData::Raw {
-                height: o.image_height,
-                width: o.image_width,
-                channels: 3,
-                data: vec![7; o.image_height * o.image_width * 3],
-            },
-        }))
-        .collect(),
-        state: vec![0.0; o.state_dim],
-        client_timestamp: None,
+    let with = |data: WireImageData| {
+        let mut obs = WireObservation::uniform(&cfg.observation, 7);
+        obs.images[0].data = data;
+        obs
     };
     check_observation(with(WireImageData::Encoded(data.to_vec())));
     if data.len() >= 6 {

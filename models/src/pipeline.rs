@@ -756,7 +756,6 @@ impl StagedModel for AdaWam {
                 router: true,
                 text_reasoner: true,
                 visual_reasoner: true,
-                dream_frames: true,
             },
             config: serde_json::to_value(c).unwrap_or_default(),
             origin: self.origin().to_string(),

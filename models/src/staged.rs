@@ -78,8 +78,6 @@ pub struct Capabilities {
     pub text_reasoner: bool,
     /// A video model can dream foresight (`<VR>`).
     pub visual_reasoner: bool,
-    /// Dreams can be decoded to images.
-    pub dream_frames: bool,
 }
 
 impl Capabilities {

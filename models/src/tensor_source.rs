@@ -185,6 +185,17 @@ impl TensorSource {
         Ok(v)
     }
 
+    /// Elements of every tensor of the file (0 for random tensors).
+    pub fn elements(&self) -> u64 {
+        match &self.backend {
+            Backend::File { index, .. } => index
+                .values()
+                .map(|i| i.shape.iter().product::<usize>() as u64)
+                .sum(),
+            Backend::Random { .. } => 0,
+        }
+    }
+
     /// Where the tensors come from, for messages.
     pub fn origin(&self) -> &str {
         &self.origin

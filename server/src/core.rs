@@ -20,7 +20,7 @@ use adawam_models::{
 use crate::auth::{ApiKeys, RateLimit, Tenant};
 use crate::error::ServeError;
 use crate::metrics as m;
-use crate::observation::{check_cameras, encode_png, to_model, WireObservation};
+use crate::observation::{check_cameras, decode_checked, encode_png, WireObservation};
 use crate::scheduler::Scheduler;
 use crate::session::{Session, SessionOptions, SessionStore, StepPermit, StepStart};
 use crate::store::{RedisStore, SessionSnapshot};
@@ -155,7 +155,7 @@ pub struct PolicyCore {
     sessions: SessionStore,
     store: Option<RedisStore>,
     scheduler: Scheduler,
-    info: ModelInfo,
+    info: Arc<ModelInfo>,
     preparer: Arc<dyn ObservationPreparer>,
     decode_permits: tokio::sync::Semaphore,
     cfg: CoreConfig,
@@ -189,7 +189,7 @@ impl PolicyCore {
             sessions,
             store,
             scheduler,
-            info,
+            info: Arc::new(info),
             preparer,
             decode_permits: tokio::sync::Semaphore::new(
                 std::thread::available_parallelism().map_or(1, |n| n.get()),
@@ -507,11 +507,11 @@ impl PolicyCore {
             .acquire()
             .await
             .map_err(|_| ServeError::ShuttingDown)?;
-        let spec = self.info.spec.observation.clone();
+        let info = Arc::clone(&self.info);
         let (resize, max_dim) = (self.cfg.resize_images, self.cfg.max_image_dim);
         let preparer = Arc::clone(&self.preparer);
         let prepared = tokio::task::spawn_blocking(move || {
-            let observation = to_model(obs, &spec, resize, max_dim)?;
+            let observation = decode_checked(obs, &info.spec.observation, resize, max_dim)?;
             preparer
                 .prepare(&observation)
                 .map_err(|e| ServeError::InvalidArgument(e.to_string()))

@@ -52,6 +52,33 @@ pub struct WireObservation {
     pub client_timestamp: Option<f64>,
 }
 
+impl WireObservation {
+    /// An observation of `spec`: every camera a raw image of its size
+    /// filled with `fill`, the state zero (warm-up, fuzzing).
+    pub fn uniform(spec: &ObservationSpec, fill: u8) -> WireObservation {
+        WireObservation {
+            images: spec
+                .cameras
+                .iter()
+                .map(|c| {
+                    let (height, width) = spec.size_of(c);
+                    WireImage {
+                        camera: c.clone(),
+                        data: WireImageData::Raw {
+                            height,
+                            width,
+                            channels: 3,
+                            data: vec![fill; height * width * 3],
+                        },
+                    }
+                })
+                .collect(),
+            state: vec![0.0; spec.state_dim],
+            client_timestamp: None,
+        }
+    }
+}
+
 fn too_large(camera: &str, h: u64, w: u64, max_dim: u32) -> ServeError {
     ServeError::InvalidArgument(format!(
         "observation.images.{camera}: image is {h}x{w}, larger than the limit of {max_dim} pixels a side (--max-image-dim)"
@@ -159,10 +186,8 @@ pub fn check_cameras(wire: &WireObservation, spec: &ObservationSpec) -> Result<(
     Ok(())
 }
 
-/// Converts to the model's observation, after [`check_cameras`]. With
-/// `resize`, images of another resolution are resized to the spec's;
-/// without, they pass through and the model rejects them by size. No image
-/// side may exceed `max_dim` pixels. CPU work: call it off the async workers.
+/// Converts to the model's observation: [`check_cameras`], then
+/// [`decode_checked`].
 pub fn to_model(
     wire: WireObservation,
     spec: &ObservationSpec,
@@ -170,6 +195,19 @@ pub fn to_model(
     max_dim: u32,
 ) -> Result<Observation, ServeError> {
     check_cameras(&wire, spec)?;
+    decode_checked(wire, spec, resize_images, max_dim)
+}
+
+/// Decodes an observation that passed [`check_cameras`]. With `resize`,
+/// images of another resolution are resized to their camera's size;
+/// without, they pass through and the model rejects them by size. No image
+/// side may exceed `max_dim` pixels. CPU work: call it off the async workers.
+pub fn decode_checked(
+    wire: WireObservation,
+    spec: &ObservationSpec,
+    resize_images: bool,
+    max_dim: u32,
+) -> Result<Observation, ServeError> {
     let mut images = Vec::with_capacity(wire.images.len());
     for img in wire.images {
         let (h, w) = spec.size_of(&img.camera);

@@ -149,17 +149,65 @@ struct StepJob {
 }
 
 /// Stage-1 rows waiting for a later stage (the text stage, or visual
-/// reasoning), from any number of batches, and since when.
+/// reasoning), from any number of batches, and since when; at most
+/// `backlog` of them.
 struct StageQueue<M: StagedModel> {
     rows: Vec<(M::Perception, StepMeta)>,
     since: Option<Instant>,
+    backlog: usize,
+    overload: Overload,
+    /// The overload counter, labelled by decision.
+    metric: &'static str,
+    /// The refusal, given the rows waiting.
+    full: fn(usize) -> ServeError,
 }
 
 impl<M: StagedModel> StageQueue<M> {
-    fn new() -> Self {
+    fn new(
+        backlog: usize,
+        overload: Overload,
+        metric: &'static str,
+        full: fn(usize) -> ServeError,
+    ) -> Self {
         StageQueue {
             rows: Vec::new(),
             since: None,
+            backlog,
+            overload,
+            metric,
+            full,
+        }
+    }
+
+    /// Queues a row, unless the backlog is full: then the row is given back
+    /// to go on without this stage (`Degrade`), or refused (`Refuse`: its
+    /// client is answered and `None` returned).
+    fn offer(
+        &mut self,
+        perception: M::Perception,
+        job: StepMeta,
+    ) -> Option<(M::Perception, StepMeta)> {
+        if self.len() < self.backlog {
+            self.push(perception, job);
+            return None;
+        }
+        let decision = self.overload.name();
+        metrics::counter!(self.metric, "decision" => decision).increment(1);
+        {
+            let _enter = job.span.enter();
+            tracing::debug!(
+                backlog = self.len(),
+                decision,
+                stage = self.metric,
+                "backlog full"
+            );
+        }
+        match self.overload {
+            Overload::Degrade => Some((perception, job)),
+            Overload::Refuse => {
+                let _ = job.reply.send(Err((self.full)(self.len())));
+                None
+            }
         }
     }
 
@@ -199,7 +247,7 @@ impl<M: StagedModel> StageQueue<M> {
 /// What a job needs after stage 1.
 struct StepMeta {
     /// `<VR>` fired but the row was answered without foresight (backlog full).
-    degraded: bool,
+    visual_skipped: bool,
     /// `<TR>` fired but the row skipped the text stage (backlog full).
     text_skipped: bool,
     deadline: Option<Instant>,
@@ -359,10 +407,8 @@ impl Scheduler {
     /// executor's per-key lists) holds at most `queue_capacity`, and a
     /// step's key at most its share.
     fn submit(&self, job: Job) -> Result<(), ServeError> {
-        if let Some(why) = self.died() {
-            return Err(ServeError::Internal(format!(
-                "the model executor died ({why}); this server is exiting"
-            )));
+        if self.died().is_some() {
+            return Err(self.gone());
         }
         let capacity = self.capacity;
         if self
@@ -440,7 +486,8 @@ impl Scheduler {
         }
     }
 
-    /// The answer to a job whose executor went away without replying.
+    /// The answer to a job the executor cannot take or never answered:
+    /// 500 when it died, 503 when it is shutting down.
     fn gone(&self) -> ServeError {
         match self.died() {
             Some(why) => ServeError::Internal(format!(
@@ -477,7 +524,7 @@ struct ExecutorLoop<M: StagedModel> {
     depth: Arc<AtomicUsize>,
     per_key: Arc<Mutex<HashMap<Tenant, usize>>>,
     /// Steps taken off the channel, per key, in the order the keys are
-    /// served: a batch takes one step of each key in turn.
+    /// served: a batch takes a key's weight of steps at its turn.
     waiting: VecDeque<(Tenant, VecDeque<StepJob>)>,
     /// `<VR>` rows waiting for a VideoDiT pass.
     visual: StageQueue<M>,
@@ -510,12 +557,22 @@ impl<M: StagedModel> ExecutorLoop<M> {
         ExecutorLoop {
             model,
             rx,
+            visual: StageQueue::new(
+                cfg.visual_backlog,
+                cfg.visual_overload,
+                m::VISUAL_OVERLOAD,
+                ServeError::VisualBacklogFull,
+            ),
+            text: StageQueue::new(
+                cfg.text_backlog,
+                cfg.text_overload,
+                m::TEXT_OVERLOAD,
+                ServeError::TextBacklogFull,
+            ),
             cfg,
             depth,
             per_key,
             waiting: VecDeque::new(),
-            visual: StageQueue::new(),
-            text: StageQueue::new(),
             last_batch: 0,
             closing: false,
         }
@@ -712,7 +769,7 @@ impl<M: StagedModel> ExecutorLoop<M> {
         let mut inputs = Vec::with_capacity(jobs.len());
         for j in jobs {
             let meta = StepMeta {
-                degraded: false,
+                visual_skipped: false,
                 text_skipped: false,
                 deadline: j.deadline,
                 admitted: j.admitted,
@@ -775,25 +832,12 @@ impl<M: StagedModel> ExecutorLoop<M> {
         // Rows that need neither module are answered now; the <TR> rows
         // join the text queue (past its backlog: degraded or refused).
         let mut plain = Vec::new();
-        for (p, mut meta) in perceptions.into_iter().zip(live) {
+        for (p, meta) in perceptions.into_iter().zip(live) {
             if !p.wants_text() {
                 self.route(p, meta, &mut plain);
-            } else if self.text.len() < self.cfg.text_backlog {
-                self.text.push(p, meta);
-            } else {
-                let policy = self.cfg.text_overload;
-                metrics::counter!(m::TEXT_OVERLOAD, "decision" => policy.name()).increment(1);
-                match policy {
-                    Overload::Degrade => {
-                        meta.text_skipped = true;
-                        self.route(p, meta, &mut plain);
-                    }
-                    Overload::Refuse => {
-                        let _ = meta
-                            .reply
-                            .send(Err(ServeError::TextBacklogFull(self.text.len())));
-                    }
-                }
+            } else if let Some((p, mut meta)) = self.text.offer(p, meta) {
+                meta.text_skipped = true;
+                self.route(p, meta, &mut plain);
             }
         }
         self.act_and_reply(plain);
@@ -831,31 +875,13 @@ impl<M: StagedModel> ExecutorLoop<M> {
     fn route(
         &mut self,
         p: M::Perception,
-        mut meta: StepMeta,
+        meta: StepMeta,
         plain: &mut Vec<((M::Perception, Option<M::Foresight>), StepMeta)>,
     ) {
-        if p.wants_foresight() && self.visual.len() >= self.cfg.visual_backlog {
-            let decision = self.cfg.visual_overload.name();
-            metrics::counter!(m::VISUAL_OVERLOAD, "decision" => decision).increment(1);
-            let _enter = meta.span.enter();
-            tracing::debug!(backlog = self.visual.len(), decision, "<VR> backlog full");
-            drop(_enter);
-            match self.cfg.visual_overload {
-                Overload::Degrade => {
-                    meta.degraded = true;
-                    plain.push(((p, None), meta));
-                }
-                Overload::Refuse => {
-                    let _ = meta
-                        .reply
-                        .send(Err(ServeError::VisualBacklogFull(self.visual.len())));
-                }
-            }
-            return;
-        }
-        if p.wants_foresight() {
-            self.visual.push(p, meta);
-        } else {
+        if !p.wants_foresight() {
+            plain.push(((p, None), meta));
+        } else if let Some((p, mut meta)) = self.visual.offer(p, meta) {
+            meta.visual_skipped = true;
             plain.push(((p, None), meta));
         }
     }
@@ -955,7 +981,7 @@ impl<M: StagedModel> ExecutorLoop<M> {
             metrics::histogram!(m::QUEUE_SECONDS).record(meta.queue.as_secs_f64());
             let mut chunk = output.chunk;
             // The applied bits: no foresight or no new subtask was computed.
-            if meta.degraded {
+            if meta.visual_skipped {
                 chunk.router.visual = false;
             }
             if meta.text_skipped {
@@ -967,7 +993,7 @@ impl<M: StagedModel> ExecutorLoop<M> {
             };
             let _ = meta.reply.send(Ok(StepResult {
                 output,
-                visual_skipped: meta.degraded,
+                visual_skipped: meta.visual_skipped,
                 text_skipped: meta.text_skipped,
                 queue: meta.queue,
             }));
@@ -1138,7 +1164,6 @@ mod tests {
                     router: true,
                     text_reasoner: true,
                     visual_reasoner: true,
-                    dream_frames: false,
                 },
                 config: serde_json::Value::Null,
                 origin: String::new(),

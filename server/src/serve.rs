@@ -23,7 +23,7 @@ use crate::core::{CoreConfig, CreateSession, ModelInfo, PolicyCore};
 use crate::grpc::GrpcPolicy;
 use crate::http::{router, HttpState};
 use crate::listener::{grpc_incoming, ConnectionLimit, ListenerLimits};
-use crate::observation::{WireImage, WireImageData, WireObservation};
+use crate::observation::WireObservation;
 use crate::scheduler::{Scheduler, SchedulerConfig};
 use crate::session::SessionStore;
 use crate::store::{RedisStore, StoreConfig};
@@ -42,28 +42,6 @@ pub fn init_logging(format: LogFormat) {
         LogFormat::Text => b.try_init(),
         LogFormat::Json => b.json().try_init(),
     };
-}
-
-/// One synthetic observation of the model's spec, for warm-up.
-fn warmup_observation(info: &ModelInfo) -> WireObservation {
-    let o = &info.spec.observation;
-    WireObservation {
-        images: o
-            .cameras
-            .iter()
-            .map(|c| WireImage {
-                camera: c.clone(),
-                data: WireImageData::Raw {
-                    height: o.image_height,
-                    width: o.image_width,
-                    channels: 3,
-                    data: vec![128; o.image_height * o.image_width * 3],
-                },
-            })
-            .collect(),
-        state: vec![0.0; o.state_dim],
-        client_timestamp: None,
-    }
 }
 
 /// Runs each path of the step once (action-only and with every reasoning
@@ -95,7 +73,7 @@ async fn warm_up(core: &PolicyCore) -> Result<()> {
         core.act(
             &warm,
             &s.session_id,
-            warmup_observation(core.model_info()),
+            WireObservation::uniform(&core.model_info().spec.observation, 128),
             None,
         )
         .await

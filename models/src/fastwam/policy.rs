@@ -228,18 +228,12 @@ impl FastWamPolicy {
         let tok_bytes = std::fs::read(&tok_path).map_err(|e| ModelError::io(&tok_path, e))?;
         let tokenizer =
             PromptTokenizer::from_json(&tok_bytes, pipeline.text_encoder.max_len as usize)?;
-        let mut parameters = 0u64;
-        for file in [WEIGHTS_FILE, VAE_FILE, TEXT_ENCODER_FILE] {
-            for (_, shape) in TensorSource::shapes(&dir.join(file))? {
-                parameters += shape.iter().product::<i64>().max(0) as u64;
-            }
-        }
         guarded(|| {
-            let core = FastWam::from_source(
-                config.clone(),
-                TensorSource::open(&dir.join(WEIGHTS_FILE), device, kind)?,
-            )?;
+            let src = TensorSource::open(&dir.join(WEIGHTS_FILE), device, kind)?;
+            let mut parameters = src.elements();
+            let core = FastWam::from_source(config.clone(), src)?;
             let mut src = TensorSource::open(&dir.join(VAE_FILE), device, kind)?;
+            parameters += src.elements();
             let vae = WanVaeEncoder::take(&mut src, &pipeline.vae);
             let decoder = match pipeline.vae.decoder_dim {
                 Some(_) => Some(WanVaeDecoder::take(&mut src, &pipeline.vae)?),
@@ -247,6 +241,7 @@ impl FastWamPolicy {
             };
             src.finish()?;
             let mut src = TensorSource::open(&dir.join(TEXT_ENCODER_FILE), device, kind)?;
+            parameters += src.elements();
             let text_encoder = UmT5Encoder::take(&mut src, &pipeline.text_encoder);
             src.finish()?;
             Ok(FastWamPolicy {

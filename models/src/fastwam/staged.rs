@@ -405,7 +405,6 @@ impl StagedModel for FastWamPolicy {
                 router: false,
                 text_reasoner: false,
                 visual_reasoner: true,
-                dream_frames: self.has_decoder(),
             },
             config: serde_json::to_value(cfg).unwrap_or_default(),
             origin: self.origin().to_string(),
