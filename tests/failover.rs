@@ -6,6 +6,8 @@
 //!   SIGKILL, and every session continues on replica B. Each session's
 //!   actions equal an undisturbed run of the same seed on a server without
 //!   Redis, and none is lost.
+//!   Half of them first resend the step whose reply A never sent, and get
+//!   A's reply from the store (exactly-once steps).
 //! - A session that moves back and forth between two live replicas stays
 //!   one episode (a replica with an old copy loads the newer version).
 //! - A write from an out-of-date version is rejected by the store.
@@ -209,10 +211,31 @@ async fn sessions_survive_a_sigkilled_replica() {
     a.child.kill().unwrap(); // SIGKILL: no drain, no goodbye.
     a.child.wait().unwrap();
 
+    // Even sessions lost the reply of their last step on A: they resend
+    // it to B, naming its step, and get the stored reply (through Redis)
+    // without the episode advancing twice. Odd ones just go on.
     let second_halves = ids.iter().enumerate().map(|(i, id)| {
-        let sess = on_b.session(id.clone());
         let reference = &reference[i];
+        let on_b = &on_b;
         async move {
+            let sess = if i % 2 == 0 {
+                let last = split(i) - 1;
+                let sess = on_b.resume(id.clone(), last);
+                let again = sess.act(&obs(i, last)).await.unwrap();
+                assert!(
+                    again.replayed,
+                    "session {i}: the resent step was answered from the store"
+                );
+                assert_same(
+                    &again,
+                    &reference[last as usize],
+                    &format!("session {i} step {last} resent to B"),
+                );
+                assert_eq!(sess.next_step(), Some(split(i)));
+                sess
+            } else {
+                on_b.session(id.clone())
+            };
             for t in split(i)..STEPS {
                 let chunk = sess
                     .act(&obs(i, t))
@@ -232,6 +255,11 @@ async fn sessions_survive_a_sigkilled_replica() {
         metric(&b.http, "adawam_session_restores_total{reason=\"missing\"}").await,
         SESSIONS as f64,
         "B loaded every session from Redis exactly once"
+    );
+    assert_eq!(
+        metric(&b.http, "adawam_step_replays_total").await,
+        SESSIONS.div_ceil(2) as f64,
+        "B answered each resent step from the store, computing nothing"
     );
     for id in &ids {
         on_b.session(id.clone()).close().await.unwrap();
@@ -276,6 +304,32 @@ async fn the_store_rejects_writes_from_an_out_of_date_version() {
     })
     .await
     .unwrap();
+    // From version 2 on, the session carries its last step's reply.
+    let reply = adawam_server::response::ChunkView {
+        session_id: "s".into(),
+        step: 0,
+        horizon: 1,
+        action_dim: 2,
+        actions: vec![0.5, -0.25],
+        router: adawam_models::RouterDecision {
+            text_prob: 0.2,
+            visual_prob: 0.7,
+            text: false,
+            visual: true,
+        },
+        visual_skipped: false,
+        text_skipped: false,
+        subtask: "reach".into(),
+        queue: Duration::from_micros(250),
+        compute: Default::default(),
+        dreams: vec![adawam_server::response::DreamPng {
+            future: 1,
+            camera: "front".into(),
+            png: vec![0x89, b'P', b'N', b'G'],
+        }],
+        client_timestamp: Some(3.0),
+        replayed: false,
+    };
     let snap = |version: u64, episode: &[u8]| SessionSnapshot {
         version,
         options: SessionOptions {
@@ -284,6 +338,7 @@ async fn the_store_rejects_writes_from_an_out_of_date_version() {
             return_dreams: true,
         },
         episode: episode.to_vec(),
+        last_reply: (version >= 2).then(|| std::sync::Arc::new(reply.clone())),
     };
     store.put("s", None, &snap(1, b"one")).await.unwrap();
     assert!(
@@ -335,38 +390,57 @@ async fn replicas_racing_on_one_session_never_fork_it() {
     let id = ca.create_session(config(1)).await.unwrap().id().to_string();
     let (sa, sb) = (ca.session(id.clone()), cb.session(id.clone()));
     let mut steps = Vec::new();
+    let mut replays = Vec::new();
     let mut refused = 0;
     for t in 0..12u64 {
-        // The same session stepped on both replicas at once.
+        // The same session stepped on both replicas at once. Once the
+        // handles know the step, the loser's SDK resends it and gets the
+        // winner's reply from the store.
         let o = obs(1, t);
         let (ra, rb) = tokio::join!(sa.act(&o), sb.act(&o));
         for r in [ra, rb] {
             match r {
-                Ok(chunk) => steps.push(chunk.step),
+                Ok(chunk) if chunk.replayed => replays.push(chunk),
+                Ok(chunk) => steps.push(chunk),
                 Err(adawam_client::ClientError::Conflict(_)) => refused += 1,
                 Err(e) => panic!("unexpected error: {e}"),
             }
         }
     }
-    let mut sorted = steps.clone();
+    let computed: Vec<u64> = steps.iter().map(|c| c.step).collect();
+    let mut sorted = computed.clone();
     sorted.sort_unstable();
     sorted.dedup();
     assert_eq!(
         sorted.len(),
-        steps.len(),
-        "two replies claimed the same step: the session forked ({steps:?})"
+        computed.len(),
+        "two computed replies claimed the same step: the session forked ({computed:?})"
     );
     assert_eq!(
         sorted,
-        (0..steps.len() as u64).collect::<Vec<_>>(),
+        (0..computed.len() as u64).collect::<Vec<_>>(),
         "the applied steps are one unbroken episode"
     );
-    assert_eq!(steps.len() + refused, 24);
-    // Both replicas agree on where the episode is.
-    let next_a = sa.act(&obs(1, 99)).await.unwrap().step;
-    let next_b = sb.act(&obs(1, 100)).await.unwrap().step;
+    for r in &replays {
+        let original = steps.iter().find(|c| c.step == r.step).unwrap();
+        assert_same(r, original, &format!("replayed step {}", r.step));
+    }
+    assert!(
+        !replays.is_empty(),
+        "the losers' resends were answered from the store"
+    );
+    assert_eq!(computed.len() + replays.len() + refused, 24);
+    let steps = computed;
+    // Both replicas agree on where the episode is: B's handle names the
+    // step A just applied, so it gets A's reply; a handle that names no
+    // step gets the next one.
+    let next_a = sa.act(&obs(1, 99)).await.unwrap();
+    let again_b = sb.act(&obs(1, 100)).await.unwrap();
+    assert!(again_b.replayed);
+    assert_same(&again_b, &next_a, "B's resend of A's step");
+    let next_b = cb.session(id.clone()).act(&obs(1, 100)).await.unwrap().step;
     assert_eq!(
-        (next_a, next_b),
+        (next_a.step, next_b),
         (steps.len() as u64, steps.len() as u64 + 1)
     );
 }

@@ -623,6 +623,7 @@ async fn clients_that_vanish_leave_no_session_work_behind() {
             .unwrap();
         let (tx, rx) = tokio::sync::mpsc::channel(1);
         tx.send(pb::ActRequest {
+            step: None,
             session_id: gone_stream.clone(),
             observation: Some(pb::Observation {
                 images: ["front", "wrist"]
@@ -776,6 +777,7 @@ async fn hundreds_of_images_claiming_huge_sizes_are_refused_before_decoding() {
         })
         .collect();
     let act = grpc.act(pb::ActRequest {
+        step: None,
         session_id: id.clone(),
         observation: Some(pb::Observation {
             images,

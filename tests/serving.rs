@@ -9,7 +9,7 @@ use std::time::Duration;
 
 use adawam_proto::v1 as pb;
 use adawam_proto::v1::policy_service_client::PolicyServiceClient;
-use adawam_server::msgpack_numpy as mpn;
+use adawam_wire::msgpack_numpy as mpn;
 use base64::Engine;
 use common::{metric, raw_image, Server};
 use rmpv::Value;
@@ -19,19 +19,6 @@ const TASK: &str = "put the red cube in the basket";
 
 fn act_body(fill: u8) -> Json {
     json!({"images": {"front": raw_image(64, 64, 3, fill), "wrist": raw_image(64, 64, 3, fill / 2)}, "state": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8]})
-}
-
-/// A msgpack-numpy uint8 array, as openpi's msgpack_numpy writes it.
-fn u8_ndarray(shape: &[u64], data: Vec<u8>) -> Value {
-    Value::Map(vec![
-        (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
-        (Value::Binary(b"data".to_vec()), Value::Binary(data)),
-        (Value::Binary(b"dtype".to_vec()), Value::from("|u1")),
-        (
-            Value::Binary(b"shape".to_vec()),
-            Value::Array(shape.iter().map(|&d| d.into()).collect()),
-        ),
-    ])
 }
 
 fn pb_observation(fill: u8) -> pb::Observation {
@@ -272,7 +259,7 @@ async fn http_session_lifecycle() {
     assert_eq!(st, 200, "{}", String::from_utf8_lossy(&bytes));
     assert_eq!(headers["content-type"], "application/msgpack");
     let v = mpn::from_bytes(&bytes).unwrap();
-    let acts = mpn::get(v.as_map().unwrap(), "actions").unwrap();
+    let acts = mpn::get(mpn::as_map(&v).unwrap(), "actions").unwrap();
     let arr = mpn::decode("actions", acts).unwrap();
     assert_eq!(arr.shape, vec![16, 7]);
     assert!(arr.to_f32("actions").unwrap().iter().all(|x| x.is_finite()));
@@ -345,6 +332,7 @@ async fn grpc_session_lifecycle_health_and_stream() {
     let id = sess.session_id.clone();
     let chunk = c
         .act(pb::ActRequest {
+            step: None,
             session_id: id.clone(),
             observation: Some(pb_observation(80)),
         })
@@ -368,6 +356,7 @@ async fn grpc_session_lifecycle_health_and_stream() {
     // ActStream: three observations on one stream, answered in order.
     let reqs: Vec<pb::ActRequest> = (0..3)
         .map(|i| pb::ActRequest {
+            step: None,
             session_id: id.clone(),
             observation: Some(pb_observation(80 + i)),
         })
@@ -782,7 +771,7 @@ async fn bad_inputs_get_specific_errors_and_leave_sessions_intact() {
     for bad in [f32::NAN, f32::INFINITY] {
         let mut state = [0.0f32; 8];
         state[2] = bad;
-        let front = u8_ndarray(&[64, 64, 3], vec![3; 64 * 64 * 3]);
+        let front = mpn::encode_u8(&[64, 64, 3], vec![3; 64 * 64 * 3]);
         let m = Value::Map(vec![
             (
                 Value::from("images"),
@@ -806,6 +795,7 @@ async fn bad_inputs_get_specific_errors_and_leave_sessions_intact() {
     // gRPC.
     let mut c = PolicyServiceClient::connect(s.grpc.clone()).await.unwrap();
     let grpc_act = |obs: Option<pb::Observation>, sid: &str| pb::ActRequest {
+        step: None,
         session_id: sid.to_string(),
         observation: obs,
     };
@@ -1213,8 +1203,8 @@ async fn zero_size_images_are_refused_on_every_api_naming_the_camera() {
         check("json", b["error"]["message"].as_str().unwrap_or_default());
     }
     // HTTP msgpack-numpy.
-    let empty = u8_ndarray(&[0, 64, 3], Vec::new());
-    let wrist = u8_ndarray(&[64, 64, 3], vec![3; 64 * 64 * 3]);
+    let empty = mpn::encode_u8(&[0, 64, 3], Vec::new());
+    let wrist = mpn::encode_u8(&[64, 64, 3], vec![3; 64 * 64 * 3]);
     let m = Value::Map(vec![
         (
             Value::from("images"),
@@ -1240,6 +1230,7 @@ async fn zero_size_images_are_refused_on_every_api_naming_the_camera() {
         }));
         let e = c
             .act(pb::ActRequest {
+                step: None,
                 session_id: id.clone(),
                 observation: Some(obs),
             })
@@ -1261,6 +1252,7 @@ async fn a_grpc_timeout_past_what_an_instant_holds_is_no_deadline() {
     let id = h.create(TASK, "action_only", 4).await;
     let mut c = PolicyServiceClient::connect(s.grpc.clone()).await.unwrap();
     let req = || pb::ActRequest {
+        step: None,
         session_id: id.clone(),
         observation: Some(pb_observation(10)),
     };
@@ -1295,5 +1287,156 @@ async fn every_metric_is_exported_before_the_first_request() {
     assert!(
         text.contains(r#"adawam_requests_total{api="grpc",method="Act",outcome="OK"} 0"#),
         "{text}"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_retry_of_an_applied_step_gets_the_same_reply_and_changes_nothing() {
+    let s = Server::start(&[]);
+    let h = Http::new(&s);
+    let id = h.create(TASK, "adaptive", 7).await;
+    let act = format!("/v1/sessions/{id}/act");
+    let with_step = |fill: u8, step: Option<u64>| {
+        let mut b = act_body(fill);
+        b["step"] = json!(step);
+        b
+    };
+    // Step 0 is applied; its retry is answered from the stored reply.
+    let (st, first) = h.post(&act, &with_step(3, Some(0))).await;
+    assert_eq!(st, 200, "{first}");
+    assert_eq!(
+        (first["step"].as_u64(), first["replayed"].as_bool()),
+        (Some(0), Some(false))
+    );
+    // The retry's observation differs on purpose: nothing is recomputed.
+    let (st, again) = h.post(&act, &with_step(200, Some(0))).await;
+    assert_eq!(st, 200, "{again}");
+    assert_eq!(again["replayed"], json!(true));
+    assert_eq!(actions(&again), actions(&first));
+    assert_eq!(again["router"], first["router"]);
+    assert_eq!(again["subtask"], first["subtask"]);
+    let (_, view) = h.get(&format!("/v1/sessions/{id}")).await;
+    assert_eq!(
+        view["step"],
+        json!(1),
+        "the retry did not advance the episode"
+    );
+    // Neither the past nor the future: 409 naming the step and where the session is.
+    for wrong in [5, 2] {
+        let (st, e) = h.post(&act, &with_step(3, Some(wrong))).await;
+        assert_eq!(st, 409, "{e}");
+        assert_eq!(e["error"]["code"], json!("STEP_MISMATCH"));
+        let msg = e["error"]["message"].as_str().unwrap();
+        assert!(
+            msg.starts_with(&format!("step: the request is for step {wrong}"))
+                && msg.contains("at step 1"),
+            "{msg}"
+        );
+    }
+    // The next step computes; a step-less request still works as before.
+    let (st, second) = h.post(&act, &with_step(3, Some(1))).await;
+    assert_eq!(
+        (st, second["step"].as_u64(), second["replayed"].as_bool()),
+        (200, Some(1), Some(false))
+    );
+    let (st, third) = h.post(&act, &with_step(3, None)).await;
+    assert_eq!((st, third["step"].as_u64()), (200, Some(2)));
+    // msgpack bodies carry `step` too; after a reset the episode restarts at 0.
+    let (st, _) = h
+        .post(&format!("/v1/sessions/{id}/reset"), &json!({}))
+        .await;
+    assert_eq!(st, 200);
+    let m = Value::Map(vec![
+        (
+            Value::from("images"),
+            Value::Map(vec![
+                (
+                    Value::from("front"),
+                    mpn::encode_u8(&[64, 64, 3], vec![3; 64 * 64 * 3]),
+                ),
+                (
+                    Value::from("wrist"),
+                    mpn::encode_u8(&[64, 64, 3], vec![1; 64 * 64 * 3]),
+                ),
+            ]),
+        ),
+        (
+            Value::from("state"),
+            mpn::encode_f32(&[8], &[0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8]),
+        ),
+        (Value::from("step"), Value::from(2u64)),
+    ]);
+    let (st, _, body) = h.raw(&act, "application/msgpack", mpn::to_bytes(&m)).await;
+    assert_eq!(
+        st,
+        409,
+        "the reset cleared the last reply: {}",
+        String::from_utf8_lossy(&body)
+    );
+    let mut m0 = m.clone();
+    if let Value::Map(kv) = &mut m0 {
+        kv[2].1 = Value::from(0u64);
+    }
+    let (st, _, body) = h.raw(&act, "application/msgpack", mpn::to_bytes(&m0)).await;
+    assert_eq!(st, 200, "{}", String::from_utf8_lossy(&body));
+    let (st, _, body2) = h.raw(&act, "application/msgpack", mpn::to_bytes(&m0)).await;
+    assert_eq!(st, 200);
+    let (a, b) = (
+        mpn::from_bytes(&body).unwrap(),
+        mpn::from_bytes(&body2).unwrap(),
+    );
+    let field = |v: &rmpv::ValueRef<'_>, k: &str| {
+        format!("{:?}", mpn::get(mpn::as_map(v).unwrap(), k).unwrap())
+    };
+    assert_eq!(field(&a, "actions"), field(&b, "actions"));
+    assert_eq!(
+        (field(&a, "replayed"), field(&b, "replayed")),
+        ("Boolean(false)".into(), "Boolean(true)".into())
+    );
+    // gRPC: the same, with FAILED_PRECONDITION and the error code in the metadata.
+    let mut c = PolicyServiceClient::connect(s.grpc.clone()).await.unwrap();
+    let sid = c
+        .create_session(pb::CreateSessionRequest {
+            task: TASK.into(),
+            seed: 7,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .session_id;
+    let req = |step: Option<u64>| pb::ActRequest {
+        session_id: sid.clone(),
+        observation: Some(pb_observation(3)),
+        step,
+    };
+    let one = c.act(req(Some(0))).await.unwrap().into_inner();
+    let two = c.act(req(Some(0))).await.unwrap().into_inner();
+    assert!(!one.replayed && two.replayed);
+    assert_eq!(
+        (one.actions.clone(), one.step),
+        (two.actions.clone(), two.step)
+    );
+    assert_eq!(
+        one.actions,
+        actions(&first),
+        "the same seed and observation as the HTTP session"
+    );
+    let e = c.act(req(Some(3))).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::FailedPrecondition);
+    assert_eq!(
+        e.metadata().get("adawam-error-code").unwrap(),
+        "STEP_MISMATCH"
+    );
+    assert!(
+        e.message().starts_with("step: the request is for step 3"),
+        "{}",
+        e.message()
+    );
+    let text = h.metrics().await;
+    assert_eq!(
+        metric(&text, "adawam_step_replays_total"),
+        3.0,
+        "one HTTP JSON, one msgpack, one gRPC"
     );
 }

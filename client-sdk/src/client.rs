@@ -1,5 +1,6 @@
 //! The client over gRPC or HTTP, and the [`Session`] handle.
 
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use adawam_proto::v1 as pb;
@@ -81,6 +82,9 @@ pub struct ActionChunk {
     pub compute_ms: f64,
     /// Echo of the observation's timestamp.
     pub client_timestamp: Option<f64>,
+    /// The server answered a retry of an already applied step with its
+    /// stored reply (exactly-once steps): nothing was computed.
+    pub replayed: bool,
 }
 
 impl ActionChunk {
@@ -113,7 +117,10 @@ impl SessionConfig {
     }
 }
 
-/// Connection retry policy: only connecting is retried (nothing was sent).
+/// Retry policy. Connecting is retried (nothing was sent), and so is a
+/// step whose index the session knows: [`Session::act`] names the step it
+/// expects, so a resend after a lost reply gets the stored reply instead of
+/// advancing the episode twice.
 #[derive(Debug, Clone, Copy)]
 pub struct Retry {
     /// Attempts in all.
@@ -290,6 +297,7 @@ fn chunk_from_pb(c: pb::ActionChunk) -> ActionChunk {
             t.encoder_ms + t.router_ms + t.text_reasoner_ms + t.video_dit_ms + t.action_dit_ms
         }),
         client_timestamp: c.client_timestamp,
+        replayed: c.replayed,
     }
 }
 
@@ -322,6 +330,7 @@ fn chunk_from_json(v: &serde_json::Value) -> Result<ActionChunk, ClientError> {
             .as_object()
             .map_or(0.0, |m| m.values().filter_map(|x| x.as_f64()).sum()),
         client_timestamp: num("/client_timestamp"),
+        replayed: v["replayed"].as_bool().unwrap_or(false),
     })
 }
 
@@ -472,10 +481,26 @@ impl Client {
     /// A handle on an existing session, by id: for a robot that reconnects,
     /// possibly through another replica (the session must still exist on
     /// the server, or in its shared store).
+    ///
+    /// Its first step names no step index (the handle does not know it);
+    /// every later one does.
     pub fn session(&self, id: impl Into<String>) -> Session {
         Session {
             client: self.clone(),
             id: id.into(),
+            next_step: Arc::new(Mutex::new(None)),
+        }
+    }
+
+    /// A handle on an existing session whose next step the robot knows
+    /// (e.g. kept across its own restart): every step names its index, so
+    /// resending the step whose reply was lost, on any replica, gets the
+    /// stored reply instead of advancing the episode twice.
+    pub fn resume(&self, id: impl Into<String>, next_step: u64) -> Session {
+        Session {
+            client: self.clone(),
+            id: id.into(),
+            next_step: Arc::new(Mutex::new(Some(next_step))),
         }
     }
 
@@ -513,6 +538,7 @@ impl Client {
         Ok(Session {
             client: self.clone(),
             id,
+            next_step: Arc::new(Mutex::new(Some(0))),
         })
     }
 }
@@ -531,11 +557,13 @@ fn with_session<T>(msg: T, id: &str) -> tonic::Request<T> {
     req
 }
 
-/// A handle on one server-side session.
+/// A handle on one server-side session. Clones share its step counter.
 #[derive(Debug, Clone)]
 pub struct Session {
     client: Client,
     id: String,
+    /// The episode step the next request is for, when known.
+    next_step: Arc<Mutex<Option<u64>>>,
 }
 
 impl Session {
@@ -544,8 +572,56 @@ impl Session {
         &self.id
     }
 
+    /// The episode step the next [`act`](Self::act) will name (`None`
+    /// for a handle from [`Client::session`] before its first step).
+    pub fn next_step(&self) -> Option<u64> {
+        *self.next_step.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn set_next_step(&self, step: Option<u64>) {
+        *self.next_step.lock().unwrap_or_else(|p| p.into_inner()) = step;
+    }
+
     /// One step: an observation in, an action chunk out.
+    ///
+    /// Exactly once: the request names the step it is for. When the reply
+    /// is lost (the connection broke, the server was unavailable, the
+    /// session was still busy with the lost attempt, or another replica
+    /// raced), the same request is resent under the client's [`Retry`]
+    /// policy, and a step the server had already applied comes back as its
+    /// stored reply ([`ActionChunk::replayed`]) instead of advancing the
+    /// episode twice.
     pub async fn act(&self, obs: &Observation) -> Result<ActionChunk, ClientError> {
+        let step = self.next_step();
+        let retry = self.client.retry;
+        let attempts = if step.is_some() {
+            retry.attempts.max(1)
+        } else {
+            1
+        };
+        let mut wait = retry.backoff;
+        let mut attempt = 0;
+        loop {
+            attempt += 1;
+            match self.act_once(obs, step).await {
+                Ok(chunk) => {
+                    self.set_next_step(Some(chunk.step + 1));
+                    return Ok(chunk);
+                }
+                Err(e) if e.is_retryable_step() && attempt < attempts => {
+                    tokio::time::sleep(wait).await;
+                    wait *= 2;
+                }
+                Err(e) => return Err(e),
+            }
+        }
+    }
+
+    async fn act_once(
+        &self,
+        obs: &Observation,
+        step: Option<u64>,
+    ) -> Result<ActionChunk, ClientError> {
         match &self.client.transport {
             Transport::Grpc(c) => {
                 let images = obs
@@ -576,6 +652,7 @@ impl Session {
                         state: obs.state.clone(),
                         client_timestamp: obs.client_timestamp,
                     }),
+                    step,
                 };
                 Ok(chunk_from_pb(
                     c.clone()
@@ -599,7 +676,7 @@ impl Session {
                     };
                     images.insert(cam.clone(), v);
                 }
-                let body = json!({"images": images, "state": obs.state, "client_timestamp": obs.client_timestamp});
+                let body = json!({"images": images, "state": obs.state, "client_timestamp": obs.client_timestamp, "step": step});
                 chunk_from_json(
                     &self
                         .client
@@ -614,7 +691,7 @@ impl Session {
         }
     }
 
-    /// Starts a new episode in the same session.
+    /// Starts a new episode in the same session (its next step is 0).
     pub async fn reset(&self) -> Result<(), ClientError> {
         match &self.client.transport {
             Transport::Grpc(c) => {
@@ -637,6 +714,7 @@ impl Session {
                     .await?;
             }
         }
+        self.set_next_step(Some(0));
         Ok(())
     }
 

@@ -14,6 +14,11 @@ pub enum ClientError {
     /// 409 / FAILED_PRECONDITION: a step is already in flight for the session.
     #[error("busy: {0}")]
     Busy(String),
+    /// 409 / FAILED_PRECONDITION with code `STEP_MISMATCH`: the step the
+    /// request named is neither the session's next step nor the one just
+    /// applied (the message says where the session is).
+    #[error("step mismatch: {0}")]
+    StepMismatch(String),
     /// 409 / ABORTED: another replica changed the session while this step
     /// ran (shared session store); the step was not applied, so resending
     /// the same observation is safe.
@@ -58,6 +63,7 @@ impl ClientError {
             ClientError::InvalidArgument(_) => "INVALID_ARGUMENT",
             ClientError::NotFound(_) => "NOT_FOUND",
             ClientError::Busy(_) => "FAILED_PRECONDITION",
+            ClientError::StepMismatch(_) => "STEP_MISMATCH",
             ClientError::Conflict(_) => "ABORTED",
             ClientError::ResourceExhausted { .. } => "RESOURCE_EXHAUSTED",
             ClientError::DeadlineExceeded(_) => "DEADLINE_EXCEEDED",
@@ -75,6 +81,21 @@ impl ClientError {
     pub fn is_retryable(&self) -> bool {
         matches!(self, ClientError::Connect(_))
     }
+
+    /// Whether resending a step that names its step index is safe and may
+    /// succeed: the server either never applied it or answers a retry with
+    /// the stored reply. So besides a failed connect: a lost reply or an
+    /// unavailable server, the session still busy with the lost attempt,
+    /// and another replica's race.
+    pub fn is_retryable_step(&self) -> bool {
+        matches!(
+            self,
+            ClientError::Connect(_)
+                | ClientError::Unavailable(_)
+                | ClientError::Busy(_)
+                | ClientError::Conflict(_)
+        )
+    }
 }
 
 impl From<tonic::Status> for ClientError {
@@ -83,6 +104,14 @@ impl From<tonic::Status> for ClientError {
         match s.code() {
             tonic::Code::InvalidArgument => ClientError::InvalidArgument(m),
             tonic::Code::NotFound => ClientError::NotFound(m),
+            tonic::Code::FailedPrecondition
+                if s.metadata()
+                    .get("adawam-error-code")
+                    .and_then(|v| v.to_str().ok())
+                    == Some("STEP_MISMATCH") =>
+            {
+                ClientError::StepMismatch(m)
+            }
             tonic::Code::FailedPrecondition => ClientError::Busy(m),
             tonic::Code::Aborted => ClientError::Conflict(m),
             tonic::Code::ResourceExhausted => ClientError::ResourceExhausted {
@@ -118,6 +147,9 @@ pub(crate) fn from_http(status: u16, retry_after: Option<u64>, body: &str) -> Cl
         401 => ClientError::Unauthenticated(message),
         404 => ClientError::NotFound(message),
         409 if field("/error/code").as_deref() == Some("ABORTED") => ClientError::Conflict(message),
+        409 if field("/error/code").as_deref() == Some("STEP_MISMATCH") => {
+            ClientError::StepMismatch(message)
+        }
         409 => ClientError::Busy(message),
         413 => ClientError::PayloadTooLarge(message),
         429 => ClientError::ResourceExhausted {
@@ -167,6 +199,21 @@ mod tests {
                 r#"{"error": {"code": "ABORTED", "message": "raced"}}"#
             ),
             ClientError::Conflict("raced".into())
+        );
+        assert_eq!(
+            from_http(
+                409,
+                None,
+                r#"{"error": {"code": "STEP_MISMATCH", "message": "step 3"}}"#
+            ),
+            ClientError::StepMismatch("step 3".into())
+        );
+        let mut st = tonic::Status::failed_precondition("step 3");
+        st.metadata_mut()
+            .insert("adawam-error-code", "STEP_MISMATCH".parse().unwrap());
+        assert_eq!(
+            ClientError::from(st),
+            ClientError::StepMismatch("step 3".into())
         );
         assert!(matches!(
             ClientError::from(tonic::Status::aborted("x")),

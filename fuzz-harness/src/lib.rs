@@ -10,10 +10,12 @@
 
 use adawam_models::ModelConfig;
 use adawam_proto::v1 as pb;
-use adawam_server::http::{act_from_json, act_from_msgpack, create_from_body, Format};
-use adawam_server::msgpack_numpy as mpn;
-use adawam_server::observation::{decode_image, to_model, WireImageData, WireObservation};
-use adawam_server::openpi::{observation, KeyMap};
+use adawam_server::http::{create_from_body, Format};
+use adawam_wire::json::act_from_json;
+use adawam_wire::msgpack::act_from_msgpack;
+use adawam_wire::msgpack_numpy as mpn;
+use adawam_wire::observation::{decode_image, to_model, WireImageData, WireObservation};
+use adawam_wire::openpi::{self as frames, KeyMap};
 use prost::Message;
 
 /// What a target does with one input.
@@ -58,7 +60,7 @@ pub fn msgpack_numpy(data: &[u8]) {
         }
         let _ = mpn::numbers("x", &v);
         // Whatever parsed must encode back.
-        let _ = mpn::to_bytes(&v);
+        let _ = mpn::to_bytes(&v.to_owned());
     }
     let _ = create_from_body(Format::Msgpack, data);
     if let Ok(obs) = act_from_msgpack(data) {
@@ -79,7 +81,7 @@ pub fn json_observation(data: &[u8]) {
 /// observation; and a CreateSessionRequest.
 pub fn proto_observation(data: &[u8]) {
     if let Ok(req) = pb::ActRequest::decode(data) {
-        if let Ok(obs) = adawam_server::grpc::observation_from_pb(req.observation) {
+        if let Ok(obs) = adawam_wire::protobuf::observation_from_pb(req.observation, req.step) {
             check_observation(obs);
         }
     }
@@ -111,21 +113,20 @@ pub fn image_decode(data: &[u8]) {
     }
 }
 
-/// openpi WebSocket frames: a msgpack observation map read through each
-/// preset key map (LIBERO, ALOHA's CHW images, DROID).
+/// openpi WebSocket frames: a msgpack observation map, its keys, and the
+/// observation read through each preset key map (LIBERO, ALOHA's CHW
+/// images, DROID).
 pub fn openpi_frame(data: &[u8]) {
-    let Ok(v) = mpn::from_bytes(data) else {
+    let Ok(frame) = frames::parse(data) else {
         return;
     };
-    let Some(map) = v.as_map() else {
-        return;
-    };
+    let _ = (frame.endpoint(), frame.session_id(), frame.prompt());
     let cameras = &config().observation.cameras;
     for preset in ["libero", "aloha", "droid"] {
         let Ok(keys) = KeyMap::preset(preset, cameras.len()) else {
             continue;
         };
-        if let Ok(obs) = observation(map, &keys, cameras) {
+        if let Ok(obs) = frame.observation(&keys, cameras) {
             check_observation(obs);
         }
     }

@@ -202,7 +202,7 @@ pub struct ServeArgs {
     pub body_read_timeout_ms: u64,
     /// Longest image side accepted, in pixels; checked from the image header
     /// before decoding, and for raw pixel arrays.
-    #[arg(long, env = "ADAWAM_MAX_IMAGE_DIM", default_value_t = crate::observation::DEFAULT_MAX_IMAGE_DIM)]
+    #[arg(long, env = "ADAWAM_MAX_IMAGE_DIM", default_value_t = adawam_wire::observation::DEFAULT_MAX_IMAGE_DIM)]
     pub max_image_dim: u32,
     /// Longest task instruction (openpi `prompt`) accepted, in characters.
     #[arg(long, env = "ADAWAM_MAX_PROMPT_CHARS", default_value_t = crate::core::DEFAULT_MAX_PROMPT_CHARS)]

@@ -13,17 +13,16 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use adawam_models::{
-    BoxedEpisode, ModelSpec, ModuleTimings, ObservationPreparer, ReasoningMode, RouterDecision,
-};
+use adawam_models::{BoxedEpisode, ModelSpec, ObservationPreparer, ReasoningMode};
 
 use crate::auth::{ApiKeys, RateLimit, Tenant};
 use crate::error::ServeError;
 use crate::metrics as m;
-use crate::observation::{check_cameras, decode_checked, encode_png, WireObservation};
+use crate::response::{ChunkView, DreamPng, SessionView};
 use crate::scheduler::Scheduler;
 use crate::session::{Session, SessionOptions, SessionStore, StepPermit, StepStart};
 use crate::store::{RedisStore, SessionSnapshot};
+use adawam_wire::observation::{check_cameras, decode_checked, encode_png, WireObservation};
 
 /// A duration in milliseconds, as the APIs report times.
 pub fn millis(d: Duration) -> f64 {
@@ -42,71 +41,6 @@ pub struct CreateSession {
     pub seed: u64,
     /// Return dream frames when `<VR>` fires.
     pub return_dreams: bool,
-}
-
-/// A session as reported to clients.
-#[derive(Debug, Clone, PartialEq)]
-pub struct SessionView {
-    /// Id.
-    pub session_id: String,
-    /// Task instruction.
-    pub task: String,
-    /// Subtask in force.
-    pub subtask: String,
-    /// Chunks produced in this episode.
-    pub step: u64,
-    /// Episode seed.
-    pub seed: u64,
-    /// Mode.
-    pub mode: ReasoningMode,
-    /// Whether dreams are returned.
-    pub return_dreams: bool,
-    /// Latent frames in the history ring.
-    pub history_frames: usize,
-    /// Seconds since last use.
-    pub idle_seconds: f64,
-}
-
-/// A decoded dream frame.
-#[derive(Debug, Clone, PartialEq)]
-pub struct DreamPng {
-    /// 1-based future offset.
-    pub future: usize,
-    /// Camera.
-    pub camera: String,
-    /// PNG bytes.
-    pub png: Vec<u8>,
-}
-
-/// One chunk as answered.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ChunkView {
-    /// Session id.
-    pub session_id: String,
-    /// Step index within the episode.
-    pub step: u64,
-    /// H.
-    pub horizon: usize,
-    /// A.
-    pub action_dim: usize,
-    /// H x A actions, row-major.
-    pub actions: Vec<f32>,
-    /// Router output and applied bits.
-    pub router: RouterDecision,
-    /// `<VR>` fired but the dream was skipped (the visual backlog was full).
-    pub visual_skipped: bool,
-    /// `<TR>` fired but the text stage was skipped (the text backlog was full).
-    pub text_skipped: bool,
-    /// Subtask in force.
-    pub subtask: String,
-    /// Queue time.
-    pub queue: Duration,
-    /// Per-module compute.
-    pub compute: ModuleTimings,
-    /// Dream frames.
-    pub dreams: Vec<DreamPng>,
-    /// Echo of the client's timestamp.
-    pub client_timestamp: Option<f64>,
 }
 
 /// What the model-info API reports.
@@ -138,7 +72,7 @@ impl Default for CoreConfig {
     fn default() -> Self {
         CoreConfig {
             resize_images: true,
-            max_image_dim: crate::observation::DEFAULT_MAX_IMAGE_DIM,
+            max_image_dim: adawam_wire::observation::DEFAULT_MAX_IMAGE_DIM,
             max_prompt_chars: DEFAULT_MAX_PROMPT_CHARS,
             keys: ApiKeys::none(),
             key_rate: (0.0, 0),
@@ -327,6 +261,7 @@ impl PolicyCore {
         from: Option<u64>,
         options: SessionOptions,
         episode: Option<Vec<u8>>,
+        last_reply: Option<Arc<ChunkView>>,
     ) -> Result<(), ServeError> {
         let (Some(store), Some(episode)) = (&self.store, episode) else {
             return Ok(());
@@ -335,6 +270,7 @@ impl PolicyCore {
             version: from.map_or(1, |v| v + 1),
             options,
             episode,
+            last_reply,
         };
         match store.put(session_id, from, &snap).await {
             Err(ServeError::Conflict { stored, .. }) if from.is_some() => {
@@ -379,6 +315,7 @@ impl PolicyCore {
             snap.options,
             episode,
             snap.version,
+            snap.last_reply,
         ))?;
         metrics::counter!(m::SESSION_RESTORES, "reason" => "missing").increment(1);
         self.set_sessions_gauge();
@@ -431,15 +368,17 @@ impl PolicyCore {
                     episode,
                     options: snap.options,
                     version: snap.version,
+                    last_reply: snap.last_reply,
                     ..start
                 })
             }
         }
     }
 
-    /// Commits a step's (or reset's) next episode state: to the shared store
-    /// first, compare-and-set on the version the step started from, then
-    /// here, at version + 1.
+    /// Commits a step's (or reset's) next episode state with the step's
+    /// reply (`None` for a reset): to the shared store first,
+    /// compare-and-set on the version the step started from, then here, at
+    /// version + 1.
     async fn commit(
         &self,
         session_id: &str,
@@ -447,12 +386,56 @@ impl PolicyCore {
         options: SessionOptions,
         version: u64,
         next: BoxedEpisode,
+        reply: Option<Arc<ChunkView>>,
     ) -> Result<(), ServeError> {
         let snapshot = self.snapshot_of(&next)?;
-        self.persist(session_id, Some(version), options.clone(), snapshot)
-            .await?;
-        permit.commit(next, options, version + 1);
+        self.persist(
+            session_id,
+            Some(version),
+            options.clone(),
+            snapshot,
+            reply.clone(),
+        )
+        .await?;
+        permit.commit(next, options, version + 1, reply);
         Ok(())
+    }
+
+    /// Exactly-once steps: a request that names the step it is for is
+    /// computed when that is the session's next step; a retry of the step
+    /// just applied gets the stored reply again (`Some`), with nothing
+    /// computed or changed; any other step is refused.
+    fn replay(
+        session_id: &str,
+        start: &StepStart,
+        requested: Option<u64>,
+    ) -> Result<Option<ChunkView>, ServeError> {
+        let Some(requested) = requested else {
+            return Ok(None);
+        };
+        let current = start.episode.step();
+        if requested == current {
+            return Ok(None);
+        }
+        match &start.last_reply {
+            Some(last) if last.step == requested => {
+                metrics::counter!(m::STEP_REPLAYS).increment(1);
+                tracing::info!(
+                    session_id,
+                    step = requested,
+                    "retry answered with the stored reply"
+                );
+                Ok(Some(ChunkView {
+                    replayed: true,
+                    ..(**last).clone()
+                }))
+            }
+            _ => Err(ServeError::StepMismatch {
+                session: session_id.to_string(),
+                requested,
+                current,
+            }),
+        }
     }
 
     /// Starts a session owned by `caller`.
@@ -476,7 +459,8 @@ impl PolicyCore {
             return_dreams: req.return_dreams,
         };
         let snapshot = self.snapshot_of(&episode)?;
-        self.persist(&id, None, options.clone(), snapshot).await?;
+        self.persist(&id, None, options.clone(), snapshot, None)
+            .await?;
         let session = Session::new(id, options, episode);
         let view = Self::view(&session);
         slot.insert(session);
@@ -486,8 +470,10 @@ impl PolicyCore {
     }
 
     /// One step: validates the observation, runs it through the scheduler and
-    /// commits the session's next state (to the shared store first, when one
-    /// is configured). On any error the session is unchanged.
+    /// commits the session's next state with the reply (to the shared store
+    /// first, when one is configured). On any error the session is
+    /// unchanged. An observation that names its step is exactly-once: a
+    /// retry of the step just applied is answered from the stored reply.
     pub async fn act(
         &self,
         caller: &Tenant,
@@ -498,6 +484,9 @@ impl PolicyCore {
         let _g = self.admit()?;
         self.scheduler.check_room(caller)?;
         let start = self.checkout(session_id, caller).await?;
+        if let Some(again) = Self::replay(session_id, &start, obs.step)? {
+            return Ok(again);
+        }
         let client_timestamp = obs.client_timestamp;
         // The cheap structural checks on this worker; decoding, resizing and
         // preparing on the blocking pool, a bounded number at a time.
@@ -549,15 +538,7 @@ impl PolicyCore {
         })
         .await
         .map_err(|e| ServeError::Internal(format!("dream encoding: {e}")))??;
-        self.commit(
-            session_id,
-            start.permit,
-            start.options,
-            start.version,
-            result.output.episode,
-        )
-        .await?;
-        Ok(ChunkView {
+        let reply = ChunkView {
             session_id: session_id.to_string(),
             step: chunk.step,
             horizon: chunk.horizon,
@@ -571,7 +552,18 @@ impl PolicyCore {
             compute: chunk.timings,
             dreams,
             client_timestamp,
-        })
+            replayed: false,
+        };
+        self.commit(
+            session_id,
+            start.permit,
+            start.options,
+            start.version,
+            result.output.episode,
+            Some(Arc::new(reply.clone())),
+        )
+        .await?;
+        Ok(reply)
     }
 
     /// The session's state (with a shared store: the stored version, when
@@ -601,9 +593,12 @@ impl PolicyCore {
                 // Load (or refresh) through a checkout, so that a step in
                 // flight here is not overwritten, and keep what it loaded.
                 let start = self.checkout(session_id, caller).await?;
-                start
-                    .permit
-                    .commit(start.episode, start.options, start.version);
+                start.permit.commit(
+                    start.episode,
+                    start.options,
+                    start.version,
+                    start.last_reply,
+                );
                 let view = self.sessions.with(session_id, caller, |s| Self::view(s))?;
                 Ok(view)
             }
@@ -619,8 +614,15 @@ impl PolicyCore {
         let _g = self.admit()?;
         let start = self.checkout(session_id, caller).await?;
         let next = start.episode.restart();
-        self.commit(session_id, start.permit, start.options, start.version, next)
-            .await?;
+        self.commit(
+            session_id,
+            start.permit,
+            start.options,
+            start.version,
+            next,
+            None,
+        )
+        .await?;
         self.sessions.with(session_id, caller, |s| Self::view(s))
     }
 

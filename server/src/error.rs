@@ -18,6 +18,17 @@ pub enum ServeError {
         "session `{0}` already has a step in flight; send the next observation after its reply"
     )]
     Busy(String),
+    /// The request names an episode step (exactly-once retries) that is
+    /// neither the session's next step nor the one just applied.
+    #[error("step: the request is for step {requested}, but session `{session}` is at step {current} (its next chunk is step {current}; a retry may name step {} to get the last reply again)", .current.saturating_sub(1))]
+    StepMismatch {
+        /// The session.
+        session: String,
+        /// The step the request named.
+        requested: u64,
+        /// The session's step (the index of its next chunk).
+        current: u64,
+    },
     /// The session limit is reached.
     #[error("the server holds its maximum of {0} sessions; close idle ones or retry later")]
     TooManySessions(usize),
@@ -103,7 +114,7 @@ impl ServeError {
         match self {
             ServeError::InvalidArgument(_) => StatusCode::BAD_REQUEST,
             ServeError::SessionNotFound(_) => StatusCode::NOT_FOUND,
-            ServeError::Busy(_) => StatusCode::CONFLICT,
+            ServeError::Busy(_) | ServeError::StepMismatch { .. } => StatusCode::CONFLICT,
             ServeError::TooManySessions(_)
             | ServeError::TooManySessionsForKey { .. }
             | ServeError::RateLimited { .. }
@@ -129,7 +140,9 @@ impl ServeError {
                 tonic::Code::InvalidArgument
             }
             ServeError::SessionNotFound(_) => tonic::Code::NotFound,
-            ServeError::Busy(_) => tonic::Code::FailedPrecondition,
+            ServeError::Busy(_) | ServeError::StepMismatch { .. } => {
+                tonic::Code::FailedPrecondition
+            }
             ServeError::TooManySessions(_)
             | ServeError::TooManySessionsForKey { .. }
             | ServeError::RateLimited { .. }
@@ -151,8 +164,10 @@ impl ServeError {
     /// A stable machine-readable name (the gRPC code's name), used in JSON
     /// error bodies and as the `outcome` label of the request metrics.
     pub fn code_name(&self) -> &'static str {
-        if let ServeError::UnsupportedMediaType(_) = self {
-            return "UNSUPPORTED_MEDIA_TYPE";
+        match self {
+            ServeError::UnsupportedMediaType(_) => return "UNSUPPORTED_MEDIA_TYPE",
+            ServeError::StepMismatch { .. } => return "STEP_MISMATCH",
+            _ => {}
         }
         match self.grpc_code() {
             tonic::Code::InvalidArgument => "INVALID_ARGUMENT",
@@ -188,6 +203,15 @@ impl ServeError {
     }
 }
 
+impl From<adawam_wire::WireError> for ServeError {
+    fn from(e: adawam_wire::WireError) -> Self {
+        match e {
+            adawam_wire::WireError::Invalid(m) => ServeError::InvalidArgument(m),
+            adawam_wire::WireError::Encode(m) => ServeError::Internal(m),
+        }
+    }
+}
+
 impl From<adawam_models::ModelError> for ServeError {
     fn from(e: adawam_models::ModelError) -> Self {
         use adawam_models::ModelError as M;
@@ -200,9 +224,18 @@ impl From<adawam_models::ModelError> for ServeError {
     }
 }
 
+/// gRPC metadata key of every error's [`ServeError::code_name`], which
+/// tells apart errors that share a gRPC code (`STEP_MISMATCH` and a busy
+/// session are both FAILED_PRECONDITION).
+pub const ERROR_CODE_METADATA: &str = "adawam-error-code";
+
 impl From<ServeError> for tonic::Status {
     fn from(e: ServeError) -> Self {
         let mut status = tonic::Status::new(e.grpc_code(), e.to_string());
+        status.metadata_mut().insert(
+            ERROR_CODE_METADATA,
+            tonic::metadata::MetadataValue::from_static(e.code_name()),
+        );
         if let Some(secs) = e.retry_after_secs() {
             if let Ok(v) = secs.to_string().parse() {
                 status.metadata_mut().insert("retry-after", v);

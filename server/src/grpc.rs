@@ -19,10 +19,11 @@ use tonic::{Request, Response, Status, Streaming};
 use tracing::Instrument;
 
 use crate::auth::Tenant;
-use crate::core::{millis as ms, ChunkView, CreateSession, PolicyCore, SessionView};
+use crate::core::{millis as ms, CreateSession, PolicyCore};
 use crate::error::ServeError;
 use crate::metrics;
-use crate::observation::{WireImage, WireImageData, WireObservation};
+use crate::response::{ChunkView, SessionView};
+use adawam_wire::protobuf::observation_from_pb;
 
 /// The service implementation.
 #[derive(Debug, Clone)]
@@ -191,39 +192,8 @@ fn chunk_to_pb(c: ChunkView) -> pb::ActionChunk {
             })
             .collect(),
         client_timestamp: c.client_timestamp,
+        replayed: c.replayed,
     }
-}
-
-/// Converts a protobuf observation; a missing one is an error naming the field.
-pub fn observation_from_pb(o: Option<pb::Observation>) -> Result<WireObservation, ServeError> {
-    let o = o.ok_or_else(|| ServeError::InvalidArgument("observation: required".into()))?;
-    let mut images = Vec::with_capacity(o.images.len());
-    for (i, img) in o.images.into_iter().enumerate() {
-        let data = match img.data {
-            Some(pb::image::Data::Encoded(b)) => WireImageData::Encoded(b),
-            Some(pb::image::Data::Raw(r)) => WireImageData::Raw {
-                height: r.height as usize,
-                width: r.width as usize,
-                channels: r.channels as usize,
-                data: r.data,
-            },
-            None => {
-                return Err(ServeError::InvalidArgument(format!(
-                    "observation.images[{i}] (`{}`): set `encoded` or `raw`",
-                    img.camera
-                )))
-            }
-        };
-        images.push(WireImage {
-            camera: img.camera,
-            data,
-        });
-    }
-    Ok(WireObservation {
-        images,
-        state: o.state,
-        client_timestamp: o.client_timestamp,
-    })
 }
 
 /// Runs `f`, records the request metrics, and maps the error to a Status.
@@ -277,7 +247,7 @@ impl PolicyService for GrpcPolicy {
         let span =
             tracing::info_span!("act", api = "grpc", session_id = %r.session_id, tenant = %caller);
         observed("Act", async {
-            let obs = observation_from_pb(r.observation)?;
+            let obs = observation_from_pb(r.observation, r.step)?;
             Ok(chunk_to_pb(
                 self.core.act(&caller, &r.session_id, obs, deadline).await?,
             ))
@@ -306,7 +276,7 @@ impl PolicyService for GrpcPolicy {
                             // The stream was authorized once; each message
                             // still counts against the key's rate.
                             core.rate_limit(&caller)?;
-                            let obs = observation_from_pb(r.observation)?;
+                            let obs = observation_from_pb(r.observation, r.step)?;
                             core.act(&caller, &r.session_id, obs, None)
                                 .await
                                 .map(chunk_to_pb)

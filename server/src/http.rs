@@ -21,7 +21,6 @@
 //! `WWW-Authenticate`. The operations routes stay open for probes and
 //! Prometheus.
 
-use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -35,17 +34,19 @@ use axum::Router;
 use base64::engine::general_purpose::STANDARD as B64;
 use base64::Engine;
 use metrics_exporter_prometheus::PrometheusHandle;
-use rmpv::Value;
+use rmpv::{Value, ValueRef};
 use serde::{Deserialize, Serialize};
 use tracing::Instrument;
 use utoipa::{OpenApi, ToSchema};
 
 use crate::auth::Tenant;
-use crate::core::{millis as ms, ChunkView, CreateSession, PolicyCore, SessionView};
+use crate::core::{millis as ms, CreateSession, PolicyCore};
 use crate::error::ServeError;
 use crate::metrics;
-use crate::msgpack_numpy as mpn;
-use crate::observation::{WireImage, WireImageData, WireObservation};
+use crate::response::{ChunkView, SessionView};
+use adawam_wire::json::{act_from_json, ActBody, JsonImage, RawData};
+use adawam_wire::msgpack::act_from_msgpack;
+use adawam_wire::msgpack_numpy as mpn;
 
 /// Deadline header, in milliseconds from receipt.
 pub const TIMEOUT_HEADER: &str = "x-timeout-ms";
@@ -157,50 +158,6 @@ impl From<SessionView> for SessionBody {
     }
 }
 
-/// A camera image in JSON: a base64 PNG/JPEG string, `{"encoded": base64}`,
-/// or raw uint8 HWC pixels `{"shape": [h, w, c], "data": [..] | base64}`.
-#[derive(Debug, Deserialize, ToSchema)]
-#[serde(untagged)]
-pub enum JsonImage {
-    /// Base64 of a PNG or JPEG file.
-    Base64(String),
-    /// Base64 of a PNG or JPEG file.
-    Encoded {
-        /// The file, base64.
-        encoded: String,
-    },
-    /// Raw pixels.
-    Raw {
-        /// `[height, width, channels]`.
-        shape: Vec<usize>,
-        /// Bytes, as a list of 0-255 or a base64 string.
-        data: RawData,
-    },
-}
-
-/// Raw pixel bytes in JSON.
-#[derive(Debug, Deserialize, ToSchema)]
-#[serde(untagged)]
-pub enum RawData {
-    /// A list of 0-255 values.
-    List(Vec<u8>),
-    /// Base64 of the bytes.
-    Base64(String),
-}
-
-/// `POST /v1/sessions/{id}/act` body (JSON form).
-#[derive(Debug, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct ActBody {
-    /// Camera name to image.
-    pub images: BTreeMap<String, JsonImage>,
-    /// Proprio state.
-    pub state: Vec<f32>,
-    /// Echoed back.
-    #[serde(default)]
-    pub client_timestamp: Option<f64>,
-}
-
 /// The router's decision for a chunk.
 #[derive(Debug, Serialize, ToSchema)]
 pub struct RouterBody {
@@ -251,6 +208,9 @@ pub struct ChunkBody {
     compute_ms: ComputeBody,
     dreams: Vec<DreamBody>,
     client_timestamp: Option<f64>,
+    /// The stored reply of a step already applied, answered again to a
+    /// retry that named its `step`; nothing was computed.
+    replayed: bool,
 }
 
 impl From<ChunkView> for ChunkBody {
@@ -292,6 +252,7 @@ impl From<ChunkView> for ChunkBody {
                 })
                 .collect(),
             client_timestamp: c.client_timestamp,
+            replayed: c.replayed,
         }
     }
 }
@@ -431,27 +392,27 @@ fn json_to_msgpack(v: &serde_json::Value) -> Value {
 }
 
 /// msgpack to JSON, for bodies that hold no arrays (e.g. create-session).
-fn msgpack_to_json(v: &Value) -> Result<serde_json::Value, ServeError> {
+fn msgpack_to_json(v: &ValueRef<'_>) -> Result<serde_json::Value, ServeError> {
     use serde_json::Value as J;
     Ok(match v {
-        Value::Nil => J::Null,
-        Value::Boolean(b) => J::Bool(*b),
-        Value::Integer(i) => match (i.as_u64(), i.as_i64()) {
+        ValueRef::Nil => J::Null,
+        ValueRef::Boolean(b) => J::Bool(*b),
+        ValueRef::Integer(i) => match (i.as_u64(), i.as_i64()) {
             (Some(u), _) => J::from(u),
             (_, Some(s)) => J::from(s),
             _ => J::Null,
         },
-        Value::F32(f) => J::from(f64::from(*f)),
-        Value::F64(f) => J::from(*f),
-        Value::String(s) => J::String(s.as_str().unwrap_or("").to_string()),
-        Value::Binary(b) => J::String(String::from_utf8_lossy(b).into_owned()),
-        Value::Array(a) => J::Array(a.iter().map(msgpack_to_json).collect::<Result<_, _>>()?),
-        Value::Map(m) => {
+        ValueRef::F32(f) => J::from(f64::from(*f)),
+        ValueRef::F64(f) => J::from(*f),
+        ValueRef::String(s) => J::String(s.into_str().unwrap_or("").to_string()),
+        ValueRef::Binary(b) => J::String(String::from_utf8_lossy(b).into_owned()),
+        ValueRef::Array(a) => J::Array(a.iter().map(msgpack_to_json).collect::<Result<_, _>>()?),
+        ValueRef::Map(m) => {
             let mut o = serde_json::Map::new();
             for (k, v) in m {
                 let key = match k {
-                    Value::String(s) => s.as_str().unwrap_or("").to_string(),
-                    Value::Binary(b) => String::from_utf8_lossy(b).into_owned(),
+                    ValueRef::String(s) => s.into_str().unwrap_or("").to_string(),
+                    ValueRef::Binary(b) => String::from_utf8_lossy(b).into_owned(),
                     _ => {
                         return Err(ServeError::InvalidArgument(
                             "msgpack map keys must be strings".into(),
@@ -462,7 +423,7 @@ fn msgpack_to_json(v: &Value) -> Result<serde_json::Value, ServeError> {
             }
             J::Object(o)
         }
-        Value::Ext(..) => {
+        ValueRef::Ext(..) => {
             return Err(ServeError::InvalidArgument(
                 "msgpack extension types are not accepted".into(),
             ))
@@ -486,122 +447,11 @@ fn body_bytes(body: Result<Bytes, BytesRejection>, limit: usize) -> Result<Bytes
 }
 
 fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, ServeError> {
-    let de = &mut serde_json::Deserializer::from_slice(bytes);
-    serde_path_to_error::deserialize(de).map_err(|e| {
-        let path = e.path().to_string();
-        if path == "." {
-            ServeError::InvalidArgument(format!("malformed JSON body: {}", e.inner()))
-        } else {
-            ServeError::InvalidArgument(format!("{path}: {}", e.inner()))
-        }
-    })
-}
-
-fn decode_b64(field: &str, s: &str) -> Result<Vec<u8>, ServeError> {
-    B64.decode(s.as_bytes())
-        .map_err(|e| ServeError::InvalidArgument(format!("{field}: not valid base64: {e}")))
-}
-
-fn raw_image(camera: &str, shape: &[usize], data: Vec<u8>) -> Result<WireImageData, ServeError> {
-    match shape {
-        [h, w, c] => Ok(WireImageData::Raw {
-            height: *h,
-            width: *w,
-            channels: *c,
-            data,
-        }),
-        _ => Err(ServeError::InvalidArgument(format!(
-            "images.{camera}.shape: expected [height, width, channels], got {shape:?}"
-        ))),
-    }
-}
-
-/// Decodes a JSON act body (untrusted input: fuzzed by `fuzz/`).
-pub fn act_from_json(bytes: &[u8]) -> Result<WireObservation, ServeError> {
-    let body: ActBody = parse_json(bytes)?;
-    let mut images = Vec::with_capacity(body.images.len());
-    for (camera, img) in body.images {
-        let field = format!("images.{camera}");
-        let data = match img {
-            JsonImage::Base64(s) | JsonImage::Encoded { encoded: s } => {
-                WireImageData::Encoded(decode_b64(&field, &s)?)
-            }
-            JsonImage::Raw { shape, data } => {
-                let bytes = match data {
-                    RawData::List(v) => v,
-                    RawData::Base64(s) => decode_b64(&format!("{field}.data"), &s)?,
-                };
-                raw_image(&camera, &shape, bytes)?
-            }
-        };
-        images.push(WireImage { camera, data });
-    }
-    Ok(WireObservation {
-        images,
-        state: body.state,
-        client_timestamp: body.client_timestamp,
-    })
+    Ok(adawam_wire::json::parse(bytes)?)
 }
 
 fn bad(msg: String) -> ServeError {
     ServeError::InvalidArgument(msg)
-}
-
-/// Decodes a msgpack act body (untrusted input: fuzzed by `fuzz/`).
-pub fn act_from_msgpack(bytes: &[u8]) -> Result<WireObservation, ServeError> {
-    let v = mpn::from_bytes(bytes).map_err(|e| bad(e.0))?;
-    let map = v
-        .as_map()
-        .ok_or_else(|| bad("body: expected a msgpack map".into()))?;
-    for (k, _) in map {
-        let name = k.as_str().unwrap_or("");
-        if !["images", "state", "client_timestamp"].contains(&name) {
-            return Err(bad(format!("body: unknown field `{name}`")));
-        }
-    }
-    let images_v = mpn::get(map, "images").ok_or_else(|| bad("images: missing field".into()))?;
-    let images_m = images_v
-        .as_map()
-        .ok_or_else(|| bad("images: expected a map of camera to image".into()))?;
-    let mut images = Vec::with_capacity(images_m.len());
-    for (k, img) in images_m {
-        let camera = k
-            .as_str()
-            .ok_or_else(|| bad("images: camera names must be strings".into()))?
-            .to_string();
-        let field = format!("images.{camera}");
-        let data = match img {
-            Value::Binary(b) => WireImageData::Encoded(b.clone()),
-            v if mpn::is_ndarray(v) => {
-                let a = mpn::decode(&field, v).map_err(|e| bad(e.0))?;
-                let shape = a.shape.clone();
-                raw_image(&camera, &shape, a.into_u8(&field).map_err(|e| bad(e.0))?)?
-            }
-            _ => {
-                return Err(bad(format!(
-                    "{field}: expected PNG/JPEG bytes or a uint8 numpy array"
-                )))
-            }
-        };
-        images.push(WireImage { camera, data });
-    }
-    let state = mpn::numbers(
-        "state",
-        mpn::get(map, "state").ok_or_else(|| bad("state: missing field".into()))?,
-    )
-    .map_err(|e| bad(e.0))?;
-    let client_timestamp = match mpn::get(map, "client_timestamp") {
-        None | Some(Value::Nil) => None,
-        Some(v) => Some(
-            v.as_f64()
-                .ok_or_else(|| bad("client_timestamp: expected a number".into()))?,
-        ),
-    };
-    Ok(WireObservation {
-        images,
-        state,
-        client_timestamp,
-    })
 }
 
 fn chunk_msgpack(c: &ChunkBody, raw: &ChunkView) -> Value {
@@ -873,7 +723,7 @@ async fn readyz(State(st): State<HttpState>) -> (StatusCode, &'static str) {
 /// Prometheus metrics.
 #[utoipa::path(get, path = "/metrics", responses((status = 200, description = "Prometheus text format", content_type = "text/plain")))]
 async fn metrics_text(State(st): State<HttpState>) -> Response {
-    metrics::record_gauges(&st.core);
+    metrics::record_gauges(st.core.sessions().len(), st.core.queue_depth());
     let mut r = st.prometheus.render().into_response();
     r.headers_mut().insert(
         header::CONTENT_TYPE,

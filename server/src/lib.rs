@@ -8,9 +8,10 @@
 //! | module | role |
 //! |---|---|
 //! | [`grpc`], [`http`], [`openpi`] | the front ends: `adawam.v1.PolicyService` (tonic, with health and reflection), the HTTP API (axum, JSON or msgpack), and the openpi WebSocket protocol |
-//! | [`msgpack_numpy`], [`observation`] | wire decoding: numpy arrays in msgpack, PNG/JPEG/raw images, resizing |
+//! | `adawam-wire` (`server/wire`) | wire decoding, pure and fuzzed: JSON, msgpack-numpy, protobuf and openpi frames into one observation; PNG/JPEG/raw images under limits, resizing |
 //! | [`auth`], [`tls`], [`listener`] | API keys (who a request acts for), the per-key rate limit, rustls, and the connection and read-time limits of every listener |
 //! | [`core`] | the API-agnostic service both front ends call: one code path |
+//! | [`response`] | what it answers: a session's state, an action chunk (kept per session for exactly-once retries) |
 //! | [`session`] | per-session state in a dashmap, one step in flight per session, TTL, limits, ownership by API key |
 //! | [`store`] | the optional shared session store: versioned snapshots in Redis, compare-and-set, for failover across replicas |
 //! | [`scheduler`] | the executor thread that owns the model (any `StagedModel`): bounded queue, cross-session batching, the text stage, staged visual reasoning, the `<VR>` backlog |
@@ -29,9 +30,8 @@ pub mod grpc;
 pub mod http;
 pub mod listener;
 pub mod metrics;
-pub mod msgpack_numpy;
-pub mod observation;
 pub mod openpi;
+pub mod response;
 pub mod scheduler;
 pub mod serve;
 pub mod session;

@@ -60,6 +60,8 @@ pub const VISUAL_OVERLOAD: &str = "adawam_visual_overload_total";
 pub const CONNECTIONS_REFUSED: &str = "adawam_connections_refused_total";
 /// Queued steps dropped before their next stage because the client went away.
 pub const ABANDONED: &str = "adawam_steps_abandoned_total";
+/// Retries of an applied step answered with its stored reply.
+pub const STEP_REPLAYS: &str = "adawam_step_replays_total";
 
 const SECONDS_BUCKETS: &[f64] = &[
     0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5,
@@ -118,7 +120,7 @@ fn register() {
         counter!(VISUAL_OVERLOAD, "decision" => decision).absolute(0);
         counter!(TEXT_OVERLOAD, "decision" => decision).absolute(0);
     }
-    for name in [CHUNKS, PREEMPTIONS, ABANDONED] {
+    for name in [CHUNKS, PREEMPTIONS, ABANDONED, STEP_REPLAYS] {
         counter!(name).absolute(0);
     }
     for name in [ACTIVE_SESSIONS, QUEUE_DEPTH, READY] {
@@ -183,6 +185,10 @@ fn describe() {
         ABANDONED,
         "Queued steps dropped uncomputed because their client went away."
     );
+    describe_counter!(
+        STEP_REPLAYS,
+        "Retries of an applied step (the request named its step) answered with the stored reply, computing nothing."
+    );
     describe_gauge!(
         READY,
         "1 when the model is loaded, warmed up and not draining."
@@ -196,10 +202,10 @@ pub fn request(api: &'static str, method: &'static str, outcome: &'static str, s
     metrics::histogram!(REQUEST_DURATION, "api" => api, "method" => method).record(seconds);
 }
 
-/// Sets the gauges that are read off the core (sessions, queue depth).
-pub fn record_gauges(core: &crate::core::PolicyCore) {
-    metrics::gauge!(ACTIVE_SESSIONS).set(core.sessions().len() as f64);
-    metrics::gauge!(QUEUE_DEPTH).set(core.queue_depth() as f64);
+/// Sets the gauges that are read off the core: sessions held and steps queued.
+pub fn record_gauges(sessions: usize, queue_depth: usize) {
+    metrics::gauge!(ACTIVE_SESSIONS).set(sessions as f64);
+    metrics::gauge!(QUEUE_DEPTH).set(queue_depth as f64);
 }
 
 /// Every metric name the server exports.
@@ -223,6 +229,7 @@ pub const ALL: &[&str] = &[
     STORE_SECONDS,
     SESSION_RESTORES,
     ABANDONED,
+    STEP_REPLAYS,
 ];
 
 #[cfg(test)]

@@ -34,131 +34,12 @@ use crate::auth::Tenant;
 use crate::core::{millis, CreateSession, PolicyCore};
 use crate::error::ServeError;
 use crate::metrics;
-use crate::msgpack_numpy as mpn;
-use crate::observation::{WireImage, WireImageData, WireObservation};
+use adawam_wire::msgpack_numpy as mpn;
+use adawam_wire::openpi::KeyMap;
+use adawam_wire::openpi::{self as frames, Endpoint};
 
 /// Close reason of the reference server after an error frame.
 pub const ERROR_REASON: &str = "Internal server error. Traceback included in previous frame.";
-
-/// Where a model camera's image comes from in an openpi observation.
-#[derive(Debug, Clone, PartialEq)]
-pub struct CameraKey {
-    /// Path of keys into the observation map, e.g. `["images", "cam_high"]`.
-    pub path: Vec<String>,
-    /// The array is CHW (ALOHA) rather than HWC.
-    pub chw: bool,
-}
-
-/// How openpi observation keys map onto the model's cameras and state.
-#[derive(Debug, Clone, PartialEq)]
-pub struct KeyMap {
-    /// Preset name.
-    pub name: String,
-    /// One source per model camera, in the model's camera order.
-    pub cameras: Vec<CameraKey>,
-    /// Keys whose values are concatenated into the state vector.
-    pub state: Vec<String>,
-}
-
-impl KeyMap {
-    /// A built-in preset, for a model with `n_cameras` cameras.
-    pub fn preset(name: &str, n_cameras: usize) -> Result<KeyMap, String> {
-        let key = |p: &str, chw: bool| CameraKey {
-            path: p.split('.').map(str::to_string).collect(),
-            chw,
-        };
-        let (cams, state): (Vec<CameraKey>, Vec<&str>) = match name {
-            "libero" => (
-                vec![
-                    key("observation/image", false),
-                    key("observation/wrist_image", false),
-                ],
-                vec!["observation/state"],
-            ),
-            "aloha" => (
-                ["cam_high", "cam_left_wrist", "cam_right_wrist", "cam_low"]
-                    .iter()
-                    .map(|c| key(&format!("images.{c}"), true))
-                    .collect(),
-                vec!["state"],
-            ),
-            "droid" => (
-                vec![
-                    key("observation/exterior_image_1_left", false),
-                    key("observation/wrist_image_left", false),
-                ],
-                vec!["observation/joint_position", "observation/gripper_position"],
-            ),
-            other => {
-                return Err(format!(
-                    "openpi preset `{other}`: expected libero, aloha or droid"
-                ))
-            }
-        };
-        if cams.len() < n_cameras {
-            return Err(format!(
-                "openpi preset `{name}` provides {} cameras, the model has {n_cameras}",
-                cams.len()
-            ));
-        }
-        Ok(KeyMap {
-            name: name.to_string(),
-            cameras: cams.into_iter().take(n_cameras).collect(),
-            state: state.into_iter().map(str::to_string).collect(),
-        })
-    }
-}
-
-impl KeyMap {
-    /// Parses a custom key map for the model's `cameras`:
-    /// `CAMERA=PATH[:chw],…,state=KEY[+KEY…]`, where PATH is a dotted key path
-    /// into the observation (e.g. `images.cam_high`), `:chw` marks CHW arrays,
-    /// and the state keys are concatenated in order. Every model camera and
-    /// the state must be given.
-    pub fn parse(spec: &str, cameras: &[String]) -> Result<KeyMap, String> {
-        let mut map: Vec<(String, CameraKey)> = Vec::new();
-        let mut state: Option<Vec<String>> = None;
-        for part in spec.split(',').map(str::trim).filter(|p| !p.is_empty()) {
-            let (name, src) = part
-                .split_once('=')
-                .ok_or_else(|| format!("openpi key map: `{part}` is not NAME=KEY"))?;
-            if name == "state" {
-                state = Some(src.split('+').map(str::to_string).collect());
-                continue;
-            }
-            if !cameras.iter().any(|c| c == name) {
-                return Err(format!(
-                    "openpi key map: `{name}` is not a camera of the model {cameras:?}"
-                ));
-            }
-            let (path, chw) = match src.strip_suffix(":chw") {
-                Some(p) => (p, true),
-                None => (src, false),
-            };
-            map.push((
-                name.to_string(),
-                CameraKey {
-                    path: path.split('.').map(str::to_string).collect(),
-                    chw,
-                },
-            ));
-        }
-        let cams = cameras
-            .iter()
-            .map(|c| {
-                map.iter()
-                    .find(|(n, _)| n == c)
-                    .map(|(_, k)| k.clone())
-                    .ok_or_else(|| format!("openpi key map: camera `{c}` is not mapped"))
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        Ok(KeyMap {
-            name: "custom".into(),
-            cameras: cams,
-            state: state.ok_or("openpi key map: `state=KEY[+KEY…]` is missing")?,
-        })
-    }
-}
 
 /// Settings of the openpi endpoint.
 #[derive(Debug, Clone)]
@@ -379,111 +260,6 @@ fn bad(msg: String) -> ServeError {
     ServeError::InvalidArgument(msg)
 }
 
-/// What kind of msgpack value `v` is, for messages.
-fn value_kind(v: &Value) -> &'static str {
-    match v {
-        Value::Nil => "nil",
-        Value::Boolean(_) => "a boolean",
-        Value::Integer(_) => "an integer",
-        Value::F32(_) | Value::F64(_) => "a float",
-        Value::String(_) => "a string",
-        Value::Binary(_) => "bytes",
-        Value::Array(_) => "an array",
-        Value::Map(_) => "a map",
-        Value::Ext(..) => "an extension value",
-    }
-}
-
-fn string_at(map: &[(Value, Value)], key: &str) -> Option<String> {
-    mpn::get(map, key).and_then(|v| match v {
-        Value::String(s) => s.as_str().map(str::to_string),
-        Value::Binary(b) => String::from_utf8(b.clone()).ok(),
-        _ => None,
-    })
-}
-
-fn lookup<'a>(map: &'a [(Value, Value)], path: &[String]) -> Option<&'a Value> {
-    let (first, rest) = path.split_first()?;
-    let v = mpn::get(map, first)?;
-    if rest.is_empty() {
-        Some(v)
-    } else {
-        lookup(v.as_map()?, rest)
-    }
-}
-
-/// Reads one camera image: a uint8 ndarray (HWC, or CHW for ALOHA) or encoded bytes.
-fn image(field: &str, v: &Value, chw: bool) -> Result<WireImageData, ServeError> {
-    if let Value::Binary(b) = v {
-        return Ok(WireImageData::Encoded(b.clone()));
-    }
-    let a = mpn::decode(field, v).map_err(|e| bad(e.0))?;
-    let shape = a.shape.clone();
-    let data = a.into_u8(field).map_err(|e| bad(e.0))?;
-    match (shape.as_slice(), chw) {
-        ([h, w, c], false) => Ok(WireImageData::Raw {
-            height: *h,
-            width: *w,
-            channels: *c,
-            data,
-        }),
-        ([c, h, w], true) => {
-            let (c, h, w) = (*c, *h, *w);
-            let mut hwc = vec![0u8; data.len()];
-            for ci in 0..c {
-                for y in 0..h {
-                    for x in 0..w {
-                        hwc[(y * w + x) * c + ci] = data[(ci * h + y) * w + x];
-                    }
-                }
-            }
-            Ok(WireImageData::Raw {
-                height: h,
-                width: w,
-                channels: c,
-                data: hwc,
-            })
-        }
-        _ => Err(bad(format!(
-            "{field}: expected a 3-D uint8 image ({}), got shape {shape:?}",
-            if chw { "CHW" } else { "HWC" }
-        ))),
-    }
-}
-
-/// Converts an openpi observation map with the key map.
-pub fn observation(
-    map: &[(Value, Value)],
-    keys: &KeyMap,
-    cameras: &[String],
-) -> Result<WireObservation, ServeError> {
-    let mut images = Vec::with_capacity(cameras.len());
-    for (cam, src) in cameras.iter().zip(&keys.cameras) {
-        let field = src.path.join(".");
-        let v = lookup(map, &src.path).ok_or_else(|| {
-            bad(format!(
-                "{field}: missing (model camera `{cam}`, key map `{}`)",
-                keys.name
-            ))
-        })?;
-        images.push(WireImage {
-            camera: cam.clone(),
-            data: image(&field, v, src.chw)?,
-        });
-    }
-    let mut state = Vec::new();
-    for k in &keys.state {
-        let v = mpn::get(map, k)
-            .ok_or_else(|| bad(format!("{k}: missing (key map `{}`)", keys.name)))?;
-        state.extend(mpn::numbers(k, v).map_err(|e| bad(e.0))?);
-    }
-    Ok(WireObservation {
-        images,
-        state,
-        client_timestamp: None,
-    })
-}
-
 async fn step(
     st: &WsState,
     tenant: &Tenant,
@@ -492,13 +268,9 @@ async fn step(
     prev_total: Option<f64>,
 ) -> Result<Value, ServeError> {
     st.core.rate_limit(tenant)?;
-    let v = mpn::from_bytes(bytes).map_err(|e| bad(e.0))?;
-    let map = v
-        .as_map()
-        .ok_or_else(|| bad("observation: expected a msgpack map".into()))?;
-    let client_key = string_at(map, "session_id");
-    let endpoint = string_at(map, "endpoint").unwrap_or_else(|| "infer".into());
-    if endpoint == "reset" {
+    let frame = frames::parse(bytes)?;
+    let client_key = frame.session_id();
+    if frame.endpoint()? == Endpoint::Reset {
         if let Some(ep) = episode.take() {
             let _ = st.core.close_session(tenant, &ep.session_id).await;
         }
@@ -507,32 +279,7 @@ async fn step(
             Value::Boolean(true),
         )]));
     }
-    if endpoint != "infer" {
-        return Err(bad(format!(
-            "endpoint: `{endpoint}` is not `infer` or `reset`"
-        )));
-    }
-    // A prompt of the wrong type is an error, never silently the previous one.
-    let given = match mpn::get(map, "prompt") {
-        None | Some(Value::Nil) => None,
-        Some(Value::String(s)) => Some(
-            s.as_str()
-                .ok_or_else(|| bad("prompt: not valid UTF-8".into()))?
-                .to_string(),
-        ),
-        Some(Value::Binary(b)) => {
-            Some(String::from_utf8(b.clone()).map_err(|_| bad("prompt: not valid UTF-8".into()))?)
-        }
-        Some(other) => {
-            return Err(bad(format!(
-                "prompt: expected a string, got {}",
-                value_kind(other)
-            )))
-        }
-    };
-    if given.as_deref().is_some_and(|p| p.trim().is_empty()) {
-        return Err(bad("prompt: must not be empty".into()));
-    }
+    let given = frame.prompt()?;
     let prompt = given
         .or_else(|| episode.as_ref().map(|e| e.prompt.clone()))
         .or_else(|| st.cfg.default_prompt.clone())
@@ -571,7 +318,7 @@ async fn step(
         .map(|e| e.session_id.clone())
         .unwrap_or_default();
     let cameras = st.core.model_info().spec.observation.cameras.clone();
-    let obs = observation(map, &st.cfg.keys, &cameras)?;
+    let obs = frame.observation(&st.cfg.keys, &cameras)?;
     let infer_start = Instant::now();
     let chunk = st.core.act(tenant, &session_id, obs, None).await?;
     let request = infer_start.elapsed();
@@ -603,96 +350,4 @@ async fn step(
             )]),
         ),
     ]))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn u8_array(shape: &[usize], data: Vec<u8>) -> Value {
-        Value::Map(vec![
-            (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
-            (Value::Binary(b"data".to_vec()), Value::Binary(data)),
-            (Value::Binary(b"dtype".to_vec()), Value::from("|u1")),
-            (
-                Value::Binary(b"shape".to_vec()),
-                Value::Array(shape.iter().map(|&d| Value::from(d as u64)).collect()),
-            ),
-        ])
-    }
-
-    #[test]
-    fn aloha_chw_images_are_transposed() {
-        // 3 x 1 x 2 CHW: channel planes [1,2], [3,4], [5,6].
-        let v = u8_array(&[3, 1, 2], vec![1, 2, 3, 4, 5, 6]);
-        match image("images.cam_high", &v, true).unwrap() {
-            WireImageData::Raw {
-                height,
-                width,
-                channels,
-                data,
-            } => {
-                assert_eq!((height, width, channels), (1, 2, 3));
-                assert_eq!(data, vec![1, 3, 5, 2, 4, 6]);
-            }
-            other => panic!("{other:?}"),
-        }
-    }
-
-    #[test]
-    fn presets_map_keys_and_name_missing_ones() {
-        let keys = KeyMap::preset("droid", 2).unwrap();
-        let cams = vec!["front".to_string(), "wrist".to_string()];
-        let img = u8_array(&[4, 4, 3], vec![0; 48]);
-        let map = vec![
-            (
-                Value::from("observation/exterior_image_1_left"),
-                img.clone(),
-            ),
-            (Value::from("observation/wrist_image_left"), img),
-            (
-                Value::from("observation/joint_position"),
-                mpn::encode_f32(&[7], &[1.0; 7]),
-            ),
-            (
-                Value::from("observation/gripper_position"),
-                mpn::encode_f32(&[1], &[0.5]),
-            ),
-        ];
-        let o = observation(&map, &keys, &cams).unwrap();
-        assert_eq!(o.state.len(), 8);
-        assert_eq!(o.images[1].camera, "wrist");
-        let e = observation(&map[1..], &keys, &cams).unwrap_err();
-        assert!(
-            e.to_string()
-                .contains("observation/exterior_image_1_left: missing"),
-            "{e}"
-        );
-        assert!(KeyMap::preset("robomimic", 2).is_err());
-    }
-
-    #[test]
-    fn custom_key_maps_parse_and_name_their_mistakes() {
-        let cams = vec!["front".to_string(), "wrist".to_string()];
-        let k = KeyMap::parse(
-            "front=images.cam_high:chw, wrist=obs/wrist, state=joints+gripper",
-            &cams,
-        )
-        .unwrap();
-        assert_eq!(k.cameras[0].path, vec!["images", "cam_high"]);
-        assert!(k.cameras[0].chw && !k.cameras[1].chw);
-        assert_eq!(k.state, vec!["joints", "gripper"]);
-        assert!(KeyMap::parse("front=a,state=s", &cams)
-            .unwrap_err()
-            .contains("`wrist` is not mapped"));
-        assert!(KeyMap::parse("front=a,wrist=b", &cams)
-            .unwrap_err()
-            .contains("state"));
-        assert!(KeyMap::parse("side=a,front=a,wrist=b,state=s", &cams)
-            .unwrap_err()
-            .contains("`side`"));
-        assert!(KeyMap::parse("front", &cams)
-            .unwrap_err()
-            .contains("NAME=KEY"));
-    }
 }

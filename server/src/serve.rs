@@ -23,11 +23,11 @@ use crate::core::{CoreConfig, CreateSession, ModelInfo, PolicyCore};
 use crate::grpc::GrpcPolicy;
 use crate::http::{router, HttpState};
 use crate::listener::{grpc_incoming, ConnectionLimit, ListenerLimits};
-use crate::observation::WireObservation;
 use crate::scheduler::{Scheduler, SchedulerConfig};
 use crate::session::SessionStore;
 use crate::store::{RedisStore, StoreConfig};
 use crate::tls::{TlsIdentity, HANDSHAKE_TIMEOUT};
+use adawam_wire::observation::WireObservation;
 
 /// Sets up logging to stderr.
 pub fn init_logging(format: LogFormat) {
@@ -267,8 +267,8 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
         })?;
     let cameras = core.model_info().spec.observation.cameras.clone();
     let openpi_keys = match &args.openpi_key_map {
-        Some(spec) => crate::openpi::KeyMap::parse(spec, &cameras),
-        None => crate::openpi::KeyMap::preset(&args.openpi_preset, cameras.len()),
+        Some(spec) => adawam_wire::openpi::KeyMap::parse(spec, &cameras),
+        None => adawam_wire::openpi::KeyMap::preset(&args.openpi_preset, cameras.len()),
     }
     .map_err(anyhow::Error::msg)?;
     let openpi_addr: SocketAddr = openpi_listener.local_addr()?;

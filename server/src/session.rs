@@ -14,6 +14,10 @@
 //! so ids cannot be probed. Besides the server-wide session limit, each
 //! tenant may hold at most `max_per_tenant` sessions.
 //!
+//! A session also keeps the reply of its last committed step, so that a
+//! retry of that step (the client names the step it expects) gets the same
+//! reply without advancing the episode: exactly-once steps.
+//!
 //! Each session carries a version: 1 at creation, +1 on every committed
 //! step or reset. With a shared store ([`crate::store`]) the version is the
 //! one the store holds, and tells a replica whether its copy is current.
@@ -27,6 +31,7 @@ use dashmap::DashMap;
 
 use crate::auth::Tenant;
 use crate::error::ServeError;
+use crate::response::ChunkView;
 
 /// What a client chose when creating the session, and who it was.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -52,13 +57,16 @@ pub struct Session {
     pub last_active: Instant,
     /// Write counter: 1 at creation, +1 on every committed step or reset.
     pub version: u64,
+    /// The reply of the last committed step of this episode (`None` after
+    /// creation and reset).
+    pub last_reply: Option<Arc<ChunkView>>,
     in_flight: bool,
 }
 
 impl Session {
     /// A new session at step 0, version 1.
     pub fn new(id: String, options: SessionOptions, episode: BoxedEpisode) -> Self {
-        Self::restored(id, options, episode, 1)
+        Self::restored(id, options, episode, 1, None)
     }
 
     /// A session at a given version (loaded from the shared store).
@@ -67,6 +75,7 @@ impl Session {
         options: SessionOptions,
         episode: BoxedEpisode,
         version: u64,
+        last_reply: Option<Arc<ChunkView>>,
     ) -> Self {
         Session {
             id,
@@ -74,6 +83,7 @@ impl Session {
             episode,
             last_active: Instant::now(),
             version,
+            last_reply,
             in_flight: false,
         }
     }
@@ -257,20 +267,26 @@ impl SessionStore {
     /// episode, the options and the version.
     pub fn begin_step(&self, id: &str, caller: &Tenant) -> Result<StepStart, ServeError> {
         let e = self.entry(id, caller)?;
-        let (episode, options, version) = {
+        let (episode, options, version, last_reply) = {
             let mut s = lock(&e);
             if s.in_flight {
                 return Err(ServeError::Busy(id.to_string()));
             }
             s.in_flight = true;
             s.last_active = Instant::now();
-            (s.episode.clone(), s.options.clone(), s.version)
+            (
+                s.episode.clone(),
+                s.options.clone(),
+                s.version,
+                s.last_reply.clone(),
+            )
         };
         Ok(StepStart {
             permit: StepPermit { entry: e },
             episode,
             options,
             version,
+            last_reply,
         })
     }
 
@@ -332,6 +348,8 @@ pub struct StepStart {
     pub options: SessionOptions,
     /// The version the step starts from.
     pub version: u64,
+    /// The reply of the last committed step.
+    pub last_reply: Option<Arc<ChunkView>>,
 }
 
 /// The right to run one step of a session. Dropping it without
@@ -342,13 +360,20 @@ pub struct StepPermit {
 }
 
 impl StepPermit {
-    /// Stores the episode state the step produced, with its options and
-    /// version.
-    pub fn commit(self, next: BoxedEpisode, options: SessionOptions, version: u64) {
+    /// Stores the episode state the step produced, with its options,
+    /// version and reply (`None` for a reset).
+    pub fn commit(
+        self,
+        next: BoxedEpisode,
+        options: SessionOptions,
+        version: u64,
+        reply: Option<Arc<ChunkView>>,
+    ) {
         let mut s = lock(&self.entry);
         s.episode = next;
         s.options = options;
         s.version = version;
+        s.last_reply = reply;
         s.last_active = Instant::now();
         // in_flight is cleared by Drop.
     }
@@ -407,7 +432,7 @@ mod tests {
         next.step = 5;
         again
             .permit
-            .commit(Box::new(next), opts(), again.version + 1);
+            .commit(Box::new(next), opts(), again.version + 1, None);
         assert_eq!(
             store
                 .with("a", &anon(), |s| (
@@ -420,11 +445,11 @@ mod tests {
         );
         // Adopting a session already held keeps the held one.
         store
-            .adopt(Session::restored("a".into(), opts(), ep.clone(), 9))
+            .adopt(Session::restored("a".into(), opts(), ep.clone(), 9, None))
             .unwrap();
         assert_eq!(store.with("a", &anon(), |s| s.version).unwrap(), 2);
         store
-            .adopt(Session::restored("b".into(), opts(), ep, 9))
+            .adopt(Session::restored("b".into(), opts(), ep, 9, None))
             .unwrap();
         assert_eq!(
             (

@@ -9,7 +9,8 @@
 //! |---|---|
 //! | `version` | 1 at creation, +1 on every write |
 //! | `options` | JSON: `{"mode": "...", "return_dreams": bool, "owner": "<API key name>"}` |
-//! | `episode` | the episode snapshot ([`adawam_models::EpisodeState::to_snapshot`]): task, subtask, step, seed, RNG position, token ids, text embeddings, latent history |
+//! | `episode` | the episode snapshot ([`adawam_models::Episode::to_snapshot`]): task, subtask, step, seed, RNG position, token ids, text embeddings, latent history |
+//! | `last_reply` | msgpack of the last step's reply ([`ChunkView::to_bytes`]), empty after creation and reset: a retry of that step on any replica gets it again |
 //!
 //! Writes are compare-and-set in one Lua script: a write names the version
 //! it was computed from and is refused when Redis holds another, so two
@@ -28,6 +29,7 @@ use serde::{Deserialize, Serialize};
 use crate::auth::Tenant;
 use crate::error::ServeError;
 use crate::metrics as m;
+use crate::response::ChunkView;
 use crate::session::SessionOptions;
 
 /// One session as stored.
@@ -39,6 +41,8 @@ pub struct SessionSnapshot {
     pub options: SessionOptions,
     /// The episode snapshot bytes.
     pub episode: Vec<u8>,
+    /// The last step's reply (`None` after creation and reset).
+    pub last_reply: Option<std::sync::Arc<ChunkView>>,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -55,11 +59,17 @@ fn anonymous() -> String {
     Tenant::anonymous().to_string()
 }
 
-/// `version`, `options` and `episode` as HMGET answers them.
-type StoredFields = (Option<u64>, Option<String>, Option<Vec<u8>>);
+/// `version`, `options`, `episode` and `last_reply` as HMGET answers them.
+type StoredFields = (
+    Option<u64>,
+    Option<String>,
+    Option<Vec<u8>>,
+    Option<Vec<u8>>,
+);
 
 /// Compare-and-set of a whole session. ARGV: expected version ("" = the key
-/// must not exist), new version, options, episode, TTL in ms. Returns
+/// must not exist), new version, options, episode, TTL in ms, last reply
+/// ("" = none). Returns
 /// `{1, new}` on success, `{0, stored}` ("" when absent) on a conflict.
 const PUT_SCRIPT: &str = r"
 local cur = redis.call('HGET', KEYS[1], 'version')
@@ -68,7 +78,7 @@ if ARGV[1] == '' then
 elseif cur ~= ARGV[1] then
   return {0, cur or ''}
 end
-redis.call('HSET', KEYS[1], 'version', ARGV[2], 'options', ARGV[3], 'episode', ARGV[4])
+redis.call('HSET', KEYS[1], 'version', ARGV[2], 'options', ARGV[3], 'episode', ARGV[4], 'last_reply', ARGV[6])
 redis.call('PEXPIRE', KEYS[1], ARGV[5])
 return {1, ARGV[2]}
 ";
@@ -187,10 +197,11 @@ impl RedisStore {
             .arg("version")
             .arg("options")
             .arg("episode")
+            .arg("last_reply")
             .query_async(&mut con)
             .await;
         record("load", if r.is_ok() { "ok" } else { "error" }, t);
-        let (version, options, episode) = r.map_err(|e| unavailable("HMGET", e))?;
+        let (version, options, episode, last_reply) = r.map_err(|e| unavailable("HMGET", e))?;
         let (Some(version), Some(options), Some(episode)) = (version, options, episode) else {
             return Ok(None);
         };
@@ -202,6 +213,10 @@ impl RedisStore {
             .mode
             .parse()
             .map_err(|e| bad(format!("options.mode: {e}")))?;
+        let last_reply = match last_reply.filter(|b| !b.is_empty()) {
+            Some(b) => Some(std::sync::Arc::new(ChunkView::from_bytes(&b).map_err(bad)?)),
+            None => None,
+        };
         Ok(Some(SessionSnapshot {
             version,
             options: SessionOptions {
@@ -210,6 +225,7 @@ impl RedisStore {
                 return_dreams: o.return_dreams,
             },
             episode,
+            last_reply,
         }))
     }
 
@@ -229,6 +245,10 @@ impl RedisStore {
             owner: snap.options.owner.to_string(),
         })
         .map_err(|e| ServeError::Internal(format!("encoding session options: {e}")))?;
+        let last_reply = match &snap.last_reply {
+            Some(r) => r.to_bytes().map_err(ServeError::Internal)?,
+            None => Vec::new(),
+        };
         let mut con = self.con.clone();
         let r: Result<(i64, String), _> = self
             .put
@@ -238,6 +258,7 @@ impl RedisStore {
             .arg(options)
             .arg(snap.episode.as_slice())
             .arg(self.cfg.ttl.as_millis() as u64)
+            .arg(last_reply)
             .invoke_async(&mut con)
             .await;
         match r {

@@ -73,3 +73,100 @@ def test_libero_style_evaluation_loop_with_the_broker(server, merge):
     broker.close()
     assert 4 <= broker.requests <= 10, broker.requests
     session.close()
+
+
+class DropFirstActReply:
+    """A TCP proxy in front of the server that forwards every request and
+    swallows the server's reply to the first ``/act``: the step was applied,
+    and the client sees its connection close without an answer."""
+
+    def __init__(self, upstream: str):
+        import socket
+        import threading
+        from urllib.parse import urlparse
+
+        u = urlparse(upstream)
+        self.upstream = (u.hostname, u.port)
+        self.dropped = 0
+        self.sock = socket.socket()
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.listen(16)
+        self.url = f"http://127.0.0.1:{self.sock.getsockname()[1]}"
+        threading.Thread(target=self._serve, daemon=True).start()
+
+    def _serve(self):
+        import threading
+
+        while True:
+            try:
+                conn, _ = self.sock.accept()
+            except OSError:
+                return
+            threading.Thread(target=self._handle, args=(conn,), daemon=True).start()
+
+    def _handle(self, conn):
+        import socket
+
+        with conn:
+            data = b""
+            while b"\r\n\r\n" not in data:
+                chunk = conn.recv(65536)
+                if not chunk:
+                    return
+                data += chunk
+            head, body = data.split(b"\r\n\r\n", 1)
+            lines = head.split(b"\r\n")
+            length = 0
+            kept = []
+            for line in lines[1:]:
+                name = line.split(b":", 1)[0].strip().lower()
+                if name == b"content-length":
+                    length = int(line.split(b":", 1)[1])
+                if name != b"connection":
+                    kept.append(line)
+            while len(body) < length:
+                body += conn.recv(65536)
+            request = b"\r\n".join([lines[0], *kept, b"Connection: close"]) + b"\r\n\r\n" + body
+            with socket.create_connection(self.upstream) as up:
+                up.sendall(request)
+                reply = b""
+                while chunk := up.recv(65536):
+                    reply += chunk
+            if b"/act " in lines[0] and self.dropped == 0:
+                self.dropped += 1
+                return
+            conn.sendall(reply)
+
+    def close(self):
+        self.sock.close()
+
+
+def test_a_lost_reply_is_resent_and_answered_with_the_stored_reply(server):
+    rng = np.random.default_rng(4)
+    obs = [frames(rng) for _ in range(2)]
+    direct = Client(server.http)
+    ref = direct.create_session(TASK, seed=11)
+    expected = [ref.act(o, np.zeros(8)) for o in obs]
+    proxy = DropFirstActReply(server.http)
+    try:
+        client = Client(proxy.url, retries=3, backoff=0.01)
+        s = client.create_session(TASK, seed=11)
+        first = s.act(obs[0], np.zeros(8))
+        assert proxy.dropped == 1
+        assert first.replayed and first.step == 0 and s.next_step == 1
+        np.testing.assert_array_equal(first.actions, expected[0].actions)
+        assert direct.session(s.id).info()["step"] == 1, "the resend did not advance the episode"
+        second = s.act(obs[1], np.zeros(8))
+        assert not second.replayed and second.step == 1
+        np.testing.assert_array_equal(second.actions, expected[1].actions)
+        # A handle that knows the step resends it; a wrong step is refused.
+        again = client.resume(s.id, 1).act(obs[1], np.zeros(8))
+        assert again.replayed
+        np.testing.assert_array_equal(again.actions, second.actions)
+        with pytest.raises(adawam_client.StepMismatch, match=r"step: the request is for step 7"):
+            client.resume(s.id, 7).act(obs[1], np.zeros(8))
+        s.reset()
+        assert s.next_step == 0
+        s.close()
+    finally:
+        proxy.close()

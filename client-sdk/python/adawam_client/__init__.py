@@ -20,6 +20,7 @@ from .errors import (
     PayloadTooLarge,
     ResourceExhausted,
     ServerError,
+    StepMismatch,
     Unauthenticated,
     Unavailable,
 )
@@ -27,5 +28,5 @@ from .errors import (
 __all__ = [
     "ActionChunk", "ActionChunkBroker", "AdaWamError", "Busy", "Client", "Conflict", "ConnectError",
     "DeadlineExceeded", "InvalidArgument", "NotFound", "PayloadTooLarge", "ResourceExhausted",
-    "ServerError", "Session", "Unauthenticated", "Unavailable",
+    "ServerError", "Session", "StepMismatch", "Unauthenticated", "Unavailable",
 ]

@@ -33,6 +33,9 @@ class ActionChunk:
     visual_skipped: bool = False
     #: <TR> fired but the server skipped the text stage (its text backlog was full).
     text_skipped: bool = False
+    #: The server answered a resend of an already applied step with its
+    #: stored reply (exactly-once steps): nothing was computed.
+    replayed: bool = False
 
 
 #: Header carrying the session id on every session-scoped request, so a
@@ -54,8 +57,10 @@ def _image(camera: str, img: ImageLike) -> object:
 class Client:
     """A client of one AdaWAM Serve HTTP endpoint, e.g. ``Client("http://127.0.0.1:8080")``.
 
-    Only connecting is retried (``retries`` times, doubling ``backoff``); a
-    request that reached the server is never sent twice.
+    Connecting is retried (``retries`` times, doubling ``backoff``). A
+    request that reached the server is sent again only by
+    :meth:`Session.act`, which names the step it is for: a resend after a
+    lost reply gets the stored reply instead of advancing the episode twice.
 
     ``api_key`` is sent as ``Authorization: Bearer <key>`` (servers started
     with API keys refuse calls without one). For ``https://`` URLs,
@@ -126,12 +131,19 @@ class Client:
         no_text_reasoning, no_visual_reasoning or forced:tr=0|1,vr=0|1."""
         body = {"task": task, "mode": mode, "seed": seed, "return_dreams": return_dreams}
         info = self._request("POST", "/v1/sessions", body)
-        return Session(self, info["session_id"])
+        return Session(self, info["session_id"], next_step=0)
 
     def session(self, session_id: str) -> "Session":
         """A handle on an existing session by id (for example after a
-        reconnect through another replica)."""
-        return Session(self, session_id)
+        reconnect through another replica). Its first step names no step
+        index; every later one does."""
+        return Session(self, session_id, next_step=None)
+
+    def resume(self, session_id: str, next_step: int) -> "Session":
+        """A handle on an existing session whose next step the robot knows
+        (kept across its own restart): resending the step whose reply was
+        lost, on any replica, gets the stored reply."""
+        return Session(self, session_id, next_step=next_step)
 
     def close(self) -> None:
         self._http.close()
@@ -144,11 +156,16 @@ class Client:
 
 
 class Session:
-    """A handle on one server-side session; also a context manager that closes it."""
+    """A handle on one server-side session; also a context manager that closes it.
 
-    def __init__(self, client: Client, session_id: str):
+    ``next_step`` is the episode step the next :meth:`act` names (``None``
+    when unknown: a handle from :meth:`Client.session` before its first step).
+    """
+
+    def __init__(self, client: Client, session_id: str, next_step: Optional[int] = 0):
         self.client = client
         self.id = session_id
+        self.next_step = next_step
 
     def act(
         self,
@@ -158,7 +175,13 @@ class Session:
         timeout_ms: Optional[int] = None,
     ) -> ActionChunk:
         """One step: camera images (uint8 HxWx3 arrays or PNG/JPEG bytes) and the
-        proprio state in, an :class:`ActionChunk` out."""
+        proprio state in, an :class:`ActionChunk` out.
+
+        Exactly once: the request names its step. When the reply is lost (the
+        connection broke, the server was unavailable, the session was still
+        busy with the lost attempt, or another replica raced) it is resent up
+        to ``client.retries`` times, and a step the server had already applied
+        comes back as its stored reply (``chunk.replayed``)."""
         state = np.asarray(state, dtype=np.float64).reshape(-1)
         if not np.isfinite(state).all():
             bad = int(np.flatnonzero(~np.isfinite(state))[0])
@@ -167,8 +190,20 @@ class Session:
             "images": {cam: _image(cam, img) for cam, img in images.items()},
             "state": state.tolist(),
             "client_timestamp": client_timestamp,
+            "step": self.next_step,
         }
-        c = self.client._request("POST", f"/v1/sessions/{self.id}/act", body, timeout_ms, self.id)
+        attempts = max(1, self.client.retries) if self.next_step is not None else 1
+        wait = self.client.backoff
+        for attempt in range(attempts):
+            try:
+                c = self.client._request("POST", f"/v1/sessions/{self.id}/act", body, timeout_ms, self.id)
+                break
+            except (requests.exceptions.RequestException, errors.Unavailable, errors.Busy, errors.Conflict):
+                if attempt + 1 >= attempts:
+                    raise
+                time.sleep(wait)
+                wait *= 2
+        self.next_step = c["step"] + 1
         return ActionChunk(
             actions=np.asarray(c["actions"], dtype=np.float32).reshape(c["horizon"], c["action_dim"]),
             step=c["step"],
@@ -183,6 +218,7 @@ class Session:
             client_timestamp=c.get("client_timestamp"),
             visual_skipped=c["router"].get("visual_skipped", False),
             text_skipped=c["router"].get("text_skipped", False),
+            replayed=c.get("replayed", False),
         )
 
     def info(self) -> dict:
@@ -190,8 +226,10 @@ class Session:
         return self.client._request("GET", f"/v1/sessions/{self.id}", session_id=self.id)
 
     def reset(self) -> dict:
-        """Starts a new episode in the same session."""
-        return self.client._request("POST", f"/v1/sessions/{self.id}/reset", {}, session_id=self.id)
+        """Starts a new episode in the same session (its next step is 0)."""
+        info = self.client._request("POST", f"/v1/sessions/{self.id}/reset", {}, session_id=self.id)
+        self.next_step = 0
+        return info
 
     def close(self) -> None:
         """Frees the session on the server."""

@@ -59,6 +59,11 @@ class Unauthenticated(AdaWamError):
     """401: no API key, or one the server does not know."""
 
 
+class StepMismatch(AdaWamError):
+    """409 STEP_MISMATCH: the step the request named is neither the session's
+    next step nor the one just applied (the message says where it is)."""
+
+
 class ConnectError(AdaWamError):
     """The server could not be reached (nothing was sent)."""
 
@@ -84,10 +89,13 @@ def from_response(status: int, body: str, retry_after: Optional[str]) -> AdaWamE
         message = body
     if status == 409:
         try:
-            if json.loads(body)["error"]["code"] == "ABORTED":
-                return Conflict(message, status)
+            code = json.loads(body)["error"]["code"]
         except (ValueError, KeyError, TypeError):
-            pass
+            code = None
+        if code == "ABORTED":
+            return Conflict(message, status)
+        if code == "STEP_MISMATCH":
+            return StepMismatch(message, status)
     if status == 429:
         return ResourceExhausted(message, status, float(retry_after) if retry_after else None)
     return _BY_STATUS.get(status, ServerError)(message, status)

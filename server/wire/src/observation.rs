@@ -9,7 +9,7 @@ use std::io::Cursor;
 use adawam_models::config::ObservationSpec;
 use adawam_models::{ImageU8, Observation};
 
-use crate::error::ServeError;
+use crate::error::WireError;
 
 /// Default of `--max-image-dim`: the longest image side accepted, in pixels.
 pub const DEFAULT_MAX_IMAGE_DIM: u32 = 4096;
@@ -50,6 +50,10 @@ pub struct WireObservation {
     pub state: Vec<f32>,
     /// Echoed back in the chunk.
     pub client_timestamp: Option<f64>,
+    /// The episode step the client expects this request to compute (the
+    /// session's step before it), for exactly-once retries; `None`: the
+    /// next step, whatever it is.
+    pub step: Option<u64>,
 }
 
 impl WireObservation {
@@ -75,12 +79,13 @@ impl WireObservation {
                 .collect(),
             state: vec![0.0; spec.state_dim],
             client_timestamp: None,
+            step: None,
         }
     }
 }
 
-fn too_large(camera: &str, h: u64, w: u64, max_dim: u32) -> ServeError {
-    ServeError::InvalidArgument(format!(
+fn too_large(camera: &str, h: u64, w: u64, max_dim: u32) -> WireError {
+    WireError::Invalid(format!(
         "observation.images.{camera}: image is {h}x{w}, larger than the limit of {max_dim} pixels a side (--max-image-dim)"
     ))
 }
@@ -93,9 +98,8 @@ pub fn decode_image(
     camera: &str,
     bytes: &[u8],
     max_dim: u32,
-) -> Result<image::RgbImage, ServeError> {
-    let bad =
-        |what: String| ServeError::InvalidArgument(format!("observation.images.{camera}: {what}"));
+) -> Result<image::RgbImage, WireError> {
+    let bad = |what: String| WireError::Invalid(format!("observation.images.{camera}: {what}"));
     let open = |size_limits: bool| {
         let mut reader = image::ImageReader::new(Cursor::new(bytes))
             .with_guessed_format()
@@ -158,8 +162,8 @@ fn resize(img: image::RgbImage, h: usize, w: usize) -> ImageU8 {
 /// per-image `max_dim` checked from each header) at most `cameras ×
 /// max_dim²` pixels: a body of hundreds of small images that each claim a
 /// huge size is refused here, without decoding one.
-pub fn check_cameras(wire: &WireObservation, spec: &ObservationSpec) -> Result<(), ServeError> {
-    let bad = |e: adawam_models::ObservationError| ServeError::InvalidArgument(e.to_string());
+pub fn check_cameras(wire: &WireObservation, spec: &ObservationSpec) -> Result<(), WireError> {
+    let bad = |e: adawam_models::ObservationError| WireError::Invalid(e.to_string());
     for (i, img) in wire.images.iter().enumerate() {
         if !spec.cameras.contains(&img.camera) {
             return Err(bad(adawam_models::ObservationError::UnknownCamera {
@@ -193,7 +197,7 @@ pub fn to_model(
     spec: &ObservationSpec,
     resize_images: bool,
     max_dim: u32,
-) -> Result<Observation, ServeError> {
+) -> Result<Observation, WireError> {
     check_cameras(&wire, spec)?;
     decode_checked(wire, spec, resize_images, max_dim)
 }
@@ -207,7 +211,7 @@ pub fn decode_checked(
     spec: &ObservationSpec,
     resize_images: bool,
     max_dim: u32,
-) -> Result<Observation, ServeError> {
+) -> Result<Observation, WireError> {
     let mut images = Vec::with_capacity(wire.images.len());
     for img in wire.images {
         let (h, w) = spec.size_of(&img.camera);
@@ -234,7 +238,7 @@ pub fn decode_checked(
             } => {
                 let needs_resize = (height, width) != (h, w);
                 if height == 0 || width == 0 {
-                    return Err(ServeError::InvalidArgument(format!(
+                    return Err(WireError::Invalid(format!(
                         "observation.images.{}: image is {height}x{width}: an image needs at least one row and one column",
                         img.camera
                     )));
@@ -250,7 +254,7 @@ pub fn decode_checked(
                     match image::RgbImage::from_raw(width as u32, height as u32, data) {
                         Some(rgb) => resize(rgb, h, w),
                         None => {
-                            return Err(ServeError::InvalidArgument(format!(
+                            return Err(WireError::Invalid(format!(
                             "observation.images.{}: pixel buffer does not match {height}x{width}x3",
                             img.camera
                         )))
@@ -276,12 +280,12 @@ pub fn decode_checked(
 }
 
 /// Encodes an RGB image as PNG.
-pub fn encode_png(img: &ImageU8) -> Result<Vec<u8>, ServeError> {
+pub fn encode_png(img: &ImageU8) -> Result<Vec<u8>, WireError> {
     let rgb = image::RgbImage::from_raw(img.width as u32, img.height as u32, img.data.clone())
-        .ok_or_else(|| ServeError::Internal("dream frame buffer has the wrong length".into()))?;
+        .ok_or_else(|| WireError::Encode("dream frame buffer has the wrong length".into()))?;
     let mut out = Cursor::new(Vec::new());
     rgb.write_to(&mut out, image::ImageFormat::Png)
-        .map_err(|e| ServeError::Internal(format!("PNG encoding failed: {e}")))?;
+        .map_err(|e| WireError::Encode(format!("PNG encoding failed: {e}")))?;
     Ok(out.into_inner())
 }
 
@@ -316,6 +320,7 @@ mod tests {
             images: cams.iter().map(|c| img(c)).collect(),
             state: vec![],
             client_timestamp: None,
+            step: None,
         };
         for (cams, want) in [
             (
@@ -352,6 +357,7 @@ mod tests {
                 .collect(),
             state: vec![],
             client_timestamp: None,
+            step: None,
         };
         let obs = to_model(wire, &spec, true, 4096).unwrap();
         let sizes: Vec<(usize, usize)> = obs
@@ -370,6 +376,7 @@ mod tests {
             }],
             state: vec![0.0; 8],
             client_timestamp: None,
+            step: None,
         }
     }
 
@@ -481,7 +488,7 @@ mod tests {
                     msg.contains("observation.images.") && msg.contains(&format!("{h}x{w}")),
                     "{msg}"
                 );
-                assert!(matches!(e, ServeError::InvalidArgument(_)));
+                assert!(matches!(e, WireError::Invalid(_)));
             }
         }
     }
