@@ -22,10 +22,10 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use adawam_client::{ActionChunk, Client, Image, Observation, SessionConfig};
+use adawam_engine::error::EngineError;
+use adawam_engine::session::SessionOptions;
+use adawam_engine::store::{RedisStore, SessionSnapshot, StoreConfig};
 use adawam_models::ReasoningMode;
-use adawam_server::error::ServeError;
-use adawam_server::session::SessionOptions;
-use adawam_server::store::{RedisStore, SessionSnapshot, StoreConfig};
 use common::Server;
 
 /// A redis-server of its own on a free 127.0.0.1 port, without persistence;
@@ -305,7 +305,7 @@ async fn the_store_rejects_writes_from_an_out_of_date_version() {
     .await
     .unwrap();
     // From version 2 on, the session carries its last step's reply.
-    let reply = adawam_server::response::ChunkView {
+    let reply = adawam_engine::response::ChunkView {
         session_id: "s".into(),
         step: 0,
         horizon: 1,
@@ -322,7 +322,7 @@ async fn the_store_rejects_writes_from_an_out_of_date_version() {
         subtask: "reach".into(),
         queue: Duration::from_micros(250),
         compute: Default::default(),
-        dreams: vec![adawam_server::response::DreamPng {
+        dreams: vec![adawam_engine::response::DreamPng {
             future: 1,
             camera: "front".into(),
             png: vec![0x89, b'P', b'N', b'G'],
@@ -333,7 +333,7 @@ async fn the_store_rejects_writes_from_an_out_of_date_version() {
     let snap = |version: u64, episode: &[u8]| SessionSnapshot {
         version,
         options: SessionOptions {
-            owner: adawam_server::auth::Tenant::anonymous(),
+            owner: adawam_engine::auth::Tenant::anonymous(),
             mode: ReasoningMode::Adaptive,
             return_dreams: true,
         },
@@ -344,7 +344,7 @@ async fn the_store_rejects_writes_from_an_out_of_date_version() {
     assert!(
         matches!(
             store.put("s", None, &snap(1, b"again")).await,
-            Err(ServeError::Conflict {
+            Err(EngineError::Conflict {
                 stored: Some(1),
                 expected: None,
                 ..
@@ -358,7 +358,7 @@ async fn the_store_rejects_writes_from_an_out_of_date_version() {
     assert!(
         matches!(
             stale,
-            Err(ServeError::Conflict {
+            Err(EngineError::Conflict {
                 stored: Some(2),
                 expected: Some(1),
                 ..
@@ -374,7 +374,7 @@ async fn the_store_rejects_writes_from_an_out_of_date_version() {
     assert!(
         matches!(
             store.put("s", Some(2), &snap(3, b"x")).await,
-            Err(ServeError::Conflict { stored: None, .. })
+            Err(EngineError::Conflict { stored: None, .. })
         ),
         "a deleted session is not written back by a late step"
     );

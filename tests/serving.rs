@@ -1278,7 +1278,7 @@ async fn a_grpc_timeout_past_what_an_instant_holds_is_no_deadline() {
 async fn every_metric_is_exported_before_the_first_request() {
     let s = Server::start(&[]);
     let text = Http::new(&s).metrics().await;
-    for name in adawam_server::metrics::ALL {
+    for name in adawam_engine::metrics::ALL {
         assert!(
             text.lines().any(|l| l.starts_with(name)),
             "{name} is not exported before the first request"

@@ -289,19 +289,6 @@ impl ModelConfig {
         self.tokens_per_camera() * self.observation.cameras.len()
     }
 
-    /// The shapes of this model's episodes, which an episode snapshot must match.
-    pub fn snapshot_shape(&self) -> crate::episode::SnapshotShape {
-        crate::episode::SnapshotShape {
-            text_tokens: self.text_encoder.max_len as i64,
-            text_dim: self.text_encoder.dim as i64,
-            latent_frame: vec![
-                self.tokens_per_frame() as i64,
-                self.visual_encoder.latent_channels as i64,
-            ],
-            history_frames: self.video_dit.history_frames,
-        }
-    }
-
     /// Checks every value; the error names the first bad field.
     pub fn validate(&self) -> Result<(), ConfigError> {
         fn bad(field: impl Into<String>, reason: impl Into<String>) -> ConfigError {

@@ -332,44 +332,6 @@ impl EpisodeState {
     }
 }
 
-impl crate::staged::Episode for EpisodeState {
-    fn task(&self) -> &str {
-        &self.task
-    }
-
-    fn subtask(&self) -> &str {
-        &self.subtask
-    }
-
-    fn step(&self) -> u64 {
-        self.step
-    }
-
-    fn seed(&self) -> u64 {
-        self.seed
-    }
-
-    fn history_frames(&self) -> usize {
-        self.history.len()
-    }
-
-    fn to_snapshot(&self) -> Result<Vec<u8>, ModelError> {
-        EpisodeState::to_snapshot(self)
-    }
-
-    fn restart(&self) -> crate::staged::BoxedEpisode {
-        Box::new(EpisodeState::restart(self))
-    }
-
-    fn clone_boxed(&self) -> crate::staged::BoxedEpisode {
-        Box::new(self.clone())
-    }
-
-    fn as_any(&self) -> &dyn std::any::Any {
-        self
-    }
-}
-
 /// The shapes an episode of one model has; a snapshot must match them.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct SnapshotShape {
@@ -381,6 +343,21 @@ pub struct SnapshotShape {
     pub latent_frame: Vec<i64>,
     /// Frames the latent history ring keeps.
     pub history_frames: usize,
+}
+
+impl SnapshotShape {
+    /// The shapes of the episodes of a model of config `cfg`.
+    pub fn of(cfg: &crate::config::ModelConfig) -> Self {
+        SnapshotShape {
+            text_tokens: cfg.text_encoder.max_len as i64,
+            text_dim: cfg.text_encoder.dim as i64,
+            latent_frame: vec![
+                cfg.tokens_per_frame() as i64,
+                cfg.visual_encoder.latent_channels as i64,
+            ],
+            history_frames: cfg.video_dit.history_frames,
+        }
+    }
 }
 
 #[derive(Debug, Serialize, Deserialize)]

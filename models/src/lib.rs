@@ -18,7 +18,10 @@
 //! | VideoDiT M_θ, foresight z̃_f | [`video_dit`] |
 //! | ActionDiT π_φ, a_{t:t+H} | [`action_dit`] |
 //! | flow matching, Euler sampler | [`flow`] |
-//! | the batched adaptive step and its modes | [`pipeline`] |
+//! | how the bits are decided: adaptive, the ablations, forced | [`mode`] |
+//! | one step's types: request, router decision, timings, chunk, output | [`step`] |
+//! | the tiny family's stages (the batched adaptive step) | [`pipeline`] |
+//! | post-processing: de-normalized actions, the chunk and the next episode | [`postprocess`] |
 //! | the staged step every family implements (perceive, reason, imagine, act; episodes) | [`staged`] |
 //! | shared layers (attention, adaLN DiT block) | [`nn`] |
 //! | `config.json`, presets, weights, loading | [`config`], [`presets`], [`weights`], [`model`] |
@@ -49,14 +52,17 @@ pub mod episode;
 pub mod error;
 pub mod fastwam;
 pub mod flow;
+pub mod mode;
 pub mod model;
 pub mod nn;
 pub mod observation;
 pub mod pipeline;
+pub mod postprocess;
 pub mod presets;
 pub mod router;
 pub mod runtime;
 pub mod staged;
+pub mod step;
 pub mod tensor_source;
 pub mod text_encoder;
 pub mod text_reasoner;
@@ -69,14 +75,13 @@ pub mod weights;
 pub use config::ModelConfig;
 pub use episode::EpisodeState;
 pub use error::{ConfigError, ModelError, ObservationError, TextError, WeightError};
+pub use mode::ReasoningMode;
 pub use model::{AdaWam, ModelSource};
 pub use observation::{ImageU8, Observation, PreparedObservation};
-pub use pipeline::{
-    ActionChunk, DreamFrame, Foresight, Imagining, ModuleTimings, Perception, ReasoningMode,
-    RouterDecision, StepOutput, StepRequest,
-};
+pub use pipeline::{Foresight, Imagining, Perception};
 pub use runtime::{DType, RuntimeOptions};
 pub use staged::{
     BoxedEpisode, Capabilities, Episode, Imagined, ModelSpec, ObservationPreparer, Perceived,
     StagedModel,
 };
+pub use step::{ActionChunk, DreamFrame, ModuleTimings, RouterDecision, StepOutput, StepRequest};

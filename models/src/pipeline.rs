@@ -15,12 +15,9 @@
 //! Each sample draws its noise from `(seed, step)` alone, so its outputs do not
 //! depend on which other samples share the batch (up to float reduction order).
 
-use std::fmt;
-use std::str::FromStr;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
 use crate::action_dit::ActionConditioning;
@@ -30,204 +27,21 @@ use crate::error::ModelError;
 use crate::flow::{seeded_noise, FlowSampler, NoiseStream};
 use crate::model::{AdaWam, Module};
 use crate::observation::{prepare, ImageU8, Observation, PreparedObservation};
+use crate::postprocess;
 use crate::router;
 use crate::runtime::{guarded, stopwatch};
 use crate::staged::{
-    Capabilities, Imagined, ModelSpec, ObservationPreparer, Perceived, StagedModel,
+    BoxedEpisode, Capabilities, Episode, Imagined, ModelSpec, ObservationPreparer, Perceived,
+    StagedModel,
+};
+use crate::step::{
+    ActionChunk, DreamFrame, ModuleTimings, RouterDecision, StepOutput, StepRequest,
 };
 use crate::text_encoder::TextEmbedding;
 use crate::text_reasoner::ReasonerInput;
 
 /// The tiny architecture's family name (its `config.json` has no `family`).
 pub const FAMILY: &str = "tiny";
-
-/// How a sample's `<TR>` and `<VR>` bits are decided.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ReasoningMode {
-    /// AdaWAM: the router decides both bits.
-    #[default]
-    Adaptive,
-    /// Video-action joint prediction every chunk (Motus, LingBot-VA):
-    /// `<VR>` always on; `<TR>` from the router.
-    AlwaysVisual,
-    /// Fast-WAM style: neither module runs; the subtask stays the task.
-    ActionOnly,
-    /// The paper's "w/o T.R.": `<TR>` off (subtask = task), `<VR>` from the router.
-    NoTextReasoning,
-    /// The paper's "w/o V.R.": `<VR>` off, `<TR>` from the router.
-    NoVisualReasoning,
-    /// Both bits fixed by the caller.
-    Forced {
-        /// `<TR>`.
-        text: bool,
-        /// `<VR>`.
-        visual: bool,
-    },
-}
-
-impl ReasoningMode {
-    /// The five named modes (those without caller-fixed bits).
-    pub const NAMED: [ReasoningMode; 5] = [
-        ReasoningMode::Adaptive,
-        ReasoningMode::AlwaysVisual,
-        ReasoningMode::ActionOnly,
-        ReasoningMode::NoTextReasoning,
-        ReasoningMode::NoVisualReasoning,
-    ];
-
-    /// `(<TR>, <VR>)` given the router's own bits.
-    pub fn decide(self, router_text: bool, router_visual: bool) -> (bool, bool) {
-        match self {
-            ReasoningMode::Adaptive => (router_text, router_visual),
-            ReasoningMode::AlwaysVisual => (router_text, true),
-            ReasoningMode::ActionOnly => (false, false),
-            ReasoningMode::NoTextReasoning => (false, router_visual),
-            ReasoningMode::NoVisualReasoning => (router_text, false),
-            ReasoningMode::Forced { text, visual } => (text, visual),
-        }
-    }
-}
-
-impl fmt::Display for ReasoningMode {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            ReasoningMode::Adaptive => f.write_str("adaptive"),
-            ReasoningMode::AlwaysVisual => f.write_str("always_visual"),
-            ReasoningMode::ActionOnly => f.write_str("action_only"),
-            ReasoningMode::NoTextReasoning => f.write_str("no_text_reasoning"),
-            ReasoningMode::NoVisualReasoning => f.write_str("no_visual_reasoning"),
-            ReasoningMode::Forced { text, visual } => {
-                write!(f, "forced:tr={},vr={}", u8::from(*text), u8::from(*visual))
-            }
-        }
-    }
-}
-
-impl FromStr for ReasoningMode {
-    type Err = String;
-    /// Parses the [`Display`](fmt::Display) forms; `forced:tr=B,vr=B` with B in {0, 1}.
-    fn from_str(s: &str) -> Result<Self, String> {
-        let err = || {
-            format!(
-                "mode `{s}`: expected adaptive, always_visual, action_only, no_text_reasoning, \
-                 no_visual_reasoning or forced:tr=0|1,vr=0|1"
-            )
-        };
-        if let Some(m) = ReasoningMode::NAMED.iter().find(|m| m.to_string() == s) {
-            return Ok(*m);
-        }
-        let rest = s.strip_prefix("forced:").ok_or_else(err)?;
-        let mut text = None;
-        let mut visual = None;
-        for part in rest.split(',') {
-            let (k, v) = part.split_once('=').ok_or_else(err)?;
-            let bit = match v {
-                "0" | "false" => false,
-                "1" | "true" => true,
-                _ => return Err(err()),
-            };
-            match k {
-                "tr" => text = Some(bit),
-                "vr" => visual = Some(bit),
-                _ => return Err(err()),
-            }
-        }
-        match (text, visual) {
-            (Some(text), Some(visual)) => Ok(ReasoningMode::Forced { text, visual }),
-            _ => Err(err()),
-        }
-    }
-}
-
-/// One sample of a step, for a model whose episodes are `E`.
-#[derive(Debug)]
-pub struct StepRequest<'a, E = EpisodeState> {
-    /// The session's episode context (not modified).
-    pub episode: &'a E,
-    /// The new observation, already validated.
-    pub observation: &'a PreparedObservation,
-    /// How the bits are decided.
-    pub mode: ReasoningMode,
-    /// Decode the dreamed foresight to RGB frames (only when `<VR>` fires).
-    pub return_dreams: bool,
-}
-
-/// The router's view of one sample.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct RouterDecision {
-    /// σ(`<TR>` logit).
-    pub text_prob: f32,
-    /// σ(`<VR>` logit).
-    pub visual_prob: f32,
-    /// Whether the text reasoner ran for this chunk.
-    pub text: bool,
-    /// Whether the VideoDiT ran for this chunk.
-    pub visual: bool,
-}
-
-/// Wall time of each module's batched call that this sample took part in.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
-pub struct ModuleTimings {
-    /// Visual encoder.
-    pub encoder: Duration,
-    /// Router.
-    pub router: Duration,
-    /// Text reasoner (decode and re-embedding), zero when `<TR>` did not fire.
-    pub text_reasoner: Duration,
-    /// VideoDiT (prefill, sampling and dream decoding), zero when `<VR>` did not fire.
-    pub video_dit: Duration,
-    /// ActionDiT (prefill and sampling).
-    pub action_dit: Duration,
-}
-
-impl ModuleTimings {
-    /// Sum of all modules.
-    pub fn total(&self) -> Duration {
-        self.encoder + self.router + self.text_reasoner + self.video_dit + self.action_dit
-    }
-}
-
-/// One decoded dream frame.
-#[derive(Debug, Clone, PartialEq)]
-pub struct DreamFrame {
-    /// 1-based offset into the future (t + k).
-    pub future: usize,
-    /// Camera name.
-    pub camera: String,
-    /// The RGB image.
-    pub image: ImageU8,
-}
-
-/// The chunk for one sample.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ActionChunk {
-    /// Step index of this chunk within the episode (0-based).
-    pub step: u64,
-    /// H.
-    pub horizon: usize,
-    /// A.
-    pub action_dim: usize,
-    /// `H x A` de-normalized actions, row-major.
-    pub actions: Vec<f32>,
-    /// Router output and the bits that were applied.
-    pub router: RouterDecision,
-    /// The subtask in force for this chunk (c̃_t).
-    pub subtask: String,
-    /// Decoded foresight, when asked for and `<VR>` fired.
-    pub dreams: Vec<DreamFrame>,
-    /// Per-module compute time.
-    pub timings: ModuleTimings,
-}
-
-/// A chunk and the episode state to keep for the next step.
-#[derive(Debug)]
-pub struct StepOutput<E = EpisodeState> {
-    /// The chunk.
-    pub chunk: ActionChunk,
-    /// The next episode state (history, subtask and step advanced).
-    pub episode: E,
-}
 
 /// Stage-1 result for one row: the encoded observation, the history window,
 /// the router's bits and the subtask in force (rewritten by
@@ -339,7 +153,7 @@ impl AdaWam {
     pub fn restore_episode(&self, snapshot: &[u8]) -> Result<EpisodeState, ModelError> {
         EpisodeState::from_snapshot(
             snapshot,
-            &self.config.snapshot_shape(),
+            &crate::episode::SnapshotShape::of(&self.config),
             self.device,
             self.kind,
         )
@@ -686,24 +500,17 @@ impl AdaWam {
             )?;
             self.invocations.record(Module::ActionDit, group.len());
             let took = elapsed(t0);
-            let norm = &cfg.normalization;
             for (j, &i) in group.iter().enumerate() {
-                actions[i] = out[j * len..(j + 1) * len]
-                    .iter()
-                    .enumerate()
-                    .map(|(e, x)| {
-                        let d = e % a as usize;
-                        x * norm.action_std[d] + norm.action_mean[d]
-                    })
-                    .collect();
+                actions[i] = postprocess::denormalize_actions(
+                    &out[j * len..(j + 1) * len],
+                    &cfg.normalization,
+                );
                 t_action[i] = took;
             }
         }
 
         let mut outputs = Vec::with_capacity(b);
         for (i, (p, foresight)) in rows.into_iter().enumerate() {
-            let mut history = p.episode.history.clone();
-            history.push(p.latents);
             let mut timings = p.timings;
             timings.action_dit = t_action[i];
             let dreams = match foresight {
@@ -723,19 +530,49 @@ impl AdaWam {
                 dreams,
                 timings,
             };
-            let episode = EpisodeState {
-                task: p.episode.task,
-                subtask: p.subtask,
-                step: p.episode.step + 1,
-                seed: p.episode.seed,
-                task_ids: p.episode.task_ids,
-                task_embedding: p.episode.task_embedding,
-                subtask_embedding: p.subtask_embedding,
-                history,
-            };
+            let episode =
+                postprocess::next_episode(p.episode, p.subtask, p.subtask_embedding, p.latents);
             outputs.push(StepOutput { chunk, episode });
         }
         Ok(outputs)
+    }
+}
+
+impl Episode for EpisodeState {
+    fn task(&self) -> &str {
+        &self.task
+    }
+
+    fn subtask(&self) -> &str {
+        &self.subtask
+    }
+
+    fn step(&self) -> u64 {
+        self.step
+    }
+
+    fn seed(&self) -> u64 {
+        self.seed
+    }
+
+    fn history_frames(&self) -> usize {
+        self.history.len()
+    }
+
+    fn to_snapshot(&self) -> Result<Vec<u8>, ModelError> {
+        EpisodeState::to_snapshot(self)
+    }
+
+    fn restart(&self) -> BoxedEpisode {
+        Box::new(EpisodeState::restart(self))
+    }
+
+    fn clone_boxed(&self) -> BoxedEpisode {
+        Box::new(self.clone())
+    }
+
+    fn as_any(&self) -> &dyn std::any::Any {
+        self
     }
 }
 
@@ -897,51 +734,5 @@ struct Preparer(ModelConfig);
 impl ObservationPreparer for Preparer {
     fn prepare(&self, observation: &Observation) -> Result<PreparedObservation, ModelError> {
         Ok(prepare(&self.0, observation)?)
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn modes_round_trip_and_decide_as_named() {
-        for m in ReasoningMode::NAMED {
-            assert_eq!(m.to_string().parse::<ReasoningMode>(), Ok(m));
-        }
-        let f = ReasoningMode::Forced {
-            text: true,
-            visual: false,
-        };
-        assert_eq!(f.to_string(), "forced:tr=1,vr=0");
-        assert_eq!(
-            "forced:vr=1,tr=0".parse(),
-            Ok(ReasoningMode::Forced {
-                text: false,
-                visual: true
-            })
-        );
-        assert!("forced:tr=1".parse::<ReasoningMode>().is_err());
-        assert!("sometimes"
-            .parse::<ReasoningMode>()
-            .unwrap_err()
-            .contains("sometimes"));
-
-        use ReasoningMode::*;
-        for (rt, rv) in [(false, false), (true, false), (false, true), (true, true)] {
-            assert_eq!(Adaptive.decide(rt, rv), (rt, rv));
-            assert_eq!(AlwaysVisual.decide(rt, rv), (rt, true));
-            assert_eq!(ActionOnly.decide(rt, rv), (false, false));
-            assert_eq!(NoTextReasoning.decide(rt, rv), (false, rv));
-            assert_eq!(NoVisualReasoning.decide(rt, rv), (rt, false));
-            assert_eq!(
-                Forced {
-                    text: true,
-                    visual: true
-                }
-                .decide(rt, rv),
-                (true, true)
-            );
-        }
     }
 }

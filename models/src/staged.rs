@@ -24,8 +24,9 @@ use serde::Serialize;
 
 use crate::config::{ActionSpec, ObservationSpec};
 use crate::error::ModelError;
+use crate::mode::ReasoningMode;
 use crate::observation::{Observation, PreparedObservation};
-use crate::pipeline::{ModuleTimings, ReasoningMode, RouterDecision, StepOutput, StepRequest};
+use crate::step::{ModuleTimings, RouterDecision, StepOutput, StepRequest};
 
 /// One session's episode as the serving layers see it: a summary, a
 /// snapshot, a restart. The model family's own type is behind it.

@@ -644,12 +644,12 @@ fn an_episode_restored_from_its_snapshot_continues_bit_for_bit() {
     // Damaged or foreign snapshots are refused with the field named.
     let err = m.restore_episode(&bytes[..bytes.len() / 2]).unwrap_err();
     assert!(err.to_string().starts_with("episode snapshot:"), "{err}");
-    let mut shape = m.config().snapshot_shape();
+    let mut shape = adawam_models::episode::SnapshotShape::of(m.config());
     shape.history_frames += 1;
     let err = adawam_models::EpisodeState::from_snapshot(&bytes, &shape, m.device(), m.kind())
         .unwrap_err();
     assert!(err.to_string().contains("history_capacity"), "{err}");
-    let mut shape = m.config().snapshot_shape();
+    let mut shape = adawam_models::episode::SnapshotShape::of(m.config());
     shape.text_dim += 1;
     let err = adawam_models::EpisodeState::from_snapshot(&bytes, &shape, m.device(), m.kind())
         .unwrap_err();

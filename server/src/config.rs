@@ -133,8 +133,8 @@ pub struct ServeArgs {
     pub visual_backlog: usize,
     /// What a `<VR>` row gets when the visual backlog is full: `degrade`
     /// (an action-only chunk, its `visual` bit off) or `refuse` (429).
-    #[arg(long, env = "ADAWAM_VISUAL_OVERLOAD", value_enum, default_value_t = crate::scheduler::Overload::Degrade)]
-    pub visual_overload: crate::scheduler::Overload,
+    #[arg(long, env = "ADAWAM_VISUAL_OVERLOAD", default_value_t = adawam_engine::scheduler::Overload::Degrade)]
+    pub visual_overload: adawam_engine::scheduler::Overload,
     /// Longest a `<TR>` row waits for its text-stage batch under load, in
     /// microseconds (`<TR>` rows of several batches decode together).
     #[arg(long, env = "ADAWAM_TEXT_MAX_WAIT_US", default_value_t = 5_000)]
@@ -145,8 +145,8 @@ pub struct ServeArgs {
     pub text_backlog: usize,
     /// What a `<TR>` row gets when the text backlog is full: `degrade` (the
     /// chunk without a new subtask) or `refuse` (429).
-    #[arg(long, env = "ADAWAM_TEXT_OVERLOAD", value_enum, default_value_t = crate::scheduler::Overload::Degrade)]
-    pub text_overload: crate::scheduler::Overload,
+    #[arg(long, env = "ADAWAM_TEXT_OVERLOAD", default_value_t = adawam_engine::scheduler::Overload::Degrade)]
+    pub text_overload: adawam_engine::scheduler::Overload,
     /// The most steps one API key may have waiting, as a fraction of
     /// --queue-capacity (1 = no per-key bound); steps are also taken into
     /// batches one key at a time in turn. Keyless requests are one tenant
@@ -205,7 +205,7 @@ pub struct ServeArgs {
     #[arg(long, env = "ADAWAM_MAX_IMAGE_DIM", default_value_t = adawam_wire::observation::DEFAULT_MAX_IMAGE_DIM)]
     pub max_image_dim: u32,
     /// Longest task instruction (openpi `prompt`) accepted, in characters.
-    #[arg(long, env = "ADAWAM_MAX_PROMPT_CHARS", default_value_t = crate::core::DEFAULT_MAX_PROMPT_CHARS)]
+    #[arg(long, env = "ADAWAM_MAX_PROMPT_CHARS", default_value_t = adawam_engine::core::DEFAULT_MAX_PROMPT_CHARS)]
     pub max_prompt_chars: usize,
     /// API keys, one `NAME:KEY` (or bare `KEY`) per line. With keys (here or
     /// in the ADAWAM_API_KEYS environment variable, comma-separated) every
@@ -260,8 +260,11 @@ impl ServeArgs {
 
     /// The API keys of `--api-keys-file` and of `api_keys_env` (the value of
     /// `ADAWAM_API_KEYS`), together.
-    pub fn api_keys(&self, api_keys_env: Option<&str>) -> anyhow::Result<crate::auth::ApiKeys> {
-        use crate::auth::ApiKeys;
+    pub fn api_keys(
+        &self,
+        api_keys_env: Option<&str>,
+    ) -> anyhow::Result<adawam_engine::auth::ApiKeys> {
+        use adawam_engine::auth::ApiKeys;
         let file = match &self.api_keys_file {
             Some(path) => ApiKeys::from_file(path).context("--api-keys-file")?,
             None => ApiKeys::none(),
@@ -276,8 +279,8 @@ impl ServeArgs {
     /// `--key-weights`, each name checked against the configured keys.
     pub fn key_weights(
         &self,
-        keys: &crate::auth::ApiKeys,
-    ) -> anyhow::Result<std::collections::HashMap<crate::auth::Tenant, usize>> {
+        keys: &adawam_engine::auth::ApiKeys,
+    ) -> anyhow::Result<std::collections::HashMap<adawam_engine::auth::Tenant, usize>> {
         let mut weights = std::collections::HashMap::new();
         for entry in self
             .key_weights
@@ -295,7 +298,7 @@ impl ServeArgs {
             if !keys.has_name(name) {
                 anyhow::bail!("--key-weights: `{name}` is not the name of a configured API key");
             }
-            weights.insert(crate::auth::Tenant::named(name), w);
+            weights.insert(adawam_engine::auth::Tenant::named(name), w);
         }
         Ok(weights)
     }

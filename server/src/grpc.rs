@@ -18,11 +18,11 @@ use tokio_stream::StreamExt;
 use tonic::{Request, Response, Status, Streaming};
 use tracing::Instrument;
 
-use crate::auth::Tenant;
-use crate::core::{millis as ms, CreateSession, PolicyCore};
-use crate::error::ServeError;
 use crate::metrics;
-use crate::response::{ChunkView, SessionView};
+use adawam_engine::auth::Tenant;
+use adawam_engine::core::{millis as ms, CreateSession, PolicyCore};
+use adawam_engine::error::EngineError;
+use adawam_engine::response::{ChunkView, SessionView};
 use adawam_wire::protobuf::observation_from_pb;
 
 /// The service implementation.
@@ -63,7 +63,7 @@ pub fn authorize(
                     e.code_name(),
                     start.elapsed().as_secs_f64(),
                 );
-                Err(Status::from(e))
+                Err(crate::status::grpc_status(e))
             }
         }
     }
@@ -105,9 +105,9 @@ fn deadline<T>(req: &Request<T>) -> Option<Instant> {
 fn mode_from_pb(
     mode: i32,
     forced: Option<pb::ForcedBits>,
-) -> Result<Option<ReasoningMode>, ServeError> {
+) -> Result<Option<ReasoningMode>, EngineError> {
     let m = pb::Mode::try_from(mode)
-        .map_err(|_| ServeError::InvalidArgument(format!("mode: unknown value {mode}")))?;
+        .map_err(|_| EngineError::InvalidArgument(format!("mode: unknown value {mode}")))?;
     Ok(Some(match m {
         pb::Mode::Unspecified => return Ok(None),
         pb::Mode::Adaptive => ReasoningMode::Adaptive,
@@ -117,7 +117,7 @@ fn mode_from_pb(
         pb::Mode::NoVisualReasoning => ReasoningMode::NoVisualReasoning,
         pb::Mode::Forced => {
             let f = forced.ok_or_else(|| {
-                ServeError::InvalidArgument("forced: required when mode is MODE_FORCED".into())
+                EngineError::InvalidArgument("forced: required when mode is MODE_FORCED".into())
             })?;
             ReasoningMode::Forced {
                 text: f.text,
@@ -199,7 +199,7 @@ fn chunk_to_pb(c: ChunkView) -> pb::ActionChunk {
 /// Runs `f`, records the request metrics, and maps the error to a Status.
 async fn observed<T>(
     method: &'static str,
-    f: impl std::future::Future<Output = Result<T, ServeError>>,
+    f: impl std::future::Future<Output = Result<T, EngineError>>,
 ) -> Result<Response<T>, Status> {
     let start = Instant::now();
     let r = f.await;
@@ -208,7 +208,7 @@ async fn observed<T>(
         Err(e) => e.code_name(),
     };
     metrics::request("grpc", method, outcome, start.elapsed().as_secs_f64());
-    r.map(Response::new).map_err(Status::from)
+    r.map(Response::new).map_err(crate::status::grpc_status)
 }
 
 type ChunkStream = Pin<Box<dyn Stream<Item = Result<pb::ActionChunk, Status>> + Send>>;
@@ -295,7 +295,7 @@ impl PolicyService for GrpcPolicy {
                             outcome,
                             start.elapsed().as_secs_f64(),
                         );
-                        res.map_err(Status::from)
+                        res.map_err(crate::status::grpc_status)
                     }
                     Err(status) => Err(status),
                 };
@@ -361,7 +361,7 @@ impl PolicyService for GrpcPolicy {
     }
 }
 
-fn model_info_to_pb(i: &crate::core::ModelInfo) -> pb::ModelInfo {
+fn model_info_to_pb(i: &adawam_engine::core::ModelInfo) -> pb::ModelInfo {
     let c = &i.spec;
     pb::ModelInfo {
         name: c.name.clone(),

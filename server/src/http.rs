@@ -13,7 +13,7 @@
 //! Bodies are JSON (`application/json`) or msgpack with numpy arrays
 //! (`application/msgpack`), chosen by `Content-Type` and answered in the same
 //! form. Errors are `{"error": {"code", "message"}}` with the status of
-//! [`ServeError::http_status`]; 429 and 503 carry `Retry-After`. A request may
+//! [`crate::status::http_status`]; 429 and 503 carry `Retry-After`. A request may
 //! carry a deadline in `X-Timeout-Ms`.
 //!
 //! With API keys configured, every `/v1` route needs `Authorization: Bearer
@@ -39,11 +39,11 @@ use serde::{Deserialize, Serialize};
 use tracing::Instrument;
 use utoipa::{OpenApi, ToSchema};
 
-use crate::auth::Tenant;
-use crate::core::{millis as ms, CreateSession, PolicyCore};
-use crate::error::ServeError;
 use crate::metrics;
-use crate::response::{ChunkView, SessionView};
+use adawam_engine::auth::Tenant;
+use adawam_engine::core::{millis as ms, CreateSession, PolicyCore};
+use adawam_engine::error::EngineError;
+use adawam_engine::response::{ChunkView, SessionView};
 use adawam_wire::json::{act_from_json, ActBody, JsonImage, RawData};
 use adawam_wire::msgpack::act_from_msgpack;
 use adawam_wire::msgpack_numpy as mpn;
@@ -72,7 +72,7 @@ pub enum Format {
 }
 
 impl Format {
-    fn from_headers(h: &HeaderMap) -> Result<Format, ServeError> {
+    fn from_headers(h: &HeaderMap) -> Result<Format, EngineError> {
         let ct = h
             .get(header::CONTENT_TYPE)
             .and_then(|v| v.to_str().ok())
@@ -84,8 +84,8 @@ impl Format {
             "application/msgpack" | "application/x-msgpack" | "application/vnd.msgpack" => {
                 Ok(Format::Msgpack)
             }
-            "" => Err(ServeError::UnsupportedMediaType("(none)".into())),
-            other => Err(ServeError::UnsupportedMediaType(other.to_string())),
+            "" => Err(EngineError::UnsupportedMediaType("(none)".into())),
+            other => Err(EngineError::UnsupportedMediaType(other.to_string())),
         }
     }
 
@@ -355,9 +355,9 @@ fn ok<T: Serialize>(status: StatusCode, format: Format, body: T) -> Reply {
     }
 }
 
-fn err(format: Format, e: &ServeError) -> Reply {
+fn err(format: Format, e: &EngineError) -> Reply {
     Reply {
-        status: e.http_status(),
+        status: crate::status::http_status(e),
         format,
         json: serde_json::json!({"error": {"code": e.code_name(), "message": e.to_string()}}),
         msgpack: None,
@@ -392,7 +392,7 @@ fn json_to_msgpack(v: &serde_json::Value) -> Value {
 }
 
 /// msgpack to JSON, for bodies that hold no arrays (e.g. create-session).
-fn msgpack_to_json(v: &ValueRef<'_>) -> Result<serde_json::Value, ServeError> {
+fn msgpack_to_json(v: &ValueRef<'_>) -> Result<serde_json::Value, EngineError> {
     use serde_json::Value as J;
     Ok(match v {
         ValueRef::Nil => J::Null,
@@ -414,7 +414,7 @@ fn msgpack_to_json(v: &ValueRef<'_>) -> Result<serde_json::Value, ServeError> {
                     ValueRef::String(s) => s.into_str().unwrap_or("").to_string(),
                     ValueRef::Binary(b) => String::from_utf8_lossy(b).into_owned(),
                     _ => {
-                        return Err(ServeError::InvalidArgument(
+                        return Err(EngineError::InvalidArgument(
                             "msgpack map keys must be strings".into(),
                         ))
                     }
@@ -424,21 +424,21 @@ fn msgpack_to_json(v: &ValueRef<'_>) -> Result<serde_json::Value, ServeError> {
             J::Object(o)
         }
         ValueRef::Ext(..) => {
-            return Err(ServeError::InvalidArgument(
+            return Err(EngineError::InvalidArgument(
                 "msgpack extension types are not accepted".into(),
             ))
         }
     })
 }
 
-fn body_bytes(body: Result<Bytes, BytesRejection>, limit: usize) -> Result<Bytes, ServeError> {
+fn body_bytes(body: Result<Bytes, BytesRejection>, limit: usize) -> Result<Bytes, EngineError> {
     body.map_err(|rej| {
         if rej.status() == StatusCode::PAYLOAD_TOO_LARGE {
-            ServeError::PayloadTooLarge(format!(
+            EngineError::PayloadTooLarge(format!(
                 "the body is larger than the limit of {limit} bytes (--max-body-bytes)"
             ))
         } else {
-            ServeError::InvalidArgument(format!(
+            EngineError::InvalidArgument(format!(
                 "cannot read the request body: {}",
                 rej.body_text()
             ))
@@ -446,12 +446,12 @@ fn body_bytes(body: Result<Bytes, BytesRejection>, limit: usize) -> Result<Bytes
     })
 }
 
-fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, ServeError> {
+fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, EngineError> {
     Ok(adawam_wire::json::parse(bytes)?)
 }
 
-fn bad(msg: String) -> ServeError {
-    ServeError::InvalidArgument(msg)
+fn bad(msg: String) -> EngineError {
+    EngineError::InvalidArgument(msg)
 }
 
 fn chunk_msgpack(c: &ChunkBody, raw: &ChunkView) -> Value {
@@ -482,7 +482,7 @@ fn chunk_msgpack(c: &ChunkBody, raw: &ChunkView) -> Value {
     v
 }
 
-fn deadline(h: &HeaderMap) -> Result<Option<Instant>, ServeError> {
+fn deadline(h: &HeaderMap) -> Result<Option<Instant>, EngineError> {
     match h.get(TIMEOUT_HEADER) {
         None => Ok(None),
         Some(v) => {
@@ -538,7 +538,7 @@ async fn create_session(
 
 /// Decodes a create-session body in either format (untrusted input:
 /// fuzzed by `fuzz/`).
-pub fn create_from_body(format: Format, bytes: &[u8]) -> Result<CreateSession, ServeError> {
+pub fn create_from_body(format: Format, bytes: &[u8]) -> Result<CreateSession, EngineError> {
     let req: CreateSessionBody = match format {
         Format::Json => parse_json(bytes)?,
         Format::Msgpack => {

@@ -1,39 +1,32 @@
-//! # adawam-server: AdaWAM Serve
+//! # adawam-server: AdaWAM Serve's APIs and its binary
 //!
-//! The serving layer: I/O, sessions and scheduling around the model runtime
-//! of `adawam-models`. No tensor math lives here beyond moving tensors.
+//! The API crate: the front ends over the transport-free engine
+//! (`adawam-engine`, `server/engine`), the one error-to-status map, the
+//! Prometheus exporter and gauges, the listeners, and the `adawam` command
+//! line. No tensor math and no session or scheduling logic live here.
 //!
 //! ## Layout, in the order a request flows
 //!
 //! | module | role |
 //! |---|---|
+//! | [`listener`], [`tls`] | the connection and read-time limits of every listener (slowloris), rustls |
 //! | [`grpc`], [`http`], [`openpi`] | the front ends: `adawam.v1.PolicyService` (tonic, with health and reflection), the HTTP API (axum, JSON or msgpack), and the openpi WebSocket protocol |
-//! | `adawam-wire` (`server/wire`) | wire decoding, pure and fuzzed: JSON, msgpack-numpy, protobuf and openpi frames into one observation; PNG/JPEG/raw images under limits, resizing |
-//! | [`auth`], [`tls`], [`listener`] | API keys (who a request acts for), the per-key rate limit, rustls, and the connection and read-time limits of every listener |
-//! | [`core`] | the API-agnostic service both front ends call: one code path |
-//! | [`response`] | what it answers: a session's state, an action chunk (kept per session for exactly-once retries) |
-//! | [`session`] | per-session state in a dashmap, one step in flight per session, TTL, limits, ownership by API key |
-//! | [`store`] | the optional shared session store: versioned snapshots in Redis, compare-and-set, for failover across replicas |
-//! | [`scheduler`] | the executor thread that owns the model (any `StagedModel`): bounded queue, cross-session batching, the text stage, staged visual reasoning, the `<VR>` backlog |
-//! | [`metrics`] | Prometheus names and recording |
-//! | [`error`] | [`error::ServeError`] and its HTTP / gRPC mapping |
+//! | `adawam-wire` (`server/wire`) | wire decoding, pure and fuzzed: JSON, msgpack-numpy, protobuf and openpi frames into one observation |
+//! | `adawam-engine` (`server/engine`) | auth, sessions, the store, admission, the scheduler, the request lifecycle |
+//! | [`status`] | engine errors → HTTP statuses and gRPC codes, one table |
+//! | [`metrics`] | the Prometheus exporter, the request metrics, the gauges |
 //! | [`config`], [`serve`] | command-line flags (also `ADAWAM_*` env vars), start-up, warm-up, graceful shutdown |
 //!
-//! The model runs on one thread ([`scheduler::Scheduler`]); API handlers run
-//! on tokio and talk to it through a bounded channel and one-shot replies.
+//! The model runs on one thread (`adawam_engine::scheduler::Scheduler`); API
+//! handlers run on tokio and talk to it through a bounded channel and
+//! one-shot replies.
 
-pub mod auth;
 pub mod config;
-pub mod core;
-pub mod error;
 pub mod grpc;
 pub mod http;
 pub mod listener;
 pub mod metrics;
 pub mod openpi;
-pub mod response;
-pub mod scheduler;
 pub mod serve;
-pub mod session;
-pub mod store;
+pub mod status;
 pub mod tls;

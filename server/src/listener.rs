@@ -19,7 +19,7 @@ use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::TcpStream;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
-use crate::metrics as m;
+use adawam_engine::metrics as m;
 
 /// The limits of one listener.
 #[derive(Debug, Clone, Copy)]

@@ -1,67 +1,11 @@
-//! Prometheus metrics. Every name is prefixed `adawam_`; they are recorded
-//! once per request or per batched module call, never inside the tensor math.
-//!
-//! | name | type | labels |
-//! |---|---|---|
-//! | `adawam_requests_total` | counter | `api` (grpc, http), `method`, `outcome` (OK or the gRPC code name) |
-//! | `adawam_request_duration_seconds` | histogram | `api`, `method` |
-//! | `adawam_queue_seconds` | histogram | |
-//! | `adawam_module_seconds` | histogram, one sample per batched call | `module` (encoder, router, text_reasoner, video_dit, action_dit) |
-//! | `adawam_module_samples_total` | counter of rows processed | `module` |
-//! | `adawam_batch_size` | histogram | `stage` (perceive, imagine, act) |
-//! | `adawam_router_fires_total` | counter | `bit` (text, visual) |
-//! | `adawam_chunks_total` | counter | |
-//! | `adawam_active_sessions` | gauge | |
-//! | `adawam_queue_depth` | gauge | |
-//! | `adawam_ready` | gauge (1 when serving) | |
-//! | `adawam_video_dit_preemptions_total` | counter of fast-path batches run between the flow steps of a VideoDiT pass | |
-//! | `adawam_store_ops_total` | counter of session-store (Redis) calls | `op` (version, load, put, delete), `outcome` (ok, conflict, error) |
-//! | `adawam_store_seconds` | histogram of session-store call latency | `op` |
-//! | `adawam_session_restores_total` | counter of sessions loaded from the store | `reason` (missing, stale) |
-//! | `adawam_steps_abandoned_total` | counter of queued steps dropped uncomputed because their client went away | |
+//! The Prometheus exporter of the catalogue in `adawam_engine::metrics`,
+//! the request metrics every API records, and the gauges read off the core.
 
 use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
 
-/// Requests, by API, method and outcome.
-pub const REQUESTS: &str = "adawam_requests_total";
-/// End-to-end request latency.
-pub const REQUEST_DURATION: &str = "adawam_request_duration_seconds";
-/// Time from admission to the start of a request's first stage.
-pub const QUEUE_SECONDS: &str = "adawam_queue_seconds";
-/// Compute time per batched module call.
-pub const MODULE_SECONDS: &str = "adawam_module_seconds";
-/// Rows processed per module.
-pub const MODULE_SAMPLES: &str = "adawam_module_samples_total";
-/// Rows per stage call.
-pub const BATCH_SIZE: &str = "adawam_batch_size";
-/// `<TR>` / `<VR>` fires.
-pub const ROUTER_FIRES: &str = "adawam_router_fires_total";
-/// Chunks produced.
-pub const CHUNKS: &str = "adawam_chunks_total";
-/// Sessions held.
-pub const ACTIVE_SESSIONS: &str = "adawam_active_sessions";
-/// Requests waiting in the scheduler queue.
-pub const QUEUE_DEPTH: &str = "adawam_queue_depth";
-/// 1 when ready.
-pub const READY: &str = "adawam_ready";
-/// Fast-path batches run between the flow steps of a VideoDiT pass.
-pub const PREEMPTIONS: &str = "adawam_video_dit_preemptions_total";
-/// Session-store calls, by op and outcome.
-pub const STORE_OPS: &str = "adawam_store_ops_total";
-/// Session-store call latency, by op.
-pub const STORE_SECONDS: &str = "adawam_store_seconds";
-/// Sessions loaded from the store because this replica lacked them or held an old version.
-pub const SESSION_RESTORES: &str = "adawam_session_restores_total";
-/// `<TR>` rows that found the text backlog full, by decision.
-pub const TEXT_OVERLOAD: &str = "adawam_text_overload_total";
-/// `<VR>` rows that found the visual backlog full, by decision.
-pub const VISUAL_OVERLOAD: &str = "adawam_visual_overload_total";
-/// Connections closed at once because their listener was at its cap.
-pub const CONNECTIONS_REFUSED: &str = "adawam_connections_refused_total";
-/// Queued steps dropped before their next stage because the client went away.
-pub const ABANDONED: &str = "adawam_steps_abandoned_total";
-/// Retries of an applied step answered with its stored reply.
-pub const STEP_REPLAYS: &str = "adawam_step_replays_total";
+use adawam_engine::metrics::{
+    describe, register, ACTIVE_SESSIONS, BATCH_SIZE, QUEUE_DEPTH, REQUESTS, REQUEST_DURATION,
+};
 
 const SECONDS_BUCKETS: &[f64] = &[
     0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5,
@@ -69,7 +13,8 @@ const SECONDS_BUCKETS: &[f64] = &[
 ];
 const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0];
 
-/// Installs the global Prometheus recorder and describes every metric.
+/// Installs the global Prometheus recorder and describes and registers
+/// every metric.
 pub fn install() -> Result<PrometheusHandle, metrics_exporter_prometheus::BuildError> {
     let handle = PrometheusBuilder::new()
         .set_buckets_for_metric(Matcher::Suffix("_seconds".into()), SECONDS_BUCKETS)?
@@ -78,121 +23,6 @@ pub fn install() -> Result<PrometheusHandle, metrics_exporter_prometheus::BuildE
     describe();
     register();
     Ok(handle)
-}
-
-/// Registers every metric with its known label sets at zero, so that each
-/// is exported from start-up (a scrape before the first request sees
-/// `adawam_requests_total{...} 0`, not nothing).
-fn register() {
-    use metrics::{counter, gauge, histogram};
-    for (api, method) in [("grpc", "Act"), ("http", "Act"), ("openpi", "infer")] {
-        counter!(REQUESTS, "api" => api, "method" => method, "outcome" => "OK").absolute(0);
-        let _ = histogram!(REQUEST_DURATION, "api" => api, "method" => method);
-    }
-    let _ = histogram!(QUEUE_SECONDS);
-    for module in [
-        "encoder",
-        "router",
-        "text_reasoner",
-        "video_dit",
-        "action_dit",
-    ] {
-        let _ = histogram!(MODULE_SECONDS, "module" => module);
-        counter!(MODULE_SAMPLES, "module" => module).absolute(0);
-    }
-    for stage in ["perceive", "reason", "imagine", "act"] {
-        let _ = histogram!(BATCH_SIZE, "stage" => stage);
-    }
-    for bit in ["text", "visual"] {
-        counter!(ROUTER_FIRES, "bit" => bit).absolute(0);
-    }
-    for op in ["version", "load", "put", "delete"] {
-        counter!(STORE_OPS, "op" => op, "outcome" => "ok").absolute(0);
-        let _ = histogram!(STORE_SECONDS, "op" => op);
-    }
-    for reason in ["missing", "stale"] {
-        counter!(SESSION_RESTORES, "reason" => reason).absolute(0);
-    }
-    for listener in ["http", "grpc", "openpi"] {
-        counter!(CONNECTIONS_REFUSED, "listener" => listener).absolute(0);
-    }
-    for decision in ["degrade", "refuse"] {
-        counter!(VISUAL_OVERLOAD, "decision" => decision).absolute(0);
-        counter!(TEXT_OVERLOAD, "decision" => decision).absolute(0);
-    }
-    for name in [CHUNKS, PREEMPTIONS, ABANDONED, STEP_REPLAYS] {
-        counter!(name).absolute(0);
-    }
-    for name in [ACTIVE_SESSIONS, QUEUE_DEPTH, READY] {
-        gauge!(name).set(0.0);
-    }
-}
-
-fn describe() {
-    use metrics::{describe_counter, describe_gauge, describe_histogram, Unit};
-    describe_counter!(REQUESTS, "Requests by API, method and outcome.");
-    describe_histogram!(
-        REQUEST_DURATION,
-        Unit::Seconds,
-        "End-to-end request latency."
-    );
-    describe_histogram!(
-        QUEUE_SECONDS,
-        Unit::Seconds,
-        "Time from admission to the first stage."
-    );
-    describe_histogram!(
-        MODULE_SECONDS,
-        Unit::Seconds,
-        "Compute time per batched module call."
-    );
-    describe_counter!(MODULE_SAMPLES, "Rows processed per module.");
-    describe_histogram!(
-        BATCH_SIZE,
-        "Rows per stage call (perceive, reason, imagine, act)."
-    );
-    describe_counter!(ROUTER_FIRES, "Chunks whose <TR> or <VR> fired.");
-    describe_counter!(CHUNKS, "Action chunks produced.");
-    describe_gauge!(ACTIVE_SESSIONS, "Sessions held.");
-    describe_gauge!(QUEUE_DEPTH, "Requests waiting in the scheduler queue.");
-    describe_counter!(
-        PREEMPTIONS,
-        "Fast-path batches run between the flow steps of a VideoDiT pass."
-    );
-    describe_counter!(
-        CONNECTIONS_REFUSED,
-        "Connections closed at once because their listener held --max-connections."
-    );
-    describe_counter!(
-        TEXT_OVERLOAD,
-        "<TR> rows that found the text backlog full: answered without a new subtask, or refused."
-    );
-    describe_counter!(
-        VISUAL_OVERLOAD,
-        "<VR> rows that found the visual backlog full: degraded to action-only, or refused."
-    );
-    describe_counter!(STORE_OPS, "Session-store (Redis) calls by op and outcome.");
-    describe_histogram!(
-        STORE_SECONDS,
-        Unit::Seconds,
-        "Session-store (Redis) call latency."
-    );
-    describe_counter!(
-        SESSION_RESTORES,
-        "Sessions loaded from the store (missing here, or a newer version there)."
-    );
-    describe_counter!(
-        ABANDONED,
-        "Queued steps dropped uncomputed because their client went away."
-    );
-    describe_counter!(
-        STEP_REPLAYS,
-        "Retries of an applied step (the request named its step) answered with the stored reply, computing nothing."
-    );
-    describe_gauge!(
-        READY,
-        "1 when the model is loaded, warmed up and not draining."
-    );
 }
 
 /// Records one finished request.
@@ -206,41 +36,4 @@ pub fn request(api: &'static str, method: &'static str, outcome: &'static str, s
 pub fn record_gauges(sessions: usize, queue_depth: usize) {
     metrics::gauge!(ACTIVE_SESSIONS).set(sessions as f64);
     metrics::gauge!(QUEUE_DEPTH).set(queue_depth as f64);
-}
-
-/// Every metric name the server exports.
-pub const ALL: &[&str] = &[
-    REQUESTS,
-    REQUEST_DURATION,
-    QUEUE_SECONDS,
-    MODULE_SECONDS,
-    MODULE_SAMPLES,
-    BATCH_SIZE,
-    ROUTER_FIRES,
-    CHUNKS,
-    ACTIVE_SESSIONS,
-    QUEUE_DEPTH,
-    READY,
-    PREEMPTIONS,
-    VISUAL_OVERLOAD,
-    TEXT_OVERLOAD,
-    CONNECTIONS_REFUSED,
-    STORE_OPS,
-    STORE_SECONDS,
-    SESSION_RESTORES,
-    ABANDONED,
-    STEP_REPLAYS,
-];
-
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn the_dashboard_and_the_api_doc_cover_every_metric() {
-        let dashboard = include_str!("../../deploy/monitoring/grafana/adawam-dashboard.json");
-        let api = include_str!("../../docs/api.md");
-        for name in super::ALL {
-            assert!(dashboard.contains(name), "no Grafana panel for {name}");
-            assert!(api.contains(name), "docs/api.md does not list {name}");
-        }
-    }
 }

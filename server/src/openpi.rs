@@ -30,10 +30,10 @@ use axum::Router;
 use futures::{SinkExt, StreamExt};
 use rmpv::Value;
 
-use crate::auth::Tenant;
-use crate::core::{millis, CreateSession, PolicyCore};
-use crate::error::ServeError;
 use crate::metrics;
+use adawam_engine::auth::Tenant;
+use adawam_engine::core::{millis, CreateSession, PolicyCore};
+use adawam_engine::error::EngineError;
 use adawam_wire::msgpack_numpy as mpn;
 use adawam_wire::openpi::KeyMap;
 use adawam_wire::openpi::{self as frames, Endpoint};
@@ -86,8 +86,8 @@ async fn upgrade(
         Ok(t) => t,
         Err(e) => {
             metrics::request("openpi", "connect", e.code_name(), 0.0);
-            let mut r = (e.http_status(), format!("{e}\n")).into_response();
-            if e.http_status() == axum::http::StatusCode::UNAUTHORIZED {
+            let mut r = (crate::status::http_status(&e), format!("{e}\n")).into_response();
+            if crate::status::http_status(&e) == axum::http::StatusCode::UNAUTHORIZED {
                 r.headers_mut().insert(
                     axum::http::header::WWW_AUTHENTICATE,
                     axum::http::HeaderValue::from_static("Api-Key realm=\"adawam\""),
@@ -195,7 +195,7 @@ async fn connection(socket: WebSocket, st: WsState, tenant: Tenant) {
             _ => break,
         };
         if bytes.len() > st.cfg.max_message_bytes {
-            let e = ServeError::PayloadTooLarge(format!(
+            let e = EngineError::PayloadTooLarge(format!(
                 "message of {} bytes, over the limit of {} (--max-body-bytes)",
                 bytes.len(),
                 st.cfg.max_message_bytes
@@ -256,8 +256,8 @@ async fn fail(sink: &mut futures::stream::SplitSink<WebSocket, Message>, msg: &s
         .await;
 }
 
-fn bad(msg: String) -> ServeError {
-    ServeError::InvalidArgument(msg)
+fn bad(msg: String) -> EngineError {
+    EngineError::InvalidArgument(msg)
 }
 
 async fn step(
@@ -266,7 +266,7 @@ async fn step(
     episode: &mut Option<Episode>,
     bytes: &[u8],
     prev_total: Option<f64>,
-) -> Result<Value, ServeError> {
+) -> Result<Value, EngineError> {
     st.core.rate_limit(tenant)?;
     let frame = frames::parse(bytes)?;
     let client_key = frame.session_id();

@@ -19,14 +19,14 @@ use tokio::net::TcpListener;
 use tokio::sync::watch;
 
 use crate::config::{LogFormat, ServeArgs};
-use crate::core::{CoreConfig, CreateSession, ModelInfo, PolicyCore};
 use crate::grpc::GrpcPolicy;
 use crate::http::{router, HttpState};
 use crate::listener::{grpc_incoming, ConnectionLimit, ListenerLimits};
-use crate::scheduler::{Scheduler, SchedulerConfig};
-use crate::session::SessionStore;
-use crate::store::{RedisStore, StoreConfig};
 use crate::tls::{TlsIdentity, HANDSHAKE_TIMEOUT};
+use adawam_engine::core::{CoreConfig, CreateSession, ModelInfo, PolicyCore};
+use adawam_engine::scheduler::{Scheduler, SchedulerConfig};
+use adawam_engine::session::SessionStore;
+use adawam_engine::store::{RedisStore, StoreConfig};
 use adawam_wire::observation::WireObservation;
 
 /// Sets up logging to stderr.
@@ -57,7 +57,7 @@ async fn warm_up(core: &PolicyCore) -> Result<()> {
         });
     }
     for mode in modes {
-        let warm = crate::auth::Tenant::warm_up();
+        let warm = adawam_engine::auth::Tenant::warm_up();
         let s = core
             .create_session(
                 &warm,
@@ -152,7 +152,7 @@ async fn serve_axum(
 /// A model handed to its executor, and what the API layers need of it.
 struct Started {
     scheduler: Scheduler,
-    executor: crate::scheduler::Executor,
+    executor: adawam_engine::scheduler::Executor,
     info: ModelInfo,
     preparer: Arc<dyn ObservationPreparer>,
 }

@@ -26,14 +26,15 @@ use super::policy::{FastWamPolicy, NoiseSpec, StageOutputs};
 use crate::config::{ActionSpec, ObservationSpec};
 use crate::error::ModelError;
 use crate::flow::NoiseStream;
+use crate::mode::ReasoningMode;
 use crate::observation::{check_state, Observation, PreparedObservation};
-use crate::pipeline::{
-    ActionChunk, DreamFrame, ModuleTimings, ReasoningMode, RouterDecision, StepOutput, StepRequest,
-};
 use crate::runtime::{guarded, stopwatch};
 use crate::staged::{
     BoxedEpisode, Capabilities, Episode, Imagined, ModelSpec, ObservationPreparer, Perceived,
     StagedModel,
+};
+use crate::step::{
+    ActionChunk, DreamFrame, ModuleTimings, RouterDecision, StepOutput, StepRequest,
 };
 
 /// Latent frames an IDM chunk denoises: the current one and two future ones.

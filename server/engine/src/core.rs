@@ -16,7 +16,7 @@ use std::time::{Duration, Instant};
 use adawam_models::{BoxedEpisode, ModelSpec, ObservationPreparer, ReasoningMode};
 
 use crate::auth::{ApiKeys, RateLimit, Tenant};
-use crate::error::ServeError;
+use crate::error::EngineError;
 use crate::metrics as m;
 use crate::response::{ChunkView, DreamPng, SessionView};
 use crate::scheduler::Scheduler;
@@ -173,11 +173,11 @@ impl PolicyCore {
     /// The caller of a request with this `Authorization` header value: its
     /// key is checked and one request is counted against its rate limit.
     /// Every session call starts here.
-    pub fn authorize(&self, authorization: Option<&str>) -> Result<Tenant, ServeError> {
+    pub fn authorize(&self, authorization: Option<&str>) -> Result<Tenant, EngineError> {
         // Every API route answers 503 until the warm-up is done (it calls
         // the core directly, without authorizing).
         if !self.ready.load(Ordering::Acquire) && !self.draining.load(Ordering::Acquire) {
-            return Err(ServeError::WarmingUp);
+            return Err(EngineError::WarmingUp);
         }
         let tenant = self.cfg.keys.authenticate(authorization)?;
         self.rate_limit(&tenant)?;
@@ -186,7 +186,7 @@ impl PolicyCore {
 
     /// Counts one more request of an authorized caller against its rate
     /// limit (the openpi endpoint: one per message on a connection).
-    pub fn rate_limit(&self, tenant: &Tenant) -> Result<(), ServeError> {
+    pub fn rate_limit(&self, tenant: &Tenant) -> Result<(), EngineError> {
         match &self.rate {
             Some(rl) => rl.check(tenant),
             None => Ok(()),
@@ -195,19 +195,19 @@ impl PolicyCore {
 
     /// Refuses a mode that forces a stage the model lacks (e.g. `<TR>` on a
     /// model without a text reasoner).
-    pub fn check_mode(&self, mode: ReasoningMode) -> Result<(), ServeError> {
+    pub fn check_mode(&self, mode: ReasoningMode) -> Result<(), EngineError> {
         self.info
             .spec
             .capabilities
             .check_mode(mode)
-            .map_err(ServeError::InvalidArgument)
+            .map_err(EngineError::InvalidArgument)
     }
 
     /// Checks a task instruction against the prompt limit; `field` names it.
-    pub fn check_prompt(&self, field: &str, prompt: &str) -> Result<(), ServeError> {
+    pub fn check_prompt(&self, field: &str, prompt: &str) -> Result<(), EngineError> {
         let n = prompt.chars().count();
         if n > self.cfg.max_prompt_chars {
-            return Err(ServeError::InvalidArgument(format!(
+            return Err(EngineError::InvalidArgument(format!(
                 "{field}: {n} characters, longer than the limit of {} (--max-prompt-chars)",
                 self.cfg.max_prompt_chars
             )));
@@ -215,11 +215,11 @@ impl PolicyCore {
         Ok(())
     }
 
-    fn admit(&self) -> Result<InFlight, ServeError> {
+    fn admit(&self) -> Result<InFlight, EngineError> {
         self.in_flight.fetch_add(1, Ordering::AcqRel);
         let guard = InFlight(Arc::clone(&self.in_flight));
         if self.draining.load(Ordering::Acquire) {
-            return Err(ServeError::ShuttingDown);
+            return Err(EngineError::ShuttingDown);
         }
         Ok(guard)
     }
@@ -244,7 +244,7 @@ impl PolicyCore {
 
     /// The episode snapshot to persist, when a shared store is configured.
     /// (Encoded before any await: an episode's tensors are not `Sync`.)
-    fn snapshot_of(&self, episode: &BoxedEpisode) -> Result<Option<Vec<u8>>, ServeError> {
+    fn snapshot_of(&self, episode: &BoxedEpisode) -> Result<Option<Vec<u8>>, EngineError> {
         match &self.store {
             Some(_) => Ok(Some(episode.to_snapshot()?)),
             None => Ok(None),
@@ -262,7 +262,7 @@ impl PolicyCore {
         options: SessionOptions,
         episode: Option<Vec<u8>>,
         last_reply: Option<Arc<ChunkView>>,
-    ) -> Result<(), ServeError> {
+    ) -> Result<(), EngineError> {
         let (Some(store), Some(episode)) = (&self.store, episode) else {
             return Ok(());
         };
@@ -273,19 +273,19 @@ impl PolicyCore {
             last_reply,
         };
         match store.put(session_id, from, &snap).await {
-            Err(ServeError::Conflict { stored, .. }) if from.is_some() => {
+            Err(EngineError::Conflict { stored, .. }) if from.is_some() => {
                 if self.sessions.remove(session_id) {
                     self.set_sessions_gauge();
                 }
                 match stored {
                     // Closed (or expired) elsewhere while this step ran.
-                    None => Err(ServeError::SessionNotFound(session_id.to_string())),
+                    None => Err(EngineError::SessionNotFound(session_id.to_string())),
                     Some(_) => {
                         tracing::warn!(
                             session_id,
                             "session changed by another replica; dropping the local copy"
                         );
-                        Err(ServeError::Conflict {
+                        Err(EngineError::Conflict {
                             session: session_id.to_string(),
                             stored,
                             expected: from,
@@ -297,19 +297,32 @@ impl PolicyCore {
         }
     }
 
+    /// `caller`'s session as the shared store holds it, with its episode
+    /// restored on the model (another key's session is not found).
+    async fn load_stored(
+        &self,
+        store: &RedisStore,
+        session_id: &str,
+        caller: &Tenant,
+    ) -> Result<(SessionSnapshot, BoxedEpisode), EngineError> {
+        let mut snap = store
+            .load(session_id)
+            .await?
+            .filter(|s| s.options.owner == *caller)
+            .ok_or_else(|| EngineError::SessionNotFound(session_id.to_string()))?;
+        let bytes = std::mem::take(&mut snap.episode);
+        let episode = self.scheduler.restore_episode(bytes).await?;
+        Ok((snap, episode))
+    }
+
     /// Loads a session from the shared store into this replica.
     async fn adopt(
         &self,
         store: &RedisStore,
         session_id: &str,
         caller: &Tenant,
-    ) -> Result<(), ServeError> {
-        let snap = store
-            .load(session_id)
-            .await?
-            .filter(|s| s.options.owner == *caller)
-            .ok_or_else(|| ServeError::SessionNotFound(session_id.to_string()))?;
-        let episode = self.scheduler.restore_episode(snap.episode).await?;
+    ) -> Result<(), EngineError> {
+        let (snap, episode) = self.load_stored(store, session_id, caller).await?;
         self.sessions.adopt(Session::restored(
             session_id.to_string(),
             snap.options,
@@ -330,12 +343,12 @@ impl PolicyCore {
     /// Marks a step (or reset) in flight and returns the current state: the
     /// local copy, or with a shared store the stored version when this
     /// replica lacks the session or holds an older one.
-    async fn checkout(&self, session_id: &str, caller: &Tenant) -> Result<StepStart, ServeError> {
+    async fn checkout(&self, session_id: &str, caller: &Tenant) -> Result<StepStart, EngineError> {
         let Some(store) = &self.store else {
             return self.sessions.begin_step(session_id, caller);
         };
         let start = match self.sessions.begin_step(session_id, caller) {
-            Err(ServeError::SessionNotFound(_)) => {
+            Err(EngineError::SessionNotFound(_)) => {
                 self.adopt(store, session_id, caller).await?;
                 self.sessions.begin_step(session_id, caller)?
             }
@@ -348,15 +361,10 @@ impl PolicyCore {
                 if self.sessions.remove(session_id) {
                     self.set_sessions_gauge();
                 }
-                Err(ServeError::SessionNotFound(session_id.to_string()))
+                Err(EngineError::SessionNotFound(session_id.to_string()))
             }
             Some(_) => {
-                let snap = store
-                    .load(session_id)
-                    .await?
-                    .filter(|s| s.options.owner == *caller)
-                    .ok_or_else(|| ServeError::SessionNotFound(session_id.to_string()))?;
-                let episode = self.scheduler.restore_episode(snap.episode).await?;
+                let (snap, episode) = self.load_stored(store, session_id, caller).await?;
                 metrics::counter!(m::SESSION_RESTORES, "reason" => "stale").increment(1);
                 tracing::info!(
                     session_id,
@@ -387,7 +395,7 @@ impl PolicyCore {
         version: u64,
         next: BoxedEpisode,
         reply: Option<Arc<ChunkView>>,
-    ) -> Result<(), ServeError> {
+    ) -> Result<(), EngineError> {
         let snapshot = self.snapshot_of(&next)?;
         self.persist(
             session_id,
@@ -409,7 +417,7 @@ impl PolicyCore {
         session_id: &str,
         start: &StepStart,
         requested: Option<u64>,
-    ) -> Result<Option<ChunkView>, ServeError> {
+    ) -> Result<Option<ChunkView>, EngineError> {
         let Some(requested) = requested else {
             return Ok(None);
         };
@@ -430,7 +438,7 @@ impl PolicyCore {
                     ..(**last).clone()
                 }))
             }
-            _ => Err(ServeError::StepMismatch {
+            _ => Err(EngineError::StepMismatch {
                 session: session_id.to_string(),
                 requested,
                 current,
@@ -443,7 +451,7 @@ impl PolicyCore {
         &self,
         caller: &Tenant,
         req: CreateSession,
-    ) -> Result<SessionView, ServeError> {
+    ) -> Result<SessionView, EngineError> {
         let _g = self.admit()?;
         self.check_prompt("task", &req.task)?;
         let mode = req
@@ -480,7 +488,7 @@ impl PolicyCore {
         session_id: &str,
         obs: WireObservation,
         deadline: Option<Instant>,
-    ) -> Result<ChunkView, ServeError> {
+    ) -> Result<ChunkView, EngineError> {
         let _g = self.admit()?;
         self.scheduler.check_room(caller)?;
         let start = self.checkout(session_id, caller).await?;
@@ -495,7 +503,7 @@ impl PolicyCore {
             .decode_permits
             .acquire()
             .await
-            .map_err(|_| ServeError::ShuttingDown)?;
+            .map_err(|_| EngineError::ShuttingDown)?;
         let info = Arc::clone(&self.info);
         let (resize, max_dim) = (self.cfg.resize_images, self.cfg.max_image_dim);
         let preparer = Arc::clone(&self.preparer);
@@ -503,10 +511,10 @@ impl PolicyCore {
             let observation = decode_checked(obs, &info.spec.observation, resize, max_dim)?;
             preparer
                 .prepare(&observation)
-                .map_err(|e| ServeError::InvalidArgument(e.to_string()))
+                .map_err(|e| EngineError::InvalidArgument(e.to_string()))
         })
         .await
-        .map_err(|e| ServeError::Internal(format!("observation decoding: {e}")))??;
+        .map_err(|e| EngineError::Internal(format!("observation decoding: {e}")))??;
         drop(_decoding);
         let result = self
             .scheduler
@@ -534,10 +542,10 @@ impl PolicyCore {
                         png: encode_png(&d.image)?,
                     })
                 })
-                .collect::<Result<Vec<_>, ServeError>>()
+                .collect::<Result<Vec<_>, EngineError>>()
         })
         .await
-        .map_err(|e| ServeError::Internal(format!("dream encoding: {e}")))??;
+        .map_err(|e| EngineError::Internal(format!("dream encoding: {e}")))??;
         let reply = ChunkView {
             session_id: session_id.to_string(),
             step: chunk.step,
@@ -572,7 +580,7 @@ impl PolicyCore {
         &self,
         caller: &Tenant,
         session_id: &str,
-    ) -> Result<SessionView, ServeError> {
+    ) -> Result<SessionView, EngineError> {
         let Some(store) = &self.store else {
             return self.sessions.with(session_id, caller, |s| Self::view(s));
         };
@@ -587,7 +595,7 @@ impl PolicyCore {
                 if local.is_some() && self.sessions.remove(session_id) {
                     self.set_sessions_gauge();
                 }
-                Err(ServeError::SessionNotFound(session_id.to_string()))
+                Err(EngineError::SessionNotFound(session_id.to_string()))
             }
             (_, Some(_)) => {
                 // Load (or refresh) through a checkout, so that a step in
@@ -610,7 +618,7 @@ impl PolicyCore {
         &self,
         caller: &Tenant,
         session_id: &str,
-    ) -> Result<SessionView, ServeError> {
+    ) -> Result<SessionView, EngineError> {
         let _g = self.admit()?;
         let start = self.checkout(session_id, caller).await?;
         let next = start.episode.restart();
@@ -627,13 +635,17 @@ impl PolicyCore {
     }
 
     /// Frees `caller`'s session (here and in the shared store).
-    pub async fn close_session(&self, caller: &Tenant, session_id: &str) -> Result<(), ServeError> {
+    pub async fn close_session(
+        &self,
+        caller: &Tenant,
+        session_id: &str,
+    ) -> Result<(), EngineError> {
         let local = self.sessions.with(session_id, caller, |_| ()).is_ok();
         let stored = match &self.store {
             Some(store) => {
                 // Another tenant's stored session is not found, like a missing one.
                 if !local && store.owner(session_id).await?.as_ref() != Some(caller) {
-                    return Err(ServeError::SessionNotFound(session_id.to_string()));
+                    return Err(EngineError::SessionNotFound(session_id.to_string()));
                 }
                 store.delete(session_id).await?
             }
@@ -641,7 +653,7 @@ impl PolicyCore {
         };
         let local = local && self.sessions.remove(session_id);
         if !local && !stored {
-            return Err(ServeError::SessionNotFound(session_id.to_string()));
+            return Err(EngineError::SessionNotFound(session_id.to_string()));
         }
         self.set_sessions_gauge();
         Ok(())
@@ -716,8 +728,8 @@ mod tests {
             CoreConfig::default(),
         );
         let e = core.authorize(None).unwrap_err();
-        assert!(matches!(e, ServeError::WarmingUp));
-        assert_eq!(e.http_status(), axum::http::StatusCode::SERVICE_UNAVAILABLE);
+        assert!(matches!(e, EngineError::WarmingUp));
+        assert_eq!(e.code_name(), "UNAVAILABLE");
         assert_eq!(e.retry_after_secs(), Some(1));
         core.set_ready(true);
         assert!(core.authorize(None).is_ok());

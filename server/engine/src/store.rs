@@ -27,7 +27,7 @@ use redis::Script;
 use serde::{Deserialize, Serialize};
 
 use crate::auth::Tenant;
-use crate::error::ServeError;
+use crate::error::EngineError;
 use crate::metrics as m;
 use crate::response::ChunkView;
 use crate::session::SessionOptions;
@@ -118,8 +118,8 @@ impl std::fmt::Debug for RedisStore {
     }
 }
 
-fn unavailable(op: &str, e: impl std::fmt::Display) -> ServeError {
-    ServeError::StoreUnavailable(format!("{op}: {e}"))
+fn unavailable(op: &str, e: impl std::fmt::Display) -> EngineError {
+    EngineError::StoreUnavailable(format!("{op}: {e}"))
 }
 
 fn record(op: &'static str, outcome: &'static str, started: Instant) {
@@ -157,7 +157,7 @@ impl RedisStore {
     }
 
     /// The stored version of a session; `None` if Redis does not hold it.
-    pub async fn version(&self, id: &str) -> Result<Option<u64>, ServeError> {
+    pub async fn version(&self, id: &str) -> Result<Option<u64>, EngineError> {
         let t = Instant::now();
         let mut con = self.con.clone();
         let r: Result<Option<u64>, _> = redis::cmd("HGET")
@@ -170,7 +170,7 @@ impl RedisStore {
     }
 
     /// The tenant that owns a stored session; `None` if Redis does not hold it.
-    pub async fn owner(&self, id: &str) -> Result<Option<Tenant>, ServeError> {
+    pub async fn owner(&self, id: &str) -> Result<Option<Tenant>, EngineError> {
         let t = Instant::now();
         let mut con = self.con.clone();
         let r: Result<Option<String>, _> = redis::cmd("HGET")
@@ -183,13 +183,13 @@ impl RedisStore {
             return Ok(None);
         };
         let o: StoredOptions = serde_json::from_str(&options).map_err(|e| {
-            ServeError::Internal(format!("session `{id}` in the store: options: {e}"))
+            EngineError::Internal(format!("session `{id}` in the store: options: {e}"))
         })?;
         Ok(Some(Tenant::named(&o.owner)))
     }
 
     /// The whole stored session; `None` if Redis does not hold it.
-    pub async fn load(&self, id: &str) -> Result<Option<SessionSnapshot>, ServeError> {
+    pub async fn load(&self, id: &str) -> Result<Option<SessionSnapshot>, EngineError> {
         let t = Instant::now();
         let mut con = self.con.clone();
         let r: Result<StoredFields, _> = redis::cmd("HMGET")
@@ -206,7 +206,7 @@ impl RedisStore {
             return Ok(None);
         };
         let bad =
-            |what: String| ServeError::Internal(format!("session `{id}` in the store: {what}"));
+            |what: String| EngineError::Internal(format!("session `{id}` in the store: {what}"));
         let o: StoredOptions =
             serde_json::from_str(&options).map_err(|e| bad(format!("options: {e}")))?;
         let mode = o
@@ -231,22 +231,22 @@ impl RedisStore {
 
     /// Writes `snap` if the stored version is `expected` (`None`: only if the
     /// session is not stored yet). A different stored version is a
-    /// [`ServeError::Conflict`].
+    /// [`EngineError::Conflict`].
     pub async fn put(
         &self,
         id: &str,
         expected: Option<u64>,
         snap: &SessionSnapshot,
-    ) -> Result<(), ServeError> {
+    ) -> Result<(), EngineError> {
         let t = Instant::now();
         let options = serde_json::to_string(&StoredOptions {
             mode: snap.options.mode.to_string(),
             return_dreams: snap.options.return_dreams,
             owner: snap.options.owner.to_string(),
         })
-        .map_err(|e| ServeError::Internal(format!("encoding session options: {e}")))?;
+        .map_err(|e| EngineError::Internal(format!("encoding session options: {e}")))?;
         let last_reply = match &snap.last_reply {
-            Some(r) => r.to_bytes().map_err(ServeError::Internal)?,
+            Some(r) => r.to_bytes().map_err(EngineError::Internal)?,
             None => Vec::new(),
         };
         let mut con = self.con.clone();
@@ -268,7 +268,7 @@ impl RedisStore {
             }
             Ok((_, stored)) => {
                 record("put", "conflict", t);
-                Err(ServeError::Conflict {
+                Err(EngineError::Conflict {
                     session: id.to_string(),
                     stored: stored.parse().ok(),
                     expected,
@@ -282,7 +282,7 @@ impl RedisStore {
     }
 
     /// Deletes a session; false if it was not stored.
-    pub async fn delete(&self, id: &str) -> Result<bool, ServeError> {
+    pub async fn delete(&self, id: &str) -> Result<bool, EngineError> {
         let t = Instant::now();
         let mut con = self.con.clone();
         let r: Result<u64, _> = redis::cmd("DEL")

@@ -26,7 +26,7 @@ use governor::clock::{Clock, DefaultClock};
 use governor::{DefaultKeyedRateLimiter, Quota, RateLimiter};
 use sha2::{Digest, Sha256};
 
-use crate::error::ServeError;
+use crate::error::EngineError;
 
 /// Who a request acts for: the name of its API key. Sessions belong to the
 /// tenant that created them.
@@ -231,30 +231,30 @@ impl ApiKeys {
     }
 
     /// The tenant of an `Authorization` header value (`None`: no header).
-    pub fn authenticate(&self, authorization: Option<&str>) -> Result<Tenant, ServeError> {
+    pub fn authenticate(&self, authorization: Option<&str>) -> Result<Tenant, EngineError> {
         if !self.enabled() {
             return Ok(Tenant::anonymous());
         }
         let value = authorization.ok_or_else(|| {
-            ServeError::Unauthenticated(
+            EngineError::Unauthenticated(
                 "missing API key: send `Authorization: Bearer <key>` or `Authorization: Api-Key <key>`"
                     .into(),
             )
         })?;
         let (scheme, key) = value.trim().split_once(' ').ok_or_else(|| {
-            ServeError::Unauthenticated(
+            EngineError::Unauthenticated(
                 "authorization: expected `Bearer <key>` or `Api-Key <key>`".into(),
             )
         })?;
         if !scheme.eq_ignore_ascii_case("bearer") && !scheme.eq_ignore_ascii_case("api-key") {
-            return Err(ServeError::Unauthenticated(
+            return Err(EngineError::Unauthenticated(
                 "authorization: the scheme must be `Bearer` or `Api-Key`".into(),
             ));
         }
         self.by_digest
             .get(&digest(key.trim()))
             .cloned()
-            .ok_or_else(|| ServeError::Unauthenticated("authorization: unknown API key".into()))
+            .ok_or_else(|| EngineError::Unauthenticated("authorization: unknown API key".into()))
     }
 }
 
@@ -287,10 +287,10 @@ impl RateLimit {
     }
 
     /// Takes one request's token for `tenant`, or says how long to wait.
-    pub fn check(&self, tenant: &Tenant) -> Result<(), ServeError> {
+    pub fn check(&self, tenant: &Tenant) -> Result<(), EngineError> {
         self.limiter.check_key(tenant).map_err(|not_until| {
             let wait = not_until.wait_time_from(self.clock.now());
-            ServeError::RateLimited {
+            EngineError::RateLimited {
                 tenant: tenant.to_string(),
                 retry_after: wait,
             }
@@ -333,7 +333,7 @@ mod tests {
             Some("Bearer "),
         ] {
             let e = keys.authenticate(bad).unwrap_err();
-            assert!(matches!(e, ServeError::Unauthenticated(_)), "{bad:?}: {e}");
+            assert!(matches!(e, EngineError::Unauthenticated(_)), "{bad:?}: {e}");
             assert!(!e.to_string().contains("aaaaaaaaaaaa"), "{e}");
         }
         assert_eq!(
@@ -384,7 +384,7 @@ mod tests {
         rl.check(&a).unwrap();
         rl.check(&a).unwrap();
         match rl.check(&a).unwrap_err() {
-            ServeError::RateLimited {
+            EngineError::RateLimited {
                 tenant,
                 retry_after,
             } => {

@@ -42,7 +42,7 @@
 //! executor, so the API layers never name a model family.
 //!
 //! Admission is `try_send` on the bounded queue: past `queue_capacity` a
-//! request gets [`ServeError::QueueFull`] at once. A request whose deadline
+//! request gets [`EngineError::QueueFull`] at once. A request whose deadline
 //! has passed, or whose client went away (its reply channel is closed), is
 //! dropped before each stage instead of being computed.
 
@@ -63,7 +63,7 @@ use crossbeam_channel::{Receiver, Sender, TryRecvError, TrySendError};
 use tokio::sync::oneshot;
 
 use crate::auth::Tenant;
-use crate::error::ServeError;
+use crate::error::EngineError;
 use crate::metrics as m;
 
 /// Batching limits.
@@ -104,12 +104,12 @@ pub struct SchedulerConfig {
 }
 
 /// What a `<VR>` (or `<TR>`) row gets when its backlog is full.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Overload {
     /// The chunk without that module now (its bit reported off, and
     /// `visual_skipped` / `text_skipped` on).
     Degrade,
-    /// [`ServeError::VisualBacklogFull`] / [`ServeError::TextBacklogFull`] (429).
+    /// [`EngineError::VisualBacklogFull`] / [`EngineError::TextBacklogFull`] (429).
     Refuse,
 }
 
@@ -118,6 +118,24 @@ impl Overload {
         match self {
             Overload::Degrade => "degrade",
             Overload::Refuse => "refuse",
+        }
+    }
+}
+
+impl std::fmt::Display for Overload {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Overload {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "degrade" => Ok(Overload::Degrade),
+            "refuse" => Ok(Overload::Refuse),
+            other => Err(format!("`{other}`: expected degrade or refuse")),
         }
     }
 }
@@ -144,7 +162,7 @@ struct StepJob {
     return_dreams: bool,
     deadline: Option<Instant>,
     admitted: Instant,
-    reply: oneshot::Sender<Result<StepResult, ServeError>>,
+    reply: oneshot::Sender<Result<StepResult, EngineError>>,
     span: tracing::Span,
 }
 
@@ -159,7 +177,7 @@ struct StageQueue<M: StagedModel> {
     /// The overload counter, labelled by decision.
     metric: &'static str,
     /// The refusal, given the rows waiting.
-    full: fn(usize) -> ServeError,
+    full: fn(usize) -> EngineError,
 }
 
 impl<M: StagedModel> StageQueue<M> {
@@ -167,7 +185,7 @@ impl<M: StagedModel> StageQueue<M> {
         backlog: usize,
         overload: Overload,
         metric: &'static str,
-        full: fn(usize) -> ServeError,
+        full: fn(usize) -> EngineError,
     ) -> Self {
         StageQueue {
             rows: Vec::new(),
@@ -253,7 +271,7 @@ struct StepMeta {
     deadline: Option<Instant>,
     admitted: Instant,
     queue: Duration,
-    reply: oneshot::Sender<Result<StepResult, ServeError>>,
+    reply: oneshot::Sender<Result<StepResult, EngineError>>,
     span: tracing::Span,
 }
 
@@ -267,7 +285,7 @@ impl StepMeta {
         if let Some(d) = self.deadline {
             if Instant::now() >= d {
                 let ms = self.admitted.elapsed().as_millis() as u64;
-                let _ = self.reply.send(Err(ServeError::DeadlineExceeded(ms)));
+                let _ = self.reply.send(Err(EngineError::DeadlineExceeded(ms)));
                 return None;
             }
         }
@@ -280,11 +298,11 @@ enum Job {
     NewEpisode {
         task: String,
         seed: u64,
-        reply: oneshot::Sender<Result<BoxedEpisode, ServeError>>,
+        reply: oneshot::Sender<Result<BoxedEpisode, EngineError>>,
     },
     RestoreEpisode {
         snapshot: Vec<u8>,
-        reply: oneshot::Sender<Result<BoxedEpisode, ServeError>>,
+        reply: oneshot::Sender<Result<BoxedEpisode, EngineError>>,
     },
     /// Finish what is queued, then exit.
     Shutdown,
@@ -378,9 +396,9 @@ impl Scheduler {
     /// be refused costs no decoding: under overload, refusals stay cheap
     /// and the admitted requests keep the CPU. (Advisory: the queue itself
     /// is the bound; a request admitted here may still be refused there.)
-    pub fn check_room(&self, tenant: &Tenant) -> Result<(), ServeError> {
+    pub fn check_room(&self, tenant: &Tenant) -> Result<(), EngineError> {
         if self.depth() >= self.capacity {
-            return Err(ServeError::QueueFull(self.capacity));
+            return Err(EngineError::QueueFull(self.capacity));
         }
         self.check_key(tenant, &lock_map(&self.per_key))
     }
@@ -391,11 +409,11 @@ impl Scheduler {
         &self,
         tenant: &Tenant,
         per_key: &HashMap<Tenant, usize>,
-    ) -> Result<(), ServeError> {
+    ) -> Result<(), EngineError> {
         let bounded = *tenant != Tenant::anonymous() && *tenant != Tenant::warm_up();
         let held = per_key.get(tenant).copied().unwrap_or(0);
         if bounded && held >= self.key_capacity {
-            return Err(ServeError::KeyQueueFull {
+            return Err(EngineError::KeyQueueFull {
                 tenant: tenant.to_string(),
                 max: self.key_capacity,
             });
@@ -406,7 +424,7 @@ impl Scheduler {
     /// Queues a job: the queue (steps waiting in the channel and in the
     /// executor's per-key lists) holds at most `queue_capacity`, and a
     /// step's key at most its share.
-    fn submit(&self, job: Job) -> Result<(), ServeError> {
+    fn submit(&self, job: Job) -> Result<(), EngineError> {
         if self.died().is_some() {
             return Err(self.gone());
         }
@@ -418,7 +436,7 @@ impl Scheduler {
             })
             .is_err()
         {
-            return Err(ServeError::QueueFull(capacity));
+            return Err(EngineError::QueueFull(capacity));
         }
         let tenant = match &job {
             Job::Step(s) => Some(s.tenant.clone()),
@@ -443,8 +461,8 @@ impl Scheduler {
                     release_key(&self.per_key, t);
                 }
                 Err(match e {
-                    TrySendError::Full(_) => ServeError::QueueFull(self.capacity),
-                    TrySendError::Disconnected(_) => ServeError::ShuttingDown,
+                    TrySendError::Full(_) => EngineError::QueueFull(self.capacity),
+                    TrySendError::Disconnected(_) => EngineError::ShuttingDown,
                 })
             }
         }
@@ -460,7 +478,7 @@ impl Scheduler {
         mode: ReasoningMode,
         return_dreams: bool,
         deadline: Option<Instant>,
-    ) -> Result<StepResult, ServeError> {
+    ) -> Result<StepResult, EngineError> {
         let (reply, rx) = oneshot::channel();
         let admitted = Instant::now();
         self.submit(Job::Step(Box::new(StepJob {
@@ -478,8 +496,8 @@ impl Scheduler {
         match deadline {
             Some(d) => match tokio::time::timeout_at(d.into(), wait).await {
                 Ok(r) => r,
-                Err(_) => Err(ServeError::DeadlineExceeded(
-                    admitted.elapsed().as_millis() as u64
+                Err(_) => Err(EngineError::DeadlineExceeded(
+                    admitted.elapsed().as_millis() as u64,
                 )),
             },
             None => wait.await,
@@ -488,12 +506,12 @@ impl Scheduler {
 
     /// The answer to a job the executor cannot take or never answered:
     /// 500 when it died, 503 when it is shutting down.
-    fn gone(&self) -> ServeError {
+    fn gone(&self) -> EngineError {
         match self.died() {
-            Some(why) => ServeError::Internal(format!(
+            Some(why) => EngineError::Internal(format!(
                 "the model executor died ({why}); this server is exiting"
             )),
-            None => ServeError::ShuttingDown,
+            None => EngineError::ShuttingDown,
         }
     }
 
@@ -503,14 +521,14 @@ impl Scheduler {
     }
 
     /// Starts an episode (embeds the task on the executor).
-    pub async fn new_episode(&self, task: String, seed: u64) -> Result<BoxedEpisode, ServeError> {
+    pub async fn new_episode(&self, task: String, seed: u64) -> Result<BoxedEpisode, EngineError> {
         let (reply, rx) = oneshot::channel();
         self.submit(Job::NewEpisode { task, seed, reply })?;
         rx.await.unwrap_or_else(|_| Err(self.gone()))
     }
 
     /// Restores an episode from its snapshot onto the model's device.
-    pub async fn restore_episode(&self, snapshot: Vec<u8>) -> Result<BoxedEpisode, ServeError> {
+    pub async fn restore_episode(&self, snapshot: Vec<u8>) -> Result<BoxedEpisode, EngineError> {
         let (reply, rx) = oneshot::channel();
         self.submit(Job::RestoreEpisode { snapshot, reply })?;
         rx.await.unwrap_or_else(|_| Err(self.gone()))
@@ -561,13 +579,13 @@ impl<M: StagedModel> ExecutorLoop<M> {
                 cfg.visual_backlog,
                 cfg.visual_overload,
                 m::VISUAL_OVERLOAD,
-                ServeError::VisualBacklogFull,
+                EngineError::VisualBacklogFull,
             ),
             text: StageQueue::new(
                 cfg.text_backlog,
                 cfg.text_overload,
                 m::TEXT_OVERLOAD,
-                ServeError::TextBacklogFull,
+                EngineError::TextBacklogFull,
             ),
             cfg,
             depth,
@@ -731,7 +749,7 @@ impl<M: StagedModel> ExecutorLoop<M> {
                     .model
                     .new_episode(&task, seed)
                     .map(|e| Box::new(e) as BoxedEpisode)
-                    .map_err(ServeError::from);
+                    .map_err(EngineError::from);
                 let _ = reply.send(r);
             }
             Job::RestoreEpisode { snapshot, reply } => {
@@ -741,7 +759,7 @@ impl<M: StagedModel> ExecutorLoop<M> {
                     .model
                     .restore_episode(&snapshot)
                     .map(|e| Box::new(e) as BoxedEpisode)
-                    .map_err(|e| ServeError::Internal(format!("restoring a stored session: {e}")));
+                    .map_err(|e| EngineError::Internal(format!("restoring a stored session: {e}")));
                 let _ = reply.send(r);
             }
             Job::Shutdown => self.closing = true,
@@ -1019,7 +1037,7 @@ fn release_key(m: &Mutex<HashMap<Tenant, usize>>, tenant: &Tenant) {
     }
 }
 
-fn fail_all(metas: Vec<StepMeta>, e: ServeError) {
+fn fail_all(metas: Vec<StepMeta>, e: EngineError) {
     tracing::error!(error = %e, rows = metas.len(), "stage failed");
     for meta in metas {
         let _ = meta.reply.send(Err(e.clone()));
@@ -1036,7 +1054,7 @@ mod tests {
     use std::sync::Mutex;
 
     use adawam_models::config::{ActionSpec, ObservationSpec};
-    use adawam_models::pipeline::{ActionChunk, ModuleTimings, RouterDecision};
+    use adawam_models::{ActionChunk, ModuleTimings, RouterDecision};
     use adawam_models::{
         Capabilities, Episode, ModelError, ModelSpec, Observation, ObservationPreparer,
     };
@@ -1352,7 +1370,7 @@ mod tests {
         async fn one_batch(
             &self,
             modes: &[ReasoningMode],
-        ) -> Vec<tokio::task::JoinHandle<Result<StepResult, ServeError>>> {
+        ) -> Vec<tokio::task::JoinHandle<Result<StepResult, EngineError>>> {
             let s = Arc::clone(&self.scheduler);
             let creating = tokio::spawn(async move { s.new_episode("gate".into(), 0).await });
             self.until_logged("new_episode").await;
@@ -1366,7 +1384,7 @@ mod tests {
         fn submit(
             &self,
             modes: &[ReasoningMode],
-        ) -> Vec<tokio::task::JoinHandle<Result<StepResult, ServeError>>> {
+        ) -> Vec<tokio::task::JoinHandle<Result<StepResult, EngineError>>> {
             let rows: Vec<(String, ReasoningMode)> = modes
                 .iter()
                 .enumerate()
@@ -1380,7 +1398,7 @@ mod tests {
             &self,
             tenant: &Tenant,
             rows: &[(String, ReasoningMode)],
-        ) -> Vec<tokio::task::JoinHandle<Result<StepResult, ServeError>>> {
+        ) -> Vec<tokio::task::JoinHandle<Result<StepResult, EngineError>>> {
             rows.iter()
                 .enumerate()
                 .map(|(i, (task, mode))| {
@@ -1425,15 +1443,15 @@ mod tests {
     }
 
     async fn chunks(
-        steps: Vec<tokio::task::JoinHandle<Result<StepResult, ServeError>>>,
-    ) -> Vec<Result<ActionChunk, ServeError>> {
+        steps: Vec<tokio::task::JoinHandle<Result<StepResult, EngineError>>>,
+    ) -> Vec<Result<ActionChunk, EngineError>> {
         results(steps).await.0
     }
 
     /// The chunks, and whether each skipped its dream.
     async fn results(
-        steps: Vec<tokio::task::JoinHandle<Result<StepResult, ServeError>>>,
-    ) -> (Vec<Result<ActionChunk, ServeError>>, Vec<bool>) {
+        steps: Vec<tokio::task::JoinHandle<Result<StepResult, EngineError>>>,
+    ) -> (Vec<Result<ActionChunk, EngineError>>, Vec<bool>) {
         let (mut out, mut skipped) = (Vec::new(), Vec::new());
         for s in steps {
             let r = s.await.unwrap();
@@ -1547,10 +1565,10 @@ mod tests {
         h.dream_gate.send(()).unwrap();
         let got = chunks(h.one_batch(&[VISUAL, VISUAL, PLAIN]).await).await;
         assert!(got[0].as_ref().is_ok_and(|c| c.router.visual));
-        assert_eq!(got[1], Err(ServeError::VisualBacklogFull(1)));
+        assert_eq!(got[1], Err(EngineError::VisualBacklogFull(1)));
         assert_eq!(
-            got[1].as_ref().unwrap_err().http_status(),
-            axum::http::StatusCode::TOO_MANY_REQUESTS
+            got[1].as_ref().unwrap_err().code_name(),
+            "RESOURCE_EXHAUSTED"
         );
         assert!(got[2].is_ok());
         assert_eq!(
@@ -1591,7 +1609,7 @@ mod tests {
         assert!(h.scheduler.died().unwrap().contains("boom"));
         let later = chunks(h.submit(&[PLAIN])).await;
         match &later[0] {
-            Err(ServeError::Internal(m)) => assert!(m.contains("executor died"), "{m}"),
+            Err(EngineError::Internal(m)) => assert!(m.contains("executor died"), "{m}"),
             other => panic!("{other:?}"),
         }
     }
@@ -1658,7 +1676,7 @@ mod tests {
         // another key's is queued, and keyless requests are not bounded.
         assert_eq!(
             h.scheduler.check_room(&a),
-            Err(ServeError::KeyQueueFull {
+            Err(EngineError::KeyQueueFull {
                 tenant: "lab-a".into(),
                 max: 4
             })
@@ -1666,11 +1684,11 @@ mod tests {
         let fifth = chunks(h.submit_as(&a, &rows("a-extra", 1))).await;
         assert!(matches!(
             fifth[0],
-            Err(ServeError::KeyQueueFull { max: 4, .. })
+            Err(EngineError::KeyQueueFull { max: 4, .. })
         ));
         assert_eq!(
-            fifth[0].as_ref().unwrap_err().http_status(),
-            axum::http::StatusCode::TOO_MANY_REQUESTS
+            fifth[0].as_ref().unwrap_err().code_name(),
+            "RESOURCE_EXHAUSTED"
         );
         assert!(h.scheduler.check_room(&b).is_ok());
         let other = h.submit_as(&b, &rows("b", 2));
@@ -1679,7 +1697,7 @@ mod tests {
         // The whole queue is full now, for every key.
         assert_eq!(
             h.scheduler.check_room(&Tenant::anonymous()),
-            Err(ServeError::QueueFull(8))
+            Err(EngineError::QueueFull(8))
         );
         h.episode_gate.send(()).unwrap();
         creating.await.unwrap().unwrap();
@@ -1755,7 +1773,7 @@ mod tests {
                 Overload::Refuse => {
                     assert_eq!(
                         results[1].as_ref().unwrap_err(),
-                        &ServeError::TextBacklogFull(1)
+                        &EngineError::TextBacklogFull(1)
                     );
                     assert_eq!(h.log(), ["perceive:2", "reason:1", "act:1"]);
                 }

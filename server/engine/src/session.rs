@@ -4,13 +4,13 @@
 //! embeddings, the latent history ring, the step counter and seed), its mode
 //! and options, and the time it was last used. At most one step per session
 //! is in flight: [`SessionStore::begin_step`] hands out a [`StepPermit`], and
-//! a second concurrent step gets [`ServeError::Busy`]. The permit commits the
+//! a second concurrent step gets [`EngineError::Busy`]. The permit commits the
 //! next episode state on success; dropped without commit (error, deadline,
 //! disconnect) it leaves the session exactly as it was.
 //!
 //! A session belongs to the API key ([`Tenant`]) that created it: every
 //! lookup names the caller, and another tenant's session answers
-//! [`ServeError::SessionNotFound`], exactly like one that does not exist,
+//! [`EngineError::SessionNotFound`], exactly like one that does not exist,
 //! so ids cannot be probed. Besides the server-wide session limit, each
 //! tenant may hold at most `max_per_tenant` sessions.
 //!
@@ -19,7 +19,7 @@
 //! reply without advancing the episode: exactly-once steps.
 //!
 //! Each session carries a version: 1 at creation, +1 on every committed
-//! step or reset. With a shared store ([`crate::store`]) the version is the
+//! step or reset. With a shared store (the `store` module) the version is the
 //! one the store holds, and tells a replica whether its copy is current.
 
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -30,7 +30,7 @@ use adawam_models::{BoxedEpisode, ReasoningMode};
 use dashmap::DashMap;
 
 use crate::auth::Tenant;
-use crate::error::ServeError;
+use crate::error::EngineError;
 use crate::response::ChunkView;
 
 /// What a client chose when creating the session, and who it was.
@@ -162,11 +162,11 @@ impl SessionStore {
     /// [`Reservation`] is dropped, unless it is filled with
     /// [`Reservation::insert`], so a creation that fails or is cancelled (the
     /// client went away mid-request) never leaks a slot.
-    pub fn reserve(&self, owner: &Tenant) -> Result<Reservation<'_>, ServeError> {
+    pub fn reserve(&self, owner: &Tenant) -> Result<Reservation<'_>, EngineError> {
         {
             let mut n = self.per_tenant.entry(owner.clone()).or_insert(0);
             if *n >= self.max_per_tenant {
-                return Err(ServeError::TooManySessionsForKey {
+                return Err(EngineError::TooManySessionsForKey {
                     tenant: owner.to_string(),
                     max: self.max_per_tenant,
                 });
@@ -177,7 +177,7 @@ impl SessionStore {
         loop {
             if cur >= self.max {
                 self.release_tenant(owner);
-                return Err(ServeError::TooManySessions(self.max));
+                return Err(EngineError::TooManySessions(self.max));
             }
             match self.count.compare_exchange_weak(
                 cur,
@@ -197,12 +197,12 @@ impl SessionStore {
         }
     }
 
-    fn entry(&self, id: &str, caller: &Tenant) -> Result<Entry, ServeError> {
+    fn entry(&self, id: &str, caller: &Tenant) -> Result<Entry, EngineError> {
         let e = self
             .map
             .get(id)
             .map(|e| Arc::clone(e.value()))
-            .ok_or_else(|| ServeError::SessionNotFound(id.to_string()))?;
+            .ok_or_else(|| EngineError::SessionNotFound(id.to_string()))?;
         let (expired, foreign) = {
             let s = lock(&e);
             (
@@ -211,11 +211,11 @@ impl SessionStore {
             )
         };
         if foreign {
-            return Err(ServeError::SessionNotFound(id.to_string()));
+            return Err(EngineError::SessionNotFound(id.to_string()));
         }
         if expired {
             self.remove(id);
-            return Err(ServeError::SessionNotFound(id.to_string()));
+            return Err(EngineError::SessionNotFound(id.to_string()));
         }
         Ok(e)
     }
@@ -226,7 +226,7 @@ impl SessionStore {
         id: &str,
         caller: &Tenant,
         f: impl FnOnce(&mut Session) -> T,
-    ) -> Result<T, ServeError> {
+    ) -> Result<T, EngineError> {
         let e = self.entry(id, caller)?;
         let mut s = lock(&e);
         Ok(f(&mut s))
@@ -248,7 +248,7 @@ impl SessionStore {
 
     /// Inserts a session loaded from the shared store, unless one with its
     /// id is already held (then that one is kept).
-    pub fn adopt(&self, session: Session) -> Result<(), ServeError> {
+    pub fn adopt(&self, session: Session) -> Result<(), EngineError> {
         if self.map.contains_key(&session.id) {
             return Ok(());
         }
@@ -265,12 +265,12 @@ impl SessionStore {
 
     /// Marks a step in flight and returns the permit with a copy of the
     /// episode, the options and the version.
-    pub fn begin_step(&self, id: &str, caller: &Tenant) -> Result<StepStart, ServeError> {
+    pub fn begin_step(&self, id: &str, caller: &Tenant) -> Result<StepStart, EngineError> {
         let e = self.entry(id, caller)?;
         let (episode, options, version, last_reply) = {
             let mut s = lock(&e);
             if s.in_flight {
-                return Err(ServeError::Busy(id.to_string()));
+                return Err(EngineError::Busy(id.to_string()));
             }
             s.in_flight = true;
             s.last_active = Instant::now();
@@ -423,7 +423,7 @@ mod tests {
         assert_eq!(first.version, 1);
         assert_eq!(
             store.begin_step("a", &anon()).unwrap_err(),
-            ServeError::Busy("a".into())
+            EngineError::Busy("a".into())
         );
         let ep = first.episode.clone();
         drop(first);
@@ -466,7 +466,7 @@ mod tests {
         let r = store.reserve(&anon()).unwrap();
         assert_eq!(
             store.reserve(&anon()).unwrap_err(),
-            ServeError::TooManySessions(1)
+            EngineError::TooManySessions(1)
         );
         drop(r);
         assert_eq!(store.len(), 0, "an unused reservation gives its slot back");
@@ -478,7 +478,7 @@ mod tests {
         std::thread::sleep(Duration::from_millis(50));
         assert_eq!(
             store.begin_step("a", &anon()).unwrap_err(),
-            ServeError::SessionNotFound("a".into())
+            EngineError::SessionNotFound("a".into())
         );
         assert_eq!(store.len(), 0, "an expired session frees its slot");
         store
@@ -506,7 +506,7 @@ mod tests {
         }
         assert_eq!(
             store.reserve(&a).unwrap_err(),
-            ServeError::TooManySessionsForKey {
+            EngineError::TooManySessionsForKey {
                 tenant: "a".into(),
                 max: 2
             }
@@ -519,7 +519,7 @@ mod tests {
         // Another tenant sees a's sessions as absent, and has its own quota.
         assert_eq!(
             store.begin_step("a1", &b).unwrap_err(),
-            ServeError::SessionNotFound("a1".into())
+            EngineError::SessionNotFound("a1".into())
         );
         assert!(store.with("a1", &b, |_| ()).is_err());
         assert!(store.with("a1", &a, |_| ()).is_ok());

@@ -1,0 +1,100 @@
+//! The types of one step, shared by every model family: a sample's request,
+//! the router's decision, per-module timings, dream frames, the action
+//! chunk and the step's output (the chunk and the next episode state).
+
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+
+use crate::episode::EpisodeState;
+use crate::mode::ReasoningMode;
+use crate::observation::{ImageU8, PreparedObservation};
+
+/// One sample of a step, for a model whose episodes are `E`.
+#[derive(Debug)]
+pub struct StepRequest<'a, E = EpisodeState> {
+    /// The session's episode context (not modified).
+    pub episode: &'a E,
+    /// The new observation, already validated.
+    pub observation: &'a PreparedObservation,
+    /// How the bits are decided.
+    pub mode: ReasoningMode,
+    /// Decode the dreamed foresight to RGB frames (only when `<VR>` fires).
+    pub return_dreams: bool,
+}
+
+/// The router's view of one sample.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RouterDecision {
+    /// σ(`<TR>` logit).
+    pub text_prob: f32,
+    /// σ(`<VR>` logit).
+    pub visual_prob: f32,
+    /// Whether the text reasoner ran for this chunk.
+    pub text: bool,
+    /// Whether the VideoDiT ran for this chunk.
+    pub visual: bool,
+}
+
+/// Wall time of each module's batched call that this sample took part in.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct ModuleTimings {
+    /// Visual encoder.
+    pub encoder: Duration,
+    /// Router.
+    pub router: Duration,
+    /// Text reasoner (decode and re-embedding), zero when `<TR>` did not fire.
+    pub text_reasoner: Duration,
+    /// VideoDiT (prefill, sampling and dream decoding), zero when `<VR>` did not fire.
+    pub video_dit: Duration,
+    /// ActionDiT (prefill and sampling).
+    pub action_dit: Duration,
+}
+
+impl ModuleTimings {
+    /// Sum of all modules.
+    pub fn total(&self) -> Duration {
+        self.encoder + self.router + self.text_reasoner + self.video_dit + self.action_dit
+    }
+}
+
+/// One decoded dream frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DreamFrame {
+    /// 1-based offset into the future (t + k).
+    pub future: usize,
+    /// Camera name.
+    pub camera: String,
+    /// The RGB image.
+    pub image: ImageU8,
+}
+
+/// The chunk for one sample.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ActionChunk {
+    /// Step index of this chunk within the episode (0-based).
+    pub step: u64,
+    /// H.
+    pub horizon: usize,
+    /// A.
+    pub action_dim: usize,
+    /// `H x A` de-normalized actions, row-major.
+    pub actions: Vec<f32>,
+    /// Router output and the bits that were applied.
+    pub router: RouterDecision,
+    /// The subtask in force for this chunk (c̃_t).
+    pub subtask: String,
+    /// Decoded foresight, when asked for and `<VR>` fired.
+    pub dreams: Vec<DreamFrame>,
+    /// Per-module compute time.
+    pub timings: ModuleTimings,
+}
+
+/// A chunk and the episode state to keep for the next step.
+#[derive(Debug)]
+pub struct StepOutput<E = EpisodeState> {
+    /// The chunk.
+    pub chunk: ActionChunk,
+    /// The next episode state (history, subtask and step advanced).
+    pub episode: E,
+}
