@@ -81,7 +81,7 @@ pub use observation::{ImageU8, Observation, PreparedObservation};
 pub use pipeline::{Foresight, Imagining, Perception};
 pub use runtime::{DType, RuntimeOptions};
 pub use staged::{
-    BoxedEpisode, Capabilities, Episode, Imagined, ModelSpec, ObservationPreparer, Perceived,
-    StagedModel,
+    BoxedEpisode, Capabilities, Decoding, Episode, Imagined, ModelSpec, NoDecode,
+    ObservationPreparer, Perceived, StagedModel,
 };
 pub use step::{ActionChunk, DreamFrame, ModuleTimings, RouterDecision, StepOutput, StepRequest};

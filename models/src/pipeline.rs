@@ -31,8 +31,8 @@ use crate::postprocess;
 use crate::router;
 use crate::runtime::{guarded, stopwatch};
 use crate::staged::{
-    BoxedEpisode, Capabilities, Episode, Imagined, ModelSpec, ObservationPreparer, Perceived,
-    StagedModel,
+    BoxedEpisode, Capabilities, Decoding, Episode, Imagined, ModelSpec, ObservationPreparer,
+    Perceived, StagedModel,
 };
 use crate::step::{
     ActionChunk, DreamFrame, ModuleTimings, RouterDecision, StepOutput, StepRequest,
@@ -42,6 +42,21 @@ use crate::text_reasoner::ReasonerInput;
 
 /// The tiny architecture's family name (its `config.json` has no `family`).
 pub const FAMILY: &str = "tiny";
+
+/// The tiny family's text decode in flight: the reasoner's decode and the
+/// compute each row took part in (its prefill and every token while it
+/// was active).
+#[derive(Debug, Default)]
+pub struct TextDecode {
+    inner: crate::text_reasoner::Decode,
+    compute: Vec<Duration>,
+}
+
+impl Decoding for TextDecode {
+    fn active(&self) -> usize {
+        self.inner.active()
+    }
+}
 
 /// Stage-1 result for one row: the encoded observation, the history window,
 /// the router's bits and the subtask in force (rewritten by
@@ -306,7 +321,16 @@ impl AdaWam {
     /// The text stage: one batched greedy decode over `rows`, then their new
     /// subtasks embedded in one call. A generation that decodes to no text
     /// keeps the previous subtask.
-    fn reason_inner(&self, rows: &mut [&mut Perception]) -> Result<(), ModelError> {
+    /// The reasoner's input for `rows`: their current latents, pooled
+    /// history and task ids, batched on the device.
+    fn reasoner_join(
+        &self,
+        decode: &mut TextDecode,
+        rows: &[&Perception],
+    ) -> Result<(), ModelError> {
+        if rows.is_empty() {
+            return Ok(());
+        }
         let dev = self.device;
         let elapsed = stopwatch(dev);
         let t0 = Instant::now();
@@ -330,42 +354,76 @@ impl AdaWam {
         let latents = stack(|p| &p.latents);
         let history_mask = stack(|p| &p.history_mask);
         let pooled_history = stack(|p| &p.history).mean_dim(2, false, None); // [n, T, C]
-        let generated = self.text_reasoner.generate(&ReasonerInput {
-            latents: &latents,
-            history: &pooled_history,
-            history_mask: &history_mask,
-            task_ids: &task_ids,
-            task_mask: &task_mask,
-        })?;
+        self.text_reasoner.join(
+            &mut decode.inner,
+            &ReasonerInput {
+                latents: &latents,
+                history: &pooled_history,
+                history_mask: &history_mask,
+                task_ids: &task_ids,
+                task_mask: &task_mask,
+            },
+        )?;
         self.invocations.record(Module::TextReasoner, rows.len());
-        let updated: Vec<(usize, Vec<i64>, String)> = generated
-            .into_iter()
+        let took = elapsed(t0);
+        decode.compute.extend(std::iter::repeat_n(took, rows.len()));
+        Ok(())
+    }
+
+    /// One token for every active row; each active row is charged the call.
+    fn reasoner_advance(&self, decode: &mut TextDecode) -> Result<Vec<usize>, ModelError> {
+        let elapsed = stopwatch(self.device);
+        let t0 = Instant::now();
+        let active: Vec<usize> = (0..decode.inner.len())
+            .filter(|&i| !decode.inner.is_done(i))
+            .collect();
+        let finished = self.text_reasoner.advance(&mut decode.inner)?;
+        let took = elapsed(t0);
+        for i in active {
+            decode.compute[i] += took;
+        }
+        Ok(finished)
+    }
+
+    /// The finished rows' subtasks: decoded to text and re-embedded in one
+    /// batch. A row that wrote nothing keeps the subtask in force.
+    fn reasoner_finish(
+        &self,
+        decode: &mut TextDecode,
+        rows: &mut [(usize, &mut Perception)],
+    ) -> Result<(), ModelError> {
+        let elapsed = stopwatch(self.device);
+        let t0 = Instant::now();
+        let updated: Vec<(usize, Vec<i64>, String)> = rows
+            .iter()
             .enumerate()
-            .map(|(i, ids)| {
+            .filter_map(|(j, (i, _))| {
+                let ids = decode.inner.output(*i)?.to_vec();
                 let text = self.tokenizer.decode(&ids);
-                (i, ids, text)
+                (!text.trim().is_empty()).then_some((j, ids, text))
             })
-            .filter(|(_, _, text)| !text.trim().is_empty())
             .collect();
         if !updated.is_empty() {
             let padded: Vec<(Vec<i64>, Vec<bool>)> = updated
                 .iter()
                 .map(|(_, ids, _)| self.tokenizer.padded(ids))
                 .collect();
-            let emb = self.text_encoder.embed_rows(&padded, dev);
-            for (j, (i, _, text)) in updated.into_iter().enumerate() {
-                let row = emb.row(j as i64);
-                rows[i].subtask = text;
-                rows[i].subtask_embedding = TextEmbedding {
+            let emb = self.text_encoder.embed_rows(&padded, self.device);
+            for (k, (j, _, text)) in updated.into_iter().enumerate() {
+                let row = emb.row(k as i64);
+                let p = &mut rows[j].1;
+                p.subtask = text;
+                p.subtask_embedding = TextEmbedding {
                     tokens: row.tokens.copy(),
                     mask: row.mask.copy(),
                     pooled: row.pooled.copy(),
                 };
             }
         }
-        let took = elapsed(t0);
-        for p in rows.iter_mut() {
-            p.timings.text_reasoner = took;
+        let embedding = elapsed(t0);
+        for (i, p) in rows.iter_mut() {
+            p.timings.text_reasoner =
+                decode.compute.get(*i).copied().unwrap_or_default() + embedding;
         }
         Ok(())
     }
@@ -579,6 +637,7 @@ impl Episode for EpisodeState {
 impl StagedModel for AdaWam {
     type Episode = EpisodeState;
     type Perception = Perception;
+    type Decode = TextDecode;
     type Imagining = Imagining;
     type Foresight = Foresight;
 
@@ -627,11 +686,26 @@ impl StagedModel for AdaWam {
 
     /// The text reasoner on `rows`: one batched greedy decode, then the new
     /// subtasks embedded.
-    fn reason(&self, rows: &mut [&mut Perception]) -> Result<(), ModelError> {
-        if rows.is_empty() {
-            return Ok(());
-        }
-        guarded(|| self.reason_inner(rows))
+    fn reason_begin(&self, rows: &[&Perception]) -> Result<TextDecode, ModelError> {
+        let mut decode = TextDecode::default();
+        self.reason_join(&mut decode, rows)?;
+        Ok(decode)
+    }
+
+    fn reason_join(&self, decode: &mut TextDecode, rows: &[&Perception]) -> Result<(), ModelError> {
+        guarded(|| self.reasoner_join(decode, rows))
+    }
+
+    fn reason_advance(&self, decode: &mut TextDecode) -> Result<Vec<usize>, ModelError> {
+        guarded(|| self.reasoner_advance(decode))
+    }
+
+    fn reason_finish(
+        &self,
+        decode: &mut TextDecode,
+        rows: &mut [(usize, &mut Perception)],
+    ) -> Result<(), ModelError> {
+        guarded(|| self.reasoner_finish(decode, rows))
     }
 
     /// Stage 2 in pieces, so a caller can pause a VideoDiT pass between flow

@@ -4,7 +4,8 @@
 //!
 //! ```text
 //!  perceive (all rows)        encoder, router ─► bits per row
-//!  reason   (<TR> rows)       text reasoner ─► the subtask in force
+//!  reason   (<TR> rows)       begin ─► advance (one token) … ─► finish: the subtask in force;
+//!                             rows join between tokens and leave when done
 //!  imagine  (<VR> rows)       begin ─► advance … advance ─► finish: foresight
 //!  act      (all rows)        the action expert, with foresight where it ran
 //! ```
@@ -175,6 +176,24 @@ pub trait Perceived {
     }
 }
 
+/// A text decode in progress (iteration-level batching): rows join it
+/// between tokens with [`StagedModel::reason_join`] and leave it as soon as
+/// they are done.
+pub trait Decoding {
+    /// Rows still decoding.
+    fn active(&self) -> usize;
+}
+
+/// The decode of a family without a text reasoner: it never holds a row.
+#[derive(Debug, Default)]
+pub struct NoDecode;
+
+impl Decoding for NoDecode {
+    fn active(&self) -> usize {
+        0
+    }
+}
+
 /// A video pass in progress.
 pub trait Imagined {
     /// Flow steps still to run.
@@ -193,6 +212,8 @@ pub trait StagedModel: Send + 'static {
     type Episode: Episode + Clone;
     /// Stage-1 output of one row.
     type Perception: Perceived + Send;
+    /// A text decode in progress.
+    type Decode: Decoding + Send;
     /// A video pass in progress.
     type Imagining: Imagined + Send;
     /// Stage-2 output of one row.
@@ -212,8 +233,30 @@ pub trait StagedModel: Send + 'static {
         &self,
         batch: &[StepRequest<'_, Self::Episode>],
     ) -> Result<Vec<Self::Perception>, ModelError>;
-    /// The text stage on rows whose `<TR>` fired: the subtask in force after it.
-    fn reason(&self, rows: &mut [&mut Self::Perception]) -> Result<(), ModelError>;
+    /// Starts a text decode over `rows` (`<TR>` fired): their prompts are
+    /// prefilled and their first tokens chosen. Row `i` of the decode is
+    /// `rows[i]`.
+    fn reason_begin(&self, rows: &[&Self::Perception]) -> Result<Self::Decode, ModelError>;
+    /// Adds `rows` to a decode in flight, prefilled; they take the next
+    /// indices, in order, and decode from their first token alongside the
+    /// rows already there. A row's tokens do not depend on which rows share
+    /// the decode, or when it joined.
+    fn reason_join(
+        &self,
+        decode: &mut Self::Decode,
+        rows: &[&Self::Perception],
+    ) -> Result<(), ModelError>;
+    /// One token for every active row. Returns the indices of the rows that
+    /// finished with it (end of text or the length limit); they leave the
+    /// decode.
+    fn reason_advance(&self, decode: &mut Self::Decode) -> Result<Vec<usize>, ModelError>;
+    /// Writes the subtask each finished row wrote (its index, its
+    /// perception) into its perception, with its embedding and timing.
+    fn reason_finish(
+        &self,
+        decode: &mut Self::Decode,
+        rows: &mut [(usize, &mut Self::Perception)],
+    ) -> Result<(), ModelError>;
     /// Starts one batched video pass over `rows`.
     fn imagine_begin(&self, rows: &[&Self::Perception]) -> Result<Self::Imagining, ModelError>;
     /// Runs up to `steps` more flow steps.
@@ -238,6 +281,28 @@ pub trait StagedModel: Send + 'static {
     ) -> Result<Vec<StepOutput<Self::Episode>>, ModelError> {
         let rows = self.perceive(batch)?;
         self.act(self.reason_and_imagine(rows)?)
+    }
+
+    /// The text stage on `rows`, start to end: one decode of them all.
+    fn reason(&self, rows: &mut [&mut Self::Perception]) -> Result<(), ModelError> {
+        if rows.is_empty() {
+            return Ok(());
+        }
+        let mut decode = {
+            let refs: Vec<&Self::Perception> = rows.iter().map(|p| &**p).collect();
+            self.reason_begin(&refs)?
+        };
+        let mut finished = Vec::with_capacity(rows.len());
+        while decode.active() > 0 {
+            finished.extend(self.reason_advance(&mut decode)?);
+        }
+        let mut by_index: Vec<(usize, &mut Self::Perception)> = rows
+            .iter_mut()
+            .enumerate()
+            .filter(|(i, _)| finished.contains(i))
+            .map(|(i, p)| (i, &mut **p))
+            .collect();
+        self.reason_finish(&mut decode, &mut by_index)
     }
 
     /// The middle stages, unpaused: [`reason`](Self::reason) on the `<TR>`

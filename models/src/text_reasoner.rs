@@ -13,6 +13,12 @@
 //! over every sample whose `<TR>` fired, with a per-layer KV cache, and stops
 //! at EOS or after `max_new_tokens`. The output head is tied to the token
 //! embedding.
+//!
+//! [`TextReasoner::generate`] decodes one batch start to end. [`Decode`] is
+//! the same greedy decode with iteration-level batching: rows join between
+//! tokens ([`TextReasoner::join`]), each with its own KV cache and position,
+//! and leave when done ([`TextReasoner::advance`]); a row's tokens equal
+//! its `generate` alone.
 
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
@@ -155,8 +161,76 @@ impl TextReasoner {
         self.logits(&h.narrow(1, self.prefix_len - 1, s + 1))
     }
 
-    /// Greedy batched decode. Returns each sample's ids, without BOS/EOS.
+    /// Greedy batched decode. Returns each sample's ids, without BOS/EOS:
+    /// one [`Decode`] that all rows join at once, run to its end.
     pub fn generate(&self, input: &ReasonerInput<'_>) -> Result<Vec<Vec<i64>>, tch::TchError> {
+        let mut decode = Decode::default();
+        self.join(&mut decode, input)?;
+        while decode.active() > 0 {
+            self.advance(&mut decode)?;
+        }
+        Ok(decode.rows.into_iter().map(|r| r.out).collect())
+    }
+}
+
+/// One row of a [`Decode`].
+#[derive(Debug)]
+struct DecodeRow {
+    /// Per layer, this row's keys and values `[1, H, P + fed - 1, dh]`.
+    cache: Vec<KeyValue>,
+    /// Validity of each cached key `[1, P + fed - 1]`.
+    valid: Tensor,
+    /// The next token to take (already chosen).
+    next: i64,
+    /// Tokens taken so far.
+    fed: i64,
+    /// The ids written, without BOS/EOS.
+    out: Vec<i64>,
+    done: bool,
+}
+
+/// A greedy decode in flight, whose rows join between tokens and leave
+/// when done (continuous batching). Row indices are in join order.
+#[derive(Debug, Default)]
+pub struct Decode {
+    rows: Vec<DecodeRow>,
+}
+
+impl Decode {
+    /// Rows still decoding.
+    pub fn active(&self) -> usize {
+        self.rows.iter().filter(|r| !r.done).count()
+    }
+
+    /// Rows that ever joined.
+    pub fn len(&self) -> usize {
+        self.rows.len()
+    }
+
+    /// True when no row ever joined.
+    pub fn is_empty(&self) -> bool {
+        self.rows.is_empty()
+    }
+
+    /// Whether row `i` is done (or never joined).
+    pub fn is_done(&self, i: usize) -> bool {
+        self.rows.get(i).is_none_or(|r| r.done)
+    }
+
+    /// The ids row `i` wrote (complete once it is done).
+    pub fn output(&self, i: usize) -> Option<&[i64]> {
+        self.rows.get(i).map(|r| r.out.as_slice())
+    }
+}
+
+impl TextReasoner {
+    /// Prefills `input`'s rows and chooses their first tokens: they join
+    /// `decode` at the next indices, in order.
+    pub fn join(
+        &self,
+        decode: &mut Decode,
+        input: &ReasonerInput<'_>,
+    ) -> Result<(), tch::TchError> {
         let (x, valid) = self.prefix(input);
         let b = x.size()[0];
         let device = x.device();
@@ -168,39 +242,127 @@ impl TextReasoner {
             h = out;
             cache.push(kv);
         }
-        let mut key_valid = valid;
-        let mut next = self
+        let next = self
             .generation_logits(&h.narrow(1, self.prefix_len - 1, 1))
-            .argmax(-1, false); // [B, 1]
-        let mut out: Vec<Vec<i64>> = vec![Vec::new(); b as usize];
-        let mut done = vec![false; b as usize];
-        for step in 0..self.max_new {
-            let ids = Vec::<i64>::try_from(next.reshape([-1]).to_device(Device::Cpu))?;
-            for (i, &id) in ids.iter().enumerate() {
-                if done[i] {
-                    continue;
-                }
-                if id == self.eos {
-                    done[i] = true;
-                } else {
-                    out[i].push(id);
-                }
-            }
-            if done.iter().all(|&d| d) || step + 1 == self.max_new {
-                break;
-            }
-            let mut h = self.embed.forward(&next)
-                + self.pos.narrow(0, self.prefix_len + step, 1).unsqueeze(0);
-            key_valid = Tensor::cat(&[key_valid, Tensor::ones([b, 1], (Kind::Bool, device))], 1);
-            let km = crate::nn::key_mask(&key_valid);
-            for (blk, kv) in self.blocks.iter().zip(cache.iter_mut()) {
-                let (o, own) = blk.forward(&h, Some(kv), Some(&km));
-                h = o;
-                *kv = kv.cat(&own);
-            }
-            next = self.generation_logits(&h).argmax(-1, false);
+            .argmax(-1, false);
+        let next = Vec::<i64>::try_from(next.reshape([-1]).to_device(Device::Cpu))?;
+        for (i, &next) in next.iter().enumerate() {
+            let i = i as i64;
+            decode.rows.push(DecodeRow {
+                cache: cache
+                    .iter()
+                    .map(|kv| KeyValue {
+                        k: kv.k.narrow(0, i, 1),
+                        v: kv.v.narrow(0, i, 1),
+                    })
+                    .collect(),
+                valid: valid.narrow(0, i, 1),
+                next,
+                fed: 0,
+                out: Vec::new(),
+                done: false,
+            });
         }
-        Ok(out)
+        debug_assert_eq!(next.len() as i64, b);
+        Ok(())
+    }
+
+    /// Takes one token for every active row, and chooses the next token of
+    /// the rows still going, in one batched forward over their caches
+    /// (padded to the longest, the padding masked). Returns the indices of
+    /// the rows that finished.
+    pub fn advance(&self, decode: &mut Decode) -> Result<Vec<usize>, tch::TchError> {
+        let mut finished = Vec::new();
+        let mut going = Vec::new();
+        for (i, r) in decode.rows.iter_mut().enumerate() {
+            if r.done {
+                continue;
+            }
+            if r.next == self.eos {
+                r.done = true;
+            } else {
+                r.out.push(r.next);
+                r.fed += 1;
+                r.done = r.fed == self.max_new;
+            }
+            if r.done {
+                finished.push(i);
+            } else {
+                going.push(i);
+            }
+        }
+        if going.is_empty() {
+            return Ok(finished);
+        }
+        let rows: Vec<&DecodeRow> = going.iter().map(|&i| &decode.rows[i]).collect();
+        let device = rows[0].valid.device();
+        let longest = rows.iter().map(|r| r.valid.size()[1]).max().unwrap_or(0);
+        let pad = |t: &Tensor, dim: usize| -> Tensor {
+            let mut shape = t.size();
+            let missing = longest - shape[dim];
+            if missing == 0 {
+                return t.shallow_clone();
+            }
+            shape[dim] = missing;
+            Tensor::cat(
+                &[t, &Tensor::zeros(shape.as_slice(), (t.kind(), device))],
+                dim as i64,
+            )
+        };
+        let n = rows.len() as i64;
+        let tokens: Vec<i64> = rows.iter().map(|r| r.next).collect();
+        let positions: Vec<i64> = rows.iter().map(|r| self.prefix_len + r.fed - 1).collect();
+        let tokens = Tensor::from_slice(&tokens).view([n, 1]).to_device(device);
+        let positions = Tensor::from_slice(&positions).to_device(device);
+        let valid = Tensor::cat(
+            &[
+                Tensor::cat(
+                    &rows.iter().map(|r| pad(&r.valid, 1)).collect::<Vec<_>>(),
+                    0,
+                ),
+                Tensor::ones([n, 1], (Kind::Bool, device)),
+            ],
+            1,
+        );
+        let km = crate::nn::key_mask(&valid);
+        let mut h = self.embed.forward(&tokens) + self.pos.index_select(0, &positions).unsqueeze(1);
+        let mut own = Vec::with_capacity(self.blocks.len());
+        for (l, blk) in self.blocks.iter().enumerate() {
+            let kv = KeyValue {
+                k: Tensor::cat(
+                    &rows
+                        .iter()
+                        .map(|r| pad(&r.cache[l].k, 2))
+                        .collect::<Vec<_>>(),
+                    0,
+                ),
+                v: Tensor::cat(
+                    &rows
+                        .iter()
+                        .map(|r| pad(&r.cache[l].v, 2))
+                        .collect::<Vec<_>>(),
+                    0,
+                ),
+            };
+            let (o, new) = blk.forward(&h, Some(&kv), Some(&km));
+            h = o;
+            own.push(new);
+        }
+        let next = self.generation_logits(&h).argmax(-1, false);
+        let next = Vec::<i64>::try_from(next.reshape([-1]).to_device(Device::Cpu))?;
+        for (j, &i) in going.iter().enumerate() {
+            let j = j as i64;
+            let r = &mut decode.rows[i];
+            for (l, kv) in own.iter().enumerate() {
+                r.cache[l] = r.cache[l].cat(&KeyValue {
+                    k: kv.k.narrow(0, j, 1),
+                    v: kv.v.narrow(0, j, 1),
+                });
+            }
+            r.valid = Tensor::cat(&[&r.valid, &Tensor::ones([1, 1], (Kind::Bool, device))], 1);
+            r.next = next[j as usize];
+        }
+        Ok(finished)
     }
 }
 

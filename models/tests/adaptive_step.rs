@@ -755,3 +755,75 @@ fn imagine(m: &AdaWam, rows: &[&adawam_models::Perception]) -> Vec<adawam_models
     m.imagine_advance(&mut pass, usize::MAX).unwrap();
     m.imagine_finish(pass, rows).unwrap()
 }
+
+#[test]
+fn rows_joining_a_decode_between_tokens_write_what_they_write_alone() {
+    // Continuous batching of the text stage: rows join a decode in flight
+    // after 0, 2 and 3 tokens, and each leaves when it is done. Every row's
+    // subtask (and so its chunk) equals its own step alone.
+    use adawam_models::Decoding;
+    let m = model();
+    let forced = ReasoningMode::Forced {
+        text: true,
+        visual: false,
+    };
+    let n = 5;
+    let eps: Vec<_> = (0..n)
+        .map(|i| m.new_episode(TASKS[i % 3], 70 + i as u64).unwrap())
+        .collect();
+    let obs: Vec<_> = (0..n).map(|i| observation(&m, 20 + i)).collect();
+    let alone: Vec<StepOutput> = (0..n)
+        .map(|i| run(&m, &eps[i..=i], &obs[i..=i], &[forced], false).remove(0))
+        .collect();
+    let requests: Vec<_> = (0..n)
+        .map(|i| StepRequest {
+            episode: &eps[i],
+            observation: &obs[i],
+            mode: forced,
+            return_dreams: false,
+        })
+        .collect();
+    let mut rows = m.perceive(&requests).unwrap();
+    let mut finished = Vec::new();
+    let mut decode = {
+        let first: Vec<_> = rows[..2].iter().collect();
+        m.reason_begin(&first).unwrap()
+    };
+    let mut tokens = 0;
+    let mut longest_at_join = 0;
+    while decode.active() > 0 || finished.len() < n {
+        if tokens == 2 || tokens == 3 {
+            let (from, to) = if tokens == 2 { (2, 4) } else { (4, 5) };
+            longest_at_join = longest_at_join.max(decode.active());
+            let join: Vec<_> = rows[from..to].iter().collect();
+            m.reason_join(&mut decode, &join).unwrap();
+        }
+        finished.extend(m.reason_advance(&mut decode).unwrap());
+        tokens += 1;
+        assert!(tokens < 100, "the decode ends");
+    }
+    assert!(
+        longest_at_join > 0,
+        "rows joined while others were still decoding"
+    );
+    let mut sorted = finished.clone();
+    sorted.sort_unstable();
+    assert_eq!(sorted, (0..n).collect::<Vec<_>>(), "each row finished once");
+    {
+        let mut by_index: Vec<(usize, &mut adawam_models::Perception)> =
+            rows.iter_mut().enumerate().collect();
+        m.reason_finish(&mut decode, &mut by_index).unwrap();
+    }
+    let out = m
+        .act(rows.into_iter().map(|p| (p, None)).collect())
+        .unwrap();
+    let mut changed = 0;
+    for (i, (o, a)) in out.iter().zip(&alone).enumerate() {
+        assert_eq!(o.chunk.subtask, a.chunk.subtask, "row {i}");
+        changed += usize::from(o.chunk.subtask != TASKS[i % 3]);
+        let d = max_abs_diff(&o.chunk.actions, &a.chunk.actions);
+        assert!(d <= BATCH_TOLERANCE, "row {i}: {d}");
+        assert!(o.chunk.timings.text_reasoner > std::time::Duration::ZERO);
+    }
+    assert!(changed > 0, "the reasoner wrote new subtasks");
+}

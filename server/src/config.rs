@@ -122,9 +122,10 @@ pub struct ServeArgs {
     /// Longest a <VR> row waits for its VideoDiT batch under load, in microseconds.
     #[arg(long, env = "ADAWAM_VIDEO_MAX_WAIT_US", default_value_t = 20_000)]
     pub video_max_wait_us: u64,
-    /// How much time a VideoDiT pass may give to action-only batches that
-    /// arrive during it, as a multiple of its own compute time (0 = none:
-    /// no preemption). A dream then takes at most about 1 + this times its compute.
+    /// How much time a long pass (a VideoDiT dream, or a <TR> decode between
+    /// its tokens) may give to batches of requests that arrive during it, as
+    /// a multiple of its own compute time (0 = none: no preemption). A dream
+    /// or decode then takes at most about 1 + this times its compute.
     #[arg(long, env = "ADAWAM_VIDEO_YIELD_SHARE", default_value_t = 4.0)]
     pub video_yield_share: f64,
     /// Most `<VR>` rows waiting for a video pass (the visual backlog); a

@@ -30,8 +30,8 @@ use crate::mode::ReasoningMode;
 use crate::observation::{check_state, Observation, PreparedObservation};
 use crate::runtime::{guarded, stopwatch};
 use crate::staged::{
-    BoxedEpisode, Capabilities, Episode, Imagined, ModelSpec, ObservationPreparer, Perceived,
-    StagedModel,
+    BoxedEpisode, Capabilities, Episode, Imagined, ModelSpec, NoDecode, ObservationPreparer,
+    Perceived, StagedModel,
 };
 use crate::step::{
     ActionChunk, DreamFrame, ModuleTimings, RouterDecision, StepOutput, StepRequest,
@@ -375,6 +375,7 @@ impl FastWamPolicy {
 impl StagedModel for FastWamPolicy {
     type Episode = FastWamEpisode;
     type Perception = FastWamPerception;
+    type Decode = NoDecode;
     type Imagining = FastWamImagining;
     type Foresight = FastWamForesight;
 
@@ -471,13 +472,31 @@ impl StagedModel for FastWamPolicy {
         )
     }
 
-    fn reason(&self, rows: &mut [&mut FastWamPerception]) -> Result<(), ModelError> {
+    fn reason_begin(&self, rows: &[&FastWamPerception]) -> Result<NoDecode, ModelError> {
+        let mut decode = NoDecode;
+        self.reason_join(&mut decode, rows)?;
+        Ok(decode)
+    }
+
+    fn reason_join(&self, _: &mut NoDecode, rows: &[&FastWamPerception]) -> Result<(), ModelError> {
         if rows.is_empty() {
             return Ok(());
         }
         Err(ModelError::InvalidRequest(
             "this Fast-WAM model has no text reasoner (<TR>)".into(),
         ))
+    }
+
+    fn reason_advance(&self, _: &mut NoDecode) -> Result<Vec<usize>, ModelError> {
+        Ok(Vec::new())
+    }
+
+    fn reason_finish(
+        &self,
+        _: &mut NoDecode,
+        _: &mut [(usize, &mut FastWamPerception)],
+    ) -> Result<(), ModelError> {
+        Ok(())
     }
 
     /// The chunk context of the rows and their dream's initial noise (the

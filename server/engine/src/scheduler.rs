@@ -12,9 +12,15 @@
 //!    [`StagedModel::perceive`] on them together (visual encoder, router).
 //!    The rows whose bits are both off go straight to [`StagedModel::act`]
 //!    and are answered: they never wait for a text decode or a VideoDiT
-//!    pass. Then the `<TR>` rows run the text stage
-//!    ([`StagedModel::reason`], one batched decode); those without `<VR>`
-//!    are answered next. The `<VR>` rows join the *visual queue*.
+//!    pass. The `<TR>` rows join the *text queue*: its rows decode together,
+//!    batched at the level of tokens ([`StagedModel::reason_begin`],
+//!    [`StagedModel::reason_advance`]): between two tokens, requests that
+//!    arrived go through the fast path (within the `video_yield_share`
+//!    bound of 3.), queued `<TR>` rows join the decode
+//!    ([`StagedModel::reason_join`]) while it holds fewer than `max_batch`,
+//!    and each row leaves when it is done ([`StagedModel::reason_finish`]);
+//!    those without `<VR>` are answered then. The `<VR>` rows join the
+//!    *visual queue*.
 //! 2. **Visual reasoning.** The visual queue is run as one batch — the
 //!    VideoDiT pass, then [`StagedModel::act`] with foresight — when no new
 //!    request is waiting, when it holds `max_batch` rows, or when its oldest
@@ -53,8 +59,8 @@ use std::time::{Duration, Instant};
 
 use adawam_models::staged::downcast_episode;
 use adawam_models::{
-    BoxedEpisode, Imagined, Perceived, PreparedObservation, ReasoningMode, StagedModel, StepOutput,
-    StepRequest,
+    BoxedEpisode, Decoding, Imagined, Perceived, PreparedObservation, ReasoningMode, StagedModel,
+    StepOutput, StepRequest,
 };
 use std::collections::{HashMap, VecDeque};
 use std::sync::Mutex;
@@ -79,9 +85,10 @@ pub struct SchedulerConfig {
     pub queue_capacity: usize,
     /// Longest a `<VR>` row waits for its VideoDiT batch while new requests keep arriving.
     pub video_max_wait: Duration,
-    /// How much fast-path time a VideoDiT pass may give away, as a multiple
-    /// of its own compute time: a dream takes at most about `1 + share`
-    /// times its compute, and action-only rows wait for it only past that.
+    /// How much fast-path time a VideoDiT pass (or a text decode) may give
+    /// away, as a multiple of its own compute time: a dream takes at most
+    /// about `1 + share` times its compute, and action-only rows wait for it
+    /// only past that.
     pub video_yield_share: f64,
     /// Most `<VR>` rows waiting for a video pass.
     pub visual_backlog: usize,
@@ -861,26 +868,106 @@ impl<M: StagedModel> ExecutorLoop<M> {
         self.act_and_reply(plain);
     }
 
-    /// The text stage: one batched decode over up to `max_batch` queued
-    /// `<TR>` rows, then each goes on to the visual queue or is answered.
+    /// The text stage, batched at the level of tokens: one decode over up
+    /// to `max_batch` queued `<TR>` rows. Between two tokens, requests that
+    /// arrived meanwhile go through the fast path (so action-only rows are
+    /// answered without waiting for the decode, within the same
+    /// `video_yield_share` bound as a dream), queued `<TR>` rows join the
+    /// decode while it holds fewer than `max_batch`, and each row leaves as
+    /// soon as it is done: on to the visual queue, or answered.
     fn text_path(&mut self) {
-        let (mut rows, metas) = self.text.take(self.cfg.max_batch);
+        let (rows, metas) = self.text.take(self.cfg.max_batch);
         if rows.is_empty() {
             return;
         }
         record_stage("reason", rows.len());
-        let reasoned = {
-            let mut refs: Vec<&mut M::Perception> = rows.iter_mut().collect();
-            self.model.reason(&mut refs)
+        let begun = {
+            let refs: Vec<&M::Perception> = rows.iter().collect();
+            self.model.reason_begin(&refs)
         };
-        if let Err(e) = reasoned {
-            return fail_all(metas, e.into());
+        let mut decode = match begun {
+            Ok(d) => d,
+            Err(e) => return fail_all(metas, e.into()),
+        };
+        // Row i of the decode, until it leaves.
+        let mut slots: Vec<Option<(M::Perception, StepMeta)>> =
+            rows.into_iter().zip(metas).map(Some).collect();
+        let (mut decoding, mut yielded) = (Duration::ZERO, Duration::ZERO);
+        while decode.active() > 0 {
+            let t = Instant::now();
+            let finished = match self.model.reason_advance(&mut decode) {
+                Ok(f) => f,
+                Err(e) => {
+                    let left = slots.into_iter().flatten().map(|(_, m)| m).collect();
+                    return fail_all(left, e.into());
+                }
+            };
+            decoding += t.elapsed();
+            self.leave_decode(&mut decode, &mut slots, &finished);
+            // After a shutdown job, the queue is left for the drain.
+            if decode.active() == 0 || self.closing {
+                continue;
+            }
+            if yielded < decoding.mul_f64(self.cfg.video_yield_share) {
+                let job = self.rx.try_recv().ok();
+                if job.is_some() || !self.waiting.is_empty() {
+                    let t = Instant::now();
+                    let batch = self.gather(job);
+                    self.fast_path(batch);
+                    yielded += t.elapsed();
+                }
+            }
+            let room = self.cfg.max_batch.saturating_sub(decode.active());
+            if room > 0 && !self.text.is_empty() {
+                let (rows, metas) = self.text.take(room);
+                record_stage("reason", rows.len());
+                let joined = {
+                    let refs: Vec<&M::Perception> = rows.iter().collect();
+                    self.model.reason_join(&mut decode, &refs)
+                };
+                match joined {
+                    Ok(()) => slots.extend(rows.into_iter().zip(metas).map(Some)),
+                    Err(e) => fail_all(metas, e.into()),
+                }
+            }
         }
-        if let Some(p) = rows.first() {
-            record_module("text_reasoner", p.timings().text_reasoner, rows.len());
+    }
+
+    /// The rows that finished with the last token leave the decode: their
+    /// subtasks are written, and each goes on to the visual queue or is
+    /// answered.
+    #[allow(clippy::type_complexity)]
+    fn leave_decode(
+        &mut self,
+        decode: &mut M::Decode,
+        slots: &mut [Option<(M::Perception, StepMeta)>],
+        finished: &[usize],
+    ) {
+        let mut done: Vec<(usize, M::Perception, StepMeta)> = finished
+            .iter()
+            .filter_map(|&i| slots.get_mut(i)?.take().map(|(p, m)| (i, p, m)))
+            .collect();
+        if done.is_empty() {
+            return;
         }
+        let written = {
+            let mut refs: Vec<(usize, &mut M::Perception)> =
+                done.iter_mut().map(|(i, p, _)| (*i, p)).collect();
+            self.model.reason_finish(decode, &mut refs)
+        };
+        if let Err(e) = written {
+            return fail_all(done.into_iter().map(|(_, _, m)| m).collect(), e.into());
+        }
+        // One sample per group leaving together: the decode time of its
+        // longest-running row.
+        let longest = done
+            .iter()
+            .map(|(_, p, _)| p.timings().text_reasoner)
+            .max()
+            .unwrap_or_default();
+        record_module("text_reasoner", longest, done.len());
         let mut plain = Vec::new();
-        for (p, meta) in rows.into_iter().zip(metas) {
+        for (_, p, meta) in done {
             self.route(p, meta, &mut plain);
         }
         self.act_and_reply(plain);
@@ -1120,6 +1207,18 @@ mod tests {
         left: usize,
     }
 
+    /// Tokens left per row of a decode (0: done).
+    #[derive(Default)]
+    struct FakeDecode {
+        left: Vec<usize>,
+    }
+
+    impl Decoding for FakeDecode {
+        fn active(&self) -> usize {
+            self.left.iter().filter(|&&l| l > 0).count()
+        }
+    }
+
     impl Imagined for FakePass {
         fn steps_left(&self) -> usize {
             self.left
@@ -1136,12 +1235,16 @@ mod tests {
     }
 
     /// Logs every stage call; `new_episode` waits for `episode_gate` once,
-    /// the first flow step of a pass waits for `dream_gate` once.
+    /// the first flow step of a pass waits for `dream_gate` once, the first
+    /// token of a decode for `token_gate` once. Every subtask takes
+    /// `text_tokens` tokens.
     struct FakeModel {
         log: Arc<Mutex<Vec<String>>>,
         episode_gate: Mutex<Option<mpsc::Receiver<()>>>,
         dream_gate: Mutex<Option<mpsc::Receiver<()>>>,
+        token_gate: Mutex<Option<mpsc::Receiver<()>>>,
         flow_steps: usize,
+        text_tokens: usize,
     }
 
     impl FakeModel {
@@ -1160,6 +1263,7 @@ mod tests {
     impl StagedModel for FakeModel {
         type Episode = FakeEpisode;
         type Perception = FakePerception;
+        type Decode = FakeDecode;
         type Imagining = FakePass;
         type Foresight = ();
 
@@ -1228,9 +1332,44 @@ mod tests {
                 })
                 .collect())
         }
-        fn reason(&self, rows: &mut [&mut FakePerception]) -> Result<(), ModelError> {
+        fn reason_begin(&self, rows: &[&FakePerception]) -> Result<FakeDecode, ModelError> {
             self.note(format!("reason:{}", rows.len()));
-            for p in rows.iter_mut() {
+            Ok(FakeDecode {
+                left: vec![self.text_tokens; rows.len()],
+            })
+        }
+        fn reason_join(
+            &self,
+            decode: &mut FakeDecode,
+            rows: &[&FakePerception],
+        ) -> Result<(), ModelError> {
+            self.note(format!("join:{}", rows.len()));
+            decode
+                .left
+                .extend(std::iter::repeat_n(self.text_tokens, rows.len()));
+            Ok(())
+        }
+        fn reason_advance(&self, decode: &mut FakeDecode) -> Result<Vec<usize>, ModelError> {
+            wait(&self.token_gate);
+            self.note("token".into());
+            let mut finished = Vec::new();
+            for (i, l) in decode.left.iter_mut().enumerate() {
+                if *l > 0 {
+                    *l -= 1;
+                    if *l == 0 {
+                        finished.push(i);
+                    }
+                }
+            }
+            Ok(finished)
+        }
+        fn reason_finish(
+            &self,
+            decode: &mut FakeDecode,
+            rows: &mut [(usize, &mut FakePerception)],
+        ) -> Result<(), ModelError> {
+            for (i, p) in rows.iter_mut() {
+                assert_eq!(decode.left[*i], 0, "only finished rows are written");
                 p.subtask = format!("{} (reasoned)", p.episode.task);
             }
             Ok(())
@@ -1296,18 +1435,33 @@ mod tests {
         log: Arc<Mutex<Vec<String>>>,
         episode_gate: mpsc::Sender<()>,
         dream_gate: mpsc::Sender<()>,
+        token_gate: mpsc::Sender<()>,
         _executor: Executor,
     }
 
     fn harness(cfg: SchedulerConfig, flow_steps: usize) -> Harness {
+        harness_with_tokens(cfg, flow_steps, 1, false)
+    }
+
+    /// A harness whose subtasks take `text_tokens` tokens; with `gated`,
+    /// the first token waits for `token_gate`.
+    fn harness_with_tokens(
+        cfg: SchedulerConfig,
+        flow_steps: usize,
+        text_tokens: usize,
+        gated: bool,
+    ) -> Harness {
         let log = Arc::new(Mutex::new(Vec::new()));
         let (episode_gate, erx) = mpsc::channel();
         let (dream_gate, drx) = mpsc::channel();
+        let (token_gate, trx) = mpsc::channel();
         let model = FakeModel {
             log: Arc::clone(&log),
             episode_gate: Mutex::new(Some(erx)),
             dream_gate: Mutex::new(Some(drx)),
+            token_gate: Mutex::new(gated.then_some(trx)),
             flow_steps,
+            text_tokens,
         };
         let (scheduler, executor) = Scheduler::start(model, cfg).unwrap();
         Harness {
@@ -1315,6 +1469,7 @@ mod tests {
             log,
             episode_gate,
             dream_gate,
+            token_gate,
             _executor: executor,
         }
     }
@@ -1413,8 +1568,16 @@ mod tests {
                 .collect()
         }
 
-        /// The stage calls so far (session creations left out).
+        /// The stage calls so far (session creations and tokens left out).
         fn log(&self) -> Vec<String> {
+            self.full_log()
+                .into_iter()
+                .filter(|l| l != "token")
+                .collect()
+        }
+
+        /// The stage calls so far, tokens too.
+        fn full_log(&self) -> Vec<String> {
             let log = self.log.lock().unwrap();
             log.iter()
                 .filter(|l| *l != "new_episode" && !l.starts_with("tasks:"))
@@ -1741,6 +1904,81 @@ mod tests {
         assert_eq!(
             sub,
             ["row 0 (reasoned)", "row 1", "row 2 (reasoned)", "row 3"]
+        );
+    }
+
+    #[tokio::test]
+    async fn text_rows_join_a_decode_between_tokens_and_action_only_rows_never_wait_for_it() {
+        // Subtasks of 3 tokens; the first token waits until two more steps
+        // are queued: one action-only, one <TR>.
+        let h = harness_with_tokens(config(), 1, 3, true);
+        let first = h.submit_as(&Tenant::anonymous(), &[("a".into(), TEXT)]);
+        h.until_logged("reason:1").await;
+        let later = h.submit_as(
+            &Tenant::anonymous(),
+            &[("b".into(), PLAIN), ("c".into(), TEXT)],
+        );
+        h.until_depth(2).await;
+        h.token_gate.send(()).unwrap();
+        let got = [chunks(first).await, chunks(later).await].concat();
+        assert_eq!(
+            h.full_log(),
+            [
+                "perceive:1",
+                "reason:1",
+                "token",
+                // Between a's first and second token: b is answered, c joins.
+                "perceive:2",
+                "act:1",
+                "join:1",
+                "token",
+                "token",
+                // a leaves with its third token; c goes on without it.
+                "act:1",
+                "token",
+                "act:1",
+            ]
+        );
+        let sub: Vec<String> = got.iter().map(|c| c.clone().unwrap().subtask).collect();
+        assert_eq!(sub, ["a (reasoned)", "b", "c (reasoned)"]);
+    }
+
+    #[tokio::test]
+    async fn a_decode_holds_at_most_max_batch_rows_and_the_rest_wait_their_turn() {
+        let h = harness_with_tokens(
+            SchedulerConfig {
+                max_batch: 2,
+                ..config()
+            },
+            1,
+            2,
+            true,
+        );
+        let first = h.submit_as(
+            &Tenant::anonymous(),
+            &[("a".into(), TEXT), ("b".into(), TEXT)],
+        );
+        h.until_logged("reason:2").await;
+        let later = h.submit_as(&Tenant::anonymous(), &[("c".into(), TEXT)]);
+        h.until_depth(1).await;
+        h.token_gate.send(()).unwrap();
+        let got = [chunks(first).await, chunks(later).await].concat();
+        assert!(got.iter().all(|c| c.is_ok()));
+        // c is perceived between tokens but joins only when a and b have left.
+        assert_eq!(
+            h.full_log(),
+            [
+                "perceive:2",
+                "reason:2",
+                "token",
+                "perceive:1",
+                "token",
+                "act:2",
+                "reason:1",
+                "token",
+                "token",
+                "act:1"
+            ]
         );
     }
 
