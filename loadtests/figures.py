@@ -80,9 +80,21 @@ def main():
     iso_a, iso_m = run("iso_action_only"), run("iso_mixed")
     p99_a = iso_a["latency_ms"]["p99"]
     p99_m = iso_m["latency_by_mode_ms"]["action_only"]["p99"]
+    cost = sat[32]["throughput"] / vr[1.0]["throughput"]
+    util = lambda r, dreaming: r / sat[32]["throughput"] * ((1 - dreaming) + dreaming * cost)
     add(f"| isolation | action-only p99 under a mixed Poisson load, 25% of sessions dreaming "
-        f"({p99_m:.1f} ms, fired {iso_m['visual_fire_rate']:.2f}) ÷ under an action-only load at the same "
-        f"rate ({iso_a['offered_rate']}/s: {p99_a:.1f} ms) | **{p99_m / p99_a:.2f}** | ≤ 1.5 |")
+        f"({iso_m['offered_rate']}/s, fired {iso_m['visual_fire_rate']:.2f}: {p99_m:.1f} ms) ÷ under an "
+        f"action-only load at the same executor utilisation ({iso_a['offered_rate']}/s: {p99_a:.1f} ms); "
+        f"utilisation ≈ {util(iso_m['offered_rate'], 0.25):.2f} and {util(iso_a['offered_rate'], 0.0):.2f} "
+        f"(a dreaming chunk costs {cost:.2f} action-only ones) | **{p99_m / p99_a:.2f}** | ≤ 1.2 |")
+    cells = []
+    for label in ("low_grpc", "low_http", f"sat_grpc_{n_sat}"):
+        a = (run(label).get("server") or {}).get("added_ms")
+        if a:
+            cells.append(f"{label}: p50 {a['p50']:.3f} ms, mean {a['mean']:.3f} ms over {a['steps']:.0f} steps")
+    if cells:
+        add("| time the server adds | `adawam_request_overhead_seconds`: handler in → reply out, less the "
+            f"scheduler queue and module compute, from the server's own histogram | {'; '.join(cells)} | p50 ≤ 0.5 ms |")
     mem = json.loads((d / "memory.json").read_text())
     add(f"| memory | RSS per active session (stepped 3x, {mem['active']} of them) · RSS of "
         f"{mem['idle']:,} idle sessions | **{mem['per_active_kib']:.0f} KiB** · "

@@ -79,11 +79,19 @@ load low_http --target http --url "$HTTP" --sessions 1 --control-hz 10 --execute
 load vr_0.1 --target grpc --url "$GRPC" --sessions 32 --mix request --mode action_only@9 --mode forced:tr=0,vr=1@1
 load vr_0.25 --target grpc --url "$GRPC" --sessions 32 --mix request --mode action_only@3 --mode forced:tr=0,vr=1@1
 load vr_1.0 --target grpc --url "$GRPC" --sessions 32 --mode forced:tr=0,vr=1
-# Isolation: the same offered load (Poisson, 60% of the action-only
-# saturation throughput), all action-only vs 25% of sessions dreaming.
-RATE="$(python3 -c "import json;print(round(0.6*json.load(open('$OUT/sat_grpc_32/summary.json'))['throughput'],1))")"
+# Isolation at the same executor utilisation (Poisson loads at about 60% of
+# saturation): all action-only at 60% of the action-only saturation
+# throughput, and 25% of sessions dreaming at the rate that costs the same
+# executor time, a dreaming chunk costing what the saturation runs measured
+# (action-only chunks/s ÷ always-visual chunks/s).
+read -r RATE MIXED_RATE < <(python3 -c "
+import json
+t = lambda l: json.load(open('$OUT/' + l + '/summary.json'))['throughput']
+rate = 0.6 * t('sat_grpc_32')
+cost = t('sat_grpc_32') / t('vr_1.0')
+print(round(rate, 1), round(rate / (0.75 + 0.25 * cost), 1))")
 load iso_action_only --target grpc --url "$GRPC" --pattern open --rate "$RATE" --sessions 64 --mode action_only
-load iso_mixed --target grpc --url "$GRPC" --pattern open --rate "$RATE" --sessions 64 \
+load iso_mixed --target grpc --url "$GRPC" --pattern open --rate "$MIXED_RATE" --sessions 64 \
   --mode action_only@48 --mode forced:tr=0,vr=1@16
 stop_server
 inprocess_refs "_after"

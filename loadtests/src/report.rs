@@ -77,6 +77,49 @@ pub struct ServerSide {
     /// Module compute time per chunk, ms, by module (batched call time ÷
     /// chunks, so a batch's time is shared by its rows).
     pub module_ms_per_chunk: BTreeMap<String, f64>,
+    /// The time the server added per step, from its own histogram
+    /// (`adawam_request_overhead_seconds`): the median (interpolated within
+    /// its bucket) and the mean, ms; absent when no step was counted.
+    pub added_ms: Option<AddedTime>,
+}
+
+/// The server's added time per step, ms.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct AddedTime {
+    /// Median, linearly interpolated within its histogram bucket.
+    pub p50: f64,
+    /// Mean (the histogram's sum ÷ count).
+    pub mean: f64,
+    /// Steps counted.
+    pub steps: f64,
+}
+
+/// The median of a cumulative Prometheus histogram given as `(le, count)`
+/// deltas, interpolated within the bucket that holds it.
+fn histogram_median(mut buckets: Vec<(f64, f64)>) -> Option<f64> {
+    buckets.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let total = buckets.last()?.1;
+    if total <= 0.0 {
+        return None;
+    }
+    let half = total / 2.0;
+    let (mut lo, mut below) = (0.0, 0.0);
+    for (le, count) in buckets {
+        if count >= half {
+            if !le.is_finite() {
+                return Some(lo);
+            }
+            let inside = count - below;
+            let frac = if inside > 0.0 {
+                (half - below) / inside
+            } else {
+                0.0
+            };
+            return Some(lo + frac * (le - lo));
+        }
+        (lo, below) = (le, count);
+    }
+    None
 }
 
 /// A parsed Prometheus text exposition: `name{labels}` → value.
@@ -142,8 +185,38 @@ pub fn server_side(before: &Scrape, after: &Scrape) -> ServerSide {
             per(d("adawam_module_seconds_sum", Some(&l)) * 1e3),
         );
     }
+    let name = "adawam_request_overhead_seconds";
+    let steps = d(&format!("{name}_count"), None);
+    let mut les: BTreeMap<String, f64> = BTreeMap::new();
+    for k in after.keys() {
+        if let Some(rest) = k.strip_prefix(&format!("{name}_bucket{{")) {
+            if let Some(le) = rest.split("le=\"").nth(1).and_then(|x| x.split('"').next()) {
+                les.insert(le.to_string(), 0.0);
+            }
+        }
+    }
+    let buckets: Vec<(f64, f64)> = les
+        .keys()
+        .filter_map(|le| {
+            let v: f64 = if le == "+Inf" {
+                f64::INFINITY
+            } else {
+                le.parse().ok()?
+            };
+            Some((
+                v,
+                d(&format!("{name}_bucket"), Some(&format!("le=\"{le}\""))),
+            ))
+        })
+        .collect();
+    let added_ms = (steps > 0.0).then(|| AddedTime {
+        p50: histogram_median(buckets).unwrap_or(0.0) * 1e3,
+        mean: d(&format!("{name}_sum"), None) / steps * 1e3,
+        steps,
+    });
     ServerSide {
         chunks,
+        added_ms,
         text_fire_rate: per(d("adawam_router_fires_total", Some("bit=\"text\""))),
         visual_fire_rate: per(d("adawam_router_fires_total", Some("bit=\"visual\""))),
         mean_batch,
@@ -296,6 +369,12 @@ pub fn print(s: &Summary) {
             "  server: {} chunks, <TR> {:.3}, <VR> {:.3}, mean batch {:?}",
             srv.chunks, srv.text_fire_rate, srv.visual_fire_rate, srv.mean_batch
         );
+        if let Some(a) = srv.added_ms {
+            println!(
+                "  added by the server (its histogram): p50 {:.3} ms, mean {:.3} ms",
+                a.p50, a.mean
+            );
+        }
     }
     if !s.errors.is_empty() {
         println!("  errors: {:?}", s.errors);
@@ -441,5 +520,32 @@ mod tests {
         assert!((s.visual_fire_rate - 0.25).abs() < 1e-12);
         assert_eq!(s.mean_batch["perceive"], 8.0);
         assert!((s.module_ms_per_chunk["action_dit"] - 10.0).abs() < 1e-9);
+        assert_eq!(
+            s.added_ms, None,
+            "no step counted in the added-time histogram"
+        );
+    }
+
+    #[test]
+    fn the_added_time_median_is_read_from_the_histogram_deltas() {
+        let h = |counts: [u64; 4], sum: f64| {
+            parse_metrics(&format!(
+                "adawam_request_overhead_seconds_bucket{{api=\"grpc\",le=\"0.00025\"}} {}\n\
+                 adawam_request_overhead_seconds_bucket{{api=\"grpc\",le=\"0.0005\"}} {}\n\
+                 adawam_request_overhead_seconds_bucket{{api=\"grpc\",le=\"0.001\"}} {}\n\
+                 adawam_request_overhead_seconds_bucket{{api=\"grpc\",le=\"+Inf\"}} {}\n\
+                 adawam_request_overhead_seconds_sum{{api=\"grpc\"}} {sum}\n\
+                 adawam_request_overhead_seconds_count{{api=\"grpc\"}} {}\n",
+                counts[0], counts[1], counts[2], counts[3], counts[3]
+            ))
+        };
+        // During the run: 10 steps <= 0.25 ms, 30 in (0.25, 0.5], 60 in (0.5, 1].
+        let before = h([5, 5, 5, 5], 0.001);
+        let after = h([15, 45, 105, 105], 0.001 + 0.065);
+        let a = server_side(&before, &after).added_ms.unwrap();
+        assert_eq!(a.steps, 100.0);
+        // The 50th of 100 lies 10/60 into the (0.5, 1] ms bucket.
+        assert!((a.p50 - (0.5 + 0.5 * 10.0 / 60.0)).abs() < 1e-9, "{a:?}");
+        assert!((a.mean - 0.65).abs() < 1e-9, "{a:?}");
     }
 }

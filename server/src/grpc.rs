@@ -246,11 +246,14 @@ impl PolicyService for GrpcPolicy {
         let r = req.into_inner();
         let span =
             tracing::info_span!("act", api = "grpc", session_id = %r.session_id, tenant = %caller);
+        let started = Instant::now();
         observed("Act", async {
             let obs = observation_from_pb(r.observation, r.step)?;
-            Ok(chunk_to_pb(
-                self.core.act(&caller, &r.session_id, obs, deadline).await?,
-            ))
+            let chunk = self.core.act(&caller, &r.session_id, obs, deadline).await?;
+            let accounted = metrics::accounted(&chunk);
+            let reply = chunk_to_pb(chunk);
+            metrics::overhead("grpc", started.elapsed(), accounted);
+            Ok(reply)
         })
         .instrument(span)
         .await
@@ -277,9 +280,11 @@ impl PolicyService for GrpcPolicy {
                             // still counts against the key's rate.
                             core.rate_limit(&caller)?;
                             let obs = observation_from_pb(r.observation, r.step)?;
-                            core.act(&caller, &r.session_id, obs, None)
-                                .await
-                                .map(chunk_to_pb)
+                            let chunk = core.act(&caller, &r.session_id, obs, None).await?;
+                            let accounted = metrics::accounted(&chunk);
+                            let reply = chunk_to_pb(chunk);
+                            metrics::overhead("grpc", start.elapsed(), accounted);
+                            Ok::<_, EngineError>(reply)
                         }
                         .instrument(span);
                         // A client that hangs up drops its queued work (the

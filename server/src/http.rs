@@ -575,6 +575,7 @@ async fn act(
     body: Result<Bytes, BytesRejection>,
 ) -> Reply {
     let span = tracing::info_span!("act", api = "http", session_id = %id, tenant = %caller);
+    let started = Instant::now();
     observed("Act", async {
         let format = match Format::from_headers(&headers) {
             Ok(f) => f,
@@ -592,12 +593,14 @@ async fn act(
         .await;
         match r {
             Ok(c) => {
+                let accounted = metrics::accounted(&c);
                 let msgpack = (format == Format::Msgpack).then(|| c.clone());
                 let body = ChunkBody::from(c);
                 let mut reply = ok(StatusCode::OK, format, &body);
-                if let Some(raw) = msgpack {
-                    reply.msgpack = Some(chunk_msgpack(&body, &raw));
+                if let Some(raw) = &msgpack {
+                    reply.msgpack = Some(chunk_msgpack(&body, raw));
                 }
+                metrics::overhead("http", started.elapsed(), accounted);
                 reply
             }
             Err(e) => err(format, &e),

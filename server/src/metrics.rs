@@ -3,9 +3,13 @@
 
 use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
 
+use std::time::Duration;
+
 use adawam_engine::metrics::{
     describe, register, ACTIVE_SESSIONS, BATCH_SIZE, QUEUE_DEPTH, REQUESTS, REQUEST_DURATION,
+    REQUEST_OVERHEAD,
 };
+use adawam_engine::response::ChunkView;
 
 const SECONDS_BUCKETS: &[f64] = &[
     0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5,
@@ -36,4 +40,19 @@ pub fn request(api: &'static str, method: &'static str, outcome: &'static str, s
 pub fn record_gauges(sessions: usize, queue_depth: usize) {
     metrics::gauge!(ACTIVE_SESSIONS).set(sessions as f64);
     metrics::gauge!(QUEUE_DEPTH).set(queue_depth as f64);
+}
+
+/// The scheduler queue and module compute a chunk accounts for; `None`
+/// for a replayed step, which computed nothing.
+pub fn accounted(chunk: &ChunkView) -> Option<Duration> {
+    (!chunk.replayed).then(|| chunk.queue + chunk.compute.total())
+}
+
+/// Records the time the server added to one answered step: the handler's
+/// wall time `elapsed` less what the chunk [`accounted`] for.
+pub fn overhead(api: &'static str, elapsed: Duration, accounted: Option<Duration>) {
+    if let Some(a) = accounted {
+        let added = elapsed.saturating_sub(a);
+        metrics::histogram!(REQUEST_OVERHEAD, "api" => api).record(added.as_secs_f64());
+    }
 }

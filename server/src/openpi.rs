@@ -267,6 +267,7 @@ async fn step(
     bytes: &[u8],
     prev_total: Option<f64>,
 ) -> Result<Value, EngineError> {
+    let started = Instant::now();
     st.core.rate_limit(tenant)?;
     let frame = frames::parse(bytes)?;
     let client_key = frame.session_id();
@@ -336,7 +337,7 @@ async fn step(
     if let Some(p) = prev_total {
         server_timing.push((Value::from("prev_total_ms"), Value::from(p)));
     }
-    Ok(Value::Map(vec![
+    let reply = Value::Map(vec![
         (
             Value::from("actions"),
             mpn::encode_f32(&[chunk.horizon, chunk.action_dim], &chunk.actions),
@@ -349,5 +350,7 @@ async fn step(
                 Value::from(millis(chunk.compute.total())),
             )]),
         ),
-    ]))
+    ]);
+    metrics::overhead("openpi", started.elapsed(), metrics::accounted(&chunk));
+    Ok(reply)
 }

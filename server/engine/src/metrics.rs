@@ -22,6 +22,7 @@
 //! | `adawam_session_restores_total` | counter of sessions loaded from the store | `reason` (missing, stale) |
 //! | `adawam_steps_abandoned_total` | counter of queued steps dropped uncomputed because their client went away | |
 //! | `adawam_step_replays_total` | counter of resent steps answered with the stored reply | |
+//! | `adawam_request_overhead_seconds` | histogram of the time the server adds to a step (handler time less queue and module compute) | `api` |
 
 /// Requests, by API, method and outcome.
 pub const REQUESTS: &str = "adawam_requests_total";
@@ -63,6 +64,9 @@ pub const CONNECTIONS_REFUSED: &str = "adawam_connections_refused_total";
 pub const ABANDONED: &str = "adawam_steps_abandoned_total";
 /// Retries of an applied step answered with its stored reply.
 pub const STEP_REPLAYS: &str = "adawam_step_replays_total";
+/// The time the server adds to an answered step, by API: the handler's
+/// wall time less the scheduler queue and the module compute.
+pub const REQUEST_OVERHEAD: &str = "adawam_request_overhead_seconds";
 
 /// Registers every metric with its known label sets at zero, so that each
 /// is exported from start-up (a scrape before the first request sees
@@ -72,6 +76,7 @@ pub fn register() {
     for (api, method) in [("grpc", "Act"), ("http", "Act"), ("openpi", "infer")] {
         counter!(REQUESTS, "api" => api, "method" => method, "outcome" => "OK").absolute(0);
         let _ = histogram!(REQUEST_DURATION, "api" => api, "method" => method);
+        let _ = histogram!(REQUEST_OVERHEAD, "api" => api);
     }
     let _ = histogram!(QUEUE_SECONDS);
     for module in [
@@ -170,6 +175,11 @@ pub fn describe() {
         ABANDONED,
         "Queued steps dropped uncomputed because their client went away."
     );
+    describe_histogram!(
+        REQUEST_OVERHEAD,
+        Unit::Seconds,
+        "Time the server added to an answered step: from the handler's start (body received and parsed) to the reply's end, less the scheduler queue and the module compute (admission, checkout, image decoding, hand-offs, waits between stages, dream encoding, the store write, encoding)."
+    );
     describe_counter!(
         STEP_REPLAYS,
         "Retries of an applied step (the request named its step) answered with the stored reply, computing nothing."
@@ -202,6 +212,7 @@ pub const ALL: &[&str] = &[
     SESSION_RESTORES,
     ABANDONED,
     STEP_REPLAYS,
+    REQUEST_OVERHEAD,
 ];
 
 #[cfg(test)]
