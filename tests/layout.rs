@@ -1,7 +1,8 @@
 //! The layering of ARCHITECTURE.md, checked on the sources: no module
 //! cycles inside a crate, and no crate reaching past its layer (the engine
-//! names no transport, the wire crate and the models run no async, the
-//! client SDK does not depend on the server).
+//! names no transport, the API crate holds no tensor math or session
+//! state, the wire crate and the models run no async, the client SDK does
+//! not depend on the server).
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -117,6 +118,7 @@ fn cycle(graph: &BTreeMap<String, BTreeSet<String>>) -> Option<Vec<String>> {
 const CRATES: &[&str] = &[
     "models/src",
     "server/src",
+    "server/api/src",
     "server/engine/src",
     "server/wire/src",
     "proto/src",
@@ -177,7 +179,7 @@ fn each_crate_stays_in_its_layer() {
             "the engine depends on {dep}"
         );
     }
-    for dep in ["adawam-server", "adawam-engine"] {
+    for dep in ["adawam-server", "adawam-api", "adawam-engine"] {
         assert!(
             !manifest("client-sdk/Cargo.toml").contains(dep),
             "the client SDK depends on {dep}"
@@ -198,7 +200,7 @@ fn the_checks_see_what_they_look_for() {
     .map(|(m, u)| (m.to_string(), u.into_iter().map(String::from).collect()))
     .collect();
     assert_eq!(cycle(&g).map(|c| c.len()), Some(4));
-    let api = sources("server/src");
+    let api = sources("server/api/src");
     assert!(
         api.values().any(|c| c.contains("axum::")),
         "the API crate's sources were read"

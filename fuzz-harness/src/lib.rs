@@ -8,9 +8,9 @@
 //! resizing on and off. Any outcome is fine except a panic, an abort, a hang
 //! or unbounded memory.
 
+use adawam_api::http::{create_from_body, Format};
 use adawam_models::ModelConfig;
 use adawam_proto::v1 as pb;
-use adawam_server::http::{create_from_body, Format};
 use adawam_wire::json::act_from_json;
 use adawam_wire::msgpack::act_from_msgpack;
 use adawam_wire::msgpack_numpy as mpn;

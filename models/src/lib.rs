@@ -2,8 +2,8 @@
 //!
 //! Every module of the paper (§3.2) as a tch module with a typed config, the
 //! model directory format, and the batched adaptive step (§3.4). This crate
-//! has no sockets and no async: the `server` crate owns I/O, sessions and
-//! scheduling, and drives any [`StagedModel`] stage by stage.
+//! has no sockets and no async: the server crates (`server/`) own I/O, sessions and
+//! scheduling, and drive any [`StagedModel`] stage by stage.
 //!
 //! ## Layout, in the order data flows through one step
 //!

@@ -241,7 +241,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
 
 /// `adawam inspect` on a Fast-WAM model directory: loads it strictly, then
 /// prints the config summary and every file's tensor names and shapes.
-pub fn inspect(model: &adawam_server::config::ModelArgs, markdown: bool) -> Result<()> {
+pub fn inspect(model: &crate::config::ModelArgs, markdown: bool) -> Result<()> {
     use adawam_models::fastwam::policy::{TEXT_ENCODER_FILE, VAE_FILE};
     use adawam_models::model::WEIGHTS_FILE;
     use adawam_models::tensor_source::TensorSource;

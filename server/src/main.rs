@@ -1,6 +1,6 @@
 //! `adawam`: the AdaWAM Serve command-line tool.
 //!
-//! * `adawam serve` serves the model over gRPC and HTTP (see `adawam_server`).
+//! * `adawam serve` serves the model over gRPC, HTTP and openpi (`serve`, over `adawam_api` and `adawam_engine`).
 //! * `adawam run` loads a model (the embedded default unless `--model-dir`),
 //!   runs the batched adaptive step on an observation (PNG/JPEG files or a
 //!   built-in synthetic scene), and prints the action chunk, the router
@@ -16,11 +16,11 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
+use crate::config::ModelArgs;
 use adawam_models::{
     presets, tokenizer, ActionChunk, AdaWam, ImageU8, ModelConfig, Observation, ReasoningMode,
     StagedModel, StepRequest,
 };
-use adawam_server::config::ModelArgs;
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 
@@ -33,8 +33,10 @@ macro_rules! out {
     }};
 }
 
+mod config;
 mod fastwam_cmd;
 mod scene;
+mod serve;
 
 /// AdaWAM Serve: adaptive multimodal reasoning for World Action Models.
 #[derive(Parser, Debug)]
@@ -47,7 +49,7 @@ struct Cli {
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Serve the model over gRPC and HTTP.
-    Serve(Box<adawam_server::config::ServeArgs>),
+    Serve(Box<config::ServeArgs>),
     /// Load a model, run the adaptive step on an observation, print the chunk.
     Run(RunArgs),
     /// Write a model directory with weights drawn from a fixed seed.
@@ -137,13 +139,13 @@ struct InspectArgs {
 fn main() -> Result<()> {
     let cli = Cli::parse();
     if let Command::Serve(args) = cli.command {
-        adawam_server::serve::init_logging(args.log_format);
+        serve::init_logging(args.log_format);
         let rt = tokio::runtime::Builder::new_multi_thread()
             .enable_all()
             .thread_name("adawam-io")
             .build()
             .context("starting the tokio runtime")?;
-        return rt.block_on(adawam_server::serve::serve(*args));
+        return rt.block_on(serve::serve(*args));
     }
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())

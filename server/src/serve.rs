@@ -19,10 +19,10 @@ use tokio::net::TcpListener;
 use tokio::sync::watch;
 
 use crate::config::{LogFormat, ServeArgs};
-use crate::grpc::GrpcPolicy;
-use crate::http::{router, HttpState};
-use crate::listener::{grpc_incoming, ConnectionLimit, ListenerLimits};
-use crate::tls::{TlsIdentity, HANDSHAKE_TIMEOUT};
+use adawam_api::grpc::GrpcPolicy;
+use adawam_api::http::{router, HttpState};
+use adawam_api::listener::{grpc_incoming, ConnectionLimit, ListenerLimits};
+use adawam_api::tls::{TlsIdentity, HANDSHAKE_TIMEOUT};
 use adawam_engine::core::{CoreConfig, CreateSession, ModelInfo, PolicyCore};
 use adawam_engine::scheduler::{Scheduler, SchedulerConfig};
 use adawam_engine::session::SessionStore;
@@ -219,7 +219,8 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
         .check_mode(openpi_mode)
         .map_err(|e| anyhow::anyhow!("--openpi-mode: {e}"))?;
     tracing::info!(family = %info.spec.family, model = %info.spec.name, origin = %info.spec.origin, "model loaded");
-    let prometheus = crate::metrics::install().context("installing the Prometheus recorder")?;
+    let prometheus =
+        adawam_api::metrics::install().context("installing the Prometheus recorder")?;
     let store = match &args.redis_url {
         Some(url) => {
             let store = RedisStore::connect(StoreConfig {
@@ -322,7 +323,7 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
         PolicyServiceServer::new(GrpcPolicy::new(Arc::clone(&core)))
             .max_decoding_message_size(args.max_body_bytes)
             .max_encoding_message_size(args.max_body_bytes),
-        crate::grpc::authorize(Arc::clone(&core)),
+        adawam_api::grpc::authorize(Arc::clone(&core)),
     );
     // gRPC is HTTP/2: an idle or vanished peer is found by keep-alive pings
     // and its connection closed; the connection cap bounds how many exist.
@@ -346,9 +347,9 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
     let openpi_handle = axum_server::Handle::new();
     let openpi = serve_axum(
         openpi_listener,
-        crate::openpi::router(
+        adawam_api::openpi::router(
             Arc::clone(&core),
-            crate::openpi::OpenPiConfig {
+            adawam_api::openpi::OpenPiConfig {
                 keys: openpi_keys,
                 max_message_bytes: args.max_body_bytes,
                 mode: openpi_mode,

@@ -1,9 +1,10 @@
-//! # adawam-server: AdaWAM Serve's APIs and its binary
+//! # adawam-api: AdaWAM Serve's APIs
 //!
-//! The API crate: the front ends over the transport-free engine
-//! (`adawam-engine`, `server/engine`), the one error-to-status map, the
-//! Prometheus exporter and gauges, the listeners, and the `adawam` command
-//! line. No tensor math and no session or scheduling logic live here.
+//! The front ends over the transport-free engine (`adawam-engine`,
+//! `server/engine`), the one error-to-status map, the Prometheus exporter
+//! and gauges, and the listeners. No tensor math and no session or
+//! scheduling logic live here. The `adawam` binary (`server/`,
+//! `adawam-server`) starts them.
 //!
 //! ## Layout, in the order a request flows
 //!
@@ -15,18 +16,15 @@
 //! | `adawam-engine` (`server/engine`) | auth, sessions, the store, admission, the scheduler, the request lifecycle |
 //! | [`status`] | engine errors → HTTP statuses and gRPC codes, one table |
 //! | [`metrics`] | the Prometheus exporter, the request metrics, the gauges |
-//! | [`config`], [`serve`] | command-line flags (also `ADAWAM_*` env vars), start-up, warm-up, graceful shutdown |
 //!
 //! The model runs on one thread (`adawam_engine::scheduler::Scheduler`); API
 //! handlers run on tokio and talk to it through a bounded channel and
 //! one-shot replies.
 
-pub mod config;
 pub mod grpc;
 pub mod http;
 pub mod listener;
 pub mod metrics;
 pub mod openpi;
-pub mod serve;
 pub mod status;
 pub mod tls;
