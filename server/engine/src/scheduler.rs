@@ -1954,10 +1954,9 @@ mod tests {
             2,
             true,
         );
-        let first = h.submit_as(
-            &Tenant::anonymous(),
-            &[("a".into(), TEXT), ("b".into(), TEXT)],
-        );
+        // Both queued before the executor looks (it waits on a session
+        // creation meanwhile), so they form one batch.
+        let first = h.one_batch(&[TEXT, TEXT]).await;
         h.until_logged("reason:2").await;
         let later = h.submit_as(&Tenant::anonymous(), &[("c".into(), TEXT)]);
         h.until_depth(1).await;
