@@ -126,7 +126,7 @@ pub struct ServeArgs {
     /// its tokens) may give to batches of requests that arrive during it, as
     /// a multiple of its own compute time (0 = none: no preemption). A dream
     /// or decode then takes at most about 1 + this times its compute.
-    #[arg(long, env = "ADAWAM_VIDEO_YIELD_SHARE", default_value_t = 16.0)]
+    #[arg(long, env = "ADAWAM_VIDEO_YIELD_SHARE", default_value_t = 4.0)]
     pub video_yield_share: f64,
     /// Most `<VR>` rows waiting for a video pass (the visual backlog); a
     /// `<VR>` row past it is degraded or refused (--visual-overload).
