@@ -321,8 +321,8 @@ impl AdaWam {
     /// The text stage: one batched greedy decode over `rows`, then their new
     /// subtasks embedded in one call. A generation that decodes to no text
     /// keeps the previous subtask.
-    /// The reasoner's input for `rows`: their current latents, pooled
-    /// history and task ids, batched on the device.
+    /// Adds `rows` to `decode`: their current latents, pooled history and
+    /// task ids, batched on the device, prefilled by the text reasoner.
     fn reasoner_join(
         &self,
         decode: &mut TextDecode,

@@ -5,27 +5,22 @@
 use adawam_engine::error::EngineError;
 use axum::http::StatusCode;
 
-/// The HTTP status of an error.
+/// The HTTP status of an error: the one its code name (the engine's
+/// grouping of errors) names; an oversized body is 413 rather than 429.
 pub fn http_status(e: &EngineError) -> StatusCode {
-    match e {
-        EngineError::InvalidArgument(_) => StatusCode::BAD_REQUEST,
-        EngineError::SessionNotFound(_) => StatusCode::NOT_FOUND,
-        EngineError::Busy(_) | EngineError::StepMismatch { .. } => StatusCode::CONFLICT,
-        EngineError::TooManySessions(_)
-        | EngineError::TooManySessionsForKey { .. }
-        | EngineError::RateLimited { .. }
-        | EngineError::QueueFull(_)
-        | EngineError::KeyQueueFull { .. }
-        | EngineError::VisualBacklogFull(_)
-        | EngineError::TextBacklogFull(_) => StatusCode::TOO_MANY_REQUESTS,
-        EngineError::Unauthenticated(_) => StatusCode::UNAUTHORIZED,
-        EngineError::DeadlineExceeded(_) => StatusCode::GATEWAY_TIMEOUT,
-        EngineError::ShuttingDown | EngineError::WarmingUp => StatusCode::SERVICE_UNAVAILABLE,
-        EngineError::PayloadTooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
-        EngineError::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
-        EngineError::Conflict { .. } => StatusCode::CONFLICT,
-        EngineError::StoreUnavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
-        EngineError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+    if let EngineError::PayloadTooLarge(_) = e {
+        return StatusCode::PAYLOAD_TOO_LARGE;
+    }
+    match e.code_name() {
+        "INVALID_ARGUMENT" => StatusCode::BAD_REQUEST,
+        "UNSUPPORTED_MEDIA_TYPE" => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+        "NOT_FOUND" => StatusCode::NOT_FOUND,
+        "FAILED_PRECONDITION" | "STEP_MISMATCH" | "ABORTED" => StatusCode::CONFLICT,
+        "RESOURCE_EXHAUSTED" => StatusCode::TOO_MANY_REQUESTS,
+        "UNAUTHENTICATED" => StatusCode::UNAUTHORIZED,
+        "DEADLINE_EXCEEDED" => StatusCode::GATEWAY_TIMEOUT,
+        "UNAVAILABLE" => StatusCode::SERVICE_UNAVAILABLE,
+        _ => StatusCode::INTERNAL_SERVER_ERROR,
     }
 }
 
