@@ -6,7 +6,7 @@ mod common;
 
 use adawam_client::{
     ActionChunkBroker, BrokeredSession, Client, ClientError, Image, Merge, Observation,
-    SessionConfig,
+    RealtimeConfig, RealtimeExecutor, SessionConfig,
 };
 use common::Server;
 
@@ -24,6 +24,7 @@ fn obs(fill: u8) -> Observation {
         ],
         state: vec![0.25; 8],
         client_timestamp: Some(3.0),
+        prefix: None,
     }
 }
 
@@ -131,4 +132,36 @@ async fn connecting_to_a_closed_port_is_a_connect_error() {
         .await
         .unwrap_err();
     assert!(matches!(err, ClientError::Connect(_)), "{err:?}");
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn the_realtime_executor_runs_at_the_control_rate_and_sends_prefixes() {
+    let s = Server::start(&[]);
+    for client in [
+        Client::grpc(s.grpc.clone()).await.unwrap(),
+        Client::http(s.http.clone()),
+    ] {
+        let session = client.create_session(config("action_only")).await.unwrap();
+        let mut exec = RealtimeExecutor::new(session, 100.0, RealtimeConfig::guided(8));
+        let mut executed: Vec<Option<Vec<f32>>> = Vec::new();
+        let stats = exec
+            .run(60, || obs(30), |a| executed.push(a.map(<[f32]>::to_vec)))
+            .await
+            .unwrap();
+        assert_eq!((stats.ticks, executed.len()), (60, 60));
+        assert!(stats.chunks >= 3, "{stats:?}");
+        // Every chunk after the first was requested in the loop, with the
+        // queued actions as its prefix, and its delay measured.
+        assert_eq!(stats.delays.len(), stats.chunks - 1);
+        assert_eq!(
+            stats.stalls,
+            executed.iter().filter(|a| a.is_none()).count()
+        );
+        assert!(executed
+            .iter()
+            .flatten()
+            .all(|a| a.len() == 7 && a.iter().all(|x| x.is_finite())));
+        let session = exec.finish().await.unwrap();
+        session.close().await.unwrap();
+    }
 }

@@ -126,6 +126,7 @@ fn obs(i: usize, t: u64) -> Observation {
             .map(|d| (d as f32 - t as f32) * 0.05 + i as f32 * 0.01)
             .collect(),
         client_timestamp: None,
+        prefix: None,
     }
 }
 
@@ -328,6 +329,7 @@ async fn the_store_rejects_writes_from_an_out_of_date_version() {
             png: vec![0x89, b'P', b'N', b'G'],
         }],
         client_timestamp: Some(3.0),
+        prefix_follow: None,
         replayed: false,
     };
     let snap = |version: u64, episode: &[u8]| SessionSnapshot {

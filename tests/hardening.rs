@@ -121,6 +121,7 @@ fn observation(fill: u8) -> Observation {
         images: vec![("front".into(), img.clone()), ("wrist".into(), img)],
         state: vec![0.1; 8],
         client_timestamp: None,
+        prefix: None,
     }
 }
 
@@ -419,6 +420,7 @@ async fn size_prompt_and_image_limits_name_the_field_and_keep_the_session() {
         )],
         state: vec![0.0; 8],
         client_timestamp: None,
+        prefix: None,
     };
     let e = grpc.session(&id).act(&huge).await.unwrap_err();
     assert!(
@@ -640,6 +642,8 @@ async fn clients_that_vanish_leave_no_session_work_behind() {
                     .collect(),
                 state: vec![0.0; 8],
                 client_timestamp: None,
+                prefix_actions: vec![],
+                inference_delay: None,
             }),
         })
         .await
@@ -783,6 +787,8 @@ async fn hundreds_of_images_claiming_huge_sizes_are_refused_before_decoding() {
             images,
             state: vec![0.0; 8],
             client_timestamp: None,
+            prefix_actions: vec![],
+            inference_delay: None,
         }),
     });
     // The liveness probe answers while the body is refused.

@@ -35,6 +35,8 @@ fn pb_observation(fill: u8) -> pb::Observation {
         images: vec![img("front", fill), img("wrist", fill / 2)],
         state: vec![0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8],
         client_timestamp: Some(1.5),
+        prefix_actions: vec![],
+        inference_delay: None,
     }
 }
 
@@ -139,6 +141,40 @@ fn spawn_act(
             .await;
         let _ = tx.send((name, st));
     });
+}
+
+/// One gRPC step of session `id`, without a step number.
+async fn grpc_act(
+    c: &mut PolicyServiceClient<tonic::transport::Channel>,
+    id: &str,
+    obs: pb::Observation,
+) -> Result<tonic::Response<pb::ActionChunk>, tonic::Status> {
+    c.act(pb::ActRequest {
+        step: None,
+        session_id: id.to_string(),
+        observation: Some(obs),
+    })
+    .await
+}
+
+/// The msgpack form of `act_body(fill)`, with `extra` keys.
+fn msgpack_act(fill: u8, extra: Vec<(Value, Value)>) -> Value {
+    let img = |f: u8| mpn::encode_u8(&[64, 64, 3], vec![f; 64 * 64 * 3]);
+    let mut m = vec![
+        (
+            Value::from("images"),
+            Value::Map(vec![
+                (Value::from("front"), img(fill)),
+                (Value::from("wrist"), img(fill / 2)),
+            ]),
+        ),
+        (
+            Value::from("state"),
+            mpn::encode_f32(&[8], &[0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8]),
+        ),
+    ];
+    m.extend(extra);
+    Value::Map(m)
 }
 
 fn actions(b: &Json) -> Vec<f32> {
@@ -1228,14 +1264,7 @@ async fn zero_size_images_are_refused_on_every_api_naming_the_camera() {
             channels: 3,
             data: Vec::new(),
         }));
-        let e = c
-            .act(pb::ActRequest {
-                step: None,
-                session_id: id.clone(),
-                observation: Some(obs),
-            })
-            .await
-            .unwrap_err();
+        let e = grpc_act(&mut c, &id, obs).await.unwrap_err();
         assert_eq!(e.code(), tonic::Code::InvalidArgument);
         check("grpc", e.message());
     }
@@ -1346,26 +1375,7 @@ async fn a_retry_of_an_applied_step_gets_the_same_reply_and_changes_nothing() {
         .post(&format!("/v1/sessions/{id}/reset"), &json!({}))
         .await;
     assert_eq!(st, 200);
-    let m = Value::Map(vec![
-        (
-            Value::from("images"),
-            Value::Map(vec![
-                (
-                    Value::from("front"),
-                    mpn::encode_u8(&[64, 64, 3], vec![3; 64 * 64 * 3]),
-                ),
-                (
-                    Value::from("wrist"),
-                    mpn::encode_u8(&[64, 64, 3], vec![1; 64 * 64 * 3]),
-                ),
-            ]),
-        ),
-        (
-            Value::from("state"),
-            mpn::encode_f32(&[8], &[0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8]),
-        ),
-        (Value::from("step"), Value::from(2u64)),
-    ]);
+    let m = msgpack_act(3, vec![(Value::from("step"), Value::from(2u64))]);
     let (st, _, body) = h.raw(&act, "application/msgpack", mpn::to_bytes(&m)).await;
     assert_eq!(
         st,
@@ -1439,4 +1449,170 @@ async fn a_retry_of_an_applied_step_gets_the_same_reply_and_changes_nothing() {
         3.0,
         "one HTTP JSON, one msgpack, one gRPC"
     );
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn real_time_chunking_follows_the_prefix_on_every_api_and_bad_prefixes_are_named() {
+    let s = Server::start(&[]);
+    let h = Http::new(&s);
+    let (horizon, dim) = (16usize, 7usize);
+    // Two sessions with the same seed see the same observations: one sends
+    // a prefix with its second step, the other does not.
+    let guided = h.create(TASK, "action_only", 9).await;
+    let plain = h.create(TASK, "action_only", 9).await;
+    let mut first = Vec::new();
+    for id in [&guided, &plain] {
+        let (st, b) = h
+            .post(&format!("/v1/sessions/{id}/act"), &act_body(40))
+            .await;
+        assert_eq!(st, 200, "{b}");
+        assert!(
+            b.get("prefix_follow").is_none(),
+            "no prefix, no report: {b}"
+        );
+        first.push(actions(&b));
+    }
+    assert_eq!(first[0], first[1]);
+    // The robot will still execute the second half of its chunk, 3 steps
+    // of it before the next chunk arrives; its motion there is offset from
+    // what the policy would do now (two standard deviations of the data's
+    // dx, dy, dz), so that following it shows.
+    let offset = [0.05f32, -0.05, 0.05, 0.0, 0.0, 0.0, 0.0];
+    let rows: Vec<Vec<f32>> = first[0][(horizon / 2) * dim..]
+        .chunks(dim)
+        .map(|r| r.iter().zip(offset).map(|(a, o)| a + o).collect())
+        .collect();
+    let flat: Vec<f32> = rows.iter().flatten().copied().collect();
+    // Summed |a − prefix| over dx, dy, dz of the first n actions.
+    let follow = |a: &[f32], n: usize| -> f32 {
+        (0..n * dim)
+            .filter(|e| e % dim < 3)
+            .map(|e| (a[e] - flat[e]).abs())
+            .sum()
+    };
+    let mut body = act_body(40);
+    body["prefix_actions"] = json!(rows);
+    body["inference_delay"] = json!(3);
+    let (st, g) = h.post(&format!("/v1/sessions/{guided}/act"), &body).await;
+    assert_eq!(st, 200, "{g}");
+    let (st, u) = h
+        .post(&format!("/v1/sessions/{plain}/act"), &act_body(40))
+        .await;
+    assert_eq!(st, 200, "{u}");
+    let (ga, ua) = (actions(&g), actions(&u));
+    // The motion (dx, dy, dz) over the delay follows the prefix: its error
+    // is well below the unguided chunk's.
+    let (gm, um) = (follow(&ga, 3), follow(&ua, 3));
+    assert!(gm < 0.75 * um, "guided {gm} vs plain {um}");
+    let f = &g["prefix_follow"];
+    assert!(f["delay_max_error"].as_f64().unwrap() > 0.0, "{g}");
+    assert!(f["overlap_rms_error"].as_f64().unwrap() > 0.0, "{g}");
+
+    // gRPC: a flat prefix.
+    let mut c = PolicyServiceClient::connect(s.grpc.clone()).await.unwrap();
+    let id = h.create(TASK, "adaptive", 9).await;
+    let mut obs = pb_observation(40);
+    obs.prefix_actions = flat.clone();
+    obs.inference_delay = Some(2);
+    let chunk = grpc_act(&mut c, &id, obs).await.unwrap().into_inner();
+    let f = chunk.prefix_follow.expect("gRPC reports prefix_follow");
+    assert!(f.delay_max_error.is_finite() && f.overlap_rms_error > 0.0);
+
+    // HTTP msgpack: the prefix as a float32 ndarray.
+    let m = |prefix: Value, delay: Value| {
+        msgpack_act(
+            40,
+            vec![
+                (Value::from("prefix_actions"), prefix),
+                (Value::from("inference_delay"), delay),
+            ],
+        )
+    };
+    let act = format!("/v1/sessions/{id}/act");
+    let (st, _, bytes) = h
+        .raw(
+            &act,
+            "application/msgpack",
+            mpn::to_bytes(&m(mpn::encode_f32(&[8, 7], &flat), Value::from(3))),
+        )
+        .await;
+    assert_eq!(st, 200, "{}", mpn::from_bytes(&bytes).unwrap());
+
+    // Bad prefixes: 400 naming the field, and the session is unchanged.
+    let before = h.get(&format!("/v1/sessions/{id}")).await.1["step"].clone();
+    let with = |prefix: Json, delay: Json| {
+        let mut b = act_body(40);
+        b["prefix_actions"] = prefix;
+        b["inference_delay"] = delay;
+        b
+    };
+    let long: Vec<Vec<f32>> = vec![vec![0.0; 7]; 17];
+    let cases = [
+        (
+            with(json!([vec![0.0; 6]]), json!(0)),
+            "prefix_actions: rows of 6 values, the model's actions have 7",
+        ),
+        (
+            with(json!([vec![0.0; 7], vec![0.0; 6]]), json!(0)),
+            "prefix_actions[1]: has 6 values, row 0 has 7",
+        ),
+        (
+            with(json!(long), json!(0)),
+            "prefix_actions: 17 rows, more than the chunk's 16",
+        ),
+        (with(json!([]), json!(0)), "prefix_actions: 0 values"),
+        (
+            with(json!(rows), json!(-1)),
+            "inference_delay: -1 is negative",
+        ),
+        (
+            with(json!(vec![vec![0.0; 7]; 16]), json!(16)),
+            "inference_delay: 16 is not shorter than the chunk (16 actions)",
+        ),
+        (
+            with(json!(rows), json!(9)),
+            "inference_delay: 9 is more than the 8 rows of prefix_actions",
+        ),
+        (
+            with(Json::Null, json!(2)),
+            "inference_delay: given without prefix_actions",
+        ),
+        (with(json!("left"), json!(0)), "prefix_actions"),
+    ];
+    for (body, want) in cases {
+        let (st, b) = h.post(&act, &body).await;
+        assert_eq!(st, 400, "{want}: {b}");
+        let msg = b["error"]["message"]
+            .as_str()
+            .unwrap_or_default()
+            .to_string();
+        assert!(msg.contains(want), "wanted `{want}`, got `{msg}`");
+    }
+    let mut nan = flat.clone();
+    nan[9] = f32::NAN;
+    let (st, _, bytes) = h
+        .raw(
+            &act,
+            "application/msgpack",
+            mpn::to_bytes(&m(mpn::encode_f32(&[8, 7], &nan), Value::from(3))),
+        )
+        .await;
+    assert_eq!(st, 400);
+    let text = format!("{}", mpn::from_bytes(&bytes).unwrap());
+    assert!(
+        text.contains("prefix_actions[1][2]: NaN is not finite"),
+        "{text}"
+    );
+    let mut obs = pb_observation(40);
+    obs.prefix_actions = vec![0.0; 15];
+    let e = grpc_act(&mut c, &id, obs).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    assert!(
+        e.message().contains("prefix_actions: 15 values"),
+        "{}",
+        e.message()
+    );
+    assert_eq!(h.get(&format!("/v1/sessions/{id}")).await.1["step"], before);
+    let (st, b) = h.post(&act, &act_body(40)).await;
+    assert_eq!(st, 200, "{b}");
 }

@@ -43,6 +43,7 @@ async fn main() -> Result<(), adawam_client::ClientError> {
                 ],
                 state: vec![0.0; 8],
                 client_timestamp: None,
+                prefix: None,
             })
             .await?;
         println!(

@@ -39,6 +39,32 @@ pub struct Observation {
     pub state: Vec<f32>,
     /// Echoed back in the chunk.
     pub client_timestamp: Option<f64>,
+    /// Real-time chunking: what the robot will still execute from its
+    /// previous chunk while this one is computed ([`crate::realtime`]).
+    pub prefix: Option<Prefix>,
+}
+
+/// Real-time chunking fields of an observation: the server guides the new
+/// chunk so that its first `delay` actions follow `actions` and the rest
+/// continue smoothly from them.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Prefix {
+    /// The actions of the previous chunk the robot will still execute from
+    /// the moment the observation was taken, in order (1 to `chunk_len`
+    /// rows of `action_dim` values).
+    pub actions: Vec<Vec<f32>>,
+    /// Control steps until the new chunk arrives (`0 ≤ delay <
+    /// chunk_len`, at most the rows of `actions`).
+    pub delay: usize,
+}
+
+/// How closely a chunk followed its [`Prefix`], in the model's normalized action units (each dimension divided by its spread in the training data).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PrefixFollow {
+    /// The largest `|a_i − prefix_i|` over the first `delay` actions.
+    pub delay_max_error: f32,
+    /// Root mean square of `a_i − prefix_i` over every prefix row.
+    pub overlap_rms_error: f32,
 }
 
 /// The router's decision for a chunk.
@@ -85,6 +111,9 @@ pub struct ActionChunk {
     /// The server answered a retry of an already applied step with its
     /// stored reply (exactly-once steps): nothing was computed.
     pub replayed: bool,
+    /// How closely the chunk followed the observation's [`Prefix`], when it
+    /// sent one.
+    pub prefix_follow: Option<PrefixFollow>,
 }
 
 impl ActionChunk {
@@ -298,6 +327,10 @@ fn chunk_from_pb(c: pb::ActionChunk) -> ActionChunk {
         }),
         client_timestamp: c.client_timestamp,
         replayed: c.replayed,
+        prefix_follow: c.prefix_follow.map(|f| PrefixFollow {
+            delay_max_error: f.delay_max_error,
+            overlap_rms_error: f.overlap_rms_error,
+        }),
     }
 }
 
@@ -331,6 +364,12 @@ fn chunk_from_json(v: &serde_json::Value) -> Result<ActionChunk, ClientError> {
             .map_or(0.0, |m| m.values().filter_map(|x| x.as_f64()).sum()),
         client_timestamp: num("/client_timestamp"),
         replayed: v["replayed"].as_bool().unwrap_or(false),
+        prefix_follow: v.get("prefix_follow").and_then(|f| {
+            Some(PrefixFollow {
+                delay_max_error: f["delay_max_error"].as_f64()? as f32,
+                overlap_rms_error: f["overlap_rms_error"].as_f64()? as f32,
+            })
+        }),
     })
 }
 
@@ -651,6 +690,12 @@ impl Session {
                         images,
                         state: obs.state.clone(),
                         client_timestamp: obs.client_timestamp,
+                        prefix_actions: obs
+                            .prefix
+                            .iter()
+                            .flat_map(|p| p.actions.iter().flatten().copied())
+                            .collect(),
+                        inference_delay: obs.prefix.as_ref().map(|p| p.delay as i32),
                     }),
                     step,
                 };
@@ -676,7 +721,11 @@ impl Session {
                     };
                     images.insert(cam.clone(), v);
                 }
-                let body = json!({"images": images, "state": obs.state, "client_timestamp": obs.client_timestamp, "step": step});
+                let mut body = json!({"images": images, "state": obs.state, "client_timestamp": obs.client_timestamp, "step": step});
+                if let Some(p) = &obs.prefix {
+                    body["prefix_actions"] = json!(p.actions);
+                    body["inference_delay"] = json!(p.delay);
+                }
                 chunk_from_json(
                     &self
                         .client

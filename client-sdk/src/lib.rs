@@ -7,6 +7,9 @@
 //! - [`ClientError`] mirrors the server's statuses.
 //! - [`ActionChunkBroker`] / [`BrokeredSession`] hand out one action per
 //!   control tick and fetch the next chunk early.
+//! - [`RealtimeExecutor`] executes at the control rate with real-time
+//!   chunking: the next chunk is computed while the robot moves, and
+//!   continues from the actions executed meanwhile ([`realtime`]).
 //!
 //! ```no_run
 //! # async fn demo() -> Result<(), adawam_client::ClientError> {
@@ -18,6 +21,7 @@
 //!     images: vec![("front".into(), frame.clone()), ("wrist".into(), frame)],
 //!     state: vec![0.0; 8],
 //!     client_timestamp: None,
+//!     prefix: None,
 //! };
 //! let chunk = session.act(&obs).await?;
 //! println!("{} actions, first {:?}", chunk.horizon, chunk.action(0));
@@ -30,9 +34,12 @@
 pub mod broker;
 pub mod client;
 pub mod error;
+pub mod realtime;
 
 pub use broker::{ActionChunkBroker, BrokeredSession, Merge};
 pub use client::{
-    ActionChunk, Client, ConnectOptions, Image, Observation, Retry, Router, Session, SessionConfig,
+    ActionChunk, Client, ConnectOptions, Image, Observation, Prefix, PrefixFollow, Retry, Router,
+    Session, SessionConfig,
 };
 pub use error::ClientError;
+pub use realtime::{RealtimeChunker, RealtimeConfig, RealtimeExecutor, RealtimeStats};

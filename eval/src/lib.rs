@@ -12,6 +12,8 @@
 //! compute time per step, the episode duration (environment steps, chunks
 //! and the summed inference time of its chunks) and the router fire rates.
 
+pub mod realtime;
+
 use std::path::Path;
 use std::time::Instant;
 
@@ -128,6 +130,7 @@ pub fn observation(world: &World, size: usize) -> Observation {
         ],
         state: o.state,
         client_timestamp: None,
+        prefix: None,
     }
 }
 
@@ -209,9 +212,8 @@ pub async fn run_episode(
 pub async fn run(
     url: &str,
     plan: &Plan,
-    mut progress: impl FnMut(usize, usize),
+    progress: impl FnMut(usize, usize),
 ) -> anyhow::Result<Vec<EpisodeResult>> {
-    use futures::stream::{self, StreamExt, TryStreamExt};
     let client = Client::http(url);
     let mut jobs = Vec::new();
     for v in &plan.variants {
@@ -221,17 +223,34 @@ pub async fn run(
             }
         }
     }
-    let total = jobs.len();
     let client = &client;
-    let mut done = 0;
-    let mut out: Vec<EpisodeResult> = Vec::with_capacity(total);
-    let mut results = stream::iter(jobs)
-        .map(|(v, split, seed)| async move { run_episode(client, &v, split, seed, plan).await })
-        .buffered(plan.concurrency.max(1));
+    run_all(
+        jobs,
+        plan.concurrency,
+        |(v, split, seed)| async move { run_episode(client, &v, split, seed, plan).await },
+        progress,
+    )
+    .await
+}
+
+/// Runs `episode` on every job, `concurrency` at a time, and returns the
+/// results in the jobs' order; `progress(done, total)` after each.
+pub async fn run_all<J, R, Fut>(
+    jobs: Vec<J>,
+    concurrency: usize,
+    episode: impl Fn(J) -> Fut,
+    mut progress: impl FnMut(usize, usize),
+) -> anyhow::Result<Vec<R>>
+where
+    Fut: std::future::Future<Output = anyhow::Result<R>>,
+{
+    use futures::stream::{self, StreamExt, TryStreamExt};
+    let total = jobs.len();
+    let mut out = Vec::with_capacity(total);
+    let mut results = stream::iter(jobs).map(episode).buffered(concurrency.max(1));
     while let Some(r) = results.try_next().await? {
         out.push(r);
-        done += 1;
-        progress(done, total);
+        progress(out.len(), total);
     }
     Ok(out)
 }

@@ -45,6 +45,17 @@ struct Args {
     /// Where to write the results.
     #[arg(long, default_value = "target/eval")]
     out: PathBuf,
+    /// Instead of the variants: compare ways of executing chunks (sync,
+    /// naive asynchronous, real-time chunking) under simulated inference
+    /// delays, with the first of --variants as the session mode.
+    #[arg(long)]
+    realtime: bool,
+    /// Simulated inference delays, in control steps (with --realtime).
+    #[arg(long, value_delimiter = ',', default_value = "0,2,4,6")]
+    delays: Vec<usize>,
+    /// Executions to compare (with --realtime): sync, naive, rtc.
+    #[arg(long, value_delimiter = ',', default_value = "sync,naive,rtc")]
+    executions: Vec<String>,
 }
 
 #[tokio::main]
@@ -52,21 +63,43 @@ async fn main() -> anyhow::Result<()> {
     let a = Args::parse();
     anyhow::ensure!(a.episodes > 0, "--episodes must be at least 1");
     anyhow::ensure!(a.stride > 0, "--stride must be at least 1");
+    let tolerances = {
+        let d = adawam_world::scene::Tolerances::default();
+        adawam_world::scene::Tolerances {
+            grasp: a.grasp_tolerance.unwrap_or(d.grasp),
+            place: a.place_tolerance.unwrap_or(d.place),
+            height: a.height_tolerance.unwrap_or(d.height),
+        }
+    };
     let plan = adawam_eval::Plan {
         variants: a.variants,
         episodes: a.episodes,
         stride: a.stride,
         image_size: a.image_size,
         concurrency: a.concurrency,
-        tolerances: {
-            let d = adawam_world::scene::Tolerances::default();
-            adawam_world::scene::Tolerances {
-                grasp: a.grasp_tolerance.unwrap_or(d.grasp),
-                place: a.place_tolerance.unwrap_or(d.place),
-                height: a.height_tolerance.unwrap_or(d.height),
-            }
-        },
+        tolerances,
     };
+    if a.realtime {
+        let plan = adawam_eval::realtime::RealtimePlan {
+            executions: a
+                .executions
+                .iter()
+                .map(|e| adawam_eval::realtime::Execution::parse(e))
+                .collect::<anyhow::Result<_>>()?,
+            delays: a.delays,
+            base: plan,
+        };
+        let results = adawam_eval::realtime::run(&a.url, &plan, |done, total| {
+            if done % 20 == 0 || done == total {
+                eprintln!("adawam-eval: {done}/{total} episodes");
+            }
+        })
+        .await
+        .with_context(|| format!("evaluating real-time chunking against {}", a.url))?;
+        print!("{}", adawam_eval::realtime::write(&a.out, &plan, &results)?);
+        eprintln!("adawam-eval: results in {}", a.out.display());
+        return Ok(());
+    }
     let results = adawam_eval::run(&a.url, &plan, |done, total| {
         if done % 10 == 0 || done == total {
             eprintln!("adawam-eval: {done}/{total} episodes");

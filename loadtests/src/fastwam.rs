@@ -328,7 +328,7 @@ pub fn run(a: &FastWamArgs) -> Result<Report> {
         let cache = m.prefill(&first, &ctx, ChunkMode::FirstFrame)?;
         let act_gflop = steps * action_pass(tpf);
         let cached_ms = median_ms(a.iters, || {
-            let _ = m.sample_actions(&cache, &ctx, &noise);
+            let _ = m.sample_actions(&cache, &ctx, &noise, None);
             sync(a.device);
         });
         record("action_steps", cached_ms, act_gflop, steps * action_params);
@@ -386,7 +386,7 @@ pub fn run(a: &FastWamArgs) -> Result<Report> {
         );
         let idm_cache = m.prefill(&video, &ctx, ChunkMode::Idm)?;
         let idm_act_ms = median_ms(a.iters, || {
-            let _ = m.sample_actions(&idm_cache, &ctx, &noise);
+            let _ = m.sample_actions(&idm_cache, &ctx, &noise, None);
             sync(a.device);
         });
         let idm_act_gflop = steps * action_pass(3.0 * tpf);

@@ -159,6 +159,7 @@ mod tests {
             ],
             state: vec![0.0, 1.0],
             client_timestamp: None,
+            prefix: None,
         };
         let bytes = encode(&obs, "do it").unwrap();
         let v = rmpv::decode::read_value(&mut &bytes[..]).unwrap();

@@ -162,6 +162,7 @@ pub fn observation(
             .map(|d| ((d as f32) * 0.1 + t as f32 * 0.01).sin())
             .collect(),
         client_timestamp: None,
+        prefix: None,
     })
 }
 

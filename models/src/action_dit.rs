@@ -21,6 +21,7 @@ use crate::flow::FlowSampler;
 use crate::nn::{
     key_mask, layer_norm, table, DitBlock, DitHead, KeyValue, TimestepEmbedder, TransformerBlock,
 };
+use crate::realtime_chunking::Guidance;
 use crate::text_encoder::TextEmbedding;
 
 /// Token-type rows of the `types` table.
@@ -195,13 +196,24 @@ impl ActionDit {
         self.head.forward(&h, &cond)
     }
 
-    /// Samples a normalized chunk `[B, H, A]` from `noise` of that shape.
-    pub fn sample(&self, ctx: &ActionContext, noise: Tensor, sampler: &FlowSampler) -> Tensor {
+    /// Samples a normalized chunk `[B, H, A]` from `noise` of that shape;
+    /// with `guidance`, each flow step is guided towards the rows' prefixes
+    /// (real-time chunking).
+    pub fn sample(
+        &self,
+        ctx: &ActionContext,
+        noise: Tensor,
+        sampler: &FlowSampler,
+        guidance: Option<&Guidance>,
+    ) -> Tensor {
         let b = noise.size()[0];
         let device = noise.device();
         sampler.sample(noise, |x, tau| {
             let t = Tensor::full([b], tau, (Kind::Float, device));
-            self.velocity(ctx, x, &t)
+            match guidance {
+                Some(g) => g.velocity(x, tau, |x| self.velocity(ctx, x, &t)),
+                None => self.velocity(ctx, x, &t),
+            }
         })
     }
 

@@ -18,6 +18,7 @@
 //! | VideoDiT M_θ, foresight z̃_f | [`video_dit`] |
 //! | ActionDiT π_φ, a_{t:t+H} | [`action_dit`] |
 //! | flow matching, Euler sampler | [`flow`] |
+//! | real-time chunking: the prefix guidance of the action sampler | [`realtime_chunking`] |
 //! | how the bits are decided: adaptive, the ablations, forced | [`mode`] |
 //! | one step's types: request, router decision, timings, chunk, output | [`step`] |
 //! | the tiny family's stages (the batched adaptive step) | [`pipeline`] |
@@ -59,6 +60,7 @@ pub mod observation;
 pub mod pipeline;
 pub mod postprocess;
 pub mod presets;
+pub mod realtime_chunking;
 pub mod router;
 pub mod runtime;
 pub mod staged;

@@ -9,6 +9,7 @@ use tch::Tensor;
 
 use crate::config::ModelConfig;
 use crate::error::ObservationError;
+use crate::realtime_chunking::ActionPrefix;
 
 /// A decoded image: `height x width x channels` bytes, row-major HWC.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -77,11 +78,13 @@ impl Observation {
 }
 
 /// A validated observation: images `[cameras, 3, H, W]` in [-1, 1] (spec
-/// order) and the normalized state `[S]`, both f32 on the CPU.
+/// order) and the normalized state `[S]`, both f32 on the CPU, and the
+/// real-time chunking prefix when the robot sent one.
 #[derive(Debug)]
 pub struct PreparedObservation {
     pub(crate) images: Tensor,
     pub(crate) state: Tensor,
+    pub(crate) prefix: Option<ActionPrefix>,
 }
 
 impl PreparedObservation {
@@ -90,7 +93,21 @@ impl PreparedObservation {
         PreparedObservation {
             images: self.images.shallow_clone(),
             state: self.state.shallow_clone(),
+            prefix: self.prefix.clone(),
         }
+    }
+
+    /// This observation with the actions the robot will still execute
+    /// from its previous chunk, already checked against the model's chunk
+    /// shape (`crate::realtime_chunking`).
+    pub fn with_prefix(mut self, prefix: Option<ActionPrefix>) -> Self {
+        self.prefix = prefix;
+        self
+    }
+
+    /// The real-time chunking prefix, if any.
+    pub fn prefix(&self) -> Option<&ActionPrefix> {
+        self.prefix.as_ref()
     }
 }
 
@@ -184,6 +201,7 @@ pub fn prepare(
         .map(|(x, (m, s))| (x - m) / s)
         .collect();
     Ok(PreparedObservation {
+        prefix: None,
         images: Tensor::from_slice(&pixels).view([
             spec.cameras.len() as i64,
             3,

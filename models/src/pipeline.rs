@@ -28,6 +28,7 @@ use crate::flow::{seeded_noise, FlowSampler, NoiseStream};
 use crate::model::{AdaWam, Module};
 use crate::observation::{prepare, ImageU8, Observation, PreparedObservation};
 use crate::postprocess;
+use crate::realtime_chunking::{ActionPrefix, Guidance, PrefixFollow};
 use crate::router;
 use crate::runtime::{guarded, stopwatch};
 use crate::staged::{
@@ -74,6 +75,7 @@ pub struct Perception {
     subtask: String,
     subtask_embedding: TextEmbedding,
     return_dreams: bool,
+    prefix: Option<ActionPrefix>,
     timings: ModuleTimings,
 }
 
@@ -308,6 +310,7 @@ impl AdaWam {
                 subtask: r.episode.subtask.clone(),
                 subtask_embedding: r.episode.subtask_embedding.shallow_clone(),
                 return_dreams: r.return_dreams,
+                prefix: r.observation.prefix.clone(),
                 timings: ModuleTimings {
                     encoder: t_encoder,
                     router: t_router,
@@ -504,10 +507,15 @@ impl AdaWam {
         let (h, a) = self.action_dit.chunk_shape();
         let b = rows.len();
         let mut actions: Vec<Vec<f32>> = vec![Vec::new(); b];
+        let mut follows: Vec<Option<PrefixFollow>> = vec![None; b];
         let mut t_action = vec![Duration::ZERO; b];
-        let plain: Vec<usize> = (0..b).filter(|&i| rows[i].1.is_none()).collect();
-        let seeing: Vec<usize> = (0..b).filter(|&i| rows[i].1.is_some()).collect();
-        for group in [plain, seeing] {
+        // One sampling call per kind of row: with or without foresight,
+        // and with or without a real-time chunking prefix (guided rows are
+        // sampled apart, so the others' chunks are unchanged).
+        let kind_of = |i: usize| (rows[i].1.is_some(), rows[i].0.prefix.is_some());
+        let kinds = [(false, false), (true, false), (false, true), (true, true)];
+        for k in kinds {
+            let group: Vec<usize> = (0..b).filter(|&i| kind_of(i) == k).collect();
             if group.is_empty() {
                 continue;
             }
@@ -550,7 +558,23 @@ impl AdaWam {
                 NoiseStream::Action,
                 &[h, a],
             );
-            let out = self.action_dit.sample(&ctx, noise, &self.action_sampler);
+            let prefixes: Vec<&ActionPrefix> = group
+                .iter()
+                .filter_map(|&i| rows[i].0.prefix.as_ref())
+                .collect();
+            let guidance = (!prefixes.is_empty()).then(|| {
+                Guidance::new(
+                    &prefixes,
+                    h as usize,
+                    a as usize,
+                    |r| postprocess::normalize_actions(r, &cfg.normalization),
+                    self.kind,
+                    self.device,
+                )
+            });
+            let out = self
+                .action_dit
+                .sample(&ctx, noise, &self.action_sampler, guidance.as_ref());
             let out = Vec::<f32>::try_from(
                 out.to_kind(Kind::Float)
                     .to_device(Device::Cpu)
@@ -559,10 +583,12 @@ impl AdaWam {
             self.invocations.record(Module::ActionDit, group.len());
             let took = elapsed(t0);
             for (j, &i) in group.iter().enumerate() {
-                actions[i] = postprocess::denormalize_actions(
-                    &out[j * len..(j + 1) * len],
-                    &cfg.normalization,
-                );
+                let normalized = &out[j * len..(j + 1) * len];
+                follows[i] = rows[i].0.prefix.as_ref().map(|p| {
+                    let target = postprocess::normalize_actions(&p.actions, &cfg.normalization);
+                    p.follow(normalized, &target, a as usize)
+                });
+                actions[i] = postprocess::denormalize_actions(normalized, &cfg.normalization);
                 t_action[i] = took;
             }
         }
@@ -578,11 +604,13 @@ impl AdaWam {
                 }
                 None => Vec::new(),
             };
+            let actions = std::mem::take(&mut actions[i]);
             let chunk = ActionChunk {
                 step: p.episode.step,
                 horizon: h as usize,
                 action_dim: a as usize,
-                actions: std::mem::take(&mut actions[i]),
+                prefix_follow: follows[i],
+                actions,
                 router: p.router,
                 subtask: p.subtask.clone(),
                 dreams,

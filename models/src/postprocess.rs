@@ -21,6 +21,21 @@ pub fn denormalize_actions(normalized: &[f32], norm: &Normalization) -> Vec<f32>
         .collect()
 }
 
+/// The inverse of [`denormalize_actions`]: robot-unit actions (row-major,
+/// any number of rows) in the model's normalized space, for the real-time
+/// chunking prefix.
+pub fn normalize_actions(actions: &[f32], norm: &Normalization) -> Vec<f32> {
+    let a = norm.action_mean.len().max(1);
+    actions
+        .iter()
+        .enumerate()
+        .map(|(e, x)| {
+            let d = e % a;
+            (x - norm.action_mean[d]) / norm.action_std[d]
+        })
+        .collect()
+}
+
 /// The episode after a step: the step counter advanced, the subtask in
 /// force (rewritten when `<TR>` fired) with its embedding, and the step's
 /// latent frame pushed onto the history ring.
@@ -61,5 +76,10 @@ mod tests {
             denormalize_actions(&[0.0, 0.0, 2.0, -1.0], &norm),
             vec![1.0, -2.0, 2.0, -5.0]
         );
+        let x = [0.25, -1.5, 2.0, 0.75];
+        let back = normalize_actions(&denormalize_actions(&x, &norm), &norm);
+        for (a, b) in x.iter().zip(back) {
+            assert!((a - b).abs() < 1e-6);
+        }
     }
 }

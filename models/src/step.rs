@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 use crate::episode::EpisodeState;
 use crate::mode::ReasoningMode;
 use crate::observation::{ImageU8, PreparedObservation};
+use crate::realtime_chunking::PrefixFollow;
 
 /// One sample of a step, for a model whose episodes are `E`.
 #[derive(Debug)]
@@ -88,6 +89,9 @@ pub struct ActionChunk {
     pub dreams: Vec<DreamFrame>,
     /// Per-module compute time.
     pub timings: ModuleTimings,
+    /// How closely the chunk followed the request's real-time chunking
+    /// prefix, when it sent one.
+    pub prefix_follow: Option<PrefixFollow>,
 }
 
 /// A chunk and the episode state to keep for the next step.

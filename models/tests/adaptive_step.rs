@@ -827,3 +827,79 @@ fn rows_joining_a_decode_between_tokens_write_what_they_write_alone() {
     }
     assert!(changed > 0, "the reasoner wrote new subtasks");
 }
+
+#[test]
+fn real_time_chunking_follows_the_prefix_and_leaves_other_rows_unchanged() {
+    use adawam_models::realtime_chunking::ActionPrefix;
+    let m = model();
+    let (h, a) = (m.config().action.chunk_len, m.config().action.action_dim);
+    let modes = [ReasoningMode::ActionOnly, ReasoningMode::AlwaysVisual];
+    let eps: Vec<_> = (0..2)
+        .map(|i| m.new_episode(TASKS[i], 70 + i as u64).unwrap())
+        .collect();
+    let first = run(
+        &m,
+        &eps,
+        &[observation(&m, 1), observation(&m, 2)],
+        &modes,
+        false,
+    );
+    let next: Vec<_> = first.iter().map(|o| o.episode.clone()).collect();
+    // Each robot will still execute the second half of its chunk while the
+    // next one is computed, 3 control steps of it before that one arrives.
+    let prefix = |o: &StepOutput| ActionPrefix {
+        actions: o.chunk.actions[(h / 2) * a..].to_vec(),
+        rows: h - h / 2,
+        delay: 3,
+    };
+    for row in 0..2 {
+        // The scene as the robot sees it one chunk on, where the prefix is
+        // what its policy would still do (in closed loop the view changes
+        // little between chunks; against an unrelated view, guidance
+        // towards a prefix the policy finds implausible can fail).
+        let obs = [observation(&m, 1), observation(&m, 2)];
+        let plain = run(&m, &next, &obs, &modes, false);
+        let p = prefix(&first[row]);
+        let guided_obs: Vec<_> = obs
+            .iter()
+            .enumerate()
+            .map(|(i, o)| {
+                let o = o.shallow_clone();
+                if i == row {
+                    o.with_prefix(Some(p.clone()))
+                } else {
+                    o
+                }
+            })
+            .collect();
+        let guided = run(&m, &next, &guided_obs, &modes, false);
+        let (g, u) = (&guided[row].chunk, &plain[row].chunk);
+        let follow = g
+            .prefix_follow
+            .expect("the guided row reports how it followed");
+        // In the model's normalized units, as the server reports it.
+        let norm =
+            |x: &[f32]| adawam_models::postprocess::normalize_actions(x, &m.config().normalization);
+        let target = norm(&p.actions);
+        let unguided = p.follow(&norm(&u.actions), &target, a);
+        let recomputed = p.follow(&norm(&g.actions), &target, a);
+        assert!((follow.delay_max_error - recomputed.delay_max_error).abs() < 1e-3);
+        assert!((follow.overlap_rms_error - recomputed.overlap_rms_error).abs() < 1e-3);
+        assert!(
+            follow.delay_max_error < 0.5 * unguided.delay_max_error,
+            "row {row}: {follow:?} guided vs {unguided:?} unguided"
+        );
+        assert!(
+            follow.overlap_rms_error < unguided.overlap_rms_error,
+            "row {row}"
+        );
+        // The other row is sampled apart, unguided: the same chunk.
+        let other = 1 - row;
+        assert!(guided[other].chunk.prefix_follow.is_none());
+        assert!(
+            max_abs_diff(&guided[other].chunk.actions, &plain[other].chunk.actions)
+                <= BATCH_TOLERANCE
+        );
+        assert!(g.actions.iter().all(|x| x.is_finite()));
+    }
+}

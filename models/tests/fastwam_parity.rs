@@ -170,6 +170,49 @@ fn first_frame_and_idm_chunks_match_the_reference_in_f32() {
 }
 
 #[test]
+fn real_time_chunking_guidance_matches_the_reference() {
+    use adawam_models::realtime_chunking::{ActionPrefix, Guidance};
+    let (_tmp, dir) = reference();
+    let c = case(&dir);
+    let m = FastWam::load(&dir, &RuntimeOptions::default()).unwrap();
+    let (text, state, noise) = (
+        &c["input.text_context"],
+        &c["input.state"],
+        &c["input.action_noise"],
+    );
+    let prefix = &c["input.rtc_prefix"];
+    let (rows, a) = (prefix.size()[1] as usize, prefix.size()[2] as usize);
+    let prefixes: Vec<ActionPrefix> = (0..prefix.size()[0])
+        .map(|j| ActionPrefix {
+            actions: Vec::<f32>::try_from(prefix.get(j).flatten(0, -1)).unwrap(),
+            rows,
+            delay: 2,
+        })
+        .collect();
+    let refs: Vec<&ActionPrefix> = prefixes.iter().collect();
+    // The prefix is given in the model's normalized space here.
+    let g = Guidance::new(&refs, 8, a, |r| r.to_vec(), Kind::Float, tch::Device::Cpu);
+    let ctx = m.chunk_context(text, state).unwrap();
+    let cache = m
+        .prefill(&c["input.first_frame_latents"], &ctx, ChunkMode::FirstFrame)
+        .unwrap();
+    let (guided, _) = m.sample_actions(&cache, &ctx, noise, Some(&g)).unwrap();
+    let theirs = &c["output.first_frame.rtc_actions"];
+    assert_close("guided actions", &guided, theirs, TOL);
+    // Not inert: the guided chunk follows the prefix where the plain one
+    // does not, over the delay most of all.
+    let plain = &c["output.first_frame.actions"];
+    let off = |x: &Tensor, n: i64| max_diff(&x.narrow(1, 0, n), &prefix.narrow(1, 0, n));
+    assert!(
+        off(&guided, 2) < 0.5 * off(plain, 2),
+        "{} vs {}",
+        off(&guided, 2),
+        off(plain, 2)
+    );
+    assert!(off(&guided, rows as i64) < off(plain, rows as i64));
+}
+
+#[test]
 fn a_session_gets_the_same_chunk_alone_or_in_a_batch() {
     let (_tmp, dir) = reference();
     let c = case(&dir);

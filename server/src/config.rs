@@ -126,7 +126,7 @@ pub struct ServeArgs {
     /// its tokens) may give to batches of requests that arrive during it, as
     /// a multiple of its own compute time (0 = none: no preemption). A dream
     /// or decode then takes at most about 1 + this times its compute.
-    #[arg(long, env = "ADAWAM_VIDEO_YIELD_SHARE", default_value_t = 4.0)]
+    #[arg(long, env = "ADAWAM_VIDEO_YIELD_SHARE", default_value_t = 16.0)]
     pub video_yield_share: f64,
     /// Most `<VR>` rows waiting for a video pass (the visual backlog); a
     /// `<VR>` row past it is degraded or refused (--visual-overload).
@@ -185,6 +185,16 @@ pub struct ServeArgs {
     /// Task for openpi observations without a "prompt" (e.g. ALOHA).
     #[arg(long, env = "ADAWAM_OPENPI_DEFAULT_PROMPT")]
     pub openpi_default_prompt: Option<String>,
+    /// An openpi observation whose state jumps by more than this (the
+    /// largest change of one value, in the client's units) back towards
+    /// its episode's first state starts a new episode, as when the arm is
+    /// reset to its initial pose (0 = off).
+    #[arg(long, env = "ADAWAM_OPENPI_STATE_JUMP", default_value_t = 0.1)]
+    pub openpi_state_jump: f32,
+    /// An openpi observation that comes more than this many seconds after
+    /// the connection's last reply starts a new episode (0 = off).
+    #[arg(long, env = "ADAWAM_OPENPI_IDLE_GAP_SECS", default_value_t = 10.0)]
+    pub openpi_idle_gap_secs: f64,
     /// Largest HTTP body and gRPC message, in bytes.
     #[arg(long, env = "ADAWAM_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]
     pub max_body_bytes: usize,

@@ -267,6 +267,17 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
             )
         })?;
     let cameras = core.model_info().spec.observation.cameras.clone();
+    anyhow::ensure!(
+        args.openpi_state_jump.is_finite() && args.openpi_state_jump >= 0.0,
+        "--openpi-state-jump: {} is not a non-negative number",
+        args.openpi_state_jump
+    );
+    let openpi_idle_gap = match args.openpi_idle_gap_secs {
+        0.0 => None,
+        g => Some(Duration::try_from_secs_f64(g).map_err(|_| {
+            anyhow::anyhow!("--openpi-idle-gap-secs: {g} is not a non-negative number of seconds")
+        })?),
+    };
     let openpi_keys = match &args.openpi_key_map {
         Some(spec) => adawam_wire::openpi::KeyMap::parse(spec, &cameras),
         None => adawam_wire::openpi::KeyMap::preset(&args.openpi_preset, cameras.len()),
@@ -354,6 +365,10 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
                 max_message_bytes: args.max_body_bytes,
                 mode: openpi_mode,
                 default_prompt: args.openpi_default_prompt.clone(),
+                boundaries: adawam_engine::episode_boundary::BoundaryConfig {
+                    state_jump: args.openpi_state_jump,
+                    idle_gap: openpi_idle_gap,
+                },
             },
         ),
         tls.as_ref().map(TlsIdentity::websocket).transpose()?,

@@ -92,3 +92,20 @@ def test_several_openpi_robots_are_batched_on_one_fastwam_model(release, fastwam
     rows, batches = perceive_batches(before, after)
     assert rows == 4
     assert batches < 4, f"{rows} rows in {batches} batches"
+
+
+def test_a_real_time_chunking_prefix_is_followed_by_fastwam(release, fastwam_server):
+    policy = websocket_client_policy.WebsocketClientPolicy(host=fastwam_server.host, port=fastwam_server.openpi_port)
+    want = offline(release, seed=0, steps=2)
+    obs = libero_obs(release)
+    first = policy.infer(obs)["actions"]
+    assert np.abs(first - want[0]).max() < 1e-4
+    # The robot still executes the second half of the chunk, offset in its
+    # motion from what the policy would do next; 4 steps before the new
+    # chunk arrives. The gripper stays a LIBERO +-1 command.
+    prefix = first[16:].copy()
+    prefix[:, :3] += 0.3
+    guided = policy.infer(dict(obs, prefix_actions=prefix, inference_delay=4))
+    assert guided["prefix_follow"]["delay_max_error"] > 0
+    err = lambda a: np.abs(a[:4, :3] - prefix[:4, :3]).sum()
+    assert err(guided["actions"]) < err(want[1]), (err(guided["actions"]), err(want[1]))

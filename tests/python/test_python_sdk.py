@@ -170,3 +170,47 @@ def test_a_lost_reply_is_resent_and_answered_with_the_stored_reply(server):
         s.close()
     finally:
         proxy.close()
+
+
+def test_the_realtime_executor_runs_at_the_control_rate_with_prefixes(server):
+    from adawam_client import RealtimeChunker, RealtimeExecutor
+
+    client = Client(server.http)
+    rng = np.random.default_rng(5)
+    executed = []
+
+    def observe():
+        return {"front": rng.integers(0, 256, (64, 64, 3), dtype=np.uint8),
+                "wrist": rng.integers(0, 256, (64, 64, 3), dtype=np.uint8)}, np.zeros(8)
+
+    with client.create_session("put the red cube in the basket", mode="action_only") as session:
+        ex = RealtimeExecutor(session, control_hz=100.0, request_when_left=8)
+        stats = ex.run(60, observe, executed.append)
+        ex.close()
+    assert len(executed) == 60 and stats.ticks == 60
+    assert stats.chunks >= 3, stats
+    assert all(a is None or (a.shape == (7,) and np.isfinite(a).all()) for a in executed)
+    # Every chunk after the first was requested with a prefix, and its
+    # delay measured in control ticks.
+    assert len(stats.delays) == stats.chunks - 1
+    assert stats.stalls == sum(a is None for a in executed)
+
+
+def test_the_realtime_chunker_joins_a_late_chunk_after_what_was_executed():
+    from adawam_client import ActionChunk, RealtimeChunker
+
+    def chunk(first):
+        return ActionChunk(actions=(first + np.arange(4, dtype=np.float32)).reshape(4, 1), step=0, subtask="",
+                           text_fired=False, visual_fired=False, text_prob=0, visual_prob=0, queue_ms=0,
+                           compute_ms={}, dreams={})
+
+    c = RealtimeChunker(request_when_left=2)
+    c.receive(chunk(0.0))
+    c.next_action(), c.next_action()
+    prefix, delay = c.request()
+    assert prefix.tolist() == [[2.0], [3.0]] and delay == 0
+    assert [c.next_action()[0], c.next_action()[0], c.next_action()] == [2.0, 3.0, None]
+    c.receive(chunk(10.0))
+    assert c.next_action()[0] == 12.0
+    assert c.stats.stalls == 1 and c.stats.delays == [3] and c.stats.max_boundary_jump == 9.0
+    assert c.delay_estimate() == 3

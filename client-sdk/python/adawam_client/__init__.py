@@ -9,6 +9,7 @@
 
 from .broker import ActionChunkBroker
 from .client import ActionChunk, Client, Session
+from .realtime import RealtimeChunker, RealtimeExecutor, RealtimeStats
 from .errors import (
     AdaWamError,
     Busy,
@@ -28,5 +29,6 @@ from .errors import (
 __all__ = [
     "ActionChunk", "ActionChunkBroker", "AdaWamError", "Busy", "Client", "Conflict", "ConnectError",
     "DeadlineExceeded", "InvalidArgument", "NotFound", "PayloadTooLarge", "ResourceExhausted",
-    "ServerError", "Session", "StepMismatch", "Unauthenticated", "Unavailable",
+    "RealtimeChunker", "RealtimeExecutor", "RealtimeStats", "ServerError", "Session", "StepMismatch",
+    "Unauthenticated", "Unavailable",
 ]

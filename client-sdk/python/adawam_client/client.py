@@ -36,6 +36,10 @@ class ActionChunk:
     #: The server answered a resend of an already applied step with its
     #: stored reply (exactly-once steps): nothing was computed.
     replayed: bool = False
+    #: Real-time chunking: how closely the chunk followed the request's
+    #: ``prefix`` (``{"delay_max_error", "overlap_rms_error"}``, in the model's
+    #: normalized action units), or None.
+    prefix_follow: Optional[Dict[str, float]] = None
 
 
 #: Header carrying the session id on every session-scoped request, so a
@@ -173,9 +177,18 @@ class Session:
         state,
         client_timestamp: Optional[float] = None,
         timeout_ms: Optional[int] = None,
+        prefix=None,
+        inference_delay: int = 0,
     ) -> ActionChunk:
         """One step: camera images (uint8 HxWx3 arrays or PNG/JPEG bytes) and the
         proprio state in, an :class:`ActionChunk` out.
+
+        Real-time chunking: ``prefix`` (shape (k, A), robot units) is what the
+        robot will still execute from its previous chunk while this one is
+        computed, and ``inference_delay`` the control steps until it arrives;
+        the chunk's first ``inference_delay`` actions then follow the prefix
+        and the rest continue from it (:class:`adawam_client.RealtimeExecutor`
+        does this for a control loop).
 
         Exactly once: the request names its step. When the reply is lost (the
         connection broke, the server was unavailable, the session was still
@@ -192,6 +205,12 @@ class Session:
             "client_timestamp": client_timestamp,
             "step": self.next_step,
         }
+        if prefix is not None:
+            prefix = np.asarray(prefix, dtype=np.float64)
+            if prefix.ndim != 2:
+                raise errors.InvalidArgument(f"prefix_actions: expected shape (rows, action_dim), got {prefix.shape}")
+            body["prefix_actions"] = prefix.tolist()
+            body["inference_delay"] = int(inference_delay)
         attempts = max(1, self.client.retries) if self.next_step is not None else 1
         wait = self.client.backoff
         for attempt in range(attempts):
@@ -219,6 +238,7 @@ class Session:
             visual_skipped=c["router"].get("visual_skipped", False),
             text_skipped=c["router"].get("text_skipped", False),
             replayed=c.get("replayed", False),
+            prefix_follow=c.get("prefix_follow"),
         )
 
     def info(self) -> dict:

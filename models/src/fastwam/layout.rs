@@ -387,6 +387,31 @@ impl Normalization {
     }
 }
 
+impl Normalization {
+    /// The inverse of [`Normalization::denormalize_action`] (and, with
+    /// `libero`, of [`libero_gripper`]: a gripper command ±1 maps back to
+    /// the normalized value that gives it), for the real-time chunking
+    /// prefix, which the robot sends in its own units.
+    pub fn normalize_action(&self, actions: &[f32], libero: bool) -> Vec<f32> {
+        let affine = self.action.affine(self.mode);
+        let a = affine.len().max(1);
+        actions
+            .iter()
+            .enumerate()
+            .map(|(i, &x)| {
+                let d = i % a;
+                let raw = if libero && d == a - 1 {
+                    (1.0 - f64::from(x)) / 2.0
+                } else {
+                    f64::from(x)
+                };
+                let (s, o) = affine[d];
+                (raw * s + o) as f32
+            })
+            .collect()
+    }
+}
+
 /// LIBERO's gripper convention on a de-normalized action row: `g·2 − 1`,
 /// inverted, binarized to ±1 (the last channel).
 pub fn libero_gripper(row: &mut [f32]) {

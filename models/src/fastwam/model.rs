@@ -22,6 +22,7 @@ use super::vae::VaeConfig;
 use super::video_dit::{VideoDitConfig, WanVideoDit};
 use crate::config::FlowConfig;
 use crate::error::{ConfigError, ModelError};
+use crate::realtime_chunking::Guidance;
 use crate::runtime::{guarded, RuntimeOptions};
 use crate::tensor_source::TensorSource;
 
@@ -443,13 +444,15 @@ impl FastWam {
     }
 
     /// Samples the actions from `noise` `[B, H, A]` by N Euler steps, each
-    /// attending to `video`. Returns the final actions and the first step's
-    /// velocity, both float32.
+    /// attending to `video`; with `guidance`, each step is guided towards
+    /// the rows' real-time chunking prefixes. Returns the final actions and
+    /// the first step's velocity, both float32.
     pub fn sample_actions(
         &self,
         video: &VideoCache,
         ctx: &ChunkContext,
         noise: &Tensor,
+        guidance: Option<&Guidance>,
     ) -> Result<(Tensor, Tensor), ModelError> {
         let a = &self.config.action_dit;
         let b = noise.size().first().copied().unwrap_or(0);
@@ -468,7 +471,17 @@ impl FastWam {
             let mut first = None;
             for i in 0..sched.steps() {
                 let t = sched.timestep(i, b, self.kind, self.device);
-                let v = action_velocity(&self.action, video, &ctx.action, &x, &t);
+                let velocity =
+                    |x: &Tensor| action_velocity(&self.action, video, &ctx.action, x, &t);
+                let v = match guidance {
+                    // The network predicts noise − x₀ at noise level σ: the
+                    // data-direction field at τ = 1 − σ is its negation.
+                    Some(g) => {
+                        let tau = 1.0 - f64::from(sched.timesteps[i]) / 1000.0;
+                        -g.velocity(&x, tau, |x| -velocity(x))
+                    }
+                    None => velocity(&x),
+                };
                 x = sched.euler(i, &x, &v);
                 first.get_or_insert(v);
             }
@@ -512,7 +525,7 @@ impl FastWam {
             }
         };
         let cache = self.prefill(video.as_ref().unwrap_or(first_frame), &ctx, mode)?;
-        let (actions, first_velocity) = self.sample_actions(&cache, &ctx, action_noise)?;
+        let (actions, first_velocity) = self.sample_actions(&cache, &ctx, action_noise, None)?;
         Ok(ChunkOutput {
             actions,
             first_velocity,

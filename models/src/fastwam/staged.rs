@@ -28,6 +28,7 @@ use crate::error::ModelError;
 use crate::flow::NoiseStream;
 use crate::mode::ReasoningMode;
 use crate::observation::{check_state, Observation, PreparedObservation};
+use crate::realtime_chunking::{ActionPrefix, Guidance};
 use crate::runtime::{guarded, stopwatch};
 use crate::staged::{
     BoxedEpisode, Capabilities, Episode, Imagined, ModelSpec, NoDecode, ObservationPreparer,
@@ -124,6 +125,7 @@ impl ObservationPreparer for Preparer {
     fn prepare(&self, observation: &Observation) -> Result<PreparedObservation, ModelError> {
         check_state(&observation.state, self.proprio_dim)?;
         Ok(PreparedObservation {
+            prefix: None,
             images: self
                 .layout
                 .canvas_tensor(&observation.images, self.turn_views_180)?,
@@ -142,6 +144,7 @@ pub struct FastWamPerception {
     noise: NoiseSpec,
     router: RouterDecision,
     return_dreams: bool,
+    prefix: Option<ActionPrefix>,
     timings: ModuleTimings,
 }
 
@@ -237,6 +240,7 @@ impl FastWamPolicy {
                         visual,
                     },
                     return_dreams,
+                    prefix: obs.prefix.clone(),
                     timings: ModuleTimings {
                         encoder: took,
                         ..ModuleTimings::default()
@@ -281,9 +285,24 @@ impl FastWamPolicy {
         let elapsed = stopwatch(self.core().device());
         let b = rows.len();
         let mut results: Vec<Option<(Tensor, Tensor, Duration)>> = (0..b).map(|_| None).collect();
-        let plain: Vec<usize> = (0..b).filter(|&i| rows[i].1.is_none()).collect();
-        let seeing: Vec<usize> = (0..b).filter(|&i| rows[i].1.is_some()).collect();
-        for (group, mode) in [(plain, ChunkMode::FirstFrame), (seeing, ChunkMode::Idm)] {
+        let norm = &self.pipeline().normalization;
+        let libero = self.layout() == Layout::Libero;
+        // One call per kind of row: first-frame or IDM, with or without a
+        // real-time chunking prefix (guided rows are sampled apart, so the
+        // others' chunks are unchanged).
+        let kinds = [
+            (ChunkMode::FirstFrame, false),
+            (ChunkMode::Idm, false),
+            (ChunkMode::FirstFrame, true),
+            (ChunkMode::Idm, true),
+        ];
+        for (mode, guided) in kinds {
+            let group: Vec<usize> = (0..b)
+                .filter(|&i| {
+                    (rows[i].1.is_some() == (mode == ChunkMode::Idm))
+                        && (rows[i].0.prefix.is_some() == guided)
+                })
+                .collect();
             if group.is_empty() {
                 continue;
             }
@@ -310,15 +329,27 @@ impl FastWamPolicy {
                     .collect::<Result<Vec<_>, _>>()?,
                 0,
             );
+            let prefixes: Vec<&ActionPrefix> =
+                refs.iter().filter_map(|p| p.prefix.as_ref()).collect();
+            let guidance = (!prefixes.is_empty()).then(|| {
+                Guidance::new(
+                    &prefixes,
+                    h as usize,
+                    a as usize,
+                    |r| norm.normalize_action(r, libero),
+                    self.core().kind(),
+                    self.core().device(),
+                )
+            });
             let cache = self.core().prefill(&video, &ctx, mode)?;
-            let (actions, velocity) = self.core().sample_actions(&cache, &ctx, &noise)?;
+            let (actions, velocity) =
+                self.core()
+                    .sample_actions(&cache, &ctx, &noise, guidance.as_ref())?;
             let took = elapsed(t0);
             for (j, &i) in group.iter().enumerate() {
                 results[i] = Some((actions.get(j as i64), velocity.get(j as i64), took));
             }
         }
-        let norm = &self.pipeline().normalization;
-        let libero = self.layout() == Layout::Libero;
         rows.into_iter()
             .zip(results)
             .map(|((p, foresight), r)| {
@@ -326,6 +357,13 @@ impl FastWamPolicy {
                     ModelError::Internal("a row of the action stage got no chunk".into())
                 })?;
                 let normalized = Vec::<f32>::try_from(chunk.flatten(0, -1))?;
+                let prefix_follow = p.prefix.as_ref().map(|f| {
+                    f.follow(
+                        &normalized,
+                        &norm.normalize_action(&f.actions, libero),
+                        a as usize,
+                    )
+                });
                 let mut actions = norm.denormalize_action(&normalized);
                 if libero {
                     for row in actions.chunks_mut(a as usize) {
@@ -351,6 +389,7 @@ impl FastWamPolicy {
                             step: p.episode.step,
                             horizon: h as usize,
                             action_dim: a as usize,
+                            prefix_follow,
                             actions,
                             router: p.router,
                             subtask: p.episode.task.clone(),

@@ -64,6 +64,7 @@ V, A = CONFIG["video_dit"], CONFIG["action_dit"]
 HEADS, HEAD_DIM = V["num_heads"], V["attn_head_dim"]
 ATTN = HEADS * HEAD_DIM
 B = 2  # two sessions in one batch
+RTC_ROWS, RTC_DELAY = 6, 2  # a real-time chunking prefix of 6 actions, 2 of them delay
 TEXT_LEN = 6  # text tokens (the real model pads to 128)
 LAT_H, LAT_W = 4, 6  # latent grid of one frame -> 2 x 3 = 6 tokens per frame
 FUTURE = 2  # IDM dreams two future latent frames
@@ -322,6 +323,46 @@ def sample_actions(sd, clean_video, noise, ctx, sees_all):
     return x, first_velocity
 
 
+def soft_mask(h, d, k):
+    """Real-time chunking's soft mask (Black et al. 2025, eq. 5): 1 for the
+    first d actions, c (e^c - 1) / (e - 1) with c = (k - i) / (k - d + 1)
+    over the rest of the k-action overlap, 0 after it."""
+    i = torch.arange(h, dtype=torch.float32)
+    c = (k - i) / (k - d + 1)
+    w = c * (torch.exp(c) - 1) / (math.e - 1)
+    w = torch.where(i < d, torch.ones_like(w), w)
+    return torch.where(i >= k, torch.zeros_like(w), w)
+
+
+def sample_actions_rtc(sd, clean_video, noise, ctx, sees_all, prefix, d, beta=5.0):
+    """The action sampler with real-time chunking's PiGDM guidance (eq. 2-4)
+    towards `prefix` [B, k, A]: at tau = 1 - sigma, the predicted clean chunk
+    is x - sigma * v (the network predicts noise - x0), the correction is the
+    vector-Jacobian product of the masked error through it, weighted by
+    min(beta, (1 - tau) / (tau * r2)), r2 = (1 - tau)^2 / (tau^2 + (1 - tau)^2)."""
+    timesteps, deltas = schedule()
+    h, k = noise.shape[1], prefix.shape[1]
+    target = torch.zeros_like(noise)
+    target[:, :k] = prefix
+    mask = soft_mask(h, d, k)[None, :, None]
+    x = noise.clone()
+    for t, dt in zip(timesteps, deltas):
+        sigma = float(t) / 1000.0
+        tau = 1.0 - sigma
+        with torch.enable_grad():
+            xg = x.detach().requires_grad_(True)
+            v = joint_action_velocity(sd, clean_video, xg, t, ctx, sees_all)
+            clean = xg - sigma * v
+            err = ((target - clean) * mask).detach()
+            (g,) = torch.autograd.grad(clean, xg, grad_outputs=err)
+        r2 = (1 - tau) ** 2 / (tau ** 2 + (1 - tau) ** 2)
+        w = beta if tau <= 0 or tau >= 1 else min(beta, (1 - tau) / (tau * r2))
+        # Guided data-direction velocity, back to the network's sign.
+        v_data = -v.detach() + w * g
+        x = x - v_data * dt
+    return x
+
+
 def dream(sd, first_frame, video_noise, ctx):
     """IDM stage 1: denoise the future latent frames, frame 0 re-imposed."""
     timesteps, deltas = schedule()
@@ -345,10 +386,12 @@ def main():
     action_noise = torch.randn(B, CONFIG["action_horizon"], A["action_dim"])
     video_noise = torch.randn(B, c, 1 + FUTURE, LAT_H, LAT_W)
     ctx = torch.cat([text, lin(sd, "proprio_encoder", state).unsqueeze(1)], dim=1)
+    rtc_prefix = torch.randn(B, RTC_ROWS, A["action_dim"]) * 0.5
     with torch.no_grad():
         ff_actions, ff_v0 = sample_actions(sd, first, action_noise, ctx, sees_all=False)
         video = dream(sd, first, video_noise, ctx)
         idm_actions, idm_v0 = sample_actions(sd, video, action_noise, ctx, sees_all=True)
+        rtc_actions = sample_actions_rtc(sd, first, action_noise, ctx, False, rtc_prefix, RTC_DELAY)
         probe_t = 700.0
         probe = video_forward(sd, video_noise, probe_t, ctx)
     case = {
@@ -365,6 +408,8 @@ def main():
         "output.idm.video": video,
         "output.idm.velocity0": idm_v0,
         "output.idm.actions": idm_actions,
+        "input.rtc_prefix": rtc_prefix,
+        "output.first_frame.rtc_actions": rtc_actions,
     }
     save_file({k: v.contiguous() for k, v in sd.items()}, os.path.join(out, "model.safetensors"))
     save_file({k: v.contiguous() for k, v in case.items()}, os.path.join(out, "case.safetensors"))

@@ -193,6 +193,10 @@ fn chunk_to_pb(c: ChunkView) -> pb::ActionChunk {
             .collect(),
         client_timestamp: c.client_timestamp,
         replayed: c.replayed,
+        prefix_follow: c.prefix_follow.map(|f| pb::PrefixFollow {
+            delay_max_error: f.delay_max_error,
+            overlap_rms_error: f.overlap_rms_error,
+        }),
     }
 }
 

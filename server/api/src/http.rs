@@ -211,6 +211,19 @@ pub struct ChunkBody {
     /// The stored reply of a step already applied, answered again to a
     /// retry that named its `step`; nothing was computed.
     replayed: bool,
+    /// How closely the chunk followed the request's `prefix_actions`
+    /// (real-time chunking); absent when it sent none.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    prefix_follow: Option<PrefixFollowBody>,
+}
+
+/// Real-time chunking: how closely a chunk followed its prefix, in the model's normalized action units (each dimension divided by its spread in the training data).
+#[derive(Debug, Serialize, ToSchema)]
+pub struct PrefixFollowBody {
+    /// The largest `|a_i − prefix_i|` over the first `inference_delay` actions.
+    delay_max_error: f32,
+    /// Root mean square of `a_i − prefix_i` over every prefix row.
+    overlap_rms_error: f32,
 }
 
 impl From<ChunkView> for ChunkBody {
@@ -253,6 +266,10 @@ impl From<ChunkView> for ChunkBody {
                 .collect(),
             client_timestamp: c.client_timestamp,
             replayed: c.replayed,
+            prefix_follow: c.prefix_follow.map(|f| PrefixFollowBody {
+                delay_max_error: f.delay_max_error,
+                overlap_rms_error: f.overlap_rms_error,
+            }),
         }
     }
 }

@@ -11,9 +11,16 @@
 //!   that connection is affected.
 //! - `GET /healthz` answers `OK` on the same port.
 //!
-//! Each connection is one session, created from the first observation's
-//! `"prompt"`; a changed prompt starts a new episode. The DreamZero/RoboArena
-//! `"endpoint": "reset" | "infer"` and `"session_id"` keys are honoured.
+//! Each connection drives one session at a time, created from the first
+//! observation's `"prompt"`. A new episode (a new session) starts at an
+//! explicit reset (the DreamZero/RoboArena `"endpoint": "reset"`), a changed
+//! prompt or `"session_id"`, an idle gap, or a state jump back towards the
+//! episode's first state ([`adawam_engine::episode_boundary`]): openpi's
+//! LIBERO script runs every trial over one connection with one prompt, and
+//! `openpi-client`'s `reset()` sends nothing. Each boundary is counted in
+//! `adawam_episode_boundaries_total{reason}` and logged, and every reply
+//! says which episode answered (`"episode": {"session_id", "step",
+//! "boundary"}`).
 //! Observation keys map onto the model's cameras and state through a
 //! [`KeyMap`] (presets: LIBERO, ALOHA with CHW images, DROID). Steps go
 //! through [`PolicyCore::act`], the same path as gRPC and HTTP. The socket is
@@ -33,6 +40,7 @@ use rmpv::Value;
 use crate::metrics;
 use adawam_engine::auth::Tenant;
 use adawam_engine::core::{millis, CreateSession, PolicyCore};
+use adawam_engine::episode_boundary::{Boundary, BoundaryConfig, EpisodeTrack};
 use adawam_engine::error::EngineError;
 use adawam_wire::msgpack_numpy as mpn;
 use adawam_wire::openpi::KeyMap;
@@ -52,6 +60,8 @@ pub struct OpenPiConfig {
     pub mode: adawam_models::ReasoningMode,
     /// Task used when an observation has no `"prompt"`.
     pub default_prompt: Option<String>,
+    /// When a connection's observation starts a new episode.
+    pub boundaries: BoundaryConfig,
 }
 
 #[derive(Clone)]
@@ -152,8 +162,7 @@ fn metadata(core: &PolicyCore, cfg: &OpenPiConfig) -> Value {
 /// The session a connection is driving.
 struct Episode {
     session_id: String,
-    prompt: String,
-    client_key: Option<String>,
+    track: EpisodeTrack,
 }
 
 async fn connection(socket: WebSocket, st: WsState, tenant: Tenant) {
@@ -183,6 +192,7 @@ async fn connection(socket: WebSocket, st: WsState, tenant: Tenant) {
         }
     });
     let mut episode: Option<Episode> = None;
+    let mut reset = false;
     let mut prev_total: Option<f64> = None;
     while let Some(msg) = rx.recv().await {
         let start = Instant::now();
@@ -207,7 +217,7 @@ async fn connection(socket: WebSocket, st: WsState, tenant: Tenant) {
         // If the client hangs up mid-step, the reader ends: drop the step, which
         // drops its queued work (the scheduler skips a job whose reply closed).
         let result = tokio::select! {
-            r = step(&st, &tenant, &mut episode, &bytes, prev_total) => r,
+            r = step(&st, &tenant, &mut episode, &mut reset, &bytes, prev_total) => r,
             _ = &mut reader => break,
         };
         let outcome = result
@@ -256,6 +266,20 @@ async fn fail(sink: &mut futures::stream::SplitSink<WebSocket, Message>, msg: &s
         .await;
 }
 
+/// Counts and logs the start of `session_id`'s episode, for `reason`.
+fn boundary(reason: Boundary, session_id: &str) {
+    ::metrics::counter!(
+        adawam_engine::metrics::EPISODE_BOUNDARIES,
+        "reason" => reason.as_str()
+    )
+    .increment(1);
+    tracing::info!(
+        session = session_id,
+        reason = reason.as_str(),
+        "openpi: new episode"
+    );
+}
+
 fn bad(msg: String) -> EngineError {
     EngineError::InvalidArgument(msg)
 }
@@ -264,6 +288,7 @@ async fn step(
     st: &WsState,
     tenant: &Tenant,
     episode: &mut Option<Episode>,
+    reset: &mut bool,
     bytes: &[u8],
     prev_total: Option<f64>,
 ) -> Result<Value, EngineError> {
@@ -273,7 +298,9 @@ async fn step(
     let client_key = frame.session_id();
     if frame.endpoint()? == Endpoint::Reset {
         if let Some(ep) = episode.take() {
+            tracing::debug!(session = ep.session_id, "openpi: reset message");
             let _ = st.core.close_session(tenant, &ep.session_id).await;
+            *reset = true;
         }
         return Ok(Value::Map(vec![(
             Value::from("reset"),
@@ -282,17 +309,28 @@ async fn step(
     }
     let given = frame.prompt()?;
     let prompt = given
-        .or_else(|| episode.as_ref().map(|e| e.prompt.clone()))
+        .or_else(|| episode.as_ref().map(|e| e.track.prompt().to_string()))
         .or_else(|| st.cfg.default_prompt.clone())
         .ok_or_else(|| {
             bad("prompt: missing, and the server has no --openpi-default-prompt".into())
         })?;
     st.core.check_prompt("prompt", &prompt)?;
-    let stale = match episode {
-        Some(e) => e.prompt != prompt || (client_key.is_some() && e.client_key != client_key),
-        None => true,
+    // The whole observation is read (and checked) before any episode ends.
+    let cameras = st.core.model_info().spec.observation.cameras.clone();
+    let obs = frame.observation(&st.cfg.keys, &cameras)?;
+    let arrived = Instant::now();
+    let started_by = match episode {
+        Some(e) => e.track.boundary(
+            &st.cfg.boundaries,
+            &prompt,
+            client_key.as_deref(),
+            &obs.state,
+            arrived,
+        ),
+        None if *reset => Some(Boundary::Reset),
+        None => Some(Boundary::First),
     };
-    if stale {
+    if let Some(reason) = started_by {
         if let Some(old) = episode.take() {
             let _ = st.core.close_session(tenant, &old.session_id).await;
         }
@@ -308,20 +346,23 @@ async fn step(
                 },
             )
             .await?;
+        boundary(reason, &s.session_id);
+        *reset = false;
         *episode = Some(Episode {
             session_id: s.session_id,
-            prompt,
-            client_key,
+            track: EpisodeTrack::new(prompt, client_key, &obs.state),
         });
     }
     let session_id = episode
         .as_ref()
         .map(|e| e.session_id.clone())
         .unwrap_or_default();
-    let cameras = st.core.model_info().spec.observation.cameras.clone();
-    let obs = frame.observation(&st.cfg.keys, &cameras)?;
+    let state = obs.state.clone();
     let infer_start = Instant::now();
     let chunk = st.core.act(tenant, &session_id, obs, None).await?;
+    if let Some(e) = episode.as_mut() {
+        e.track.answered(&state, Instant::now());
+    }
     let request = infer_start.elapsed();
     // `infer_ms` as the reference server means it: the policy call, without
     // the time this request waited in the scheduler queue behind other
@@ -337,12 +378,26 @@ async fn step(
     if let Some(p) = prev_total {
         server_timing.push((Value::from("prev_total_ms"), Value::from(p)));
     }
-    let reply = Value::Map(vec![
+    let mut reply = vec![
         (
             Value::from("actions"),
             mpn::encode_f32(&[chunk.horizon, chunk.action_dim], &chunk.actions),
         ),
         (Value::from("server_timing"), Value::Map(server_timing)),
+        (
+            Value::from("episode"),
+            Value::Map(vec![
+                (
+                    Value::from("session_id"),
+                    Value::from(chunk.session_id.as_str()),
+                ),
+                (Value::from("step"), Value::from(chunk.step)),
+                (
+                    Value::from("boundary"),
+                    started_by.map_or(Value::Nil, |b| Value::from(b.as_str())),
+                ),
+            ]),
+        ),
         (
             Value::from("policy_timing"),
             Value::Map(vec![(
@@ -350,7 +405,23 @@ async fn step(
                 Value::from(millis(chunk.compute.total())),
             )]),
         ),
-    ]);
+    ];
+    if let Some(f) = chunk.prefix_follow {
+        reply.push((
+            Value::from("prefix_follow"),
+            Value::Map(vec![
+                (
+                    Value::from("delay_max_error"),
+                    Value::from(f64::from(f.delay_max_error)),
+                ),
+                (
+                    Value::from("overlap_rms_error"),
+                    Value::from(f64::from(f.overlap_rms_error)),
+                ),
+            ]),
+        ));
+    }
+    let reply = Value::Map(reply);
     metrics::overhead("openpi", started.elapsed(), metrics::accounted(&chunk));
     Ok(reply)
 }

@@ -22,7 +22,9 @@ use crate::response::{ChunkView, DreamPng, SessionView};
 use crate::scheduler::Scheduler;
 use crate::session::{Session, SessionOptions, SessionStore, StepPermit, StepStart};
 use crate::store::{RedisStore, SessionSnapshot};
-use adawam_wire::observation::{check_cameras, decode_checked, encode_png, WireObservation};
+use adawam_wire::observation::{
+    check_cameras, check_prefix, decode_checked, encode_png, WireObservation,
+};
 
 /// A duration in milliseconds, as the APIs report times.
 pub fn millis(d: Duration) -> f64 {
@@ -499,6 +501,11 @@ impl PolicyCore {
         // The cheap structural checks on this worker; decoding, resizing and
         // preparing on the blocking pool, a bounded number at a time.
         check_cameras(&obs, &self.info.spec.observation)?;
+        let prefix = obs
+            .prefix
+            .as_ref()
+            .map(|p| check_prefix(p, &self.info.spec.action))
+            .transpose()?;
         let _decoding = self
             .decode_permits
             .acquire()
@@ -511,6 +518,7 @@ impl PolicyCore {
             let observation = decode_checked(obs, &info.spec.observation, resize, max_dim)?;
             preparer
                 .prepare(&observation)
+                .map(|p| p.with_prefix(prefix))
                 .map_err(|e| EngineError::InvalidArgument(e.to_string()))
         })
         .await
@@ -532,20 +540,25 @@ impl PolicyCore {
         // failed dream encoding leaves the session as it was. PNG encoding
         // is CPU work: off the async workers.
         let frames = std::mem::take(&mut chunk.dreams);
-        let dreams = tokio::task::spawn_blocking(move || {
-            frames
-                .iter()
-                .map(|d| {
-                    Ok(DreamPng {
-                        future: d.future,
-                        camera: d.camera.clone(),
-                        png: encode_png(&d.image)?,
+        // Most chunks have no dream to encode: no hop to the blocking pool.
+        let dreams = if frames.is_empty() {
+            Vec::new()
+        } else {
+            tokio::task::spawn_blocking(move || {
+                frames
+                    .iter()
+                    .map(|d| {
+                        Ok(DreamPng {
+                            future: d.future,
+                            camera: d.camera.clone(),
+                            png: encode_png(&d.image)?,
+                        })
                     })
-                })
-                .collect::<Result<Vec<_>, EngineError>>()
-        })
-        .await
-        .map_err(|e| EngineError::Internal(format!("dream encoding: {e}")))??;
+                    .collect::<Result<Vec<_>, EngineError>>()
+            })
+            .await
+            .map_err(|e| EngineError::Internal(format!("dream encoding: {e}")))??
+        };
         let reply = ChunkView {
             session_id: session_id.to_string(),
             step: chunk.step,
@@ -561,6 +574,7 @@ impl PolicyCore {
             dreams,
             client_timestamp,
             replayed: false,
+            prefix_follow: chunk.prefix_follow,
         };
         self.commit(
             session_id,

@@ -12,6 +12,7 @@
 //! |---|---|
 //! | [`auth`] | API keys (who a request acts for, from an `Authorization` value) and the per-key rate limit |
 //! | [`core`] | the lifecycle: authorize → drain → admission → checkout → exactly-once check → structural checks → decode on the blocking pool → compute → encode dreams → commit → reply |
+//! | [`episode_boundary`] | when a connection that never says so (openpi) starts a new episode: reset, prompt, idle gap, state jump |
 //! | [`session`] | per-session state in a dashmap, one step in flight per session, TTL, limits, ownership by API key, the last reply |
 //! | [`store`] | the optional shared session store: versioned snapshots in Redis, compare-and-set, for failover across replicas |
 //! | [`scheduler`] | the executor thread that owns the model (any `StagedModel`): bounded queue, cross-session batching, weighted fair turns per key, the text stage, staged visual reasoning, the `<TR>` / `<VR>` backlogs |
@@ -24,6 +25,7 @@
 
 pub mod auth;
 pub mod core;
+pub mod episode_boundary;
 pub mod error;
 pub mod metrics;
 pub mod response;

@@ -23,6 +23,7 @@
 //! | `adawam_steps_abandoned_total` | counter of queued steps dropped uncomputed because their client went away | |
 //! | `adawam_step_replays_total` | counter of resent steps answered with the stored reply | |
 //! | `adawam_request_overhead_seconds` | histogram of the time the server adds to a step (handler time less queue and module compute) | `api` |
+//! | `adawam_episode_boundaries_total` | counter of episodes started on a connection that is not told (openpi) | `reason` (first, reset, prompt, session_id, idle_gap, state_jump) |
 
 /// Requests, by API, method and outcome.
 pub const REQUESTS: &str = "adawam_requests_total";
@@ -67,6 +68,9 @@ pub const STEP_REPLAYS: &str = "adawam_step_replays_total";
 /// The time the server adds to an answered step, by API: the handler's
 /// wall time less the scheduler queue and the module compute.
 pub const REQUEST_OVERHEAD: &str = "adawam_request_overhead_seconds";
+/// Episodes started on openpi connections, by why
+/// ([`crate::episode_boundary::Boundary`]).
+pub const EPISODE_BOUNDARIES: &str = "adawam_episode_boundaries_total";
 
 /// Registers every metric with its known label sets at zero, so that each
 /// is exported from start-up (a scrape before the first request sees
@@ -108,6 +112,9 @@ pub fn register() {
     for decision in ["degrade", "refuse"] {
         counter!(VISUAL_OVERLOAD, "decision" => decision).absolute(0);
         counter!(TEXT_OVERLOAD, "decision" => decision).absolute(0);
+    }
+    for reason in crate::episode_boundary::Boundary::ALL {
+        counter!(EPISODE_BOUNDARIES, "reason" => reason.as_str()).absolute(0);
     }
     for name in [CHUNKS, PREEMPTIONS, ABANDONED, STEP_REPLAYS] {
         counter!(name).absolute(0);
@@ -184,6 +191,10 @@ pub fn describe() {
         STEP_REPLAYS,
         "Retries of an applied step (the request named its step) answered with the stored reply, computing nothing."
     );
+    describe_counter!(
+        EPISODE_BOUNDARIES,
+        "Episodes started on openpi connections, by reason: the first observation, a reset message, a new prompt or session_id, an idle gap, or a state jump back towards the episode's first state."
+    );
     describe_gauge!(
         READY,
         "1 when the model is loaded, warmed up and not draining."
@@ -213,6 +224,7 @@ pub const ALL: &[&str] = &[
     ABANDONED,
     STEP_REPLAYS,
     REQUEST_OVERHEAD,
+    EPISODE_BOUNDARIES,
 ];
 
 #[cfg(test)]

@@ -5,6 +5,7 @@
 
 use std::time::Duration;
 
+use adawam_models::realtime_chunking::PrefixFollow;
 use adawam_models::{ModuleTimings, ReasoningMode, RouterDecision};
 use serde::{Deserialize, Serialize};
 
@@ -77,6 +78,10 @@ pub struct ChunkView {
     /// to a retry that named its step; nothing was computed.
     #[serde(default)]
     pub replayed: bool,
+    /// How closely the chunk followed the request's real-time chunking
+    /// prefix, when it sent one.
+    #[serde(default)]
+    pub prefix_follow: Option<PrefixFollow>,
 }
 
 impl ChunkView {
@@ -124,6 +129,10 @@ mod tests {
             }],
             client_timestamp: Some(12.5),
             replayed: false,
+            prefix_follow: Some(PrefixFollow {
+                delay_max_error: 0.5,
+                overlap_rms_error: 0.25,
+            }),
         };
         let b = c.to_bytes().unwrap();
         assert!(

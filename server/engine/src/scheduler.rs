@@ -1419,6 +1419,7 @@ mod tests {
                             subtask: p.subtask,
                             dreams: Vec::new(),
                             timings: ModuleTimings::default(),
+                            prefix_follow: None,
                         },
                         episode: FakeEpisode {
                             step: p.episode.step + 1,

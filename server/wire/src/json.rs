@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use crate::error::{invalid, WireError};
-use crate::observation::{WireImage, WireImageData, WireObservation};
+use crate::observation::{WireImage, WireImageData, WireObservation, WirePrefix};
 
 /// A camera image in JSON: a base64 PNG/JPEG string, `{"encoded": base64}`,
 /// or raw uint8 HWC pixels `{"shape": [h, w, c], "data": [..] | base64}`.
@@ -67,6 +67,15 @@ pub struct ActBody {
     /// the same reply again; any other step is a 409.
     #[serde(default)]
     pub step: Option<u64>,
+    /// Real-time chunking: the actions the robot will still execute from
+    /// its previous chunk when this observation was taken, as rows of
+    /// `action_dim` values in robot units (1 to `chunk_len` rows).
+    #[serde(default)]
+    pub prefix_actions: Option<Vec<Vec<f32>>>,
+    /// Real-time chunking: control steps until this chunk arrives (the
+    /// first `inference_delay` actions follow the prefix); 0 when absent.
+    #[serde(default)]
+    pub inference_delay: Option<i64>,
 }
 
 const IMAGE_FORMS: &str =
@@ -303,7 +312,23 @@ pub fn act_from_json(bytes: &[u8]) -> Result<WireObservation, WireError> {
         state: body.state,
         client_timestamp: body.client_timestamp,
         step: body.step,
+        prefix: WirePrefix::from_fields(
+            body.prefix_actions.map(rows).transpose()?,
+            body.inference_delay,
+        )?,
     })
+}
+
+/// JSON rows of the prefix, row-major, with their common width.
+fn rows(rows: Vec<Vec<f32>>) -> Result<(Vec<f32>, Option<usize>), WireError> {
+    let width = rows.first().map_or(0, Vec::len);
+    if let Some(i) = rows.iter().position(|r| r.len() != width) {
+        return Err(invalid(format!(
+            "prefix_actions[{i}]: has {} values, row 0 has {width}",
+            rows[i].len()
+        )));
+    }
+    Ok((rows.into_iter().flatten().collect(), Some(width)))
 }
 
 #[cfg(test)]

@@ -7,9 +7,16 @@ use rmpv::ValueRef;
 use crate::error::{invalid, WireError};
 use crate::json::raw_image;
 use crate::msgpack_numpy as mpn;
-use crate::observation::{WireImage, WireImageData, WireObservation};
+use crate::observation::{WireImage, WireImageData, WireObservation, WirePrefix};
 
-const FIELDS: [&str; 4] = ["images", "state", "client_timestamp", "step"];
+const FIELDS: [&str; 6] = [
+    "images",
+    "state",
+    "client_timestamp",
+    "step",
+    "prefix_actions",
+    "inference_delay",
+];
 
 /// Decodes a msgpack act body (untrusted input: fuzzed by `fuzz/`).
 pub fn act_from_msgpack(bytes: &[u8]) -> Result<WireObservation, WireError> {
@@ -71,5 +78,36 @@ pub fn act_from_msgpack(bytes: &[u8]) -> Result<WireObservation, WireError> {
         state,
         client_timestamp,
         step,
+        prefix: prefix(map)?,
     })
+}
+
+/// The real-time chunking keys of a msgpack map (the HTTP body, an openpi
+/// frame): `prefix_actions` (a 2-D float array or a list of rows) and
+/// `inference_delay` (an integer).
+pub fn prefix(map: &[(ValueRef<'_>, ValueRef<'_>)]) -> Result<Option<WirePrefix>, WireError> {
+    let actions = match mpn::get(map, "prefix_actions") {
+        None | Some(ValueRef::Nil) => None,
+        Some(v) => {
+            let (values, width) = mpn::matrix("prefix_actions", v).map_err(|e| invalid(e.0))?;
+            Some((values, Some(width)))
+        }
+    };
+    let delay = match mpn::get(map, "inference_delay") {
+        None | Some(ValueRef::Nil) => None,
+        Some(v) => Some(integer(v).ok_or_else(|| {
+            invalid(format!(
+                "inference_delay: expected an integer, got {}",
+                mpn::kind(v)
+            ))
+        })?),
+    };
+    WirePrefix::from_fields(actions, delay)
+}
+
+fn integer(v: &ValueRef<'_>) -> Option<i64> {
+    match v {
+        ValueRef::Integer(n) => n.as_i64(),
+        _ => None,
+    }
 }

@@ -278,6 +278,45 @@ fn ndarray(shape: &[usize], dtype: &str, data: Vec<u8>) -> Value {
     ])
 }
 
+/// A 2-D array of numbers, row-major, and its row length: a float
+/// msgpack-numpy array of shape `[rows, width]`, or a list of equally long
+/// lists of numbers. Errors name `field` and the row.
+pub fn matrix(field: &str, v: &ValueRef<'_>) -> Result<(Vec<f32>, usize), ArrayError> {
+    if is_ndarray(v) {
+        let a = decode(field, v)?;
+        let &[_, width] = a.shape.as_slice() else {
+            return Err(ArrayError(format!(
+                "{field}: expected a 2-D array [rows, action_dim], got shape {:?}",
+                a.shape
+            )));
+        };
+        return Ok((a.to_f32(field)?, width));
+    }
+    let ValueRef::Array(rows) = v else {
+        return Err(ArrayError(format!(
+            "{field}: expected a 2-D numpy array or a list of rows, got {}",
+            kind(v)
+        )));
+    };
+    let mut out = Vec::new();
+    let mut width = None;
+    for (i, row) in rows.iter().enumerate() {
+        let r = numbers(&format!("{field}[{i}]"), row)?;
+        match width {
+            None => width = Some(r.len()),
+            Some(w) if w != r.len() => {
+                return Err(ArrayError(format!(
+                    "{field}[{i}]: has {} values, row 0 has {w}",
+                    r.len()
+                )))
+            }
+            Some(_) => {}
+        }
+        out.extend(r);
+    }
+    Ok((out, width.unwrap_or(0)))
+}
+
 /// Encodes a float32 C-order array as an ndarray map with `bin` keys.
 pub fn encode_f32(shape: &[usize], values: &[f32]) -> Value {
     ndarray(

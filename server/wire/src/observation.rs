@@ -6,7 +6,8 @@
 
 use std::io::Cursor;
 
-use adawam_models::config::ObservationSpec;
+use adawam_models::config::{ActionSpec, ObservationSpec};
+use adawam_models::realtime_chunking::ActionPrefix;
 use adawam_models::{ImageU8, Observation};
 
 use crate::error::WireError;
@@ -54,6 +55,98 @@ pub struct WireObservation {
     /// session's step before it), for exactly-once retries; `None`: the
     /// next step, whatever it is.
     pub step: Option<u64>,
+    /// Real-time chunking: the actions the robot will still execute from
+    /// its previous chunk, and the inference delay.
+    pub prefix: Option<WirePrefix>,
+}
+
+/// The real-time chunking fields of a request, as sent: `prefix_actions`
+/// and `inference_delay`. [`check_prefix`] checks them against the model's
+/// chunk.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct WirePrefix {
+    /// `prefix_actions`, row-major.
+    pub actions: Vec<f32>,
+    /// Values per row, where the format sends rows (JSON, msgpack, openpi);
+    /// `None` for a flat list (protobuf).
+    pub width: Option<usize>,
+    /// `inference_delay` as sent (absent: 0).
+    pub delay: i64,
+}
+
+impl WirePrefix {
+    /// The prefix fields of a request: `None` when neither is given; an
+    /// `inference_delay` without `prefix_actions` is an error naming it.
+    pub fn from_fields(
+        actions: Option<(Vec<f32>, Option<usize>)>,
+        delay: Option<i64>,
+    ) -> Result<Option<WirePrefix>, WireError> {
+        match (actions, delay) {
+            (None, None) => Ok(None),
+            (None, Some(_)) => Err(WireError::Invalid(
+                "inference_delay: given without prefix_actions".into(),
+            )),
+            (Some((actions, width)), delay) => Ok(Some(WirePrefix {
+                actions,
+                width,
+                delay: delay.unwrap_or(0),
+            })),
+        }
+    }
+}
+
+/// Checks a real-time chunking prefix against the model's chunk (`H`
+/// actions of `A` values): 1 to `H` rows of `A` finite values, and a delay
+/// `0 ≤ d < H`, at most the number of rows. Every error names its field.
+pub fn check_prefix(p: &WirePrefix, action: &ActionSpec) -> Result<ActionPrefix, WireError> {
+    let bad = |m: String| Err(WireError::Invalid(m));
+    let (h, a) = (action.chunk_len, action.action_dim.max(1));
+    if let Some(w) = p.width.filter(|_| !p.actions.is_empty()) {
+        if w != a {
+            return bad(format!(
+                "prefix_actions: rows of {w} values, the model's actions have {a}"
+            ));
+        }
+    }
+    if p.actions.is_empty() || p.actions.len() % a != 0 {
+        return bad(format!(
+            "prefix_actions: {} values, expected 1 to {h} rows of {a} (row-major)",
+            p.actions.len()
+        ));
+    }
+    let rows = p.actions.len() / a;
+    if rows > h {
+        return bad(format!(
+            "prefix_actions: {rows} rows, more than the chunk's {h} actions"
+        ));
+    }
+    if let Some(e) = p.actions.iter().position(|x| !x.is_finite()) {
+        return bad(format!(
+            "prefix_actions[{}][{}]: {} is not finite",
+            e / a,
+            e % a,
+            p.actions[e]
+        ));
+    }
+    if p.delay < 0 {
+        return bad(format!("inference_delay: {} is negative", p.delay));
+    }
+    let delay = p.delay as usize;
+    if delay >= h {
+        return bad(format!(
+            "inference_delay: {delay} is not shorter than the chunk ({h} actions)"
+        ));
+    }
+    if delay > rows {
+        return bad(format!(
+            "inference_delay: {delay} is more than the {rows} rows of prefix_actions"
+        ));
+    }
+    Ok(ActionPrefix {
+        actions: p.actions.clone(),
+        rows,
+        delay,
+    })
 }
 
 impl WireObservation {
@@ -80,6 +173,7 @@ impl WireObservation {
             state: vec![0.0; spec.state_dim],
             client_timestamp: None,
             step: None,
+            prefix: None,
         }
     }
 }
@@ -321,6 +415,7 @@ mod tests {
             state: vec![],
             client_timestamp: None,
             step: None,
+            prefix: None,
         };
         for (cams, want) in [
             (
@@ -358,6 +453,7 @@ mod tests {
             state: vec![],
             client_timestamp: None,
             step: None,
+            prefix: None,
         };
         let obs = to_model(wire, &spec, true, 4096).unwrap();
         let sizes: Vec<(usize, usize)> = obs
@@ -377,6 +473,7 @@ mod tests {
             state: vec![0.0; 8],
             client_timestamp: None,
             step: None,
+            prefix: None,
         }
     }
 

@@ -217,7 +217,9 @@ impl<'a> Frame<'a> {
         }
     }
 
-    /// The observation, read through the key map onto `cameras`.
+    /// The observation, read through the key map onto `cameras`, with the
+    /// optional real-time chunking keys `prefix_actions` and
+    /// `inference_delay` (a plain openpi client sends neither).
     pub fn observation(
         &self,
         keys: &KeyMap,
@@ -225,6 +227,7 @@ impl<'a> Frame<'a> {
     ) -> Result<WireObservation, WireError> {
         let mut obs = observation(self.map(), keys, cameras)?;
         obs.step = self.step()?;
+        obs.prefix = crate::msgpack::prefix(self.map())?;
         Ok(obs)
     }
 }
@@ -312,6 +315,7 @@ pub fn observation(
         state,
         client_timestamp: None,
         step: None,
+        prefix: None,
     })
 }
 

@@ -3,7 +3,7 @@
 use adawam_proto::v1 as pb;
 
 use crate::error::{invalid, WireError};
-use crate::observation::{WireImage, WireImageData, WireObservation};
+use crate::observation::{WireImage, WireImageData, WireObservation, WirePrefix};
 
 /// Converts a protobuf observation; a missing one is an error naming the
 /// field. `step` is the request's exactly-once step, if it set one.
@@ -39,5 +39,9 @@ pub fn observation_from_pb(
         state: o.state,
         client_timestamp: o.client_timestamp,
         step,
+        prefix: WirePrefix::from_fields(
+            (!o.prefix_actions.is_empty()).then_some((o.prefix_actions, None)),
+            o.inference_delay.map(i64::from),
+        )?,
     })
 }

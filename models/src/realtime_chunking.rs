@@ -1,0 +1,277 @@
+//! Real-time chunking (Black, Galliker and Levine, 2025, "Real-Time
+//! Execution of Action Chunking Flow Policies"): inference-time guidance of
+//! the flow sampler, so that a chunk computed while the robot still
+//! executes its previous one agrees with the actions it will execute
+//! meanwhile and continues smoothly from them. No training is involved.
+//!
+//! The request carries the *prefix* (the actions of the previous chunk that
+//! the robot will still execute from the moment the observation was taken,
+//! `k` rows in robot units) and the inference delay `d` (control steps until
+//! the new chunk arrives, `d ≤ k`, `d < H`). Each flow step is guided
+//! towards the prefix with the paper's soft mask (eq. 5):
+//!
+//! - `W_i = 1` for `i < d` (the actions executed before the chunk arrives),
+//! - `W_i = c_i (e^{c_i} − 1) / (e − 1)`, `c_i = (k − i) / (k − d + 1)`, for
+//!   `d ≤ i < k` (the overlap, decaying),
+//! - `W_i = 0` for `i ≥ k`,
+//!
+//! and the ΠGDM correction (eq. 2-4), in the project's convention (τ = 0
+//! noise, τ = 1 data, `v = x₁ − x₀`):
+//!
+//! - `Â¹ = x + (1 − τ) v(x, τ)`, the predicted final chunk;
+//! - `g = ((Y − Â¹) ⊙ W)ᵀ ∂Â¹/∂x`, a vector-Jacobian product through the
+//!   ActionDiT;
+//! - `v' = v + min(β, (1 − τ) / (τ r²)) g`, `r² = (1 − τ)² / (τ² + (1 − τ)²)`,
+//!   with the guidance weight clipped at β = [`MAX_GUIDANCE_WEIGHT`].
+//!
+//! Each family's sampler calls [`Guidance::velocity`] in place of its plain
+//! velocity for the rows that sent a prefix; rows without one are sampled
+//! apart, unguided, so their chunks are unchanged.
+
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor};
+
+/// β: the largest guidance weight (the paper's choice).
+pub const MAX_GUIDANCE_WEIGHT: f64 = 5.0;
+
+/// What a request carries for real-time chunking.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ActionPrefix {
+    /// The actions the robot will still execute from its previous chunk,
+    /// row-major `rows × action_dim`, in robot units.
+    pub actions: Vec<f32>,
+    /// Rows of `actions` (the overlap `k`).
+    pub rows: usize,
+    /// The inference delay `d`, in control steps.
+    pub delay: usize,
+}
+
+/// How closely a chunk followed its prefix, in the model's normalized
+/// action units (each dimension divided by its spread in the training
+/// data, as the guidance sees it), so that a dimension with a wide range in
+/// robot units does not hide the others.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct PrefixFollow {
+    /// The largest `|a_i − prefix_i|` over the first `d` actions (those the
+    /// robot executes from its old chunk before this one arrives); 0 when
+    /// `d = 0`.
+    pub delay_max_error: f32,
+    /// The root mean square of `a_i − prefix_i` over every prefix row.
+    pub overlap_rms_error: f32,
+}
+
+impl ActionPrefix {
+    /// How closely `actions` follows this prefix, where both are given in
+    /// the same units by the caller (row-major, `action_dim` columns; the
+    /// families pass the normalized chunk and `normalized_prefix`, this
+    /// prefix in the model's normalized space).
+    pub fn follow(
+        &self,
+        actions: &[f32],
+        normalized_prefix: &[f32],
+        action_dim: usize,
+    ) -> PrefixFollow {
+        let n = (self.rows * action_dim)
+            .min(actions.len())
+            .min(normalized_prefix.len());
+        let diff = |e: usize| (actions[e] - normalized_prefix[e]).abs();
+        let delay_max_error = (0..(self.delay * action_dim).min(n))
+            .map(diff)
+            .fold(0.0, f32::max);
+        let sq: f32 = (0..n).map(|e| diff(e).powi(2)).sum();
+        PrefixFollow {
+            delay_max_error,
+            overlap_rms_error: if n == 0 { 0.0 } else { (sq / n as f32).sqrt() },
+        }
+    }
+}
+
+/// The soft mask `W_i` for `i < horizon` (eq. 5): 1 over the delay,
+/// exponentially decaying over the rest of the overlap, 0 after it.
+pub fn soft_mask(horizon: usize, delay: usize, overlap: usize) -> Vec<f32> {
+    let e = std::f64::consts::E;
+    (0..horizon)
+        .map(|i| {
+            if i < delay {
+                1.0
+            } else if i < overlap {
+                let c = (overlap - i) as f64 / (overlap - delay + 1) as f64;
+                (c * (c.exp() - 1.0) / (e - 1.0)) as f32
+            } else {
+                0.0
+            }
+        })
+        .collect()
+}
+
+/// The clipped guidance weight at flow time `tau`.
+pub fn guidance_weight(tau: f64) -> f64 {
+    if tau <= 0.0 || tau >= 1.0 {
+        return MAX_GUIDANCE_WEIGHT;
+    }
+    let r2 = (1.0 - tau).powi(2) / (tau.powi(2) + (1.0 - tau).powi(2));
+    ((1.0 - tau) / (tau * r2)).min(MAX_GUIDANCE_WEIGHT)
+}
+
+/// The guidance of one sampling call: the target chunk and the mask of
+/// each row, in the model's normalized action space.
+#[derive(Debug)]
+pub struct Guidance {
+    /// `Y`: each row's prefix, zero past it, `[B, H, A]`.
+    target: Tensor,
+    /// `W`, `[B, H, 1]`.
+    weights: Tensor,
+}
+
+impl Guidance {
+    /// The guidance of a batch whose every row sent a prefix; `normalize`
+    /// maps robot-unit action rows (row-major, `action_dim` columns) to the
+    /// model's normalized space.
+    pub fn new(
+        prefixes: &[&ActionPrefix],
+        horizon: usize,
+        action_dim: usize,
+        normalize: impl Fn(&[f32]) -> Vec<f32>,
+        kind: Kind,
+        device: Device,
+    ) -> Guidance {
+        let b = prefixes.len();
+        let mut target = vec![0f32; b * horizon * action_dim];
+        let mut weights = Vec::with_capacity(b * horizon);
+        for (j, p) in prefixes.iter().enumerate() {
+            let rows = p.rows.min(horizon);
+            let n = (rows * action_dim).min(p.actions.len());
+            let normalized = normalize(&p.actions[..n]);
+            let start = j * horizon * action_dim;
+            target[start..start + normalized.len()].copy_from_slice(&normalized);
+            weights.extend(soft_mask(horizon, p.delay.min(rows), rows));
+        }
+        let (b, h, a) = (b as i64, horizon as i64, action_dim as i64);
+        Guidance {
+            target: Tensor::from_slice(&target)
+                .view([b, h, a])
+                .to_kind(kind)
+                .to_device(device),
+            weights: Tensor::from_slice(&weights)
+                .view([b, h, 1])
+                .to_kind(kind)
+                .to_device(device),
+        }
+    }
+
+    /// The guided velocity at `x` (`[B, H, A]`) and flow time `tau`, where
+    /// `velocity` is the model's own field in the data direction
+    /// (`v = x₁ − x₀`; a family whose network predicts `x₀ − x₁` negates it
+    /// on the way in and out). Runs `velocity` once, with autograd on, and
+    /// differentiates through it once.
+    pub fn velocity(
+        &self,
+        x: &Tensor,
+        tau: f64,
+        velocity: impl FnOnce(&Tensor) -> Tensor,
+    ) -> Tensor {
+        tch::with_grad(|| {
+            let x_in = x.detach().set_requires_grad(true);
+            let v = velocity(&x_in);
+            let predicted = &x_in + &v * (1.0 - tau);
+            let error = ((&self.target - &predicted) * &self.weights).detach();
+            // d/dx of Σ Â¹ ⊙ e is eᵀ ∂Â¹/∂x: the vector-Jacobian product.
+            let objective = (&predicted * &error).sum(Kind::Float);
+            let grad = Tensor::run_backward(&[objective], &[&x_in], false, false)
+                .into_iter()
+                .next()
+                .unwrap_or_else(|| x_in.zeros_like());
+            v.detach() + grad.detach() * guidance_weight(tau)
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_soft_mask_is_one_over_the_delay_decays_over_the_overlap_and_is_zero_after() {
+        let w = soft_mask(16, 3, 10);
+        assert_eq!(&w[..3], &[1.0; 3]);
+        assert!(w[3..10].windows(2).all(|p| p[1] < p[0]), "{w:?}");
+        assert!(w[3] < 1.0 && w[9] > 0.0);
+        assert_eq!(&w[10..], &[0.0; 6]);
+        // c = 1 at i = d - 1 + ... : the first decayed weight is c(e^c-1)/(e-1)
+        // with c = (k - d) / (k - d + 1).
+        let c = 7.0f64 / 8.0;
+        assert!((f64::from(w[3]) - c * (c.exp() - 1.0) / (std::f64::consts::E - 1.0)).abs() < 1e-6);
+        // No delay, no overlap: nothing guided.
+        assert_eq!(soft_mask(4, 0, 0), vec![0.0; 4]);
+    }
+
+    #[test]
+    fn the_guidance_weight_is_clipped_at_beta() {
+        assert_eq!(guidance_weight(0.0), MAX_GUIDANCE_WEIGHT);
+        assert_eq!(guidance_weight(1.0), MAX_GUIDANCE_WEIGHT);
+        assert!((guidance_weight(0.5) - 2.0).abs() < 1e-12);
+        assert_eq!(guidance_weight(0.01), MAX_GUIDANCE_WEIGHT);
+        assert!(guidance_weight(0.3) < MAX_GUIDANCE_WEIGHT);
+    }
+
+    /// A field whose flow carries every sample to one fixed chunk `c`:
+    /// `v(x, τ) = (c − x) / (1 − τ)`. Its predicted final chunk is `c`
+    /// whatever `x` is, so the Jacobian is zero and guidance changes
+    /// nothing; with a linear field that depends on `x`, guidance pulls the
+    /// masked rows to the target.
+    #[test]
+    fn guidance_pulls_the_masked_actions_to_the_prefix_and_leaves_the_rest() {
+        let (h, a) = (8usize, 2usize);
+        let prefix = ActionPrefix {
+            actions: (0..6 * a).map(|e| 1.0 + e as f32 * 0.1).collect(),
+            rows: 6,
+            delay: 3,
+        };
+        let g = Guidance::new(&[&prefix], h, a, |r| r.to_vec(), Kind::Float, Device::Cpu);
+        let sampler = crate::flow::FlowSampler {
+            steps: 20,
+            shift: 1.0,
+        };
+        // The unguided field flows noise x₀ to 0.5·x₀ (v = −0.5·x₀ at every
+        // point on the path, written in terms of x_τ).
+        let field = |x: &Tensor, tau: f64| x * (-0.5 / (1.0 - 0.5 * tau));
+        let noise = Tensor::from_slice(
+            &(0..h * a)
+                .map(|e| ((e * 7 % 5) as f32 - 2.0) * 0.3)
+                .collect::<Vec<_>>(),
+        )
+        .view([1, h as i64, a as i64]);
+        let plain = sampler.sample(noise.copy(), field);
+        let guided = sampler.sample(noise, |x, tau| g.velocity(x, tau, |x| field(x, tau)));
+        let plain = Vec::<f32>::try_from(plain.reshape([-1])).unwrap();
+        let guided = Vec::<f32>::try_from(guided.reshape([-1])).unwrap();
+        let before = prefix.follow(&plain, &prefix.actions, a);
+        let after = prefix.follow(&guided, &prefix.actions, a);
+        assert!(
+            after.delay_max_error < 0.25 * before.delay_max_error,
+            "{before:?} -> {after:?}"
+        );
+        assert!(after.overlap_rms_error < before.overlap_rms_error);
+        // Past the overlap the mask is zero: those actions are the field's own.
+        for e in 6 * a..h * a {
+            assert!(
+                (guided[e] - plain[e]).abs() < 1e-6,
+                "action {e}: {} vs {}",
+                guided[e],
+                plain[e]
+            );
+        }
+    }
+
+    #[test]
+    fn follow_measures_the_delay_and_the_overlap() {
+        let p = ActionPrefix {
+            actions: vec![0.0, 0.0, 1.0, 1.0],
+            rows: 2,
+            delay: 1,
+        };
+        let f = p.follow(&[0.5, -0.25, 1.0, 0.0, 9.0, 9.0], &p.actions, 2);
+        assert_eq!(f.delay_max_error, 0.5);
+        assert!((f.overlap_rms_error - ((0.25 + 0.0625 + 0.0 + 1.0) / 4.0f32).sqrt()).abs() < 1e-6);
+    }
+}
