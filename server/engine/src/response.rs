@@ -125,7 +125,7 @@ mod tests {
             dreams: vec![DreamPng {
                 future: 1,
                 camera: "front".into(),
-                png: vec![0x89, 0x50, 0, 255],
+                png: vec![0xff; 1000],
             }],
             client_timestamp: Some(12.5),
             replayed: false,
@@ -135,8 +135,10 @@ mod tests {
             }),
         };
         let b = c.to_bytes().unwrap();
+        // As bytes, 1000 PNG bytes take about 1000; as a list of integers
+        // each 0xff would take two.
         assert!(
-            b.len() < 400,
+            b.len() < 1000 + 500,
             "PNG bytes are stored as bytes, not a list: {} bytes",
             b.len()
         );
