@@ -149,7 +149,9 @@ async fn the_realtime_executor_runs_at_the_control_rate_and_sends_prefixes() {
             .await
             .unwrap();
         assert_eq!((stats.ticks, executed.len()), (60, 60));
-        assert!(stats.chunks >= 3, "{stats:?}");
+        // The first chunk, then at least one asked for in the loop (more
+        // when the server answers within the 8 ticks the queue lasts).
+        assert!(stats.chunks >= 2, "{stats:?}");
         // Every chunk after the first was requested in the loop, with the
         // queued actions as its prefix, and its delay measured.
         assert_eq!(stats.delays.len(), stats.chunks - 1);

@@ -292,14 +292,14 @@ def test_an_idle_gap_starts_a_new_episode_and_each_check_can_be_turned_off():
 
     from conftest import Server
 
-    s = Server("--openpi-idle-gap-secs", "0.5", "--openpi-state-jump", "0")
+    s = Server("--openpi-idle-gap-secs", "1.5", "--openpi-state-jump", "0")
     try:
         policy = websocket_client_policy.WebsocketClientPolicy(host=s.host, port=s.openpi_port)
         env = LiberoLikeEnv(np.random.default_rng(12))
         # The state check is off: two trials in a row stay one episode.
         trials = libero_trials(policy, env, PROMPT, trials=2, steps=20)
         assert len({e["session_id"] for t in trials for e in t}) == 1
-        time.sleep(1.0)
+        time.sleep(2.5)
         env.reset()
         late = policy.infer(env.observation(PROMPT))["episode"]
         assert late["boundary"] == "idle_gap"

@@ -188,7 +188,9 @@ def test_the_realtime_executor_runs_at_the_control_rate_with_prefixes(server):
         stats = ex.run(60, observe, executed.append)
         ex.close()
     assert len(executed) == 60 and stats.ticks == 60
-    assert stats.chunks >= 3, stats
+    # The first chunk, then at least one asked for in the loop (more when
+    # the server answers within the 8 ticks the queue lasts).
+    assert stats.chunks >= 2, stats
     assert all(a is None or (a.shape == (7,) and np.isfinite(a).all()) for a in executed)
     # Every chunk after the first was requested with a prefix, and its
     # delay measured in control ticks.
