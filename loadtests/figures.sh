@@ -18,24 +18,8 @@ DURATION="${DURATION:-15}"
 OUT="${OUT:-target/perf/$(date -u +%Y%m%dT%H%M%SZ)}"
 mkdir -p "$OUT"
 LOAD=target/release/adawam-load
-SERVER_PID=""
-
-start_server() { # extra serve flags...
-  local log="$OUT/server.stdout"
-  target/release/adawam serve --host 127.0.0.1 --http-port 0 --grpc-port 0 --openpi-port 0 \
-    --torch-threads "$THREADS" "$@" > "$log" 2> "$OUT/server.stderr" &
-  SERVER_PID=$!
-  for _ in $(seq 1 600); do
-    if grep -q "listening" "$log" 2>/dev/null; then break; fi
-    sleep 0.1
-  done
-  local line; line="$(grep listening "$log")"
-  HTTP="http://$(sed -E 's/.*http=([^ ]+).*/\1/' <<<"$line")"
-  GRPC="http://$(sed -E 's/.*grpc=([^ ]+).*/\1/' <<<"$line")"
-  OPENPI="ws://$(sed -E 's/.*openpi=([^ ]+).*/\1/' <<<"$line")"
-}
-stop_server() { kill "$SERVER_PID" 2>/dev/null || true; wait "$SERVER_PID" 2>/dev/null || true; }
-trap stop_server EXIT
+# shellcheck source=loadtests/server.sh
+. loadtests/server.sh
 
 load() { # label, then run flags
   local label="$1"; shift
@@ -62,7 +46,7 @@ inprocess_refs() { # suffix
 }
 inprocess_refs ""
 
-start_server --openpi-mode action_only
+start_server --torch-threads "$THREADS" --openpi-mode action_only
 # Batching gain and serving overhead: saturating closed loops, action-only.
 for n in 1 16 32; do
   load "sat_grpc_$n" --target grpc --url "$GRPC" --sessions "$n" --mode action_only
@@ -97,7 +81,7 @@ stop_server
 inprocess_refs "_after"
 
 # Memory: RSS per active session and for 10,000 idle ones.
-start_server --max-sessions 20000 --max-sessions-per-key 20000
+start_server --torch-threads "$THREADS" --max-sessions 20000 --max-sessions-per-key 20000
 echo "== memory" >&2
 "$LOAD" memory --url "$HTTP" --pid "$SERVER_PID" --active 200 --idle 10000 --out "$OUT/memory.json" >&2
 stop_server

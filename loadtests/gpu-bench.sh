@@ -35,14 +35,9 @@ for b in 1 8 32; do
       --seconds "$DURATION" --out "$OUT/inproc_b${b}_vr$f.json"
   done
 done
-target/release/adawam serve --device "$DEVICE" --dtype "$DTYPE" --http-port 0 --grpc-port 0 \
-  --openpi-port 0 > "$OUT/server.stdout" 2> "$OUT/server.stderr" &
-PID=$!
-trap 'kill $PID 2>/dev/null || true' EXIT
-for _ in $(seq 1 600); do grep -q listening "$OUT/server.stdout" 2>/dev/null && break; sleep 0.1; done
-line="$(grep listening "$OUT/server.stdout")"
-HTTP="http://$(sed -E 's/.*http=([^ ]+).*/\1/' <<<"$line")"
-GRPC="http://$(sed -E 's/.*grpc=([^ ]+).*/\1/' <<<"$line")"
+# shellcheck source=loadtests/server.sh
+. loadtests/server.sh
+start_server --device "$DEVICE" --dtype "$DTYPE"
 for n in 1 32; do
   "$LOAD" run --quiet --target grpc --url "$GRPC" --metrics-url "$HTTP" --sessions "$n" \
     --mode action_only --duration-secs "$DURATION" --label "sat_$n" --out "$OUT/sat_$n"

@@ -17,18 +17,11 @@ TRIALS="${TRIALS:-2}"
 LOAD=target/release/adawam-load
 OUT=target/perf/iso-$(date -u +%H%M%S)
 mkdir -p "$OUT"
-run_server() {
-  target/release/adawam serve --host 127.0.0.1 --http-port 0 --grpc-port 0 --openpi-port 0 --torch-threads 1 "$@" > "$OUT/server.stdout" 2> "$OUT/server.stderr" &
-  SP=$!
-  trap 'kill "$SP" 2>/dev/null || true' EXIT
-  for _ in $(seq 1 600); do grep -q listening "$OUT/server.stdout" 2>/dev/null && break; sleep 0.1; done
-  line="$(grep listening "$OUT/server.stdout")"
-  HTTP="http://$(sed -E 's/.*http=([^ ]+).*/\1/' <<<"$line")"
-  GRPC="http://$(sed -E 's/.*grpc=([^ ]+).*/\1/' <<<"$line")"
-}
+# shellcheck source=loadtests/server.sh
+. loadtests/server.sh
 load() { local l="$1"; shift; "$LOAD" run --quiet --label "$l" --metrics-url "$HTTP" --duration-secs 15 --max-requests 100000 --out "$OUT/$l" "$@" > /dev/null 2>&1; }
 for share in "$@"; do
-  run_server --video-yield-share "$share"
+  start_server --torch-threads 1 --video-yield-share "$share"
   load sat_$share --target grpc --url "$GRPC" --sessions 32 --mode action_only
   load vr1_$share --target grpc --url "$GRPC" --sessions 32 --mode forced:tr=0,vr=1
   read -r RATE MIXED < <(python3 -c "
@@ -44,5 +37,5 @@ a=json.load(open('$OUT/a_${share}_$i/summary.json')); m=json.load(open('$OUT/m_$
 pa=a['latency_ms']['p99']; pm=m['latency_by_mode_ms']['action_only']['p99']
 print('share $share trial $i: rates', a['offered_rate'], m['offered_rate'], 'p99', round(pm,1), '/', round(pa,1), '=', round(pm/pa,2), 'dream p50', round(m['latency_by_mode_ms'].get('forced:tr=0,vr=1',{}).get('p50',0),1))"
   done
-  kill "$SP"; wait "$SP" 2>/dev/null || true
+  stop_server
 done

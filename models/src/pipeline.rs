@@ -558,20 +558,19 @@ impl AdaWam {
                 NoiseStream::Action,
                 &[h, a],
             );
-            let prefixes: Vec<&ActionPrefix> = group
+            // Each row's prefix in the model's space, once: the guidance's
+            // target and what the chunk's follow is measured against.
+            let targets: Vec<Option<ActionPrefix>> = group
                 .iter()
-                .filter_map(|&i| rows[i].0.prefix.as_ref())
+                .map(|&i| {
+                    rows[i].0.prefix.as_ref().map(|p| {
+                        p.normalized(|r| postprocess::normalize_actions(r, &cfg.normalization))
+                    })
+                })
                 .collect();
-            let guidance = (!prefixes.is_empty()).then(|| {
-                Guidance::new(
-                    &prefixes,
-                    h as usize,
-                    a as usize,
-                    |r| postprocess::normalize_actions(r, &cfg.normalization),
-                    self.kind,
-                    self.device,
-                )
-            });
+            let prefixes: Vec<&ActionPrefix> = targets.iter().flatten().collect();
+            let guidance = (!prefixes.is_empty())
+                .then(|| Guidance::new(&prefixes, h as usize, a as usize, self.kind, self.device));
             let out = self
                 .action_dit
                 .sample(&ctx, noise, &self.action_sampler, guidance.as_ref());
@@ -584,10 +583,9 @@ impl AdaWam {
             let took = elapsed(t0);
             for (j, &i) in group.iter().enumerate() {
                 let normalized = &out[j * len..(j + 1) * len];
-                follows[i] = rows[i].0.prefix.as_ref().map(|p| {
-                    let target = postprocess::normalize_actions(&p.actions, &cfg.normalization);
-                    p.follow(normalized, &target, a as usize)
-                });
+                follows[i] = targets[j]
+                    .as_ref()
+                    .map(|t| t.follow(normalized, a as usize));
                 actions[i] = postprocess::denormalize_actions(normalized, &cfg.normalization);
                 t_action[i] = took;
             }

@@ -38,7 +38,9 @@ pub const MAX_GUIDANCE_WEIGHT: f64 = 5.0;
 #[derive(Debug, Clone, PartialEq)]
 pub struct ActionPrefix {
     /// The actions the robot will still execute from its previous chunk,
-    /// row-major `rows × action_dim`, in robot units.
+    /// row-major `rows × action_dim`: in robot units as the request sends
+    /// them, in the model's normalized space after
+    /// [`normalized`](Self::normalized).
     pub actions: Vec<f32>,
     /// Rows of `actions` (the overlap `k`).
     pub rows: usize,
@@ -61,20 +63,24 @@ pub struct PrefixFollow {
 }
 
 impl ActionPrefix {
-    /// How closely `actions` follows this prefix, where both are given in
-    /// the same units by the caller (row-major, `action_dim` columns; the
-    /// families pass the normalized chunk and `normalized_prefix`, this
-    /// prefix in the model's normalized space).
-    pub fn follow(
-        &self,
-        actions: &[f32],
-        normalized_prefix: &[f32],
-        action_dim: usize,
-    ) -> PrefixFollow {
+    /// This prefix in the model's normalized space: `normalize` maps
+    /// robot-unit action rows (row-major) to it. The families make it once
+    /// per row, for the guidance and for [`follow`](Self::follow).
+    pub fn normalized(&self, normalize: impl Fn(&[f32]) -> Vec<f32>) -> ActionPrefix {
+        ActionPrefix {
+            actions: normalize(&self.actions),
+            rows: self.rows,
+            delay: self.delay,
+        }
+    }
+
+    /// How closely `actions` (a chunk, row-major with `action_dim`
+    /// columns, in this prefix's units) follows this prefix.
+    pub fn follow(&self, actions: &[f32], action_dim: usize) -> PrefixFollow {
         let n = (self.rows * action_dim)
             .min(actions.len())
-            .min(normalized_prefix.len());
-        let diff = |e: usize| (actions[e] - normalized_prefix[e]).abs();
+            .min(self.actions.len());
+        let diff = |e: usize| (actions[e] - self.actions[e]).abs();
         let delay_max_error = (0..(self.delay * action_dim).min(n))
             .map(diff)
             .fold(0.0, f32::max);
@@ -124,14 +130,12 @@ pub struct Guidance {
 }
 
 impl Guidance {
-    /// The guidance of a batch whose every row sent a prefix; `normalize`
-    /// maps robot-unit action rows (row-major, `action_dim` columns) to the
-    /// model's normalized space.
+    /// The guidance of a batch whose every row sent a prefix, each already
+    /// [`normalized`](ActionPrefix::normalized) to the model's space.
     pub fn new(
         prefixes: &[&ActionPrefix],
         horizon: usize,
         action_dim: usize,
-        normalize: impl Fn(&[f32]) -> Vec<f32>,
         kind: Kind,
         device: Device,
     ) -> Guidance {
@@ -141,9 +145,8 @@ impl Guidance {
         for (j, p) in prefixes.iter().enumerate() {
             let rows = p.rows.min(horizon);
             let n = (rows * action_dim).min(p.actions.len());
-            let normalized = normalize(&p.actions[..n]);
             let start = j * horizon * action_dim;
-            target[start..start + normalized.len()].copy_from_slice(&normalized);
+            target[start..start + n].copy_from_slice(&p.actions[..n]);
             weights.extend(soft_mask(horizon, p.delay.min(rows), rows));
         }
         let (b, h, a) = (b as i64, horizon as i64, action_dim as i64);
@@ -227,7 +230,7 @@ mod tests {
             rows: 6,
             delay: 3,
         };
-        let g = Guidance::new(&[&prefix], h, a, |r| r.to_vec(), Kind::Float, Device::Cpu);
+        let g = Guidance::new(&[&prefix], h, a, Kind::Float, Device::Cpu);
         let sampler = crate::flow::FlowSampler {
             steps: 20,
             shift: 1.0,
@@ -245,8 +248,8 @@ mod tests {
         let guided = sampler.sample(noise, |x, tau| g.velocity(x, tau, |x| field(x, tau)));
         let plain = Vec::<f32>::try_from(plain.reshape([-1])).unwrap();
         let guided = Vec::<f32>::try_from(guided.reshape([-1])).unwrap();
-        let before = prefix.follow(&plain, &prefix.actions, a);
-        let after = prefix.follow(&guided, &prefix.actions, a);
+        let before = prefix.follow(&plain, a);
+        let after = prefix.follow(&guided, a);
         assert!(
             after.delay_max_error < 0.25 * before.delay_max_error,
             "{before:?} -> {after:?}"
@@ -270,7 +273,7 @@ mod tests {
             rows: 2,
             delay: 1,
         };
-        let f = p.follow(&[0.5, -0.25, 1.0, 0.0, 9.0, 9.0], &p.actions, 2);
+        let f = p.follow(&[0.5, -0.25, 1.0, 0.0, 9.0, 9.0], 2);
         assert_eq!(f.delay_max_error, 0.5);
         assert!((f.overlap_rms_error - ((0.25 + 0.0625 + 0.0 + 1.0) / 4.0f32).sqrt()).abs() < 1e-6);
     }

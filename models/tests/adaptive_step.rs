@@ -880,9 +880,9 @@ fn real_time_chunking_follows_the_prefix_and_leaves_other_rows_unchanged() {
         // In the model's normalized units, as the server reports it.
         let norm =
             |x: &[f32]| adawam_models::postprocess::normalize_actions(x, &m.config().normalization);
-        let target = norm(&p.actions);
-        let unguided = p.follow(&norm(&u.actions), &target, a);
-        let recomputed = p.follow(&norm(&g.actions), &target, a);
+        let target = p.normalized(norm);
+        let unguided = target.follow(&norm(&u.actions), a);
+        let recomputed = target.follow(&norm(&g.actions), a);
         assert!((follow.delay_max_error - recomputed.delay_max_error).abs() < 1e-3);
         assert!((follow.overlap_rms_error - recomputed.overlap_rms_error).abs() < 1e-3);
         assert!(

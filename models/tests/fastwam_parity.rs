@@ -191,7 +191,7 @@ fn real_time_chunking_guidance_matches_the_reference() {
         .collect();
     let refs: Vec<&ActionPrefix> = prefixes.iter().collect();
     // The prefix is given in the model's normalized space here.
-    let g = Guidance::new(&refs, 8, a, |r| r.to_vec(), Kind::Float, tch::Device::Cpu);
+    let g = Guidance::new(&refs, 8, a, Kind::Float, tch::Device::Cpu);
     let ctx = m.chunk_context(text, state).unwrap();
     let cache = m
         .prefill(&c["input.first_frame_latents"], &ctx, ChunkMode::FirstFrame)

@@ -323,18 +323,29 @@ def test_an_idle_gap_starts_a_new_episode_and_each_check_can_be_turned_off():
 
 
 def test_a_real_time_chunking_prefix_in_an_openpi_frame_is_followed(server):
-    conn = raw_connection(server)
+    # Two connections see the same observations (the same seed-0 episode):
+    # one sends a prefix with its second frame, the other does not.
+    conn, plain_conn = raw_connection(server), raw_connection(server)
     rng = np.random.default_rng(21)
     obs = libero_obs(rng)
     conn.send(msgpack_numpy.packb(obs))
     first = msgpack_numpy.unpackb(conn.recv())
     assert "prefix_follow" not in first, "a plain openpi frame gets a plain reply"
+    plain_conn.send(msgpack_numpy.packb(obs))
+    msgpack_numpy.unpackb(plain_conn.recv())
     # The robot will still execute the last 8 actions, 3 of them before the
-    # next chunk arrives.
-    prefix = first["actions"][8:]
+    # next chunk arrives; their motion is offset from what the policy would
+    # do now, so that following it shows.
+    prefix = first["actions"][8:].copy()
+    prefix[:, :3] += 0.05
     conn.send(msgpack_numpy.packb(dict(obs, prefix_actions=prefix, inference_delay=3)))
     guided = msgpack_numpy.unpackb(conn.recv())
+    plain_conn.send(msgpack_numpy.packb(obs))
+    plain = msgpack_numpy.unpackb(plain_conn.recv())
     follow = guided["prefix_follow"]
     assert follow["delay_max_error"] > 0 and follow["overlap_rms_error"] > 0
     assert guided["actions"].shape == (16, 7) and np.isfinite(guided["actions"]).all()
+    err = lambda a: np.abs(a[:3, :3] - prefix[:3, :3]).sum()
+    assert err(guided["actions"]) < err(plain["actions"]), (err(guided["actions"]), err(plain["actions"]))
     conn.close()
+    plain_conn.close()

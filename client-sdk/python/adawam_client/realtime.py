@@ -117,13 +117,8 @@ class RealtimeExecutor:
 
     def _send(self, images, state) -> None:
         sent = self.chunker.request()
-        if sent is None:
-            self._future = self._pool.submit(self.session.act, dict(images), np.array(state, copy=True))
-        else:
-            prefix, delay = sent
-            self._future = self._pool.submit(
-                self.session.act, dict(images), np.array(state, copy=True), prefix=prefix, inference_delay=delay
-            )
+        extra = {} if sent is None else {"prefix": sent[0], "inference_delay": sent[1]}
+        self._future = self._pool.submit(self.session.act, dict(images), np.array(state, copy=True), **extra)
 
     def _collect(self) -> None:
         future, self._future = self._future, None

@@ -284,7 +284,11 @@ impl FastWamPolicy {
         let (h, a) = (cfg.action_horizon, cfg.action_dit.action_dim);
         let elapsed = stopwatch(self.core().device());
         let b = rows.len();
-        let mut results: Vec<Option<(Tensor, Tensor, Duration)>> = (0..b).map(|_| None).collect();
+        // Per row: its chunk, first velocity, time, and its prefix in the
+        // model's space (made once, for the guidance and the follow).
+        #[allow(clippy::type_complexity)]
+        let mut results: Vec<Option<(Tensor, Tensor, Duration, Option<ActionPrefix>)>> =
+            (0..b).map(|_| None).collect();
         let norm = &self.pipeline().normalization;
         let libero = self.layout() == Layout::Libero;
         // One call per kind of row: first-frame or IDM, with or without a
@@ -329,14 +333,20 @@ impl FastWamPolicy {
                     .collect::<Result<Vec<_>, _>>()?,
                 0,
             );
-            let prefixes: Vec<&ActionPrefix> =
-                refs.iter().filter_map(|p| p.prefix.as_ref()).collect();
+            let mut targets: Vec<Option<ActionPrefix>> = refs
+                .iter()
+                .map(|p| {
+                    p.prefix
+                        .as_ref()
+                        .map(|f| f.normalized(|r| norm.normalize_action(r, libero)))
+                })
+                .collect();
+            let prefixes: Vec<&ActionPrefix> = targets.iter().flatten().collect();
             let guidance = (!prefixes.is_empty()).then(|| {
                 Guidance::new(
                     &prefixes,
                     h as usize,
                     a as usize,
-                    |r| norm.normalize_action(r, libero),
                     self.core().kind(),
                     self.core().device(),
                 )
@@ -347,23 +357,22 @@ impl FastWamPolicy {
                     .sample_actions(&cache, &ctx, &noise, guidance.as_ref())?;
             let took = elapsed(t0);
             for (j, &i) in group.iter().enumerate() {
-                results[i] = Some((actions.get(j as i64), velocity.get(j as i64), took));
+                results[i] = Some((
+                    actions.get(j as i64),
+                    velocity.get(j as i64),
+                    took,
+                    targets[j].take(),
+                ));
             }
         }
         rows.into_iter()
             .zip(results)
             .map(|((p, foresight), r)| {
-                let (chunk, velocity0, took) = r.ok_or_else(|| {
+                let (chunk, velocity0, took, target) = r.ok_or_else(|| {
                     ModelError::Internal("a row of the action stage got no chunk".into())
                 })?;
                 let normalized = Vec::<f32>::try_from(chunk.flatten(0, -1))?;
-                let prefix_follow = p.prefix.as_ref().map(|f| {
-                    f.follow(
-                        &normalized,
-                        &norm.normalize_action(&f.actions, libero),
-                        a as usize,
-                    )
-                });
+                let prefix_follow = target.map(|t| t.follow(&normalized, a as usize));
                 let mut actions = norm.denormalize_action(&normalized);
                 if libero {
                     for row in actions.chunks_mut(a as usize) {

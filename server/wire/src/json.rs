@@ -313,22 +313,16 @@ pub fn act_from_json(bytes: &[u8]) -> Result<WireObservation, WireError> {
         client_timestamp: body.client_timestamp,
         step: body.step,
         prefix: WirePrefix::from_fields(
-            body.prefix_actions.map(rows).transpose()?,
+            body.prefix_actions
+                .map(|rows| {
+                    crate::msgpack_numpy::flatten_rows("prefix_actions", rows)
+                        .map(|(values, width)| (values, Some(width)))
+                        .map_err(|e| invalid(e.0))
+                })
+                .transpose()?,
             body.inference_delay,
         )?,
     })
-}
-
-/// JSON rows of the prefix, row-major, with their common width.
-fn rows(rows: Vec<Vec<f32>>) -> Result<(Vec<f32>, Option<usize>), WireError> {
-    let width = rows.first().map_or(0, Vec::len);
-    if let Some(i) = rows.iter().position(|r| r.len() != width) {
-        return Err(invalid(format!(
-            "prefix_actions[{i}]: has {} values, row 0 has {width}",
-            rows[i].len()
-        )));
-    }
-    Ok((rows.into_iter().flatten().collect(), Some(width)))
 }
 
 #[cfg(test)]

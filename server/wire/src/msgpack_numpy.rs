@@ -298,23 +298,25 @@ pub fn matrix(field: &str, v: &ValueRef<'_>) -> Result<(Vec<f32>, usize), ArrayE
             kind(v)
         )));
     };
-    let mut out = Vec::new();
-    let mut width = None;
-    for (i, row) in rows.iter().enumerate() {
-        let r = numbers(&format!("{field}[{i}]"), row)?;
-        match width {
-            None => width = Some(r.len()),
-            Some(w) if w != r.len() => {
-                return Err(ArrayError(format!(
-                    "{field}[{i}]: has {} values, row 0 has {w}",
-                    r.len()
-                )))
-            }
-            Some(_) => {}
-        }
-        out.extend(r);
+    let rows = rows
+        .iter()
+        .enumerate()
+        .map(|(i, row)| numbers(&format!("{field}[{i}]"), row))
+        .collect::<Result<Vec<_>, _>>()?;
+    flatten_rows(field, rows)
+}
+
+/// Rows of numbers flattened row-major, with their common length; a row
+/// of another length is an error naming it (`field[i]`).
+pub fn flatten_rows(field: &str, rows: Vec<Vec<f32>>) -> Result<(Vec<f32>, usize), ArrayError> {
+    let width = rows.first().map_or(0, Vec::len);
+    if let Some(i) = rows.iter().position(|r| r.len() != width) {
+        return Err(ArrayError(format!(
+            "{field}[{i}]: has {} values, row 0 has {width}",
+            rows[i].len()
+        )));
     }
-    Ok((out, width.unwrap_or(0)))
+    Ok((rows.into_iter().flatten().collect(), width))
 }
 
 /// Encodes a float32 C-order array as an ndarray map with `bin` keys.
