@@ -42,7 +42,7 @@ def main():
     add("|---|---|---|---|")
     add(f"| serving overhead | server chunks/s at saturation ({n_sat} gRPC robots, action-only: "
         f"{s_sat['throughput']:.1f}, mean batch {batch:.1f}) ÷ in-process at B={ref} action-only "
-        f"({ip[ref]['chunks_per_s']:.1f}) | **{s_sat['throughput'] / ip[ref]['chunks_per_s']:.2f}** | ≥ 0.9 |")
+        f"({ip[ref]['chunks_per_s']:.1f}) | **{s_sat['throughput'] / ip[ref]['chunks_per_s']:.2f}** | ≥ 0.95 |")
     paced = inproc("inproc_b1_10hz")
     for api in ("grpc", "http"):
         low = run(f"low_{api}")
@@ -94,7 +94,7 @@ def main():
             cells.append(f"{label}: p50 {a['p50']:.3f} ms, mean {a['mean']:.3f} ms over {a['steps']:.0f} steps")
     if cells:
         add("| time the server adds | `adawam_request_overhead_seconds`: handler in → reply out, less the "
-            f"scheduler queue and module compute, from the server's own histogram | {'; '.join(cells)} | p50 ≤ 0.5 ms |")
+            f"scheduler queue and the model compute (module timings and the staged model's own work around them), from the server's own histogram | {'; '.join(cells)} | p50 ≤ 0.5 ms |")
     mem = json.loads((d / "memory.json").read_text())
     add(f"| memory | RSS per active session (stepped 3x, {mem['active']} of them) · RSS of "
         f"{mem['idle']:,} idle sessions | **{mem['per_active_kib']:.0f} KiB** · "

@@ -323,6 +323,7 @@ async fn the_store_rejects_writes_from_an_out_of_date_version() {
         subtask: "reach".into(),
         queue: Duration::from_micros(250),
         compute: Default::default(),
+        staging: Duration::from_micros(40),
         dreams: vec![adawam_engine::response::DreamPng {
             future: 1,
             camera: "front".into(),

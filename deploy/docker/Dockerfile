@@ -7,14 +7,15 @@
 # libtorch comes from the torch wheel (the one tch 0.26 is built against);
 # the wheel's CUDA libraries come along, so the runtime image needs only the
 # host's driver (NVIDIA Container Toolkit). Without ADAWAM_MODEL_DIR the
-# server serves the embedded default model.
+# server serves the embedded default model. Node.js and npm build the
+# inspector page (/ui) into the binary; the runtime image needs neither.
 
 ARG RUST_VERSION=1.95
 ARG CUDA_IMAGE=nvidia/cuda:12.8.1-runtime-ubuntu24.04
 
 FROM rust:${RUST_VERSION}-bookworm AS build
 RUN apt-get update \
- && apt-get install -y --no-install-recommends python3-venv python3-pip \
+ && apt-get install -y --no-install-recommends python3-venv python3-pip nodejs npm \
  && rm -rf /var/lib/apt/lists/*
 RUN python3 -m venv /opt/torch \
  && /opt/torch/bin/pip install --no-cache-dir torch==2.13.0

@@ -207,14 +207,13 @@ pub async fn run_episode(
     Ok(r)
 }
 
-/// Runs the whole plan against the server at `url`. `progress` is called
+/// Runs the whole plan against the server `client` talks to. `progress` is called
 /// after each episode with (done, total).
 pub async fn run(
-    url: &str,
+    client: &Client,
     plan: &Plan,
     progress: impl FnMut(usize, usize),
 ) -> anyhow::Result<Vec<EpisodeResult>> {
-    let client = Client::http(url);
     let mut jobs = Vec::new();
     for v in &plan.variants {
         for split in [Split::Seen, Split::Unseen] {
@@ -223,7 +222,6 @@ pub async fn run(
             }
         }
     }
-    let client = &client;
     run_all(
         jobs,
         plan.concurrency,

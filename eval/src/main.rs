@@ -13,6 +13,9 @@ struct Args {
     /// The server's HTTP base URL.
     #[arg(long, default_value = "http://127.0.0.1:8080")]
     url: String,
+    /// The API key to send, when the server requires one.
+    #[arg(long, env = "ADAWAM_API_KEY", hide_env_values = true)]
+    api_key: Option<String>,
     /// Episodes per split and variant.
     #[arg(long, default_value_t = 50)]
     episodes: usize,
@@ -71,6 +74,12 @@ async fn main() -> anyhow::Result<()> {
             height: a.height_tolerance.unwrap_or(d.height),
         }
     };
+    let mut opts = adawam_client::ConnectOptions::default();
+    if let Some(k) = &a.api_key {
+        opts = opts.api_key(k.clone());
+    }
+    let client = adawam_client::Client::http_with(&a.url, opts)
+        .with_context(|| format!("connecting to {}", a.url))?;
     let plan = adawam_eval::Plan {
         variants: a.variants,
         episodes: a.episodes,
@@ -89,7 +98,7 @@ async fn main() -> anyhow::Result<()> {
             delays: a.delays,
             base: plan,
         };
-        let results = adawam_eval::realtime::run(&a.url, &plan, |done, total| {
+        let results = adawam_eval::realtime::run(&client, &plan, |done, total| {
             if done % 20 == 0 || done == total {
                 eprintln!("adawam-eval: {done}/{total} episodes");
             }
@@ -100,7 +109,7 @@ async fn main() -> anyhow::Result<()> {
         eprintln!("adawam-eval: results in {}", a.out.display());
         return Ok(());
     }
-    let results = adawam_eval::run(&a.url, &plan, |done, total| {
+    let results = adawam_eval::run(&client, &plan, |done, total| {
         if done % 10 == 0 || done == total {
             eprintln!("adawam-eval: {done}/{total} episodes");
         }

@@ -311,13 +311,12 @@ pub async fn run_episode(
     })
 }
 
-/// Runs the plan against the HTTP server at `url`.
+/// Runs the plan against the server `client` talks to.
 pub async fn run(
-    url: &str,
+    client: &Client,
     plan: &RealtimePlan,
     progress: impl FnMut(usize, usize),
 ) -> anyhow::Result<Vec<RealtimeEpisode>> {
-    let client = Client::http(url);
     let mut jobs = Vec::new();
     for &e in &plan.executions {
         for &d in &plan.delays {
@@ -326,7 +325,6 @@ pub async fn run(
             }
         }
     }
-    let client = &client;
     run_all(
         jobs,
         plan.base.concurrency,

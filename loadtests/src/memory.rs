@@ -19,9 +19,13 @@ pub struct MemoryArgs {
     /// The server's process id (its RSS is read from /proc).
     #[arg(long)]
     pub pid: u32,
-    /// Sessions created and stepped once.
+    /// Sessions created and stepped.
     #[arg(long, default_value_t = 200)]
     pub active: usize,
+    /// Steps of each active session (past `--inspector-steps`, the
+    /// inspector's rings are full).
+    #[arg(long, default_value_t = 3)]
+    pub steps: u64,
     /// Sessions created and left idle (the server needs --max-sessions above active + idle).
     #[arg(long, default_value_t = 10_000)]
     pub idle: usize,
@@ -43,6 +47,11 @@ pub struct Memory {
     pub active: usize,
     /// Idle sessions.
     pub idle: usize,
+    /// Steps of each active session.
+    pub steps: u64,
+    /// The server's `adawam_inspector_bytes` with the active sessions (0
+    /// with the inspector off; absent from a server that does not export it).
+    pub inspector_bytes: Option<f64>,
     /// (with_active - baseline) / active, KiB.
     pub per_active_kib: f64,
     /// (with_idle - with_active) / idle, KiB.
@@ -82,7 +91,7 @@ pub async fn run(args: &MemoryArgs) -> anyhow::Result<Memory> {
             })
             .await
             .map_err(|e| anyhow::anyhow!("creating session {i}: {e}"))?;
-        for t in 0..3 {
+        for t in 0..args.steps {
             let obs = workload::observation(&cams, 8, 64, Encoding::Raw, i as u64, t)?;
             s.act(&obs)
                 .await
@@ -91,6 +100,10 @@ pub async fn run(args: &MemoryArgs) -> anyhow::Result<Memory> {
         sessions.push(s);
     }
     let active = settle(args.pid).await?;
+    let inspector_bytes = crate::report::scrape(&args.url)
+        .await?
+        .get("adawam_inspector_bytes")
+        .copied();
     let idle_batch = 64;
     let mut created = 0;
     while created < args.idle {
@@ -118,6 +131,8 @@ pub async fn run(args: &MemoryArgs) -> anyhow::Result<Memory> {
         with_idle_mib: idle / 1024.0,
         active: args.active,
         idle: args.idle,
+        steps: args.steps,
+        inspector_bytes,
         per_active_kib: (active - base) / args.active as f64,
         per_idle_kib: if args.idle > 0 {
             (idle - active) / args.idle as f64

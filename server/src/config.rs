@@ -195,6 +195,26 @@ pub struct ServeArgs {
     /// the connection's last reply starts a new episode (0 = off).
     #[arg(long, env = "ADAWAM_OPENPI_IDLE_GAP_SECS", default_value_t = 10.0)]
     pub openpi_idle_gap_secs: f64,
+    /// Turn the live session inspector (`/ui`) off: no page, no rings of
+    /// recent steps, nothing sampled.
+    #[arg(long, env = "ADAWAM_NO_INSPECTOR")]
+    pub no_inspector: bool,
+    /// Recent steps the inspector keeps per session.
+    #[arg(long, env = "ADAWAM_INSPECTOR_STEPS", default_value_t = 128)]
+    pub inspector_steps: usize,
+    /// Inspector events buffered per session for a page that has not read
+    /// them yet; a page further behind loses the oldest.
+    #[arg(long, env = "ADAWAM_INSPECTOR_EVENTS", default_value_t = 64)]
+    pub inspector_events: usize,
+    /// The inspector decodes the dream frames of every this-many-th `<VR>`
+    /// chunk of a session, with its camera frames (0: only for sessions
+    /// that ask for dreams, which it always shows).
+    #[arg(long, env = "ADAWAM_INSPECTOR_DREAM_EVERY", default_value_t = 10)]
+    pub inspector_dream_every: u64,
+    /// Sampled dreams per session whose frames the inspector keeps (with
+    /// the camera frames after them); older steps keep their numbers only.
+    #[arg(long, env = "ADAWAM_INSPECTOR_FRAMES", default_value_t = 4)]
+    pub inspector_frames: usize,
     /// Largest HTTP body and gRPC message, in bytes.
     #[arg(long, env = "ADAWAM_MAX_BODY_BYTES", default_value_t = 16 * 1024 * 1024)]
     pub max_body_bytes: usize,

@@ -20,10 +20,11 @@ use tokio::sync::watch;
 
 use crate::config::{LogFormat, ServeArgs};
 use adawam_api::grpc::GrpcPolicy;
-use adawam_api::http::{router, HttpState};
+use adawam_api::http::{with_routes, HttpState};
 use adawam_api::listener::{grpc_incoming, ConnectionLimit, ListenerLimits};
 use adawam_api::tls::{TlsIdentity, HANDSHAKE_TIMEOUT};
 use adawam_engine::core::{CoreConfig, CreateSession, ModelInfo, PolicyCore};
+use adawam_engine::inspector::InspectorConfig;
 use adawam_engine::scheduler::{Scheduler, SchedulerConfig};
 use adawam_engine::session::SessionStore;
 use adawam_engine::store::{RedisStore, StoreConfig};
@@ -42,6 +43,16 @@ pub fn init_logging(format: LogFormat) {
         LogFormat::Text => b.try_init(),
         LogFormat::Json => b.json().try_init(),
     };
+}
+
+/// The HTTP API's router, with the inspector's routes when it is on.
+fn http_router(state: HttpState) -> axum::Router {
+    let inspector = if state.core.inspector().is_some() {
+        adawam_api::inspector::router(state.clone())
+    } else {
+        axum::Router::new()
+    };
+    with_routes(state, inspector)
 }
 
 /// Runs each path of the step once (action-only and with every reasoning
@@ -249,6 +260,12 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
             max_prompt_chars: args.max_prompt_chars,
             keys,
             key_rate: args.key_rate(),
+            inspector: (!args.no_inspector).then_some(InspectorConfig {
+                steps: args.inspector_steps,
+                events: args.inspector_events,
+                dream_every: args.inspector_dream_every,
+                frames: args.inspector_frames,
+            }),
         },
     ));
 
@@ -317,7 +334,7 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
     let http_handle = axum_server::Handle::new();
     let http = serve_axum(
         http_listener,
-        router(HttpState {
+        http_router(HttpState {
             core: Arc::clone(&core),
             prometheus,
             max_body_bytes: args.max_body_bytes,

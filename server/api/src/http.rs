@@ -315,7 +315,7 @@ pub struct ErrorDetail {
 }
 
 /// An answer in the request's format.
-struct Reply {
+pub(crate) struct Reply {
     status: StatusCode,
     format: Format,
     json: serde_json::Value,
@@ -372,7 +372,7 @@ fn ok<T: Serialize>(status: StatusCode, format: Format, body: T) -> Reply {
     }
 }
 
-fn err(format: Format, e: &EngineError) -> Reply {
+pub(crate) fn err(format: Format, e: &EngineError) -> Reply {
     Reply {
         status: crate::status::http_status(e),
         format,
@@ -835,7 +835,7 @@ async fn not_found() -> Reply {
 /// Checks the API key of a `/v1` request (and counts it against the key's
 /// rate limit); the caller's [`Tenant`] goes into the request's extensions
 /// for the handler. Refusals are answered here, in the format of `Accept`.
-async fn authorize(
+pub(crate) async fn authorize(
     State(st): State<HttpState>,
     mut req: axum::extract::Request,
     next: axum::middleware::Next,
@@ -865,6 +865,11 @@ async fn authorize(
 
 /// The router with every route, and the body limit.
 pub fn router(state: HttpState) -> Router {
+    with_routes(state, Router::new())
+}
+
+/// [`router`], with `more` routes merged in (the inspector's, when it is on).
+pub fn with_routes(state: HttpState, more: Router<HttpState>) -> Router {
     let max_body_bytes = state.max_body_bytes;
     let api = Router::new()
         .route("/v1/sessions", post(create_session))
@@ -878,6 +883,7 @@ pub fn router(state: HttpState) -> Router {
         ));
     Router::new()
         .merge(api)
+        .merge(more)
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics_text))

@@ -14,6 +14,7 @@
 //! | [`grpc`], [`http`], [`openpi`] | the front ends: `adawam.v1.PolicyService` (tonic, with health and reflection), the HTTP API (axum, JSON or msgpack), and the openpi WebSocket protocol |
 //! | `adawam-wire` (`server/wire`) | wire decoding, pure and fuzzed: JSON, msgpack-numpy, protobuf and openpi frames into one observation |
 //! | `adawam-engine` (`server/engine`) | auth, sessions, the store, admission, the scheduler, the request lifecycle |
+//! | [`inspector`] | the live session inspector at `/ui`: the bundled page (`ui/`, built by `build.rs`), its JSON and server-sent-event routes |
 //! | [`status`] | engine errors → HTTP statuses and gRPC codes, one table |
 //! | [`metrics`] | the Prometheus exporter, the request metrics, the gauges |
 //!
@@ -23,6 +24,7 @@
 
 pub mod grpc;
 pub mod http;
+pub mod inspector;
 pub mod listener;
 pub mod metrics;
 pub mod openpi;

@@ -15,12 +15,19 @@ const SECONDS_BUCKETS: &[f64] = &[
     0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5,
     5.0, 10.0,
 ];
+/// The added time is a fraction of a millisecond: buckets fine enough for
+/// its median to be read off within 50 µs around the 0.5 ms goal.
+const OVERHEAD_BUCKETS: &[f64] = &[
+    0.00005, 0.0001, 0.00015, 0.0002, 0.00025, 0.0003, 0.00035, 0.0004, 0.00045, 0.0005, 0.00055,
+    0.0006, 0.0007, 0.0008, 0.001, 0.0015, 0.0025, 0.005, 0.01, 0.1, 1.0,
+];
 const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0];
 
 /// Installs the global Prometheus recorder and describes and registers
 /// every metric.
 pub fn install() -> Result<PrometheusHandle, metrics_exporter_prometheus::BuildError> {
     let handle = PrometheusBuilder::new()
+        .set_buckets_for_metric(Matcher::Full(REQUEST_OVERHEAD.into()), OVERHEAD_BUCKETS)?
         .set_buckets_for_metric(Matcher::Suffix("_seconds".into()), SECONDS_BUCKETS)?
         .set_buckets_for_metric(Matcher::Full(BATCH_SIZE.into()), BATCH_BUCKETS)?
         .install_recorder()?;
@@ -42,10 +49,11 @@ pub fn record_gauges(sessions: usize, queue_depth: usize) {
     metrics::gauge!(QUEUE_DEPTH).set(queue_depth as f64);
 }
 
-/// The scheduler queue and module compute a chunk accounts for; `None`
-/// for a replayed step, which computed nothing.
+/// The scheduler queue and model compute a chunk accounts for (its module
+/// timings and the staged model's own work around them); `None` for a
+/// replayed step, which computed nothing.
 pub fn accounted(chunk: &ChunkView) -> Option<Duration> {
-    (!chunk.replayed).then(|| chunk.queue + chunk.compute.total())
+    (!chunk.replayed).then(|| chunk.queue + chunk.compute.total() + chunk.staging)
 }
 
 /// Records the time the server added to one answered step: the handler's

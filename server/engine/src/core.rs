@@ -17,9 +17,12 @@ use adawam_models::{BoxedEpisode, ModelSpec, ObservationPreparer, ReasoningMode}
 
 use crate::auth::{ApiKeys, RateLimit, Tenant};
 use crate::error::EngineError;
+use crate::inspector::{
+    Capture, Inspector, InspectorConfig, SessionSummary, StepRecord, Subscription,
+};
 use crate::metrics as m;
 use crate::response::{ChunkView, DreamPng, SessionView};
-use crate::scheduler::Scheduler;
+use crate::scheduler::{LoadSnapshot, Scheduler};
 use crate::session::{Session, SessionOptions, SessionStore, StepPermit, StepStart};
 use crate::store::{RedisStore, SessionSnapshot};
 use adawam_wire::observation::{
@@ -29,6 +32,51 @@ use adawam_wire::observation::{
 /// A duration in milliseconds, as the APIs report times.
 pub fn millis(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
+}
+
+/// What a step holds until it commits: the permit, and the options and
+/// version it started from.
+struct Held {
+    permit: StepPermit,
+    options: SessionOptions,
+    version: u64,
+}
+
+/// PNGs of the camera frames that came in, for the inspector; a frame
+/// that cannot be encoded is left out (the step goes on).
+fn camera_pngs(observation: &adawam_models::Observation) -> Vec<(String, Vec<u8>)> {
+    observation
+        .images
+        .iter()
+        .filter_map(|(camera, img)| match encode_png(img) {
+            Ok(png) => Some((camera.clone(), png)),
+            Err(e) => {
+                tracing::debug!(camera, error = %e, "inspector: camera frame not encoded");
+                None
+            }
+        })
+        .collect()
+}
+
+/// One session as the inspector lists it.
+fn summary(s: &Session) -> SessionSummary {
+    let (chunks, text_fire_rate, visual_fire_rate) =
+        s.trace.as_ref().map_or((0, 0.0, 0.0), |t| t.fire_rates());
+    SessionSummary {
+        session_id: s.id.clone(),
+        tenant: s.options.owner.name().to_string(),
+        mode: s.options.mode.to_string(),
+        task: s.episode.task().to_string(),
+        subtask: s.episode.subtask().to_string(),
+        step: s.episode.step(),
+        age_s: s.held_since.elapsed().as_secs_f64(),
+        idle_s: s.last_active.elapsed().as_secs_f64(),
+        last_latency_ms: s.trace.as_ref().and_then(|t| t.last_latency_ms()),
+        chunks,
+        text_fire_rate,
+        visual_fire_rate,
+        in_flight: s.in_flight(),
+    }
 }
 
 /// Parameters of a new session.
@@ -68,6 +116,8 @@ pub struct CoreConfig {
     pub keys: ApiKeys,
     /// Requests per second per key (0: no limit) and the burst allowed.
     pub key_rate: (f64, u32),
+    /// The live session inspector's limits (`None`: off, and free).
+    pub inspector: Option<InspectorConfig>,
 }
 
 impl Default for CoreConfig {
@@ -78,6 +128,7 @@ impl Default for CoreConfig {
             max_prompt_chars: DEFAULT_MAX_PROMPT_CHARS,
             keys: ApiKeys::none(),
             key_rate: (0.0, 0),
+            inspector: None,
         }
     }
 }
@@ -99,6 +150,7 @@ pub struct PolicyCore {
     ready: AtomicBool,
     draining: AtomicBool,
     in_flight: Arc<AtomicUsize>,
+    inspector: Option<Inspector>,
 }
 
 /// Counts a request as in flight until dropped (for the shutdown drain).
@@ -131,6 +183,7 @@ impl PolicyCore {
                 std::thread::available_parallelism().map_or(1, |n| n.get()),
             ),
             rate: RateLimit::new(cfg.key_rate.0, cfg.key_rate.1),
+            inspector: cfg.inspector.clone().map(Inspector::new),
             cfg,
             ready: AtomicBool::new(false),
             draining: AtomicBool::new(false),
@@ -392,12 +445,16 @@ impl PolicyCore {
     async fn commit(
         &self,
         session_id: &str,
-        permit: StepPermit,
-        options: SessionOptions,
-        version: u64,
+        held: Held,
         next: BoxedEpisode,
         reply: Option<Arc<ChunkView>>,
+        then: impl FnOnce(&mut Session),
     ) -> Result<(), EngineError> {
+        let Held {
+            permit,
+            options,
+            version,
+        } = held;
         let snapshot = self.snapshot_of(&next)?;
         self.persist(
             session_id,
@@ -407,7 +464,7 @@ impl PolicyCore {
             reply.clone(),
         )
         .await?;
-        permit.commit(next, options, version + 1, reply);
+        permit.commit_and(next, options, version + 1, reply, then);
         Ok(())
     }
 
@@ -491,12 +548,14 @@ impl PolicyCore {
         obs: WireObservation,
         deadline: Option<Instant>,
     ) -> Result<ChunkView, EngineError> {
+        let began = Instant::now();
         let _g = self.admit()?;
         self.scheduler.check_room(caller)?;
         let start = self.checkout(session_id, caller).await?;
         if let Some(again) = Self::replay(session_id, &start, obs.step)? {
             return Ok(again);
         }
+        let capture = self.capture(session_id, caller)?;
         let client_timestamp = obs.client_timestamp;
         // The cheap structural checks on this worker; decoding, resizing and
         // preparing on the blocking pool, a bounded number at a time.
@@ -514,11 +573,16 @@ impl PolicyCore {
         let info = Arc::clone(&self.info);
         let (resize, max_dim) = (self.cfg.resize_images, self.cfg.max_image_dim);
         let preparer = Arc::clone(&self.preparer);
-        let prepared = tokio::task::spawn_blocking(move || {
+        let (prepared, cameras) = tokio::task::spawn_blocking(move || {
             let observation = decode_checked(obs, &info.spec.observation, resize, max_dim)?;
+            let cameras = if capture.cameras {
+                camera_pngs(&observation)
+            } else {
+                Vec::new()
+            };
             preparer
                 .prepare(&observation)
-                .map(|p| p.with_prefix(prefix))
+                .map(|p| (p.with_prefix(prefix), cameras))
                 .map_err(|e| EngineError::InvalidArgument(e.to_string()))
         })
         .await
@@ -531,7 +595,7 @@ impl PolicyCore {
                 start.episode,
                 prepared,
                 start.options.mode,
-                start.options.return_dreams,
+                start.options.return_dreams || capture.dreams,
                 deadline,
             )
             .await?;
@@ -559,6 +623,12 @@ impl PolicyCore {
             .await
             .map_err(|e| EngineError::Internal(format!("dream encoding: {e}")))??
         };
+        // Dreams decoded only for the inspector stay out of the reply.
+        let (dreams, inspected) = match (start.options.return_dreams, capture.dreams) {
+            (true, true) => (dreams.clone(), dreams),
+            (true, false) => (dreams, Vec::new()),
+            (false, _) => (Vec::new(), dreams),
+        };
         let reply = ChunkView {
             session_id: session_id.to_string(),
             step: chunk.step,
@@ -571,6 +641,7 @@ impl PolicyCore {
             subtask: chunk.subtask,
             queue: result.queue,
             compute: chunk.timings,
+            staging: result.staging,
             dreams,
             client_timestamp,
             replayed: false,
@@ -578,11 +649,25 @@ impl PolicyCore {
         };
         self.commit(
             session_id,
-            start.permit,
-            start.options,
-            start.version,
+            Held {
+                permit: start.permit,
+                options: start.options,
+                version: start.version,
+            },
             result.output.episode,
             Some(Arc::new(reply.clone())),
+            |s| {
+                if let Some(trace) = s.trace.as_mut() {
+                    let record = StepRecord::new(
+                        &reply,
+                        trace.last_subtask(),
+                        began.elapsed(),
+                        cameras,
+                        inspected,
+                    );
+                    trace.push(record);
+                }
+            },
         )
         .await?;
         Ok(reply)
@@ -638,11 +723,14 @@ impl PolicyCore {
         let next = start.episode.restart();
         self.commit(
             session_id,
-            start.permit,
-            start.options,
-            start.version,
+            Held {
+                permit: start.permit,
+                options: start.options,
+                version: start.version,
+            },
             next,
             None,
+            |_| (),
         )
         .await?;
         self.sessions.with(session_id, caller, |s| Self::view(s))
@@ -671,6 +759,55 @@ impl PolicyCore {
         }
         self.set_sessions_gauge();
         Ok(())
+    }
+
+    /// What the step about to run should capture for the inspector (the
+    /// session gets its trace here if it has none yet); nothing with the
+    /// inspector off.
+    fn capture(&self, session_id: &str, caller: &Tenant) -> Result<Capture, EngineError> {
+        let Some(inspector) = &self.inspector else {
+            return Ok(Capture::default());
+        };
+        self.sessions.with(session_id, caller, |s| {
+            let asked = s.options.return_dreams;
+            s.trace
+                .get_or_insert_with(|| inspector.trace())
+                .capture(asked)
+        })
+    }
+
+    /// The inspector, when it is on.
+    pub fn inspector(&self) -> Option<&Inspector> {
+        self.inspector.as_ref()
+    }
+
+    /// `caller`'s sessions on this server, as the inspector lists them.
+    pub fn inspect_sessions(&self, caller: &Tenant) -> Vec<SessionSummary> {
+        let mut list = self.sessions.list(caller, summary);
+        list.sort_by(|a, b| a.idle_s.total_cmp(&b.idle_s));
+        list
+    }
+
+    /// One of `caller`'s sessions for the inspector: its summary, the ring
+    /// of recent steps, and a receiver of the steps to come. Another key's
+    /// session, or none, is [`EngineError::SessionNotFound`], as in the API.
+    pub fn inspect_session(
+        &self,
+        caller: &Tenant,
+        session_id: &str,
+    ) -> Result<(SessionSummary, Subscription), EngineError> {
+        let Some(inspector) = &self.inspector else {
+            return Err(EngineError::SessionNotFound(session_id.to_string()));
+        };
+        self.sessions.with(session_id, caller, |s| {
+            let sub = s.trace.get_or_insert_with(|| inspector.trace()).subscribe();
+            (summary(s), sub)
+        })
+    }
+
+    /// The executor's load now, and its counts since start-up.
+    pub fn executor_load(&self) -> LoadSnapshot {
+        self.scheduler.load()
     }
 
     /// Expires idle sessions; returns how many.

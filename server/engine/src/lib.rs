@@ -16,6 +16,7 @@
 //! | [`session`] | per-session state in a dashmap, one step in flight per session, TTL, limits, ownership by API key, the last reply |
 //! | [`store`] | the optional shared session store: versioned snapshots in Redis, compare-and-set, for failover across replicas |
 //! | [`scheduler`] | the executor thread that owns the model (any `StagedModel`): bounded queue, cross-session batching, weighted fair turns per key, the text stage, staged visual reasoning, the `<TR>` / `<VR>` backlogs |
+//! | [`inspector`] | the live session inspector's state: a bounded ring of recent steps per session, sampled camera and dream frames, a bounded event channel per session |
 //! | [`response`] | what it answers: a session's state, an action chunk |
 //! | [`metrics`] | the metric catalogue: names, descriptions, registration |
 //! | [`error`] | [`error::EngineError`] |
@@ -27,6 +28,7 @@ pub mod auth;
 pub mod core;
 pub mod episode_boundary;
 pub mod error;
+pub mod inspector;
 pub mod metrics;
 pub mod response;
 pub mod scheduler;

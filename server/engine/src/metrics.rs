@@ -22,7 +22,10 @@
 //! | `adawam_session_restores_total` | counter of sessions loaded from the store | `reason` (missing, stale) |
 //! | `adawam_steps_abandoned_total` | counter of queued steps dropped uncomputed because their client went away | |
 //! | `adawam_step_replays_total` | counter of resent steps answered with the stored reply | |
-//! | `adawam_request_overhead_seconds` | histogram of the time the server adds to a step (handler time less queue and module compute) | `api` |
+//! | `adawam_request_overhead_seconds` | histogram of the time the server adds to a step (handler time less queue and model compute: the module timings and the staged model's own work around them) | `api` |
+//! | `adawam_inspector_bytes` | gauge of the bytes the inspector's rings of recent steps hold | |
+//! | `adawam_inspector_events_dropped_total` | counter of inspector events a page fell too far behind to receive | |
+//! | `adawam_inspector_pages` | gauge of inspector pages following a session | |
 //! | `adawam_episode_boundaries_total` | counter of episodes started on a connection that is not told (openpi) | `reason` (first, reset, prompt, session_id, idle_gap, state_jump) |
 
 /// Requests, by API, method and outcome.
@@ -66,11 +69,17 @@ pub const ABANDONED: &str = "adawam_steps_abandoned_total";
 /// Retries of an applied step answered with its stored reply.
 pub const STEP_REPLAYS: &str = "adawam_step_replays_total";
 /// The time the server adds to an answered step, by API: the handler's
-/// wall time less the scheduler queue and the module compute.
+/// wall time less the scheduler queue and the model compute.
 pub const REQUEST_OVERHEAD: &str = "adawam_request_overhead_seconds";
 /// Episodes started on openpi connections, by why
 /// ([`crate::episode_boundary::Boundary`]).
 pub const EPISODE_BOUNDARIES: &str = "adawam_episode_boundaries_total";
+/// Bytes the inspector's per-session rings hold.
+pub const INSPECTOR_BYTES: &str = "adawam_inspector_bytes";
+/// Inspector events a page fell too far behind to receive.
+pub const INSPECTOR_DROPPED: &str = "adawam_inspector_events_dropped_total";
+/// Inspector pages subscribed to a session's events now.
+pub const INSPECTOR_PAGES: &str = "adawam_inspector_pages";
 
 /// Registers every metric with its known label sets at zero, so that each
 /// is exported from start-up (a scrape before the first request sees
@@ -116,7 +125,15 @@ pub fn register() {
     for reason in crate::episode_boundary::Boundary::ALL {
         counter!(EPISODE_BOUNDARIES, "reason" => reason.as_str()).absolute(0);
     }
-    for name in [CHUNKS, PREEMPTIONS, ABANDONED, STEP_REPLAYS] {
+    gauge!(INSPECTOR_BYTES).set(0.0);
+    gauge!(INSPECTOR_PAGES).set(0.0);
+    for name in [
+        CHUNKS,
+        PREEMPTIONS,
+        ABANDONED,
+        STEP_REPLAYS,
+        INSPECTOR_DROPPED,
+    ] {
         counter!(name).absolute(0);
     }
     for name in [ACTIVE_SESSIONS, QUEUE_DEPTH, READY] {
@@ -185,7 +202,7 @@ pub fn describe() {
     describe_histogram!(
         REQUEST_OVERHEAD,
         Unit::Seconds,
-        "Time the server added to an answered step: from the handler's start (body received and parsed) to the reply's end, less the scheduler queue and the module compute (admission, checkout, image decoding, hand-offs, waits between stages, dream encoding, the store write, encoding)."
+        "Time the server added to an answered step: from the handler's start (body received and parsed) to the reply's end, less the scheduler queue and the model compute, i.e. the module timings and the staged model's own work around them (what remains: admission, checkout, image decoding, hand-offs, waits between stages, dream encoding, the store write, encoding)."
     );
     describe_counter!(
         STEP_REPLAYS,
@@ -194,6 +211,19 @@ pub fn describe() {
     describe_counter!(
         EPISODE_BOUNDARIES,
         "Episodes started on openpi connections, by reason: the first observation, a reset message, a new prompt or session_id, an idle gap, or a state jump back towards the episode's first state."
+    );
+    describe_gauge!(
+        INSPECTOR_BYTES,
+        Unit::Bytes,
+        "Bytes held by the inspector's rings of recent steps, all sessions together."
+    );
+    describe_counter!(
+        INSPECTOR_DROPPED,
+        "Inspector events not delivered because the page fell more than its buffer behind."
+    );
+    describe_gauge!(
+        INSPECTOR_PAGES,
+        "Inspector pages following a session's events now."
     );
     describe_gauge!(
         READY,
@@ -225,6 +255,9 @@ pub const ALL: &[&str] = &[
     STEP_REPLAYS,
     REQUEST_OVERHEAD,
     EPISODE_BOUNDARIES,
+    INSPECTOR_BYTES,
+    INSPECTOR_DROPPED,
+    INSPECTOR_PAGES,
 ];
 
 #[cfg(test)]

@@ -70,6 +70,12 @@ pub struct ChunkView {
     pub queue: Duration,
     /// Per-module compute.
     pub compute: ModuleTimings,
+    /// The staged model's own time in its stage calls beyond `compute`:
+    /// batching the rows into tensors, updating the latent history,
+    /// post-processing the actions. Model time, as the in-process step
+    /// counts it, not time the server adds.
+    #[serde(default)]
+    pub staging: Duration,
     /// Dream frames.
     pub dreams: Vec<DreamPng>,
     /// Echo of the client's timestamp.
@@ -122,6 +128,7 @@ mod tests {
                 encoder: Duration::from_millis(2),
                 ..Default::default()
             },
+            staging: Duration::from_micros(120),
             dreams: vec![DreamPng {
                 future: 1,
                 camera: "front".into(),

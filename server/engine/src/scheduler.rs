@@ -52,7 +52,7 @@
 //! has passed, or whose client went away (its reply channel is closed), is
 //! dropped before each stage instead of being computed.
 
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -159,6 +159,10 @@ pub struct StepResult {
     pub text_skipped: bool,
     /// Time from admission to the start of the first stage.
     pub queue: Duration,
+    /// The wall time of the `perceive` and `act` calls that computed this
+    /// row beyond the module timings they report (the staged model's own
+    /// batching and post-processing).
+    pub staging: Duration,
 }
 
 struct StepJob {
@@ -173,6 +177,61 @@ struct StepJob {
     span: tracing::Span,
 }
 
+/// The stages, in the order a row meets them.
+pub const STAGES: [&str; 4] = ["perceive", "reason", "imagine", "act"];
+
+/// What the executor has done and holds, for the inspector's server view:
+/// written by the executor between stage calls, read with relaxed atomics.
+#[derive(Debug, Default)]
+pub struct ExecutorLoad {
+    calls: [AtomicU64; 4],
+    rows: [AtomicU64; 4],
+    /// Rows waiting for the visual (0) and text (1) stages.
+    backlog: [AtomicUsize; 2],
+    /// Rows past a full backlog: visual degrade, visual refuse, text
+    /// degrade, text refuse.
+    overloads: [AtomicU64; 4],
+}
+
+impl ExecutorLoad {
+    fn stage(&self, stage: usize, rows: usize) {
+        self.calls[stage].fetch_add(1, Ordering::Relaxed);
+        self.rows[stage].fetch_add(rows as u64, Ordering::Relaxed);
+    }
+}
+
+/// One stage's calls and rows since start-up.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct StageLoad {
+    /// perceive, reason, imagine or act.
+    pub stage: &'static str,
+    /// Batched calls (for reason: decodes begun or joined).
+    pub calls: u64,
+    /// Rows over those calls.
+    pub rows: u64,
+}
+
+/// The executor's load now, and its counts since start-up.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct LoadSnapshot {
+    /// Steps waiting in the request queue.
+    pub queue_depth: usize,
+    /// `<VR>` rows waiting for a VideoDiT pass.
+    pub visual_backlog: usize,
+    /// `<TR>` rows waiting for the text stage.
+    pub text_backlog: usize,
+    /// Calls and rows per stage.
+    pub stages: Vec<StageLoad>,
+    /// `<VR>` rows past a full backlog that were answered without a dream.
+    pub visual_degraded: u64,
+    /// `<VR>` rows past a full backlog that were refused.
+    pub visual_refused: u64,
+    /// `<TR>` rows past a full backlog that kept their subtask.
+    pub text_degraded: u64,
+    /// `<TR>` rows past a full backlog that were refused.
+    pub text_refused: u64,
+}
+
 /// Stage-1 rows waiting for a later stage (the text stage, or visual
 /// reasoning), from any number of batches, and since when; at most
 /// `backlog` of them.
@@ -185,6 +244,9 @@ struct StageQueue<M: StagedModel> {
     metric: &'static str,
     /// The refusal, given the rows waiting.
     full: fn(usize) -> EngineError,
+    /// Where its backlog and overloads are shown: 0 visual, 1 text.
+    kind: usize,
+    load: Arc<ExecutorLoad>,
 }
 
 impl<M: StagedModel> StageQueue<M> {
@@ -193,6 +255,8 @@ impl<M: StagedModel> StageQueue<M> {
         overload: Overload,
         metric: &'static str,
         full: fn(usize) -> EngineError,
+        kind: usize,
+        load: Arc<ExecutorLoad>,
     ) -> Self {
         StageQueue {
             rows: Vec::new(),
@@ -201,7 +265,13 @@ impl<M: StagedModel> StageQueue<M> {
             overload,
             metric,
             full,
+            kind,
+            load,
         }
+    }
+
+    fn show_backlog(&self) {
+        self.load.backlog[self.kind].store(self.rows.len(), Ordering::Relaxed);
     }
 
     /// Queues a row, unless the backlog is full: then the row is given back
@@ -218,6 +288,8 @@ impl<M: StagedModel> StageQueue<M> {
         }
         let decision = self.overload.name();
         metrics::counter!(self.metric, "decision" => decision).increment(1);
+        let refused = usize::from(self.overload == Overload::Refuse);
+        self.load.overloads[self.kind * 2 + refused].fetch_add(1, Ordering::Relaxed);
         {
             let _enter = job.span.enter();
             tracing::debug!(
@@ -247,6 +319,7 @@ impl<M: StagedModel> StageQueue<M> {
     fn push(&mut self, perception: M::Perception, job: StepMeta) {
         self.since.get_or_insert_with(Instant::now);
         self.rows.push((perception, job));
+        self.show_backlog();
     }
 
     /// The stage is due when no new request waits (`idle`), when the queue
@@ -262,6 +335,7 @@ impl<M: StagedModel> StageQueue<M> {
         let n = self.len().min(max_batch);
         let taken: Vec<_> = self.rows.drain(..n).collect();
         self.since = (!self.rows.is_empty()).then(Instant::now);
+        self.show_backlog();
         taken
             .into_iter()
             .filter_map(|(p, job)| job.still_wanted().map(|job| (p, job)))
@@ -278,6 +352,8 @@ struct StepMeta {
     deadline: Option<Instant>,
     admitted: Instant,
     queue: Duration,
+    /// See [`StepResult::staging`].
+    staging: Duration,
     reply: oneshot::Sender<Result<StepResult, EngineError>>,
     span: tracing::Span,
 }
@@ -325,6 +401,7 @@ pub struct Scheduler {
     per_key: Arc<Mutex<HashMap<Tenant, usize>>>,
     key_capacity: usize,
     died: Arc<std::sync::OnceLock<String>>,
+    load: Arc<ExecutorLoad>,
 }
 
 /// The executor thread; join it after dropping every [`Scheduler`] handle.
@@ -358,11 +435,14 @@ impl Scheduler {
         let pk = Arc::clone(&per_key);
         let died = Arc::new(std::sync::OnceLock::new());
         let death = Arc::clone(&died);
+        let load = Arc::new(ExecutorLoad::default());
+        let l = Arc::clone(&load);
         let thread = std::thread::Builder::new()
             .name("adawam-executor".into())
             .spawn(move || {
-                let run =
-                    std::panic::AssertUnwindSafe(|| ExecutorLoop::new(model, rx, cfg, d, pk).run());
+                let run = std::panic::AssertUnwindSafe(|| {
+                    ExecutorLoop::new(model, rx, cfg, d, pk, l).run()
+                });
                 if let Err(panic) = std::panic::catch_unwind(run) {
                     let what = panic
                         .downcast_ref::<&str>()
@@ -381,6 +461,7 @@ impl Scheduler {
                 per_key,
                 key_capacity,
                 died,
+                load,
             },
             Executor {
                 thread: Some(thread),
@@ -397,6 +478,30 @@ impl Scheduler {
     /// Requests waiting in the queue.
     pub fn depth(&self) -> usize {
         self.depth.load(Ordering::Relaxed)
+    }
+
+    /// The executor's load now and its counts since start-up.
+    pub fn load(&self) -> LoadSnapshot {
+        let l = &self.load;
+        let get = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        LoadSnapshot {
+            queue_depth: self.depth(),
+            visual_backlog: l.backlog[0].load(Ordering::Relaxed),
+            text_backlog: l.backlog[1].load(Ordering::Relaxed),
+            stages: STAGES
+                .iter()
+                .enumerate()
+                .map(|(i, &stage)| StageLoad {
+                    stage,
+                    calls: get(&l.calls[i]),
+                    rows: get(&l.rows[i]),
+                })
+                .collect(),
+            visual_degraded: get(&l.overloads[0]),
+            visual_refused: get(&l.overloads[1]),
+            text_degraded: get(&l.overloads[2]),
+            text_refused: get(&l.overloads[3]),
+        }
     }
 
     /// Refuses at once when the queue is full, so that a request that would
@@ -548,6 +653,7 @@ struct ExecutorLoop<M: StagedModel> {
     cfg: SchedulerConfig,
     depth: Arc<AtomicUsize>,
     per_key: Arc<Mutex<HashMap<Tenant, usize>>>,
+    load: Arc<ExecutorLoad>,
     /// Steps taken off the channel, per key, in the order the keys are
     /// served: a batch takes a key's weight of steps at its turn.
     waiting: VecDeque<(Tenant, VecDeque<StepJob>)>,
@@ -562,8 +668,11 @@ struct ExecutorLoop<M: StagedModel> {
     closing: bool,
 }
 
-fn record_stage(stage: &'static str, rows: usize) {
+fn record_stage(load: &ExecutorLoad, stage: &'static str, rows: usize) {
     metrics::histogram!(m::BATCH_SIZE, "stage" => stage).record(rows as f64);
+    if let Some(i) = STAGES.iter().position(|&s| s == stage) {
+        load.stage(i, rows);
+    }
 }
 
 fn record_module(module: &'static str, d: Duration, rows: usize) {
@@ -578,6 +687,7 @@ impl<M: StagedModel> ExecutorLoop<M> {
         cfg: SchedulerConfig,
         depth: Arc<AtomicUsize>,
         per_key: Arc<Mutex<HashMap<Tenant, usize>>>,
+        load: Arc<ExecutorLoad>,
     ) -> Self {
         ExecutorLoop {
             model,
@@ -587,16 +697,21 @@ impl<M: StagedModel> ExecutorLoop<M> {
                 cfg.visual_overload,
                 m::VISUAL_OVERLOAD,
                 EngineError::VisualBacklogFull,
+                0,
+                Arc::clone(&load),
             ),
             text: StageQueue::new(
                 cfg.text_backlog,
                 cfg.text_overload,
                 m::TEXT_OVERLOAD,
                 EngineError::TextBacklogFull,
+                1,
+                Arc::clone(&load),
             ),
             cfg,
             depth,
             per_key,
+            load,
             waiting: VecDeque::new(),
             last_batch: 0,
             closing: false,
@@ -799,6 +914,7 @@ impl<M: StagedModel> ExecutorLoop<M> {
                 deadline: j.deadline,
                 admitted: j.admitted,
                 queue: start.saturating_duration_since(j.admitted),
+                staging: Duration::ZERO,
                 reply: j.reply,
                 span: j.span,
             };
@@ -827,12 +943,18 @@ impl<M: StagedModel> ExecutorLoop<M> {
                 return_dreams: *dreams,
             })
             .collect();
-        record_stage("perceive", requests.len());
+        record_stage(&self.load, "perceive", requests.len());
+        let called = Instant::now();
         let perceptions = match self.model.perceive(&requests) {
             Ok(p) => p,
             Err(e) => return fail_all(live, e.into()),
         };
+        let wall = called.elapsed();
         drop(requests);
+        for (p, meta) in perceptions.iter().zip(live.iter_mut()) {
+            let t = p.timings();
+            meta.staging += wall.saturating_sub(t.encoder + t.router);
+        }
         if let Some(p) = perceptions.first() {
             let t = p.timings();
             record_module("encoder", t.encoder, perceptions.len());
@@ -880,7 +1002,7 @@ impl<M: StagedModel> ExecutorLoop<M> {
         if rows.is_empty() {
             return;
         }
-        record_stage("reason", rows.len());
+        record_stage(&self.load, "reason", rows.len());
         let begun = {
             let refs: Vec<&M::Perception> = rows.iter().collect();
             self.model.reason_begin(&refs)
@@ -920,7 +1042,7 @@ impl<M: StagedModel> ExecutorLoop<M> {
             let room = self.cfg.max_batch.saturating_sub(decode.active());
             if room > 0 && !self.text.is_empty() {
                 let (rows, metas) = self.text.take(room);
-                record_stage("reason", rows.len());
+                record_stage(&self.load, "reason", rows.len());
                 let joined = {
                     let refs: Vec<&M::Perception> = rows.iter().collect();
                     self.model.reason_join(&mut decode, &refs)
@@ -996,7 +1118,7 @@ impl<M: StagedModel> ExecutorLoop<M> {
         if perceptions.is_empty() {
             return;
         }
-        record_stage("imagine", perceptions.len());
+        record_stage(&self.load, "imagine", perceptions.len());
         let foresight = match self.imagine_preemptibly(&perceptions) {
             Ok(f) => f,
             Err(e) => return fail_all(metas, e.into()),
@@ -1065,12 +1187,14 @@ impl<M: StagedModel> ExecutorLoop<M> {
             return;
         }
         let (rows, metas): (Vec<_>, Vec<_>) = rows.into_iter().unzip();
-        record_stage("act", rows.len());
+        record_stage(&self.load, "act", rows.len());
         let n = rows.len();
+        let called = Instant::now();
         let outputs = match self.model.act(rows) {
             Ok(o) => o,
             Err(e) => return fail_all(metas, e.into()),
         };
+        let wall = called.elapsed();
         if let Some(o) = outputs.first() {
             record_module("action_dit", o.chunk.timings.action_dit, n);
         }
@@ -1085,6 +1209,7 @@ impl<M: StagedModel> ExecutorLoop<M> {
             );
             metrics::histogram!(m::QUEUE_SECONDS).record(meta.queue.as_secs_f64());
             let mut chunk = output.chunk;
+            let chunk_action_dit = chunk.timings.action_dit;
             // The applied bits: no foresight or no new subtask was computed.
             if meta.visual_skipped {
                 chunk.router.visual = false;
@@ -1101,6 +1226,7 @@ impl<M: StagedModel> ExecutorLoop<M> {
                 visual_skipped: meta.visual_skipped,
                 text_skipped: meta.text_skipped,
                 queue: meta.queue,
+                staging: meta.staging + wall.saturating_sub(chunk_action_dit),
             }));
         }
     }
@@ -1237,7 +1363,8 @@ mod tests {
     /// Logs every stage call; `new_episode` waits for `episode_gate` once,
     /// the first flow step of a pass waits for `dream_gate` once, the first
     /// token of a decode for `token_gate` once. Every subtask takes
-    /// `text_tokens` tokens.
+    /// `text_tokens` tokens. `perceive` and `act` each keep the thread busy
+    /// for `busy` outside any module they report.
     struct FakeModel {
         log: Arc<Mutex<Vec<String>>>,
         episode_gate: Mutex<Option<mpsc::Receiver<()>>>,
@@ -1245,11 +1372,21 @@ mod tests {
         token_gate: Mutex<Option<mpsc::Receiver<()>>>,
         flow_steps: usize,
         text_tokens: usize,
+        busy: Duration,
     }
 
     impl FakeModel {
         fn note(&self, s: String) {
             self.log.lock().unwrap().push(s);
+        }
+
+        /// The model's own work between modules: stacking rows, updating
+        /// histories (here: a busy wait).
+        fn stage_work(&self) {
+            let until = Instant::now() + self.busy;
+            while Instant::now() < until {
+                std::hint::spin_loop();
+            }
         }
     }
 
@@ -1313,6 +1450,7 @@ mod tests {
             batch: &[StepRequest<'_, FakeEpisode>],
         ) -> Result<Vec<FakePerception>, ModelError> {
             self.note(format!("perceive:{}", batch.len()));
+            self.stage_work();
             let tasks: Vec<&str> = batch.iter().map(|r| r.episode.task.as_str()).collect();
             self.note(format!("tasks:{}", tasks.join(",")));
             Ok(batch
@@ -1400,6 +1538,7 @@ mod tests {
             rows: Vec<(FakePerception, Option<()>)>,
         ) -> Result<Vec<StepOutput<FakeEpisode>>, ModelError> {
             self.note(format!("act:{}", rows.len()));
+            self.stage_work();
             if rows.iter().any(|(p, _)| p.episode.task == "boom") {
                 panic!("boom: a model bug");
             }
@@ -1452,6 +1591,16 @@ mod tests {
         text_tokens: usize,
         gated: bool,
     ) -> Harness {
+        build_harness(cfg, flow_steps, text_tokens, gated, Duration::ZERO)
+    }
+
+    fn build_harness(
+        cfg: SchedulerConfig,
+        flow_steps: usize,
+        text_tokens: usize,
+        gated: bool,
+        busy: Duration,
+    ) -> Harness {
         let log = Arc::new(Mutex::new(Vec::new()));
         let (episode_gate, erx) = mpsc::channel();
         let (dream_gate, drx) = mpsc::channel();
@@ -1463,6 +1612,7 @@ mod tests {
             token_gate: Mutex::new(gated.then_some(trx)),
             flow_steps,
             text_tokens,
+            busy,
         };
         let (scheduler, executor) = Scheduler::start(model, cfg).unwrap();
         Harness {
@@ -1655,6 +1805,23 @@ mod tests {
             .map(|c| c.clone().unwrap().router.visual)
             .collect();
         assert_eq!(visual, [false, false, true, true]);
+    }
+
+    #[tokio::test]
+    async fn the_models_own_work_around_its_modules_is_counted_as_staging() {
+        // The fake reports no module time, so what its perceive and act
+        // calls took is all staging: at least their busy waits, at most the
+        // step's whole round trip.
+        let busy = Duration::from_millis(3);
+        let h = build_harness(config(), 1, 1, false, busy);
+        let sent = Instant::now();
+        let steps = h.one_batch(&[PLAIN, PLAIN]).await;
+        for s in steps {
+            let r = s.await.unwrap().unwrap();
+            assert!(r.staging >= busy * 2, "staging {:?}", r.staging);
+            assert!(r.queue + r.staging <= sent.elapsed());
+            assert_eq!(r.output.chunk.timings.total(), Duration::ZERO);
+        }
     }
 
     #[tokio::test]

@@ -31,6 +31,7 @@ use dashmap::DashMap;
 
 use crate::auth::Tenant;
 use crate::error::EngineError;
+use crate::inspector::SessionTrace;
 use crate::response::ChunkView;
 
 /// What a client chose when creating the session, and who it was.
@@ -60,6 +61,11 @@ pub struct Session {
     /// The reply of the last committed step of this episode (`None` after
     /// creation and reset).
     pub last_reply: Option<Arc<ChunkView>>,
+    /// When this server first held it (created, or loaded from the store).
+    pub held_since: Instant,
+    /// Its recent steps for the inspector (`None` with the inspector off,
+    /// and until its first step here).
+    pub trace: Option<SessionTrace>,
     in_flight: bool,
 }
 
@@ -84,6 +90,8 @@ impl Session {
             last_active: Instant::now(),
             version,
             last_reply,
+            held_since: Instant::now(),
+            trace: None,
             in_flight: false,
         }
     }
@@ -232,6 +240,19 @@ impl SessionStore {
         Ok(f(&mut s))
     }
 
+    /// `f` of each of `caller`'s sessions that has not expired, in no order.
+    pub fn list<T>(&self, caller: &Tenant, f: impl Fn(&Session) -> T) -> Vec<T> {
+        let entries: Vec<Entry> = self.map.iter().map(|e| Arc::clone(e.value())).collect();
+        entries
+            .iter()
+            .filter_map(|e| {
+                let s = lock(e);
+                let live = s.in_flight || s.last_active.elapsed() <= self.ttl;
+                (live && s.options.owner == *caller).then(|| f(&s))
+            })
+            .collect()
+    }
+
     /// Removes a session, whoever owns it; false if it was not there.
     /// (Callers check ownership first, with [`with`](Self::with).)
     pub fn remove(&self, id: &str) -> bool {
@@ -369,12 +390,27 @@ impl StepPermit {
         version: u64,
         reply: Option<Arc<ChunkView>>,
     ) {
+        self.commit_and(next, options, version, reply, |_| ());
+    }
+
+    /// [`commit`](Self::commit), then `then` on the committed session under
+    /// the same lock (the inspector's record of the step, so that records
+    /// are in commit order).
+    pub fn commit_and(
+        self,
+        next: BoxedEpisode,
+        options: SessionOptions,
+        version: u64,
+        reply: Option<Arc<ChunkView>>,
+        then: impl FnOnce(&mut Session),
+    ) {
         let mut s = lock(&self.entry);
         s.episode = next;
         s.options = options;
         s.version = version;
         s.last_reply = reply;
         s.last_active = Instant::now();
+        then(&mut s);
         // in_flight is cleared by Drop.
     }
 }
