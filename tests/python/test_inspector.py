@@ -211,6 +211,49 @@ def test_a_page_that_stops_reading_loses_events_not_memory(server, bobs_session)
     robot.close()
 
 
+def snapshot(server, session_id, key):
+    """The first event of a session's stream: its ring."""
+    req = urllib.request.Request(f"{server.http}/ui/api/sessions/{session_id}/events",
+                                 headers={"Authorization": f"Bearer {key}"})
+    with urllib.request.urlopen(req, timeout=10) as r:
+        assert r.headers["content-type"].startswith("text/event-stream")
+        lines = []
+        while True:
+            line = r.readline().decode()
+            if line in ("\n", ""):
+                break
+            lines.append(line.rstrip("\n"))
+    assert lines[0] == "event: snapshot", lines[:1]
+    return json.loads("".join(l[len("data: "):] for l in lines if l.startswith("data: ")))
+
+
+def test_images_are_kept_only_for_steps_that_dreamed_and_those_after_them(server):
+    """A step keeps its camera frames only if it dreamed (sampled) or
+    follows a sampled dream: an action-only session's ring holds numbers."""
+    c = Client(server.http, api_key=KEY_B)
+    rng = np.random.default_rng(3)
+    obs = lambda: {cam: rng.integers(0, 256, (64, 64, 3), dtype=np.uint8) for cam in ("front", "wrist")}
+    plain = c.create_session("put the red cube in the basket", mode="forced:tr=0,vr=0")
+    dreamer = c.create_session("put the red cube in the basket", mode="forced:tr=0,vr=1")
+    for _ in range(4):
+        plain.act(obs(), np.zeros(8))
+        dreamer.act(obs(), np.zeros(8))
+    steps = snapshot(server, plain.id, KEY_B)["steps"]
+    assert [s["step"] for s in steps] == [0, 1, 2, 3]
+    assert all(s["cameras"] == [] and s["dreams"] == [] for s in steps)
+    assert not any(s["visual"] for s in steps)
+    snap = snapshot(server, dreamer.id, KEY_B)
+    assert snap["dream_every"] == 1 and snap["ring_steps"] == 64
+    for s in snap["steps"]:
+        # Every <VR> chunk is sampled here: each has its dreams and cameras.
+        assert s["visual"] and len(s["dreams"]) == 4 and len(s["cameras"]) == 2
+        assert all(f["png"].startswith("data:image/png;base64,iVBOR") for f in s["cameras"] + s["dreams"])
+        assert sorted({(f["camera"], f["future"]) for f in s["dreams"]}) == [
+            ("front", 1), ("front", 2), ("wrist", 1), ("wrist", 2)]
+    plain.close()
+    dreamer.close()
+
+
 def test_the_inspector_can_be_turned_off():
     s = Server("--no-inspector")
     try:

@@ -44,9 +44,8 @@ struct Held {
 
 /// PNGs of the camera frames that came in, for the inspector; a frame
 /// that cannot be encoded is left out (the step goes on).
-fn camera_pngs(observation: &adawam_models::Observation) -> Vec<(String, Vec<u8>)> {
-    observation
-        .images
+fn camera_pngs(images: &[(String, adawam_models::ImageU8)]) -> Vec<(String, Vec<u8>)> {
+    images
         .iter()
         .filter_map(|(camera, img)| match encode_png(img) {
             Ok(png) => Some((camera.clone(), png)),
@@ -573,17 +572,20 @@ impl PolicyCore {
         let info = Arc::clone(&self.info);
         let (resize, max_dim) = (self.cfg.resize_images, self.cfg.max_image_dim);
         let preparer = Arc::clone(&self.preparer);
-        let (prepared, cameras) = tokio::task::spawn_blocking(move || {
+        let (prepared, camera_frames) = tokio::task::spawn_blocking(move || {
             let observation = decode_checked(obs, &info.spec.observation, resize, max_dim)?;
-            let cameras = if capture.cameras {
-                camera_pngs(&observation)
+            let prepared = preparer
+                .prepare(&observation)
+                .map(|p| p.with_prefix(prefix))
+                .map_err(|e| EngineError::InvalidArgument(e.to_string()))?;
+            // The frames as decoded, for the inspector: encoded only if the
+            // step turns out to need them.
+            let frames = if capture.cameras || capture.dreams {
+                observation.images
             } else {
                 Vec::new()
             };
-            preparer
-                .prepare(&observation)
-                .map(|p| (p.with_prefix(prefix), cameras))
-                .map_err(|e| EngineError::InvalidArgument(e.to_string()))
+            Ok::<_, EngineError>((prepared, frames))
         })
         .await
         .map_err(|e| EngineError::Internal(format!("observation decoding: {e}")))??;
@@ -604,12 +606,19 @@ impl PolicyCore {
         // failed dream encoding leaves the session as it was. PNG encoding
         // is CPU work: off the async workers.
         let frames = std::mem::take(&mut chunk.dreams);
-        // Most chunks have no dream to encode: no hop to the blocking pool.
-        let dreams = if frames.is_empty() {
+        // The inspector keeps the camera frames of a sampled step that
+        // dreamed, and of the steps after it.
+        let camera_frames = if capture.cameras || (capture.dreams && !frames.is_empty()) {
+            camera_frames
+        } else {
             Vec::new()
+        };
+        // Most chunks have nothing to encode: no hop to the blocking pool.
+        let (dreams, cameras) = if frames.is_empty() && camera_frames.is_empty() {
+            (Vec::new(), Vec::new())
         } else {
             tokio::task::spawn_blocking(move || {
-                frames
+                let dreams = frames
                     .iter()
                     .map(|d| {
                         Ok(DreamPng {
@@ -618,7 +627,8 @@ impl PolicyCore {
                             png: encode_png(&d.image)?,
                         })
                     })
-                    .collect::<Result<Vec<_>, EngineError>>()
+                    .collect::<Result<Vec<_>, EngineError>>()?;
+                Ok::<_, EngineError>((dreams, camera_pngs(&camera_frames)))
             })
             .await
             .map_err(|e| EngineError::Internal(format!("dream encoding: {e}")))??

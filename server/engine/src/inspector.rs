@@ -213,9 +213,11 @@ impl StepRecord {
 /// What one step should capture for the inspector, decided before it runs.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct Capture {
-    /// Encode the camera frames that come in.
+    /// Keep the camera frames that come in, whatever the step does (the
+    /// steps after a sampled dream).
     pub cameras: bool,
-    /// Decode the dream frames if `<VR>` fires.
+    /// Decode the dream frames if `<VR>` fires, and keep the camera frames
+    /// if it did.
     pub dreams: bool,
 }
 
@@ -253,7 +255,7 @@ impl SessionTrace {
     pub fn capture(&self, asked: bool) -> Capture {
         let sampled = asked || (self.dream_every > 0 && self.visual_fires % self.dream_every == 0);
         Capture {
-            cameras: sampled || self.follow > 0,
+            cameras: self.follow > 0,
             dreams: sampled,
         }
     }
@@ -634,7 +636,7 @@ mod tests {
         });
         let mut t = inspector.trace();
         let sampled = Capture {
-            cameras: true,
+            cameras: false,
             dreams: true,
         };
         let following = Capture {
