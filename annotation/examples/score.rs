@@ -21,11 +21,14 @@ fn main() {
             .collect();
         let sc = score(&runs, 2);
         println!(
-            "{split:?}: subtask accuracy {:.3}; <TR> precision {:.3} recall {:.3} (±2 frames); \
+            "{split:?}: subtask accuracy {:.3}; <TR> precision {:.3} recall {:.3} (±2 frames), \
+             strict (frame 0 out, one-to-one) {:.3} / {:.3}; \
              <VR> precision {:.3} recall {:.3}; boundary error {:.2} frames",
             sc.subtask_accuracy,
             sc.text_precision,
             sc.text_recall,
+            sc.text_precision_strict,
+            sc.text_recall_strict,
             sc.visual_precision,
             sc.visual_recall,
             sc.boundary_error

@@ -380,10 +380,19 @@ pub struct Score {
     /// Frames whose subtask index matches.
     pub subtask_accuracy: f64,
     /// `<TR>` precision and recall, a label within `tolerance` frames of a
-    /// true transition counting as a hit.
+    /// true transition counting as a hit. Lenient: frame 0 (always a label
+    /// and always a true transition) counts, and several labels may hit
+    /// one transition.
     pub text_precision: f64,
     /// See `text_precision`.
     pub text_recall: f64,
+    /// `<TR>` precision with frame 0 left out and each true transition
+    /// matched to at most one label (within `tolerance` frames).
+    #[serde(default)]
+    pub text_precision_strict: f64,
+    /// `<TR>` recall, as `text_precision_strict`.
+    #[serde(default)]
+    pub text_recall_strict: f64,
     /// `<VR>` per-frame precision.
     pub visual_precision: f64,
     /// `<VR>` per-frame recall.
@@ -402,6 +411,7 @@ pub fn score(runs: &[Labelled], tolerance: usize) -> Score {
     let (mut tp_t, mut fp_t, mut fn_t) = (0usize, 0usize, 0usize);
     let (mut tp_v, mut fp_v, mut fn_v) = (0usize, 0usize, 0usize);
     let (mut berr, mut bn) = (0usize, 0usize);
+    let (mut matched, mut labelled, mut transitions) = (0usize, 0usize, 0usize);
     for (labels, truth) in runs {
         let true_tr: Vec<usize> = (0..truth.len())
             .filter(|&t| t == 0 || truth[t].subtask != truth[t - 1].subtask)
@@ -418,6 +428,13 @@ pub fn score(runs: &[Labelled], tolerance: usize) -> Score {
             .iter()
             .filter(|&&u| !got_tr.iter().any(|&g| g.abs_diff(u) <= tolerance))
             .count();
+        let (true_inner, got_inner): (Vec<usize>, Vec<usize>) = (
+            true_tr.iter().copied().filter(|&t| t > 0).collect(),
+            got_tr.iter().copied().filter(|&t| t > 0).collect(),
+        );
+        matched += one_to_one(&true_inner, &got_inner, tolerance);
+        labelled += got_inner.len();
+        transitions += true_inner.len();
         for (&u, &g) in true_tr.iter().skip(1).zip(got_tr.iter().skip(1)) {
             berr += u.abs_diff(g);
             bn += 1;
@@ -438,10 +455,32 @@ pub fn score(runs: &[Labelled], tolerance: usize) -> Score {
         subtask_accuracy: ratio(same, frames),
         text_precision: ratio(tp_t, tp_t + fp_t),
         text_recall: ratio(tp_t, tp_t + fn_t),
+        text_precision_strict: ratio(matched, labelled),
+        text_recall_strict: ratio(matched, transitions),
         visual_precision: ratio(tp_v, tp_v + fp_v),
         visual_recall: ratio(tp_v, tp_v + fn_v),
         boundary_error: ratio(berr, bn),
     }
+}
+
+/// The most pairs of a true transition and a label at most `tolerance`
+/// frames apart, each used once: both sorted, two pointers (optimal for
+/// windows of one width on a line).
+fn one_to_one(truth: &[usize], labels: &[usize], tolerance: usize) -> usize {
+    let (mut i, mut j, mut n) = (0, 0, 0);
+    while i < truth.len() && j < labels.len() {
+        let (u, g) = (truth[i], labels[j]);
+        if g + tolerance < u {
+            j += 1;
+        } else if u + tolerance < g {
+            i += 1;
+        } else {
+            n += 1;
+            i += 1;
+            j += 1;
+        }
+    }
+    n
 }
 
 #[cfg(test)]
@@ -467,10 +506,47 @@ mod tests {
     }
 
     #[test]
+    fn strict_matching_uses_each_transition_once_and_skips_frame_zero() {
+        assert_eq!(one_to_one(&[10, 20], &[9, 11, 21], 2), 2);
+        assert_eq!(one_to_one(&[10], &[9, 10, 11], 2), 1);
+        assert_eq!(one_to_one(&[10, 14], &[12], 2), 1);
+        assert_eq!(one_to_one(&[10], &[13], 2), 0);
+        // Frame 0 and a doubled label: lenient counts 3 hits of 3 labels,
+        // strict 1 of 2 labels and 1 of 1 transition.
+        let truth: Vec<adawam_world::Phase> = (0..20)
+            .map(|t| adawam_world::Phase {
+                subtask: usize::from(t >= 10),
+                fine: false,
+            })
+            .collect();
+        let labels: Vec<FrameLabel> = (0..20)
+            .map(|t| FrameLabel {
+                t,
+                subtask: usize::from(t >= 10),
+                subtask_text: String::new(),
+                text: t == 0 || t == 9 || t == 11,
+                visual: false,
+            })
+            .collect();
+        let sc = score(&[(labels, truth)], 2);
+        assert_eq!((sc.text_precision, sc.text_recall), (1.0, 1.0));
+        assert_eq!(
+            (sc.text_precision_strict, sc.text_recall_strict),
+            (0.5, 1.0)
+        );
+    }
+
+    #[test]
     fn labels_agree_with_the_worlds_ground_truth() {
         let sc = run(0..40);
         assert!(sc.subtask_accuracy > 0.9, "{sc:?}");
-        assert!(sc.text_precision > 0.85 && sc.text_recall > 0.85, "{sc:?}");
+        // On the strict scores: frame 0 out, each transition matched once
+        // (the lenient ones are higher by construction).
+        assert!(
+            sc.text_precision_strict > 0.85 && sc.text_recall_strict > 0.85,
+            "{sc:?}"
+        );
+        assert!(sc.text_precision >= sc.text_precision_strict, "{sc:?}");
         assert!(
             sc.visual_precision > 0.6 && sc.visual_recall > 0.6,
             "{sc:?}"

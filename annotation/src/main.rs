@@ -54,8 +54,8 @@ fn main() -> anyhow::Result<()> {
         .with_context(|| format!("writing the {split:?} episodes to {}", a.out.display()))?;
         let sc = score(&runs, 2);
         println!(
-            "{split:?}: {n} episodes; subtask accuracy {:.3}, <TR> P/R {:.3}/{:.3} (±2 frames), <VR> P/R {:.3}/{:.3}",
-            sc.subtask_accuracy, sc.text_precision, sc.text_recall, sc.visual_precision, sc.visual_recall
+            "{split:?}: {n} episodes; subtask accuracy {:.3}, <TR> P/R {:.3}/{:.3} (±2 frames; strict, frame 0 out and one-to-one: {:.3}/{:.3}), <VR> P/R {:.3}/{:.3}",
+            sc.subtask_accuracy, sc.text_precision, sc.text_recall, sc.text_precision_strict, sc.text_recall_strict, sc.visual_precision, sc.visual_recall
         );
     }
     Ok(())
