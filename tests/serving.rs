@@ -1529,13 +1529,15 @@ async fn real_time_chunking_follows_the_prefix_on_every_api_and_bad_prefixes_are
         )
     };
     let act = format!("/v1/sessions/{id}/act");
-    let (st, _, bytes) = h
-        .raw(
+    // An 8 x 7 float32 prefix with delay 3, as msgpack.
+    let post_msgpack = |values: Vec<f32>| {
+        h.raw(
             &act,
             "application/msgpack",
-            mpn::to_bytes(&m(mpn::encode_f32(&[8, 7], &flat), Value::from(3))),
+            mpn::to_bytes(&m(mpn::encode_f32(&[8, 7], &values), Value::from(3))),
         )
-        .await;
+    };
+    let (st, _, bytes) = post_msgpack(flat.clone()).await;
     assert_eq!(st, 200, "{}", mpn::from_bytes(&bytes).unwrap());
 
     // Bad prefixes: 400 naming the field, and the session is unchanged.
@@ -1590,13 +1592,7 @@ async fn real_time_chunking_follows_the_prefix_on_every_api_and_bad_prefixes_are
     }
     let mut nan = flat.clone();
     nan[9] = f32::NAN;
-    let (st, _, bytes) = h
-        .raw(
-            &act,
-            "application/msgpack",
-            mpn::to_bytes(&m(mpn::encode_f32(&[8, 7], &nan), Value::from(3))),
-        )
-        .await;
+    let (st, _, bytes) = post_msgpack(nan).await;
     assert_eq!(st, 400);
     let text = format!("{}", mpn::from_bytes(&bytes).unwrap());
     assert!(

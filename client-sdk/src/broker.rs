@@ -95,6 +95,39 @@ impl ActionChunkBroker {
     }
 }
 
+/// The one chunk request a background executor has in flight.
+#[derive(Debug, Default)]
+pub(crate) struct InFlight(Option<JoinHandle<Result<ActionChunk, ClientError>>>);
+
+impl InFlight {
+    /// Sends `obs` on `session` in the background.
+    pub(crate) fn start(&mut self, session: &Session, obs: Observation) {
+        let session = session.clone();
+        self.0 = Some(tokio::spawn(async move { session.act(&obs).await }));
+    }
+
+    /// No request is in flight.
+    pub(crate) fn is_idle(&self) -> bool {
+        self.0.is_none()
+    }
+
+    /// The request in flight has its answer.
+    pub(crate) fn is_finished(&self) -> bool {
+        self.0.as_ref().is_some_and(|h| h.is_finished())
+    }
+
+    /// Waits for the request in flight, if any, and returns its chunk.
+    pub(crate) async fn take(&mut self) -> Result<Option<ActionChunk>, ClientError> {
+        match self.0.take() {
+            None => Ok(None),
+            Some(h) => h
+                .await
+                .map_err(|e| ClientError::Internal(format!("request task failed: {e}")))?
+                .map(Some),
+        }
+    }
+}
+
 /// A session driven through a broker: [`tick`](Self::tick) once per control
 /// step. The next chunk is fetched in the background while queued actions
 /// are still being executed.
@@ -102,7 +135,7 @@ impl ActionChunkBroker {
 pub struct BrokeredSession {
     session: Session,
     broker: ActionChunkBroker,
-    pending: Option<JoinHandle<Result<ActionChunk, ClientError>>>,
+    pending: InFlight,
 }
 
 impl BrokeredSession {
@@ -111,15 +144,12 @@ impl BrokeredSession {
         BrokeredSession {
             session,
             broker,
-            pending: None,
+            pending: InFlight::default(),
         }
     }
 
     async fn collect(&mut self) -> Result<(), ClientError> {
-        if let Some(h) = self.pending.take() {
-            let chunk = h
-                .await
-                .map_err(|e| ClientError::Internal(format!("request task failed: {e}")))??;
+        if let Some(chunk) = self.pending.take().await? {
             self.broker.receive(&chunk);
         }
         Ok(())
@@ -131,14 +161,13 @@ impl BrokeredSession {
         &mut self,
         observe: impl FnOnce() -> Observation,
     ) -> Result<Vec<f32>, ClientError> {
-        if self.pending.as_ref().is_some_and(|h| h.is_finished()) {
+        if self.pending.is_finished() {
             self.collect().await?;
         }
-        if self.broker.wants_chunk() && self.pending.is_none() {
+        if self.broker.wants_chunk() && self.pending.is_idle() {
             let obs = observe();
-            let session = self.session.clone();
             self.broker.requested();
-            self.pending = Some(tokio::spawn(async move { session.act(&obs).await }));
+            self.pending.start(&self.session, obs);
         }
         if self.broker.remaining() == 0 {
             self.collect().await?;

@@ -18,9 +18,9 @@
 use std::collections::VecDeque;
 use std::time::Duration;
 
-use tokio::task::JoinHandle;
 use tokio::time::MissedTickBehavior;
 
+use crate::broker::InFlight;
 use crate::client::{ActionChunk, Observation, Prefix, Session};
 use crate::error::ClientError;
 
@@ -206,7 +206,7 @@ pub struct RealtimeExecutor {
     session: Session,
     chunker: RealtimeChunker,
     period: Duration,
-    pending: Option<JoinHandle<Result<ActionChunk, ClientError>>>,
+    pending: InFlight,
 }
 
 impl RealtimeExecutor {
@@ -216,7 +216,7 @@ impl RealtimeExecutor {
             session,
             chunker: RealtimeChunker::new(cfg),
             period: Duration::from_secs_f64(1.0 / control_hz.max(1e-3)),
-            pending: None,
+            pending: InFlight::default(),
         }
     }
 
@@ -227,15 +227,11 @@ impl RealtimeExecutor {
 
     fn send(&mut self, mut obs: Observation) {
         obs.prefix = self.chunker.request();
-        let session = self.session.clone();
-        self.pending = Some(tokio::spawn(async move { session.act(&obs).await }));
+        self.pending.start(&self.session, obs);
     }
 
     async fn collect(&mut self) -> Result<(), ClientError> {
-        if let Some(h) = self.pending.take() {
-            let chunk = h
-                .await
-                .map_err(|e| ClientError::Internal(format!("request task failed: {e}")))??;
+        if let Some(chunk) = self.pending.take().await? {
             self.chunker.receive(&chunk);
         }
         Ok(())
@@ -252,7 +248,7 @@ impl RealtimeExecutor {
         mut observe: impl FnMut() -> Observation,
         mut execute: impl FnMut(Option<&[f32]>),
     ) -> Result<RealtimeStats, ClientError> {
-        if self.chunker.remaining() == 0 && self.pending.is_none() {
+        if self.chunker.remaining() == 0 && self.pending.is_idle() {
             let first = self.session.act(&observe()).await?;
             self.chunker.receive(&first);
         }
@@ -260,7 +256,7 @@ impl RealtimeExecutor {
         clock.set_missed_tick_behavior(MissedTickBehavior::Delay);
         for _ in 0..ticks {
             clock.tick().await;
-            if self.pending.as_ref().is_some_and(|h| h.is_finished()) {
+            if self.pending.is_finished() {
                 self.collect().await?;
             }
             if self.chunker.wants_chunk() {

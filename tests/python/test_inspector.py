@@ -19,7 +19,7 @@ import pytest
 from playwright.sync_api import sync_playwright
 
 from adawam_client import Client
-from conftest import Server, adawam_bin
+from conftest import Server, adawam_bin, metric
 
 CHROMIUM = pathlib.Path("/usr/bin/chromium")
 KEY_A = "inspector-alice-0123456789"
@@ -167,11 +167,11 @@ def test_another_keys_sessions_are_not_visible(server, evaluator, bobs_session, 
     assert e.value.code == 401
 
 
-def metric(server, name):
-    for line in server.metrics().splitlines():
-        if line.startswith(name + " "):
-            return float(line.split()[1])
-    raise AssertionError(f"{name} not exported")
+def exported(server, name):
+    """The value of the unlabelled metric `name`, which must be exported."""
+    text = server.metrics()
+    assert f"\n{name} " in text, f"{name} not exported"
+    return metric(text, name + " ")
 
 
 def test_a_page_that_stops_reading_loses_events_not_memory(server, bobs_session):
@@ -182,7 +182,7 @@ def test_a_page_that_stops_reading_loses_events_not_memory(server, bobs_session)
     rng = np.random.default_rng(2)
     obs = lambda: {c: rng.integers(0, 256, (64, 64, 3), dtype=np.uint8) for c in ("front", "wrist")}
     robot.act(obs(), np.zeros(8))
-    before = metric(server, "adawam_inspector_events_dropped_total")
+    before = exported(server, "adawam_inspector_events_dropped_total")
     host, port = urllib.parse.urlsplit(server.http).netloc.split(":")
     sock = socket.socket()
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # a slow reader's small window
@@ -192,7 +192,7 @@ def test_a_page_that_stops_reading_loses_events_not_memory(server, bobs_session)
                   f"Authorization: Bearer {KEY_B}\r\n\r\n").encode())
     got = sock.recv(4096)
     assert got.startswith(b"HTTP/1.1 200"), got[:100]
-    assert metric(server, "adawam_inspector_pages") >= 1
+    assert exported(server, "adawam_inspector_pages") >= 1
     # 60 dreaming steps with 4 camera and 4 dream frames each while the page
     # reads nothing: far more than its 4 events of buffer and the socket's.
     for _ in range(60):
@@ -206,7 +206,7 @@ def test_a_page_that_stops_reading_loses_events_not_memory(server, bobs_session)
         received += chunk
     sock.close()
     assert b"event: dropped" in received
-    dropped = metric(server, "adawam_inspector_events_dropped_total") - before
+    dropped = exported(server, "adawam_inspector_events_dropped_total") - before
     assert dropped >= 1
     robot.close()
 
@@ -261,6 +261,6 @@ def test_the_inspector_can_be_turned_off():
             with pytest.raises(urllib.error.HTTPError) as e:
                 urllib.request.urlopen(s.http + path, timeout=10)
             assert e.value.code == 404, path
-        assert metric(s, "adawam_inspector_bytes") == 0
+        assert exported(s, "adawam_inspector_bytes") == 0
     finally:
         s.stop()

@@ -668,14 +668,7 @@ impl PolicyCore {
             Some(Arc::new(reply.clone())),
             |s| {
                 if let Some(trace) = s.trace.as_mut() {
-                    let record = StepRecord::new(
-                        &reply,
-                        trace.last_subtask(),
-                        began.elapsed(),
-                        cameras,
-                        inspected,
-                    );
-                    trace.push(record);
+                    trace.push(StepRecord::new(&reply, began.elapsed(), cameras, inspected));
                 }
             },
         )
@@ -780,9 +773,7 @@ impl PolicyCore {
         };
         self.sessions.with(session_id, caller, |s| {
             let asked = s.options.return_dreams;
-            s.trace
-                .get_or_insert_with(|| inspector.trace())
-                .capture(asked)
+            inspector.trace_in(&mut s.trace).capture(asked)
         })
     }
 
@@ -810,7 +801,7 @@ impl PolicyCore {
             return Err(EngineError::SessionNotFound(session_id.to_string()));
         };
         self.sessions.with(session_id, caller, |s| {
-            let sub = s.trace.get_or_insert_with(|| inspector.trace()).subscribe();
+            let sub = inspector.trace_in(&mut s.trace).subscribe();
             (summary(s), sub)
         })
     }

@@ -151,9 +151,9 @@ impl StepRecord {
     /// The record of a committed step: `chunk` is its reply, `total` the
     /// step's time in the server, `cameras` the PNG camera frames captured
     /// for it and `dreams` its dream frames (empty unless sampled).
+    /// `subtask_changed` is set when it joins a ring.
     pub fn new(
         chunk: &ChunkView,
-        previous_subtask: Option<&str>,
         total: Duration,
         cameras: Vec<(String, Vec<u8>)>,
         dreams: Vec<DreamPng>,
@@ -169,7 +169,7 @@ impl StepRecord {
             visual_skipped: chunk.visual_skipped,
             text_skipped: chunk.text_skipped,
             subtask: chunk.subtask.clone(),
-            subtask_changed: previous_subtask.is_some_and(|p| p != chunk.subtask),
+            subtask_changed: false,
             horizon: chunk.horizon,
             action_dim: chunk.action_dim,
             actions: chunk.actions.clone(),
@@ -260,14 +260,14 @@ impl SessionTrace {
         }
     }
 
-    /// The subtask of the last record, if any.
-    pub fn last_subtask(&self) -> Option<&str> {
-        self.steps.back().map(|r| r.subtask.as_str())
-    }
-
     /// Adds a committed step: to the ring (dropping the oldest past its
-    /// size) and to every subscribed page.
-    pub fn push(&mut self, record: StepRecord) {
+    /// size) and to every subscribed page; it notes whether the subtask
+    /// changed since the ring's last record.
+    pub fn push(&mut self, mut record: StepRecord) {
+        record.subtask_changed = self
+            .steps
+            .back()
+            .is_some_and(|last| last.subtask != record.subtask);
         self.chunks += 1;
         self.text_fires += u64::from(record.router.text);
         self.visual_fires += u64::from(record.router.visual);
@@ -447,6 +447,12 @@ impl Inspector {
         &self.cfg
     }
 
+    /// The trace in `slot`, made there first if the session has none yet
+    /// (its first step or page here).
+    pub fn trace_in<'a>(&self, slot: &'a mut Option<SessionTrace>) -> &'a mut SessionTrace {
+        slot.get_or_insert_with(|| self.trace())
+    }
+
     /// A new session's trace.
     pub fn trace(&self) -> SessionTrace {
         SessionTrace {
@@ -548,11 +554,19 @@ mod tests {
         let dreams = dreams.iter().map(|&k| dream(k)).collect();
         t.push(StepRecord::new(
             &chunk(s, visual, "a"),
-            t.last_subtask(),
             Duration::ZERO,
             cams,
             dreams,
         ));
+    }
+
+    fn inspector(steps: usize, events: usize, dream_every: u64, frames: usize) -> Inspector {
+        Inspector::new(InspectorConfig {
+            steps,
+            events,
+            dream_every,
+            frames,
+        })
     }
 
     fn dream(future: usize) -> DreamPng {
@@ -565,22 +579,10 @@ mod tests {
 
     #[test]
     fn the_ring_keeps_the_last_steps_and_its_bytes_add_up() {
-        let inspector = Inspector::new(InspectorConfig {
-            steps: 3,
-            events: 2,
-            dream_every: 0,
-            frames: 4,
-        });
+        let inspector = inspector(3, 2, 0, 4);
         let mut t = inspector.trace();
         for s in 0..5 {
-            let r = StepRecord::new(
-                &chunk(s, false, "reach"),
-                t.last_subtask(),
-                Duration::ZERO,
-                vec![],
-                vec![],
-            );
-            t.push(r);
+            push(&mut t, s, false, 0, &[]);
         }
         let sub = t.subscribe();
         assert_eq!(
@@ -601,22 +603,11 @@ mod tests {
 
     #[test]
     fn a_slow_page_loses_the_oldest_events_not_memory() {
-        let inspector = Inspector::new(InspectorConfig {
-            steps: 100,
-            events: 2,
-            dream_every: 0,
-            frames: 4,
-        });
+        let inspector = inspector(100, 2, 0, 4);
         let mut t = inspector.trace();
         let mut sub = t.subscribe();
         for s in 0..5 {
-            t.push(StepRecord::new(
-                &chunk(s, false, "reach"),
-                None,
-                Duration::ZERO,
-                vec![],
-                vec![],
-            ));
+            push(&mut t, s, false, 0, &[]);
         }
         match sub.events.try_recv() {
             Err(broadcast::error::TryRecvError::Lagged(n)) => assert_eq!(n, 3),
@@ -628,12 +619,7 @@ mod tests {
 
     #[test]
     fn every_nth_dream_is_sampled_with_the_camera_frames_that_follow_it() {
-        let inspector = Inspector::new(InspectorConfig {
-            steps: 100,
-            events: 4,
-            dream_every: 2,
-            frames: 4,
-        });
+        let inspector = inspector(100, 4, 2, 4);
         let mut t = inspector.trace();
         let sampled = Capture {
             cameras: false,
@@ -662,12 +648,7 @@ mod tests {
 
     #[test]
     fn only_the_newest_sampled_dreams_keep_their_frames() {
-        let inspector = Inspector::new(InspectorConfig {
-            steps: 100,
-            events: 4,
-            dream_every: 1,
-            frames: 2,
-        });
+        let inspector = inspector(100, 4, 1, 2);
         let mut t = inspector.trace();
         for s in 0..6 {
             let dreams: &[usize] = if s % 2 == 0 { &[1] } else { &[] };
@@ -691,26 +672,34 @@ mod tests {
 
     #[test]
     fn a_record_notes_a_new_subtask_and_serializes_frames_as_data_urls() {
-        let r = StepRecord::new(
+        let mut t = inspector(100, 4, 0, 4).trace();
+        t.push(StepRecord::new(
+            &chunk(6, false, "grasp"),
+            Duration::ZERO,
+            vec![],
+            vec![],
+        ));
+        t.push(StepRecord::new(
             &chunk(7, true, "place"),
-            Some("grasp"),
             Duration::from_millis(4),
             vec![("front".into(), vec![0x89, b'P'])],
             vec![dream(1)],
-        );
+        ));
+        t.push(StepRecord::new(
+            &chunk(8, false, "place"),
+            Duration::ZERO,
+            vec![],
+            vec![],
+        ));
+        let steps = t.subscribe().steps;
+        let (first, r, same) = (&steps[0], &steps[1], &steps[2]);
+        assert!(!first.subtask_changed, "nothing before it in the ring");
         assert!(r.subtask_changed);
-        let v = serde_json::to_value(&r).unwrap();
+        let v = serde_json::to_value(&**r).unwrap();
         assert_eq!(v["cameras"][0]["png"], "data:image/png;base64,iVA=");
         assert!(v["cameras"][0].get("future").is_none());
         assert_eq!(v["dreams"][0]["future"], 1);
         assert_eq!(v["ms"]["total"], 4.0);
-        let same = StepRecord::new(
-            &chunk(8, false, "place"),
-            Some("place"),
-            Duration::ZERO,
-            vec![],
-            vec![],
-        );
         assert!(!same.subtask_changed);
     }
 }
