@@ -154,6 +154,14 @@ pub enum ObservationError {
         /// Declared channels.
         channels: usize,
     },
+    /// An image that cannot be used for another reason (its aspect ratio).
+    #[error("observation.images.{camera}: {reason}")]
+    Image {
+        /// Camera name.
+        camera: String,
+        /// What is wrong with it.
+        reason: String,
+    },
     /// Wrong proprio length.
     #[error("observation.state: has {len} values, the model expects {expected}")]
     StateLength {

@@ -60,6 +60,7 @@ pub mod observation;
 pub mod pipeline;
 pub mod postprocess;
 pub mod presets;
+pub mod qwen3_vl;
 pub mod realtime_chunking;
 pub mod router;
 pub mod runtime;

@@ -10,8 +10,9 @@
 //! file that no module took, so one load attempt reports everything that is
 //! wrong with a checkpoint.
 //!
-//! Two backends: a safetensors file ([`TensorSource::open`]), whose header
-//! is read once and whose tensors are read one at a time with positioned
+//! Two backends: safetensors files (one, [`TensorSource::open`], or the
+//! shards of a hub checkpoint named by its `*.safetensors.index.json`,
+//! [`TensorSource::open_sharded`]), whose headers are read once and whose tensors are read one at a time with positioned
 //! reads straight into their destination, so loading a checkpoint needs
 //! its size in memory plus one tensor (a memory map kept every page it had
 //! touched resident as well: 23 GB peak for the 12 GB LIBERO checkpoint,
@@ -34,14 +35,19 @@ use tch::{Device, Kind, Tensor};
 
 use crate::error::{ModelError, WeightError};
 
+/// One safetensors file of a checkpoint.
+struct Shard {
+    file: File,
+    len: u64,
+    data_start: u64,
+}
+
 enum Backend {
     File {
-        file: File,
-        len: u64,
-        data_start: u64,
-        /// The header, by name (built once: `Metadata::tensors` makes a
-        /// new map on every call).
-        index: BTreeMap<String, TensorInfo>,
+        shards: Vec<Shard>,
+        /// Every header, by tensor name, with the shard that holds it
+        /// (built once: `Metadata::tensors` makes a new map on every call).
+        index: BTreeMap<String, (usize, TensorInfo)>,
     },
     Random {
         seed: i64,
@@ -93,38 +99,79 @@ impl TensorSource {
     /// Opens a safetensors file and reads its header. Tensors are read from
     /// the file into `kind` on `device` as modules take them.
     pub fn open(path: &Path, device: Device, kind: Kind) -> Result<Self, ModelError> {
-        let file = File::open(path).map_err(|e| ModelError::io(path, e))?;
-        let len = file.metadata().map_err(|e| ModelError::io(path, e))?.len();
-        let bad = |what: String| WeightError::Format(format!("{}: {what}", path.display()));
-        let mut n = [0u8; 8];
-        file.read_exact_at(&mut n, 0)
-            .map_err(|_| bad("too short for a safetensors header".into()))?;
-        let header_len = u64::from_le_bytes(n);
-        if header_len > MAX_HEADER_BYTES || 8 + header_len > len {
-            return Err(bad(format!(
-                "header of {header_len} bytes in a file of {len} bytes"
-            ))
-            .into());
-        }
-        let mut header = vec![0u8; header_len as usize];
-        file.read_exact_at(&mut header, 8)
-            .map_err(|e| ModelError::io(path, e))?;
-        let metadata: Metadata =
-            serde_json::from_slice(&header).map_err(|e| bad(format!("header: {e}")))?;
-        let index = metadata
-            .tensors()
-            .into_iter()
-            .map(|(name, info)| (name, info.clone()))
-            .collect();
+        let mut index = BTreeMap::new();
+        let shard = read_shard(path, 0, &mut index)?;
         let backend = Backend::File {
-            file,
-            len,
-            data_start: 8 + header_len,
+            shards: vec![shard],
             index,
         };
         Ok(Self::with_backend(
             backend,
             path.display().to_string(),
+            device,
+            kind,
+        ))
+    }
+
+    /// Opens a sharded checkpoint: `index` is a hub `*.safetensors.index.json`
+    /// whose `weight_map` names the shard (beside it) of every tensor. Each
+    /// shard's header is read; a tensor that two shards hold, or that a
+    /// shard holds against the index, is an error naming it.
+    pub fn open_sharded(index: &Path, device: Device, kind: Kind) -> Result<Self, ModelError> {
+        let bad = |what: String| WeightError::Format(format!("{}: {what}", index.display()));
+        let text = std::fs::read_to_string(index).map_err(|e| ModelError::io(index, e))?;
+        let parsed: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| bad(format!("not JSON: {e}")))?;
+        let map = parsed
+            .get("weight_map")
+            .and_then(|m| m.as_object())
+            .ok_or_else(|| bad("no `weight_map` object".into()))?;
+        let mut files: Vec<String> = Vec::new();
+        for (name, file) in map {
+            let file = file
+                .as_str()
+                .ok_or_else(|| bad(format!("`weight_map.{name}` is not a file name")))?;
+            if file.contains('/') || file.contains("..") {
+                return Err(bad(format!(
+                    "`weight_map.{name}`: `{file}` is not a file beside the index"
+                ))
+                .into());
+            }
+            if !files.iter().any(|f| f == file) {
+                files.push(file.to_string());
+            }
+        }
+        files.sort();
+        let dir = index.parent().unwrap_or(Path::new("."));
+        let mut all = BTreeMap::new();
+        let mut shards = Vec::with_capacity(files.len());
+        for (i, file) in files.iter().enumerate() {
+            let mut one = BTreeMap::new();
+            shards.push(read_shard(&dir.join(file), i, &mut one)?);
+            for (name, entry) in one {
+                match map.get(&name).and_then(|f| f.as_str()) {
+                    Some(f) if f == file => {}
+                    Some(f) => {
+                        return Err(bad(format!(
+                            "tensor `{name}` is in `{file}`, the index says `{f}`"
+                        ))
+                        .into())
+                    }
+                    None => {
+                        return Err(
+                            bad(format!("tensor `{name}` of `{file}` is not in the index")).into(),
+                        )
+                    }
+                }
+                all.insert(name, entry);
+            }
+        }
+        if let Some(name) = map.keys().find(|n| !all.contains_key(*n)) {
+            return Err(bad(format!("tensor `{name}` is in the index but in no shard")).into());
+        }
+        Ok(Self::with_backend(
+            Backend::File { shards, index: all },
+            index.display().to_string(),
             device,
             kind,
         ))
@@ -177,9 +224,10 @@ impl TensorSource {
     pub fn shapes(path: &Path) -> Result<Vec<(String, Vec<i64>)>, ModelError> {
         let src = Self::open(path, Device::Cpu, Kind::Float)?;
         let v: Vec<(String, Vec<i64>)> = match &src.backend {
-            Backend::File { index, .. } => {
-                index.iter().map(|(n, i)| (n.clone(), dims(i))).collect()
-            }
+            Backend::File { index, .. } => index
+                .iter()
+                .map(|(n, (_, i))| (n.clone(), dims(i)))
+                .collect(),
             Backend::Random { .. } => Vec::new(),
         };
         Ok(v)
@@ -190,7 +238,7 @@ impl TensorSource {
         match &self.backend {
             Backend::File { index, .. } => index
                 .values()
-                .map(|i| i.shape.iter().product::<usize>() as u64)
+                .map(|(_, i)| i.shape.iter().product::<usize>() as u64)
                 .sum(),
             Backend::Random { .. } => 0,
         }
@@ -227,6 +275,15 @@ impl TensorSource {
         }
     }
 
+    /// Whether the file holds `name` (under the current prefix); a random
+    /// source holds everything. For optional tensors (a tied `lm_head`).
+    pub fn contains(&self, name: &str) -> bool {
+        match &self.backend {
+            Backend::File { index, .. } => index.contains_key(&self.full_name(name)),
+            Backend::Random { .. } => true,
+        }
+    }
+
     /// The tensor `name` (under the current prefix), which must have `shape`.
     /// A problem is recorded and a placeholder returned if it cannot be had;
     /// [`finish`](Self::finish) then fails, so no placeholder is ever used.
@@ -246,16 +303,16 @@ impl TensorSource {
 
     fn load(&self, full: &str, shape: &[i64]) -> Result<Tensor, WeightError> {
         match &self.backend {
-            Backend::File {
-                file,
-                len,
-                data_start,
-                index,
-            } => {
-                let info = index.get(full).ok_or_else(|| WeightError::Missing {
+            Backend::File { shards, index } => {
+                let (shard, info) = index.get(full).ok_or_else(|| WeightError::Missing {
                     name: full.to_string(),
                     expected: shape.to_vec(),
                 })?;
+                let Shard {
+                    file,
+                    len,
+                    data_start,
+                } = &shards[*shard];
                 let found = dims(info);
                 if found != shape {
                     return Err(WeightError::Shape {
@@ -304,7 +361,7 @@ impl TensorSource {
         if let Backend::File { index, .. } = &self.backend {
             let taken = self.taken.into_inner();
             problems.extend(index.iter().filter(|(name, _)| !taken.contains(*name)).map(
-                |(name, info)| WeightError::Unexpected {
+                |(name, (_, info))| WeightError::Unexpected {
                     name: name.clone(),
                     shape: dims(info),
                 },
@@ -320,6 +377,41 @@ impl TensorSource {
             .into())
         }
     }
+}
+
+/// Reads the header of the safetensors file `path`, adding its tensors to
+/// `index` as shard number `shard`.
+fn read_shard(
+    path: &Path,
+    shard: usize,
+    index: &mut BTreeMap<String, (usize, TensorInfo)>,
+) -> Result<Shard, ModelError> {
+    let file = File::open(path).map_err(|e| ModelError::io(path, e))?;
+    let len = file.metadata().map_err(|e| ModelError::io(path, e))?.len();
+    let bad = |what: String| WeightError::Format(format!("{}: {what}", path.display()));
+    let mut n = [0u8; 8];
+    file.read_exact_at(&mut n, 0)
+        .map_err(|_| bad("too short for a safetensors header".into()))?;
+    let header_len = u64::from_le_bytes(n);
+    if header_len > MAX_HEADER_BYTES || 8 + header_len > len {
+        return Err(bad(format!(
+            "header of {header_len} bytes in a file of {len} bytes"
+        ))
+        .into());
+    }
+    let mut header = vec![0u8; header_len as usize];
+    file.read_exact_at(&mut header, 8)
+        .map_err(|e| ModelError::io(path, e))?;
+    let metadata: Metadata =
+        serde_json::from_slice(&header).map_err(|e| bad(format!("header: {e}")))?;
+    for (name, info) in metadata.tensors() {
+        index.insert(name, (shard, info.clone()));
+    }
+    Ok(Shard {
+        file,
+        len,
+        data_start: 8 + header_len,
+    })
 }
 
 /// A seeded tensor scaled as a trained one roughly is: N(0, 1/fan_in) for

@@ -12,12 +12,12 @@ use tch::{Kind, Tensor};
 
 use crate::tensor_source::TensorSource;
 
-/// `y = x Wᵀ + b`, weight `[out, in]`, bias `[out]` (both present in every
-/// Fast-WAM linear layer).
+/// `y = x Wᵀ + b`, weight `[out, in]`, bias `[out]` (present in every
+/// Fast-WAM linear layer; Qwen3-VL's language model has none).
 #[derive(Debug)]
 pub struct Linear {
     weight: Tensor,
-    bias: Tensor,
+    bias: Option<Tensor>,
 }
 
 impl Linear {
@@ -25,13 +25,26 @@ impl Linear {
     pub fn take(src: &mut TensorSource, name: &str, fan_in: i64, fan_out: i64) -> Self {
         src.scoped(name, |s| Linear {
             weight: s.take("weight", &[fan_out, fan_in]),
-            bias: s.take("bias", &[fan_out]),
+            bias: Some(s.take("bias", &[fan_out])),
         })
+    }
+
+    /// Takes `{name}.weight` only: a layer without bias.
+    pub fn take_unbiased(src: &mut TensorSource, name: &str, fan_in: i64, fan_out: i64) -> Self {
+        src.scoped(name, |s| Linear {
+            weight: s.take("weight", &[fan_out, fan_in]),
+            bias: None,
+        })
+    }
+
+    /// A layer from its tensors (a weight reshaped from a convolution kernel).
+    pub fn from_parts(weight: Tensor, bias: Option<Tensor>) -> Self {
+        Linear { weight, bias }
     }
 
     /// Applies the layer to the last axis.
     pub fn forward(&self, x: &Tensor) -> Tensor {
-        x.linear(&self.weight, Some(&self.bias))
+        x.linear(&self.weight, self.bias.as_ref())
     }
 }
 
