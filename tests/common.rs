@@ -238,26 +238,42 @@ pub fn fastwam_release() -> (tempfile::TempDir, PathBuf) {
 /// `adawam convert-fastwam` of a [`fastwam_release`] into `rel/model`:
 /// the command's output and the model directory.
 pub fn convert_fastwam(rel: &std::path::Path) -> (Output, PathBuf) {
-    let p = |name: &str| rel.join(name).display().to_string();
     let model = rel.join("model");
-    let out = adawam(&[
-        "convert-fastwam",
-        "--checkpoint",
-        &p("checkpoint.pt"),
-        "--stats",
-        &p("dataset_stats.json"),
-        "--vae",
-        &p("vae.pth"),
-        "--text-encoder",
-        &p("t5.pth"),
-        "--tokenizer",
-        &p("tokenizer.json"),
-        "--layout",
-        "libero",
-        "--attn-head-dim",
-        "24",
-        "--out",
-        &model.display().to_string(),
-    ]);
-    (out, model)
+    (
+        convert_fastwam_with(rel, "checkpoint.pt", &[], &model),
+        model,
+    )
+}
+
+/// `adawam convert-fastwam` of the release's `checkpoint` (a file of
+/// `rel`) with `extra` flags into `out`.
+pub fn convert_fastwam_with(
+    rel: &std::path::Path,
+    checkpoint: &str,
+    extra: &[&str],
+    out: &std::path::Path,
+) -> Output {
+    let p = |name: &str| rel.join(name).display().to_string();
+    let out = out.display().to_string();
+    let mut args = vec![
+        "convert-fastwam".to_string(),
+        "--checkpoint".into(),
+        p(checkpoint),
+        "--stats".into(),
+        p("dataset_stats.json"),
+        "--vae".into(),
+        p("vae.pth"),
+        "--text-encoder".into(),
+        p("t5.pth"),
+        "--tokenizer".into(),
+        p("tokenizer.json"),
+        "--layout".into(),
+        "libero".into(),
+        "--attn-head-dim".into(),
+        "24".into(),
+        "--out".into(),
+        out,
+    ];
+    args.extend(extra.iter().map(|a| a.to_string()));
+    adawam(&args.iter().map(String::as_str).collect::<Vec<_>>())
 }

@@ -321,6 +321,7 @@ async fn the_store_rejects_writes_from_an_out_of_date_version() {
         visual_skipped: false,
         text_skipped: false,
         subtask: "reach".into(),
+        subtask_truncated: false,
         queue: Duration::from_micros(250),
         compute: Default::default(),
         staging: Duration::from_micros(40),

@@ -84,6 +84,9 @@ pub struct Router {
     /// `<TR>` fired but the server skipped the text stage (its text backlog
     /// was full): the subtask is unchanged.
     pub text_skipped: bool,
+    /// `<TR>` ran and the reasoner's answer hit its token limit: the
+    /// subtask is cut.
+    pub subtask_truncated: bool,
 }
 
 /// One action chunk.
@@ -319,6 +322,7 @@ fn chunk_from_pb(c: pb::ActionChunk) -> ActionChunk {
             visual: r.visual,
             visual_skipped: r.visual_skipped,
             text_skipped: r.text_skipped,
+            subtask_truncated: r.subtask_truncated,
         },
         subtask: c.subtask,
         queue_ms: c.queue_ms,
@@ -356,6 +360,7 @@ fn chunk_from_json(v: &serde_json::Value) -> Result<ActionChunk, ClientError> {
             visual: v["router"]["visual"].as_bool().unwrap_or(false),
             visual_skipped: v["router"]["visual_skipped"].as_bool().unwrap_or(false),
             text_skipped: v["router"]["text_skipped"].as_bool().unwrap_or(false),
+            subtask_truncated: v["router"]["subtask_truncated"].as_bool().unwrap_or(false),
         },
         subtask: v["subtask"].as_str().unwrap_or_default().to_string(),
         queue_ms: num("/queue_ms").unwrap_or(0.0),

@@ -30,6 +30,8 @@
 //! | stage-1 / stage-2 objectives (§3.3): L_FM + λ Σ L_BCE, L_NLL | [`training`] |
 //! | Fast-WAM (the real backbone): video expert, action expert, mixture-of-transformers attention | [`fastwam`] |
 //! | checkpoint tensors by name, strict, read one at a time | [`tensor_source`] |
+//! | layers taken by checkpoint name (linear, RMSNorm), shared by the ported families | [`named_layers`] |
+//! | Qwen3-VL (the real Text Reasoning Module): vision tower, language model, processor, KV-cached decoding | [`qwen3_vl`] |
 //!
 //! ## A first step
 //!
@@ -55,6 +57,7 @@ pub mod fastwam;
 pub mod flow;
 pub mod mode;
 pub mod model;
+pub mod named_layers;
 pub mod nn;
 pub mod observation;
 pub mod pipeline;

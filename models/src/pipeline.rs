@@ -74,6 +74,8 @@ pub struct Perception {
     router: RouterDecision,
     subtask: String,
     subtask_embedding: TextEmbedding,
+    /// The reasoner's answer was cut at its token limit.
+    subtask_truncated: bool,
     return_dreams: bool,
     prefix: Option<ActionPrefix>,
     timings: ModuleTimings,
@@ -309,6 +311,7 @@ impl AdaWam {
                 router: decisions[i],
                 subtask: r.episode.subtask.clone(),
                 subtask_embedding: r.episode.subtask_embedding.shallow_clone(),
+                subtask_truncated: false,
                 return_dreams: r.return_dreams,
                 prefix: r.observation.prefix.clone(),
                 timings: ModuleTimings {
@@ -427,6 +430,7 @@ impl AdaWam {
         for (i, p) in rows.iter_mut() {
             p.timings.text_reasoner =
                 decode.compute.get(*i).copied().unwrap_or_default() + embedding;
+            p.subtask_truncated = decode.inner.cut(*i);
         }
         Ok(())
     }
@@ -611,6 +615,7 @@ impl AdaWam {
                 actions,
                 router: p.router,
                 subtask: p.subtask.clone(),
+                subtask_truncated: p.subtask_truncated,
                 dreams,
                 timings,
             };

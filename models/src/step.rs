@@ -85,6 +85,9 @@ pub struct ActionChunk {
     pub router: RouterDecision,
     /// The subtask in force for this chunk (c̃_t).
     pub subtask: String,
+    /// `<TR>` ran and the reasoner's answer hit its token limit without an
+    /// end-of-sequence token: the subtask is the cut answer.
+    pub subtask_truncated: bool,
     /// Decoded foresight, when asked for and `<VR>` fired.
     pub dreams: Vec<DreamFrame>,
     /// Per-module compute time.

@@ -187,6 +187,8 @@ struct DecodeRow {
     /// The ids written, without BOS/EOS.
     out: Vec<i64>,
     done: bool,
+    /// Done at `max_new` tokens, with no EOS.
+    cut: bool,
 }
 
 /// A greedy decode in flight, whose rows join between tokens and leave
@@ -220,6 +222,11 @@ impl Decode {
     /// The ids row `i` wrote (complete once it is done).
     pub fn output(&self, i: usize) -> Option<&[i64]> {
         self.rows.get(i).map(|r| r.out.as_slice())
+    }
+
+    /// Row `i` finished at the token limit without EOS.
+    pub fn cut(&self, i: usize) -> bool {
+        self.rows.get(i).is_some_and(|r| r.cut)
     }
 }
 
@@ -261,6 +268,7 @@ impl TextReasoner {
                 fed: 0,
                 out: Vec::new(),
                 done: false,
+                cut: false,
             });
         }
         debug_assert_eq!(next.len() as i64, b);
@@ -284,6 +292,7 @@ impl TextReasoner {
                 r.out.push(r.next);
                 r.fed += 1;
                 r.done = r.fed == self.max_new;
+                r.cut = r.done;
             }
             if r.done {
                 finished.push(i);

@@ -525,6 +525,7 @@ fn release_sources(rel: &Path) -> Sources {
         layout: Layout::Libero,
         attn_head_dim: 24,
         latents_stats: None,
+        adawam: None,
     }
 }
 

@@ -51,14 +51,18 @@ impl ModelArgs {
         }
     }
 
-    /// Whether `--model-dir` holds a Fast-WAM model (its `config.json`
-    /// says `"family": "fastwam"`).
+    /// Whether `--model-dir` holds a Fast-WAM-backbone model (its
+    /// `config.json` says `"family": "fastwam"`, or `"adawam"` with the
+    /// router and the Qwen3-VL text reasoner).
     pub fn is_fastwam(&self) -> bool {
         self.model_dir.as_ref().is_some_and(|d| {
             std::fs::read_to_string(d.join(adawam_models::model::CONFIG_FILE))
                 .ok()
                 .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-                .is_some_and(|v| v["family"] == adawam_models::fastwam::model::FAMILY)
+                .is_some_and(|v| {
+                    v["family"] == adawam_models::fastwam::model::FAMILY
+                        || v["family"] == adawam_models::fastwam::model::ADAWAM_FAMILY
+                })
         })
     }
 

@@ -6,9 +6,10 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use adawam_models::fastwam::convert::{convert, Sources};
+use adawam_models::fastwam::convert::{convert, AdaWamSources, Sources};
 use adawam_models::fastwam::layout::Layout;
 use adawam_models::fastwam::policy::write_stages;
+use adawam_models::fastwam::text_reasoner::TextReasonerConfig;
 use adawam_models::fastwam::{ChunkMode, NoiseSpec, PolicyInput, PolicyOutput};
 use adawam_models::{ImageU8, ReasoningMode};
 use anyhow::{bail, Context, Result};
@@ -39,6 +40,15 @@ pub struct ConvertArgs {
     /// Width of one attention head (128 for every Wan2.2 model).
     #[arg(long, default_value_t = 128)]
     attn_head_dim: i64,
+    /// AdaWAM: the Qwen3-VL text reasoner in the hub's layout
+    /// (`Qwen/Qwen3-VL-4B-Instruct`, or a fine-tuned one saved by
+    /// `save_pretrained`). With it the checkpoint must also hold a `router`
+    /// entry, and the output is an `adawam` model directory.
+    #[arg(long)]
+    text_reasoner: Option<PathBuf>,
+    /// AdaWAM: the router's `<TR>` and `<VR>` thresholds.
+    #[arg(long, num_args = 2, value_names = ["TR", "VR"], default_values_t = [0.5, 0.5])]
+    router_thresholds: Vec<f32>,
     /// Output model directory.
     #[arg(long)]
     out: PathBuf,
@@ -64,6 +74,14 @@ pub fn convert_cmd(a: ConvertArgs) -> Result<()> {
         layout: a.layout,
         attn_head_dim: a.attn_head_dim,
         latents_stats: None,
+        adawam: a.text_reasoner.map(|dir| AdaWamSources {
+            thresholds: (
+                a.router_thresholds.first().copied().unwrap_or(0.5),
+                a.router_thresholds.get(1).copied().unwrap_or(0.5),
+            ),
+            text_reasoner: dir,
+            reasoner: TextReasonerConfig::default(),
+        }),
     };
     let report = convert(&src, &a.out).context("converting the Fast-WAM release")?;
     let c = &report.config;

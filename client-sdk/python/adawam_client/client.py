@@ -33,6 +33,8 @@ class ActionChunk:
     visual_skipped: bool = False
     #: <TR> fired but the server skipped the text stage (its text backlog was full).
     text_skipped: bool = False
+    #: <TR> ran and the reasoner's answer hit its token limit (the subtask is cut).
+    subtask_truncated: bool = False
     #: The server answered a resend of an already applied step with its
     #: stored reply (exactly-once steps): nothing was computed.
     replayed: bool = False
@@ -237,6 +239,7 @@ class Session:
             client_timestamp=c.get("client_timestamp"),
             visual_skipped=c["router"].get("visual_skipped", False),
             text_skipped=c["router"].get("text_skipped", False),
+            subtask_truncated=c["router"].get("subtask_truncated", False),
             replayed=c.get("replayed", False),
             prefix_follow=c.get("prefix_follow"),
         )

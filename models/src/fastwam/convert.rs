@@ -67,6 +67,62 @@ pub struct Sources {
     pub attn_head_dim: i64,
     /// Per-channel latent statistics; `None` takes Wan2.2's.
     pub latents_stats: Option<(Vec<f64>, Vec<f64>)>,
+    /// AdaWAM's additions; `None` converts plain Fast-WAM.
+    pub adawam: Option<AdaWamSources>,
+}
+
+/// What an AdaWAM checkpoint adds to Fast-WAM's files.
+#[derive(Debug, Clone)]
+pub struct AdaWamSources {
+    /// The router's thresholds (its width is read off the checkpoint's
+    /// `router` entry: `fc1`, `fc2`, `out`, each `weight` and `bias`).
+    pub thresholds: (f32, f32),
+    /// The Qwen3-VL directory in the hub's layout (Qwen3-VL-4B-Instruct, or
+    /// the fine-tuned reasoner saved with `save_pretrained`).
+    pub text_reasoner: PathBuf,
+    /// The reasoner's decode settings.
+    pub reasoner: super::text_reasoner::TextReasonerConfig,
+}
+
+/// The files of a hub Qwen3-VL directory that a model directory keeps.
+fn reasoner_files(dir: &Path) -> Result<Vec<PathBuf>, ModelError> {
+    let mut files = Vec::new();
+    for name in [
+        "config.json",
+        "generation_config.json",
+        "preprocessor_config.json",
+        "tokenizer.json",
+    ] {
+        let p = dir.join(name);
+        if !p.is_file() {
+            return Err(fail(
+                dir,
+                format!("the text reasoner's `{name}` is missing"),
+            ));
+        }
+        files.push(p);
+    }
+    let index = dir.join(crate::qwen3_vl::WEIGHTS_INDEX);
+    if index.is_file() {
+        let text = std::fs::read_to_string(&index).map_err(|e| ModelError::io(&index, e))?;
+        let v: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| fail(&index, format!("not JSON: {e}")))?;
+        let mut shards: Vec<String> = v["weight_map"]
+            .as_object()
+            .map(|m| {
+                m.values()
+                    .filter_map(|f| f.as_str().map(String::from))
+                    .collect()
+            })
+            .unwrap_or_default();
+        shards.sort();
+        shards.dedup();
+        files.push(index);
+        files.extend(shards.into_iter().map(|s| dir.join(s)));
+    } else {
+        files.push(dir.join(crate::qwen3_vl::WEIGHTS_FILE));
+    }
+    Ok(files)
 }
 
 /// What was written.
@@ -288,8 +344,31 @@ pub fn convert(src: &Sources, out: &Path) -> Result<Report, ModelError> {
         .and_then(|t| t.check_vocab(t5_cfg.vocab))
         .map_err(|e| ModelError::Tokenizer(format!("{}: {e}", tok_path.display())))?;
 
+    let router = match &src.adawam {
+        Some(_) => Some(read_tensors(&src.checkpoint, Some("router"))?),
+        None => None,
+    };
+    let adawam = match (&src.adawam, &router) {
+        (Some(a), Some(r)) => {
+            let fc1 = shape(r, &src.checkpoint, "fc1.weight")?;
+            Some(super::model::AdaWamConfig {
+                router: super::router::RouterConfig {
+                    hidden: fc1[0],
+                    text_threshold: a.thresholds.0,
+                    visual_threshold: a.thresholds.1,
+                },
+                text_reasoner: a.reasoner.clone(),
+            })
+        }
+        _ => None,
+    };
     let config = FastWamConfig {
-        family: FAMILY.into(),
+        family: if adawam.is_some() {
+            super::model::ADAWAM_FAMILY.into()
+        } else {
+            FAMILY.into()
+        },
+        adawam,
         video_dit: video,
         action_dit: action,
         text_dim,
@@ -318,6 +397,18 @@ pub fn convert(src: &Sources, out: &Path) -> Result<Report, ModelError> {
             .into_iter()
             .map(|(k, v)| (format!("proprio_encoder.{k}"), v)),
     );
+    if let Some(r) = router {
+        model.extend(r.into_iter().map(|(k, v)| (format!("router.{k}"), v)));
+    }
+    if let Some(a) = &src.adawam {
+        let files = reasoner_files(&a.text_reasoner)?;
+        let dest = out.join(&a.reasoner.dir);
+        std::fs::create_dir_all(&dest).map_err(|e| ModelError::io(&dest, e))?;
+        for f in files {
+            let name = f.file_name().map(PathBuf::from).unwrap_or_default();
+            std::fs::copy(&f, dest.join(&name)).map_err(|e| ModelError::io(&f, e))?;
+        }
+    }
     let mut tensors = BTreeMap::new();
     for (name, t) in [
         (WEIGHTS_FILE, &model),

@@ -25,6 +25,13 @@
 //! | observation → actions: prompt cache, VAE, chunk, de-normalization | [`policy`] | |
 //! | the staged step the scheduler serves (perceive, imagine, act; episodes) | [`staged`] | |
 //! | the released files → a model directory | [`convert`] | `*.pt`, `*.pth`, `*.safetensors` |
+//! | AdaWAM: the Dynamic Router on `[pooled z_t ‖ e_l ‖ e_c]` | [`router`] | `router.*` |
+//! | AdaWAM: the Text Reasoning Module (Qwen3-VL), its prompt and decode | [`text_reasoner`] | `text_reasoner/` (hub layout) |
+//!
+//! **AdaWAM** is this backbone with the `adawam` section in `config.json`
+//! (family `adawam`): a router decides `<TR>` and `<VR>` per chunk, Qwen3-VL
+//! writes the next subtask when `<TR>` fires, and both experts condition on
+//! the umT5 embedding of the subtask in force (docs/models/adawam.md).
 //!
 pub mod action_dit;
 pub mod convert;
@@ -34,8 +41,10 @@ pub mod layout;
 pub mod model;
 pub mod mot;
 pub mod policy;
+pub mod router;
 pub mod staged;
 pub mod text_encoder;
+pub mod text_reasoner;
 pub mod tokenizer;
 pub mod vae;
 pub mod video_dit;

@@ -29,11 +29,25 @@ use crate::tensor_source::TensorSource;
 /// The value of `family` in a Fast-WAM `config.json`.
 pub const FAMILY: &str = "fastwam";
 
+/// The value of `family` in an AdaWAM `config.json`: the Fast-WAM backbone
+/// with the `adawam` section (router and text reasoner).
+pub const ADAWAM_FAMILY: &str = "adawam";
+
+/// The `adawam` section: what AdaWAM adds to the Fast-WAM backbone.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AdaWamConfig {
+    /// The Dynamic Router (`router.*` in `model.safetensors`).
+    pub router: super::router::RouterConfig,
+    /// The Text Reasoning Module (Qwen3-VL in a subdirectory).
+    pub text_reasoner: super::text_reasoner::TextReasonerConfig,
+}
+
 /// A Fast-WAM `config.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FastWamConfig {
-    /// Must be `"fastwam"`.
+    /// `"fastwam"`, or `"adawam"` with the [`adawam`](Self::adawam) section.
     pub family: String,
     /// The video expert.
     pub video_dit: VideoDitConfig,
@@ -52,6 +66,9 @@ pub struct FastWamConfig {
     /// experts (then chunks take latents and text embeddings as tensors).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pipeline: Option<PipelineConfig>,
+    /// AdaWAM's router and text reasoner (family `adawam` only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub adawam: Option<AdaWamConfig>,
 }
 
 /// The observation side of a Fast-WAM model directory (`pipeline`).
@@ -98,6 +115,7 @@ impl FastWamConfig {
                 shift: 5.0,
             },
             pipeline: None,
+            adawam: None,
         }
     }
 
@@ -115,11 +133,30 @@ impl FastWamConfig {
 
     /// Checks every field; the error names the first bad one.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        if self.family != FAMILY {
-            return Err(ConfigError::invalid(
-                "family",
-                format!("`{}` is not `{FAMILY}`", self.family),
-            ));
+        match (self.family.as_str(), &self.adawam) {
+            (FAMILY, None) => {}
+            (ADAWAM_FAMILY, Some(a)) => {
+                a.router.validate()?;
+                a.text_reasoner.validate()?;
+            }
+            (FAMILY, Some(_)) => {
+                return Err(ConfigError::invalid(
+                    "adawam",
+                    format!("the `adawam` section needs `family` = `{ADAWAM_FAMILY}`"),
+                ))
+            }
+            (ADAWAM_FAMILY, None) => {
+                return Err(ConfigError::invalid(
+                    "adawam",
+                    "missing: family `adawam` needs its router and text reasoner",
+                ))
+            }
+            (other, _) => {
+                return Err(ConfigError::invalid(
+                    "family",
+                    format!("`{other}` is not `{FAMILY}` or `{ADAWAM_FAMILY}`"),
+                ))
+            }
         }
         self.video_dit.validate()?;
         self.action_dit.validate(&self.video_dit)?;

@@ -17,8 +17,10 @@ use tch::{Device, Kind, Tensor};
 
 use super::layout::Layout;
 use super::model::{ChunkMode, FastWam, FastWamConfig, PipelineConfig};
+use super::router::DynamicRouter;
 use super::staged::FastWamEpisode;
 use super::text_encoder::UmT5Encoder;
+use super::text_reasoner::TextReasoner;
 use super::tokenizer::{prompt, PromptTokenizer};
 use super::vae::{WanVaeDecoder, WanVaeEncoder};
 use crate::error::{ConfigError, ModelError};
@@ -203,7 +205,11 @@ pub struct FastWamPolicy {
     tokenizer: PromptTokenizer,
     vae: WanVaeEncoder,
     decoder: Option<WanVaeDecoder>,
-    prompts: Mutex<LruCache<String, Tensor>>,
+    /// Prompt → (its umT5 embedding `[max_len, text_dim]`, that embedding
+    /// averaged over the prompt's tokens `[text_dim]`).
+    prompts: Mutex<LruCache<String, (Tensor, Tensor)>>,
+    router: Option<DynamicRouter>,
+    reasoner: Option<TextReasoner>,
     origin: String,
     parameters: u64,
 }
@@ -228,10 +234,27 @@ impl FastWamPolicy {
         let tok_bytes = std::fs::read(&tok_path).map_err(|e| ModelError::io(&tok_path, e))?;
         let tokenizer =
             PromptTokenizer::from_json(&tok_bytes, pipeline.text_encoder.max_len as usize)?;
+        let reasoner = match &config.adawam {
+            Some(a) => Some(TextReasoner::load(dir, &a.text_reasoner, opts)?),
+            None => None,
+        };
         guarded(|| {
-            let src = TensorSource::open(&dir.join(WEIGHTS_FILE), device, kind)?;
+            let mut src = TensorSource::open(&dir.join(WEIGHTS_FILE), device, kind)?;
             let mut parameters = src.elements();
+            let router = config.adawam.as_ref().map(|a| {
+                src.scoped("router", |s| {
+                    DynamicRouter::take(s, &a.router, pipeline.vae.z_dim, config.text_dim)
+                })
+            });
             let core = FastWam::from_source(config.clone(), src)?;
+            if let Some(a) = &config.adawam {
+                parameters += crate::qwen3_vl::open_weights(
+                    &dir.join(&a.text_reasoner.dir),
+                    Device::Cpu,
+                    Kind::Float,
+                )?
+                .elements();
+            }
             let mut src = TensorSource::open(&dir.join(VAE_FILE), device, kind)?;
             parameters += src.elements();
             let vae = WanVaeEncoder::take(&mut src, &pipeline.vae);
@@ -254,6 +277,8 @@ impl FastWamPolicy {
                 prompts: Mutex::new(LruCache::new(
                     NonZeroUsize::MIN.saturating_add(PROMPT_CACHE - 1),
                 )),
+                router,
+                reasoner,
                 origin: dir.display().to_string(),
                 parameters,
             })
@@ -308,32 +333,60 @@ impl FastWamPolicy {
     /// The text embedding `[max_len, text_dim]` of a task, from the cache
     /// or encoded once.
     pub fn text_embedding(&self, task: &str) -> Result<Tensor, ModelError> {
-        let p = prompt(task.trim());
-        if task.trim().is_empty() {
+        Ok(self.prompt_embedding(task, "task")?.0)
+    }
+
+    /// The embedding of `text`'s prompt and its token average, from the
+    /// cache or encoded once; `field` names the text in errors.
+    pub fn prompt_embedding(
+        &self,
+        text: &str,
+        field: &str,
+    ) -> Result<(Tensor, Tensor), ModelError> {
+        let p = prompt(text.trim());
+        if text.trim().is_empty() {
             return Err(crate::error::TextError::Empty {
-                field: "task".into(),
+                field: field.into(),
             }
             .into());
         }
-        if let Some(t) = self
-            .prompts
-            .lock()
-            .ok()
-            .and_then(|mut c| c.get(&p).map(Tensor::shallow_clone))
-        {
+        if let Some(t) = self.prompts.lock().ok().and_then(|mut c| {
+            c.get(&p)
+                .map(|(a, b)| (a.shallow_clone(), b.shallow_clone()))
+        }) {
             return Ok(t);
         }
-        let tokens = self.tokenizer.encode(&[p.as_str()], "task")?;
+        let tokens = self.tokenizer.encode(&[p.as_str()], field)?;
         let emb = guarded(|| {
-            Ok(self
+            let full = self
                 .text_encoder
                 .encode(&tokens.ids, &tokens.mask)
-                .squeeze_dim(0))
+                .squeeze_dim(0);
+            // Positions past the prompt are zero: the sum over all rows
+            // divided by the token count is the average over the tokens.
+            let n = tokens
+                .mask
+                .sum(Kind::Float)
+                .clamp_min(1.0)
+                .to_kind(full.kind())
+                .to_device(full.device());
+            let pooled = full.sum_dim_intlist(0, false, full.kind()) / n;
+            Ok((full, pooled))
         })?;
         if let Ok(mut c) = self.prompts.lock() {
-            c.put(p, emb.shallow_clone());
+            c.put(p, (emb.0.shallow_clone(), emb.1.shallow_clone()));
         }
         Ok(emb)
+    }
+
+    /// AdaWAM's router, when the directory has one.
+    pub fn router(&self) -> Option<&DynamicRouter> {
+        self.router.as_ref()
+    }
+
+    /// AdaWAM's text reasoner, when the directory has one.
+    pub fn reasoner(&self) -> Option<&TextReasoner> {
+        self.reasoner.as_ref()
     }
 
     /// A row's initial noise `shape` (leading 1) from its spec, on the CPU.
@@ -440,6 +493,7 @@ impl FastWamPolicy {
                 .map(|(input, obs)| {
                     let episode = FastWamEpisode {
                         task: input.task.to_string(),
+                        subtask: None,
                         step: 0,
                         seed: 0,
                     };

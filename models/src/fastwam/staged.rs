@@ -12,6 +12,14 @@
 //!
 //! A Fast-WAM episode is the task, the seed and the step: the model keeps
 //! no latent history (each chunk conditions on the current frame only).
+//!
+//! **AdaWAM** (family `adawam`, the `adawam` section): perceive also runs
+//! the Dynamic Router on `[pooled z_t ‖ e_l ‖ e_c]` and the mode decides the
+//! bits from its; `reason` is Qwen3-VL writing the next subtask from the
+//! current views, the task and the subtask in force, decoded
+//! iteration-level ([`super::text_reasoner`]); both experts condition on
+//! the umT5 embedding of the subtask in force (re-encoded when `<TR>`
+//! writes a new one, cached by text), and the episode carries the subtask.
 
 use std::any::Any;
 use std::sync::Arc;
@@ -21,18 +29,20 @@ use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 
 use super::layout::{libero_gripper, Layout, Normalization};
-use super::model::{ChunkContext, ChunkMode, DreamPass, FAMILY};
+use super::model::{ChunkContext, ChunkMode, DreamPass};
 use super::policy::{FastWamPolicy, NoiseSpec, StageOutputs};
+use super::text_reasoner::ReasonerDecode;
 use crate::config::{ActionSpec, ObservationSpec};
 use crate::error::ModelError;
 use crate::flow::NoiseStream;
 use crate::mode::ReasoningMode;
+use crate::observation::ImageU8;
 use crate::observation::{check_state, Observation, PreparedObservation};
 use crate::realtime_chunking::{ActionPrefix, Guidance};
 use crate::runtime::{guarded, stopwatch};
 use crate::staged::{
-    BoxedEpisode, Capabilities, Episode, Imagined, ModelSpec, NoDecode, ObservationPreparer,
-    Perceived, StagedModel,
+    BoxedEpisode, Capabilities, Episode, Imagined, ModelSpec, ObservationPreparer, Perceived,
+    StagedModel,
 };
 use crate::step::{
     ActionChunk, DreamFrame, ModuleTimings, RouterDecision, StepOutput, StepRequest,
@@ -49,6 +59,10 @@ const SNAPSHOT_VERSION: u32 = 1;
 pub struct FastWamEpisode {
     /// The task instruction (the prompt).
     pub task: String,
+    /// AdaWAM: the subtask in force, once the text reasoner wrote one
+    /// (absent: the task is in force).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub subtask: Option<String>,
     /// Chunks produced so far; selects the noise.
     pub step: u64,
     /// The noise seed.
@@ -70,7 +84,7 @@ impl Episode for FastWamEpisode {
     }
 
     fn subtask(&self) -> &str {
-        &self.task
+        self.subtask.as_deref().unwrap_or(&self.task)
     }
 
     fn step(&self) -> u64 {
@@ -85,7 +99,8 @@ impl Episode for FastWamEpisode {
         0
     }
 
-    /// JSON: `{"format": "fastwam-episode", "version": 1, "task", "step", "seed"}`.
+    /// JSON: `{"format": "fastwam-episode", "version": 1, "task", "step",
+    /// "seed"}`, and `"subtask"` once an AdaWAM reasoner wrote one.
     fn to_snapshot(&self) -> Result<Vec<u8>, ModelError> {
         serde_json::to_vec(&Snapshot {
             format: SNAPSHOT_FORMAT.into(),
@@ -98,6 +113,7 @@ impl Episode for FastWamEpisode {
     fn restart(&self) -> BoxedEpisode {
         Box::new(FastWamEpisode {
             step: 0,
+            subtask: None,
             ..self.clone()
         })
     }
@@ -134,12 +150,49 @@ impl ObservationPreparer for Preparer {
     }
 }
 
+/// The layout's views of a prepared canvas (`[1, 3, H, W]` in [−1, 1],
+/// exactly the cameras' 8-bit values), for the text reasoner.
+fn canvas_views(canvas: &Tensor, layout: Layout) -> Result<Vec<ImageU8>, ModelError> {
+    let c = canvas.squeeze_dim(0);
+    let (_, h, w) = c.size3()?;
+    let bytes = guarded(|| {
+        Ok(Vec::<u8>::try_from(
+            ((c.to_kind(Kind::Float) + 1.0) * 127.5)
+                .round()
+                .clamp(0.0, 255.0)
+                .permute([1, 2, 0])
+                .contiguous()
+                .to_kind(Kind::Uint8)
+                .flatten(0, -1),
+        )?)
+    })?;
+    let image = ImageU8 {
+        height: h as usize,
+        width: w as usize,
+        channels: 3,
+        data: bytes,
+    };
+    Ok(layout
+        .split_canvas(&image)
+        .into_iter()
+        .map(|(_, v)| v)
+        .collect())
+}
+
 /// Stage-1 output of one row, on the model's device.
 #[derive(Debug)]
 pub struct FastWamPerception {
     episode: FastWamEpisode,
     latent: Tensor,
+    /// The umT5 embedding of the subtask in force (the task for Fast-WAM).
     text: Tensor,
+    /// The subtask in force; the reasoner's answer once `<TR>` ran.
+    subtask: String,
+    /// The current views for the text reasoner (only when `<TR>` fired).
+    views: Vec<ImageU8>,
+    /// Whether the reasoner's answer ended on an end-of-sequence token
+    /// (`Some(false)`: cut at `max_new_tokens`).
+    reasoned: Option<bool>,
     state: Tensor,
     noise: NoiseSpec,
     router: RouterDecision,
@@ -209,9 +262,10 @@ impl FastWamPolicy {
         let (device, kind) = (self.core().device(), self.core().kind());
         let elapsed = stopwatch(device);
         let t0 = Instant::now();
-        let texts = rows
+        let subtasks: Vec<String> = rows.iter().map(|r| r.0.subtask().to_string()).collect();
+        let texts = subtasks
             .iter()
-            .map(|r| self.text_embedding(&r.0.task))
+            .map(|t| self.prompt_embedding(t, "subtask"))
             .collect::<Result<Vec<_>, _>>()?;
         let latent = guarded(|| {
             let pixels = Tensor::cat(&rows.iter().map(|r| &r.1.images).collect::<Vec<_>>(), 0)
@@ -220,34 +274,95 @@ impl FastWamPolicy {
             Ok(self.vae().encode(&pixels))
         })?;
         let took = elapsed(t0);
-        Ok(rows
-            .into_iter()
+        // The router's probabilities, `[B, 2]` on the CPU.
+        let t1 = Instant::now();
+        let probs: Option<Vec<f32>> = match self.router() {
+            Some(router) => {
+                let tasks = rows
+                    .iter()
+                    .map(|r| self.prompt_embedding(&r.0.task, "task").map(|e| e.1))
+                    .collect::<Result<Vec<_>, _>>()?;
+                let p = guarded(|| {
+                    let pooled_sub: Vec<&Tensor> = texts.iter().map(|t| &t.1).collect();
+                    let p = router.probabilities(
+                        &latent,
+                        &Tensor::stack(&tasks, 0),
+                        &Tensor::stack(&pooled_sub, 0),
+                    );
+                    Ok(Vec::<f32>::try_from(
+                        p.flatten(0, -1).to_device(tch::Device::Cpu),
+                    )?)
+                })?;
+                Some(p)
+            }
+            None => None,
+        };
+        let router_time = elapsed(t1);
+        let thresholds = self
+            .router()
+            .map(|r| (r.config().text_threshold, r.config().visual_threshold));
+        let layout = self.layout();
+        let has_reasoner = self.reasoner().is_some();
+        rows.into_iter()
             .zip(texts)
+            .zip(subtasks)
             .enumerate()
-            .map(|(i, ((episode, obs, noise, mode, return_dreams), text))| {
-                // No router: the bits are the mode's, the probabilities those bits.
-                let (text_bit, visual) = mode.decide(false, false);
-                FastWamPerception {
-                    episode,
-                    latent: latent.get(i as i64),
-                    text,
-                    state: obs.state.shallow_clone(),
-                    noise,
-                    router: RouterDecision {
-                        text_prob: f32::from(u8::from(text_bit)),
-                        visual_prob: f32::from(u8::from(visual)),
-                        text: text_bit,
-                        visual,
-                    },
-                    return_dreams,
-                    prefix: obs.prefix.clone(),
-                    timings: ModuleTimings {
-                        encoder: took,
-                        ..ModuleTimings::default()
-                    },
-                }
-            })
-            .collect())
+            .map(
+                |(i, (((episode, obs, noise, mode, return_dreams), text), subtask))| {
+                    let (router, own) = match (&probs, thresholds) {
+                        (Some(p), Some((tt, vt))) => {
+                            let (tp, vp) = (p[2 * i], p[2 * i + 1]);
+                            let (text_bit, visual) = mode.decide(tp > tt, vp > vt);
+                            (
+                                RouterDecision {
+                                    text_prob: tp,
+                                    visual_prob: vp,
+                                    text: text_bit,
+                                    visual,
+                                },
+                                true,
+                            )
+                        }
+                        _ => {
+                            // No router: the bits are the mode's, the probabilities those bits.
+                            let (text_bit, visual) = mode.decide(false, false);
+                            (
+                                RouterDecision {
+                                    text_prob: f32::from(u8::from(text_bit)),
+                                    visual_prob: f32::from(u8::from(visual)),
+                                    text: text_bit,
+                                    visual,
+                                },
+                                false,
+                            )
+                        }
+                    };
+                    let views = if router.text && has_reasoner {
+                        canvas_views(&obs.images, layout)?
+                    } else {
+                        Vec::new()
+                    };
+                    Ok(FastWamPerception {
+                        episode,
+                        latent: latent.get(i as i64),
+                        text: text.0,
+                        subtask,
+                        views,
+                        reasoned: None,
+                        state: obs.state.shallow_clone(),
+                        noise,
+                        router,
+                        return_dreams,
+                        prefix: obs.prefix.clone(),
+                        timings: ModuleTimings {
+                            encoder: took,
+                            router: if own { router_time } else { Duration::ZERO },
+                            ..ModuleTimings::default()
+                        },
+                    })
+                },
+            )
+            .collect()
     }
 
     fn stack(rows: &[&FastWamPerception], f: fn(&FastWamPerception) -> &Tensor) -> Tensor {
@@ -390,6 +505,7 @@ impl FastWamPolicy {
                 };
                 let next = FastWamEpisode {
                     step: p.episode.step + 1,
+                    subtask: (p.subtask != p.episode.task).then(|| p.subtask.clone()),
                     ..p.episode.clone()
                 };
                 Ok(RowResult {
@@ -401,7 +517,8 @@ impl FastWamPolicy {
                             prefix_follow,
                             actions,
                             router: p.router,
-                            subtask: p.episode.task.clone(),
+                            subtask: p.subtask.clone(),
+                            subtask_truncated: p.reasoned == Some(false),
                             dreams,
                             timings,
                         },
@@ -423,7 +540,7 @@ impl FastWamPolicy {
 impl StagedModel for FastWamPolicy {
     type Episode = FastWamEpisode;
     type Perception = FastWamPerception;
-    type Decode = NoDecode;
+    type Decode = ReasonerDecode;
     type Imagining = FastWamImagining;
     type Foresight = FastWamForesight;
 
@@ -433,8 +550,8 @@ impl StagedModel for FastWamPolicy {
         let views = layout.views();
         let first = views[0];
         ModelSpec {
-            family: FAMILY.to_string(),
-            name: format!("fastwam-{}", layout.name()),
+            family: cfg.family.clone(),
+            name: format!("{}-{}", cfg.family, layout.name()),
             observation: ObservationSpec {
                 cameras: layout.cameras(),
                 image_height: first.size.0 as usize,
@@ -452,8 +569,8 @@ impl StagedModel for FastWamPolicy {
                 chunk_len: cfg.action_horizon as usize,
             },
             capabilities: Capabilities {
-                router: false,
-                text_reasoner: false,
+                router: self.router().is_some(),
+                text_reasoner: self.reasoner().is_some(),
                 visual_reasoner: true,
             },
             config: serde_json::to_value(cfg).unwrap_or_default(),
@@ -479,6 +596,7 @@ impl StagedModel for FastWamPolicy {
         let _ = self.text_embedding(task)?;
         Ok(FastWamEpisode {
             task: task.trim().to_string(),
+            subtask: None,
             step: 0,
             seed,
         })
@@ -520,30 +638,67 @@ impl StagedModel for FastWamPolicy {
         )
     }
 
-    fn reason_begin(&self, rows: &[&FastWamPerception]) -> Result<NoDecode, ModelError> {
-        let mut decode = NoDecode;
+    fn reason_begin(&self, rows: &[&FastWamPerception]) -> Result<ReasonerDecode, ModelError> {
+        let mut decode = ReasonerDecode::default();
         self.reason_join(&mut decode, rows)?;
         Ok(decode)
     }
 
-    fn reason_join(&self, _: &mut NoDecode, rows: &[&FastWamPerception]) -> Result<(), ModelError> {
+    /// Prefills the rows' prompts (their views, task and subtask in force).
+    fn reason_join(
+        &self,
+        decode: &mut ReasonerDecode,
+        rows: &[&FastWamPerception],
+    ) -> Result<(), ModelError> {
         if rows.is_empty() {
             return Ok(());
         }
-        Err(ModelError::InvalidRequest(
-            "this Fast-WAM model has no text reasoner (<TR>)".into(),
-        ))
+        let Some(reasoner) = self.reasoner() else {
+            return Err(ModelError::InvalidRequest(
+                "this Fast-WAM model has no text reasoner (<TR>)".into(),
+            ));
+        };
+        let prompts = rows
+            .iter()
+            .map(|p| reasoner.prepare(&p.views, &p.episode.task, &p.subtask))
+            .collect::<Result<Vec<_>, _>>()?;
+        reasoner.join(decode, &prompts)
     }
 
-    fn reason_advance(&self, _: &mut NoDecode) -> Result<Vec<usize>, ModelError> {
-        Ok(Vec::new())
+    fn reason_advance(&self, decode: &mut ReasonerDecode) -> Result<Vec<usize>, ModelError> {
+        match self.reasoner() {
+            Some(r) => r.advance(decode),
+            None => Ok(Vec::new()),
+        }
     }
 
+    /// The answer becomes the subtask in force (an empty one keeps the old),
+    /// re-embedded for the experts; the decode's time is the row's.
     fn reason_finish(
         &self,
-        _: &mut NoDecode,
-        _: &mut [(usize, &mut FastWamPerception)],
+        decode: &mut ReasonerDecode,
+        rows: &mut [(usize, &mut FastWamPerception)],
     ) -> Result<(), ModelError> {
+        let Some(reasoner) = self.reasoner() else {
+            return Ok(());
+        };
+        let elapsed = stopwatch(self.core().device());
+        for (i, p) in rows.iter_mut() {
+            let g = decode.take(*i).ok_or_else(|| {
+                ModelError::Internal(format!(
+                    "reason_finish: row {i} of the decode has not finished"
+                ))
+            })?;
+            let t0 = Instant::now();
+            let answer = reasoner.text_of(&g)?;
+            if !answer.is_empty() && answer != p.subtask {
+                p.text = self.prompt_embedding(&answer, "subtask")?.0;
+                p.subtask = answer;
+            }
+            p.reasoned = Some(g.ended);
+            p.views = Vec::new();
+            p.timings.text_reasoner = decode.started().elapsed() + elapsed(t0);
+        }
         Ok(())
     }
 

@@ -15,7 +15,7 @@ use tch::{Device, Kind, Tensor};
 
 use super::config::TextConfig;
 use super::vision::rotate_half;
-use crate::fastwam::layers::{Linear, RmsNorm};
+use crate::named_layers::{Linear, RmsNorm};
 use crate::tensor_source::TensorSource;
 
 #[derive(Debug)]
@@ -451,5 +451,10 @@ impl TextModel {
     /// The device of the weights.
     pub fn device(&self) -> Device {
         self.embed.device()
+    }
+
+    /// The dtype of the weights.
+    pub fn kind(&self) -> Kind {
+        self.embed.kind()
     }
 }

@@ -13,7 +13,7 @@
 use tch::{Kind, Tensor};
 
 use super::config::VisionConfig;
-use crate::fastwam::layers::Linear;
+use crate::named_layers::Linear;
 use crate::tensor_source::TensorSource;
 
 const LN_EPS: f64 = 1e-6;

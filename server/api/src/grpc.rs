@@ -172,6 +172,7 @@ fn chunk_to_pb(c: ChunkView) -> pb::ActionChunk {
             visual: c.router.visual,
             visual_skipped: c.visual_skipped,
             text_skipped: c.text_skipped,
+            subtask_truncated: c.subtask_truncated,
         }),
         subtask: c.subtask,
         queue_ms: ms(c.queue),

@@ -171,6 +171,9 @@ pub struct RouterBody {
     /// `<TR>` fired but the text stage was skipped: the text backlog was
     /// full (`--text-overload degrade`) and the subtask is unchanged.
     text_skipped: bool,
+    /// `<TR>` ran and the reasoner's answer hit its token limit without an
+    /// end-of-sequence token: the subtask is the cut answer.
+    subtask_truncated: bool,
 }
 
 /// Per-module compute, milliseconds.
@@ -245,6 +248,7 @@ impl From<ChunkView> for ChunkBody {
                 visual: c.router.visual,
                 visual_skipped: c.visual_skipped,
                 text_skipped: c.text_skipped,
+                subtask_truncated: c.subtask_truncated,
             },
             subtask: c.subtask,
             queue_ms: ms(c.queue),

@@ -649,6 +649,7 @@ impl PolicyCore {
             visual_skipped: result.visual_skipped,
             text_skipped: result.text_skipped,
             subtask: chunk.subtask,
+            subtask_truncated: chunk.subtask_truncated,
             queue: result.queue,
             compute: chunk.timings,
             staging: result.staging,

@@ -533,6 +533,7 @@ mod tests {
             visual_skipped: false,
             text_skipped: false,
             subtask: subtask.into(),
+            subtask_truncated: false,
             queue: Duration::from_micros(100),
             compute: ModuleTimings {
                 action_dit: Duration::from_millis(3),

@@ -60,6 +60,8 @@ pub const STORE_SECONDS: &str = "adawam_store_seconds";
 pub const SESSION_RESTORES: &str = "adawam_session_restores_total";
 /// `<TR>` rows that found the text backlog full, by decision.
 pub const TEXT_OVERLOAD: &str = "adawam_text_overload_total";
+/// Subtasks the text reasoner's token limit cut (no end-of-sequence token).
+pub const SUBTASK_TRUNCATED: &str = "adawam_subtask_truncated_total";
 /// `<VR>` rows that found the visual backlog full, by decision.
 pub const VISUAL_OVERLOAD: &str = "adawam_visual_overload_total";
 /// Connections closed at once because their listener was at its cap.
@@ -133,6 +135,7 @@ pub fn register() {
         ABANDONED,
         STEP_REPLAYS,
         INSPECTOR_DROPPED,
+        SUBTASK_TRUNCATED,
     ] {
         counter!(name).absolute(0);
     }
@@ -176,6 +179,10 @@ pub fn describe() {
     describe_counter!(
         CONNECTIONS_REFUSED,
         "Connections closed at once because their listener held --max-connections."
+    );
+    describe_counter!(
+        SUBTASK_TRUNCATED,
+        "Subtasks the text reasoner's token limit cut (no end-of-sequence token)."
     );
     describe_counter!(
         TEXT_OVERLOAD,
@@ -247,6 +254,7 @@ pub const ALL: &[&str] = &[
     PREEMPTIONS,
     VISUAL_OVERLOAD,
     TEXT_OVERLOAD,
+    SUBTASK_TRUNCATED,
     CONNECTIONS_REFUSED,
     STORE_OPS,
     STORE_SECONDS,

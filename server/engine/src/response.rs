@@ -66,6 +66,10 @@ pub struct ChunkView {
     pub text_skipped: bool,
     /// Subtask in force.
     pub subtask: String,
+    /// `<TR>` ran and the reasoner's answer hit its token limit without an
+    /// end-of-sequence token (the subtask is the cut answer).
+    #[serde(default)]
+    pub subtask_truncated: bool,
     /// Queue time.
     pub queue: Duration,
     /// Per-module compute.
@@ -123,6 +127,7 @@ mod tests {
             visual_skipped: false,
             text_skipped: true,
             subtask: "grasp".into(),
+            subtask_truncated: false,
             queue: Duration::from_micros(1500),
             compute: ModuleTimings {
                 encoder: Duration::from_millis(2),

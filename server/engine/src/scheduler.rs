@@ -1199,6 +1199,10 @@ impl<M: StagedModel> ExecutorLoop<M> {
             record_module("action_dit", o.chunk.timings.action_dit, n);
         }
         metrics::counter!(m::CHUNKS).increment(n as u64);
+        let cut = outputs.iter().filter(|o| o.chunk.subtask_truncated).count();
+        if cut > 0 {
+            metrics::counter!(m::SUBTASK_TRUNCATED).increment(cut as u64);
+        }
         for (output, meta) in outputs.into_iter().zip(metas) {
             let _enter = meta.span.enter();
             tracing::debug!(
@@ -1556,6 +1560,7 @@ mod tests {
                             actions: vec![p.episode.step as f32],
                             router,
                             subtask: p.subtask,
+                            subtask_truncated: false,
                             dreams: Vec::new(),
                             timings: ModuleTimings::default(),
                             prefix_follow: None,

@@ -1,0 +1,170 @@
+//! End-to-end: an AdaWAM model directory (the Fast-WAM backbone with a
+//! router and a Qwen3-VL text reasoner), made by `adawam convert-fastwam
+//! --text-reasoner` from a tiny random release
+//! (`models/tests/fastwam/release.py`, `adawam_checkpoint.py`) and a tiny
+//! random Qwen3-VL in the hub's layout (`models/tests/qwen3_vl/reference.py`),
+//! served by `adawam serve` on 127.0.0.1 and stepped over HTTP in all six
+//! modes: the router decides the bits, `<TR>` makes the reasoner write the
+//! subtask the session then keeps, and a cut answer is reported in the reply
+//! and in `adawam_subtask_truncated_total`.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use std::path::Path;
+use std::process::Command;
+
+use base64::Engine;
+use common::{metric, Server};
+use serde_json::{json, Value as Json};
+
+fn python(script: &str, args: &[&str]) {
+    let python = std::env::var_os("VIRTUAL_ENV")
+        .map(|v| Path::new(&v).join("bin/python"))
+        .unwrap_or_else(|| "python3".into());
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../models/tests")
+        .join(script);
+    let out = Command::new(python).arg(path).args(args).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{script}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+async fn get(c: &reqwest::Client, url: String) -> String {
+    c.get(url).send().await.unwrap().text().await.unwrap()
+}
+
+async fn post(c: &reqwest::Client, url: String, body: &Json) -> (u16, Json) {
+    let r = c.post(url).json(body).send().await.unwrap();
+    let status = r.status().as_u16();
+    (status, r.json().await.unwrap())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_adawam_directory_serves_all_six_modes_and_the_reasoner_writes_the_subtask() {
+    let (tmp, rel) = common::fastwam_release();
+    python(
+        "fastwam/adawam_checkpoint.py",
+        &[&rel.display().to_string(), "24"],
+    );
+    let qwen = tmp.path().join("qwen");
+    python("qwen3_vl/reference.py", &[&qwen.display().to_string()]);
+    let model = tmp.path().join("adawam");
+    let out = common::convert_fastwam_with(
+        &rel,
+        "adawam.pt",
+        &["--text-reasoner", &qwen.display().to_string()],
+        &model,
+    );
+    assert!(
+        out.status.success(),
+        "convert: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // A short answer budget, so the tiny reasoner (which never emits EOS
+    // in these rows) is cut, as a real one is when its limit is too low.
+    let cfg = model.join("config.json");
+    let mut v: Json = serde_json::from_str(&std::fs::read_to_string(&cfg).unwrap()).unwrap();
+    v["adawam"]["text_reasoner"]["max_new_tokens"] = 5.into();
+    std::fs::write(&cfg, serde_json::to_string_pretty(&v).unwrap()).unwrap();
+
+    let server = Server::start(&[
+        "--model-dir",
+        &model.display().to_string(),
+        "--max-wait-us",
+        "20000",
+    ]);
+    let c = reqwest::Client::new();
+    let base = server.http.clone();
+    let info: Json = serde_json::from_str(&get(&c, format!("{base}/v1/model")).await).unwrap();
+    assert_eq!(info["family"], "adawam", "{info}");
+    assert_eq!(info["name"], "adawam-libero", "{info}");
+
+    let png = |name: &str| {
+        base64::engine::general_purpose::STANDARD.encode(std::fs::read(rel.join(name)).unwrap())
+    };
+    let inputs: Json =
+        serde_json::from_str(&std::fs::read_to_string(rel.join("inputs.json")).unwrap()).unwrap();
+    let task = inputs["tasks"][0].as_str().unwrap().to_string();
+    let body = json!({
+        "images": {"agentview": png("agentview0.png"), "wrist": png("wrist0.png")},
+        "state": inputs["states"][0],
+    });
+
+    // A session that names no mode is adaptive: the router decides.
+    let (status, s) = post(
+        &c,
+        format!("{base}/v1/sessions"),
+        &json!({"task": task, "seed": 3}),
+    )
+    .await;
+    assert_eq!(status, 201, "{s}");
+    assert_eq!(s["mode"], "adaptive");
+    let id = s["session_id"].as_str().unwrap().to_string();
+    let (status, a) = post(&c, format!("{base}/v1/sessions/{id}/act"), &body).await;
+    assert_eq!(status, 200, "{a}");
+    let (tp, vp) = (
+        a["router"]["text_prob"].as_f64().unwrap(),
+        a["router"]["visual_prob"].as_f64().unwrap(),
+    );
+    assert!(tp > 0.0 && tp < 1.0 && vp > 0.0 && vp < 1.0, "{a}");
+    assert_eq!(a["router"]["text"].as_bool(), Some(tp > 0.5), "{a}");
+    assert_eq!(a["router"]["visual"].as_bool(), Some(vp > 0.5), "{a}");
+
+    // Every mode runs and applies its bits.
+    let mut subtask_written = None;
+    for (mode, text, visual) in [
+        ("action_only", Some(false), Some(false)),
+        ("always_visual", None, Some(true)),
+        ("no_text_reasoning", Some(false), None),
+        ("no_visual_reasoning", None, Some(false)),
+        ("forced:tr=1,vr=1", Some(true), Some(true)),
+    ] {
+        let (status, s) = post(
+            &c,
+            format!("{base}/v1/sessions"),
+            &json!({"task": task, "seed": 3, "mode": mode}),
+        )
+        .await;
+        assert_eq!(status, 201, "{mode}: {s}");
+        let sid = s["session_id"].as_str().unwrap().to_string();
+        let (status, a) = post(&c, format!("{base}/v1/sessions/{sid}/act"), &body).await;
+        assert_eq!(status, 200, "{mode}: {a}");
+        let r = &a["router"];
+        if let Some(t) = text {
+            assert_eq!(r["text"].as_bool(), Some(t), "{mode}: {a}");
+        }
+        if let Some(vb) = visual {
+            assert_eq!(r["visual"].as_bool(), Some(vb), "{mode}: {a}");
+        }
+        assert_eq!(
+            r["text_prob"].as_f64(),
+            Some(tp),
+            "{mode}: the router still reports"
+        );
+        if r["text"] == true {
+            let sub = a["subtask"].as_str().unwrap();
+            assert_ne!(sub, task, "{mode}: the reasoner wrote a subtask");
+            assert_eq!(r["subtask_truncated"], true, "{mode}: {a}");
+            subtask_written = Some((sid.clone(), sub.to_string()));
+        } else {
+            assert_eq!(a["subtask"], task.as_str(), "{mode}");
+            assert_eq!(r["subtask_truncated"], false, "{mode}: {a}");
+        }
+    }
+    // The session keeps the subtask the reasoner wrote.
+    let (sid, sub) = subtask_written.unwrap();
+    let view: Json =
+        serde_json::from_str(&get(&c, format!("{base}/v1/sessions/{sid}")).await).unwrap();
+    assert_eq!(view["subtask"], sub.as_str(), "{view}");
+    let text = get(&c, format!("{base}/metrics")).await;
+    assert!(
+        metric(&text, "adawam_subtask_truncated_total") >= 1.0,
+        "{text}"
+    );
+    assert!(metric(&text, "adawam_router_fires_total{bit=\"text\"}") >= 1.0);
+}
