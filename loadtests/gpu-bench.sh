@@ -8,7 +8,8 @@
 # expert, random weights): per-module ms, chunks/s at B = 1, 8, 16, 32 and
 # <VR> fractions 0, 0.1, 1, each module against the roofline (PEAK_TFLOPS,
 # BANDWIDTH_GBS: an H100 SXM's dense bf16 and HBM figures by default), and
-# the cached action steps against the reference's way. Then the tiny
+# the cached action steps against the reference's way. Then Qwen3-VL-4B
+# (the text reasoner): decode throughput at B = 1, 8, 32. Then the tiny
 # model's in-process batched step at B = 1, 8, 32 and <VR> fractions 0,
 # 0.25, 1.0, and a server on the GPU under saturating gRPC loads. Results go to
 # target/perf-gpu/<time>/ as JSON (and the load runs' PNGs); the last lines
@@ -29,6 +30,11 @@ LOAD=target/release/adawam-load
 "$LOAD" fastwam --config libero --device "$DEVICE" --dtype "$DTYPE" --batch 1,8,16,32 \
   --vr-fraction 0,0.1,1 --iters 5 --compare-reference \
   --peak-tflops "${PEAK_TFLOPS:-989}" --bandwidth-gbs "${BANDWIDTH_GBS:-3350}" > "$OUT/fastwam_libero.json"
+# The text reasoner (Qwen3-VL-4B's shapes, random weights): vision over two
+# 256x256 views per row, the 190-token prompt prefill, and the decode step
+# at B = 1, 8, 32 against its weight-bandwidth floor.
+"$LOAD" qwen3vl --device "$DEVICE" --dtype "$DTYPE" --batch 1,8,32 --prompt 190 --tokens 24 --iters 3 \
+  --peak-tflops "${PEAK_TFLOPS:-989}" --bandwidth-gbs "${BANDWIDTH_GBS:-3350}" > "$OUT/qwen3vl_4b.json"
 for b in 1 8 32; do
   for f in 0 0.25 1.0; do
     "$LOAD" in-process --device "$DEVICE" --dtype "$DTYPE" --batch "$b" --vr-fraction "$f" \
@@ -44,4 +50,4 @@ for n in 1 32; do
 done
 "$LOAD" run --quiet --target grpc --url "$GRPC" --metrics-url "$HTTP" --sessions 32 \
   --mix request --mode action_only@3 --mode forced:tr=0,vr=1@1 --duration-secs "$DURATION" --label vr_0.25 --out "$OUT/vr_0.25"
-for f in "$OUT"/fastwam_libero.json "$OUT"/inproc_*.json "$OUT"/*/summary.json; do echo "$f: $(tr -d '\n ' < "$f" | cut -c1-300)"; done
+for f in "$OUT"/fastwam_libero.json "$OUT"/qwen3vl_4b.json "$OUT"/inproc_*.json "$OUT"/*/summary.json; do echo "$f: $(tr -d '\n ' < "$f" | cut -c1-300)"; done

@@ -21,9 +21,38 @@ use anyhow::{bail, Context, Result};
 use serde::Serialize;
 use tch::{Kind, Tensor};
 
+/// Where and how an in-process benchmark runs (shared by `fastwam` and
+/// `qwen3vl`).
+#[derive(clap::Args, Debug)]
+pub struct BenchArgs {
+    /// cpu, cuda or cuda:N.
+    #[arg(long, default_value = "cpu", value_parser = adawam_models::runtime::parse_device)]
+    pub device: tch::Device,
+    /// f32, bf16 or f16.
+    #[arg(long, default_value = "f32")]
+    pub dtype: DType,
+    /// Batch sizes.
+    #[arg(long, value_delimiter = ',', default_value = "1")]
+    pub batch: Vec<i64>,
+    /// Timed repetitions of each measurement (after one warm-up).
+    #[arg(long, default_value_t = 3)]
+    pub iters: usize,
+    /// Peak dense TFLOP/s of the device at this dtype, for the roofline.
+    #[arg(long, default_value_t = 0.0)]
+    pub peak_tflops: f64,
+    /// Memory bandwidth in GB/s, for the roofline.
+    #[arg(long, default_value_t = 0.0)]
+    pub bandwidth_gbs: f64,
+    /// libtorch threads (0: libtorch's default).
+    #[arg(long, default_value_t = 0)]
+    pub torch_threads: i32,
+}
+
 /// Options.
 #[derive(clap::Args, Debug)]
 pub struct FastWamArgs {
+    #[command(flatten)]
+    bench: BenchArgs,
     /// libero (the released architecture: 5B video + 1B action expert) or tiny.
     #[arg(long, default_value = "tiny")]
     config: String,
@@ -31,36 +60,15 @@ pub struct FastWamArgs {
     /// costs scale linearly, the report scales them back.
     #[arg(long, default_value_t = 0)]
     layers: i64,
-    /// cpu, cuda or cuda:N.
-    #[arg(long, default_value = "cpu", value_parser = adawam_models::runtime::parse_device)]
-    device: tch::Device,
-    /// f32, bf16 or f16.
-    #[arg(long, default_value = "f32")]
-    dtype: DType,
-    /// Batch sizes.
-    #[arg(long, value_delimiter = ',', default_value = "1")]
-    batch: Vec<i64>,
     /// `<VR>` fractions for the chunk mix.
     #[arg(long, value_delimiter = ',', default_value = "0")]
     vr_fraction: Vec<f64>,
-    /// Timed repetitions of each measurement (after one warm-up).
-    #[arg(long, default_value_t = 3)]
-    iters: usize,
-    /// Peak dense TFLOP/s of the device at this dtype, for the roofline.
-    #[arg(long, default_value_t = 0.0)]
-    peak_tflops: f64,
-    /// Memory bandwidth in GB/s, for the roofline.
-    #[arg(long, default_value_t = 0.0)]
-    bandwidth_gbs: f64,
     /// Also time the action steps the reference's way (context K/V per step).
     #[arg(long)]
     compare_reference: bool,
     /// Skip the IDM modules (a dream at full scale is ~30 TFLOP: minutes on a CPU).
     #[arg(long)]
     skip_dream: bool,
-    /// libtorch threads (0: libtorch's default).
-    #[arg(long, default_value_t = 0)]
-    torch_threads: i32,
     /// Write the random weights as a model directory of the experts
     /// (`config.json`, `model.safetensors`) and stop: a checkpoint of the
     /// real size and layout to time `--model-dir` on.
@@ -160,8 +168,8 @@ fn sync(device: tch::Device) {
 
 /// Runs the benchmark.
 pub fn run(a: &FastWamArgs) -> Result<Report> {
-    if a.torch_threads > 0 {
-        tch::set_num_threads(a.torch_threads);
+    if a.bench.torch_threads > 0 {
+        tch::set_num_threads(a.bench.torch_threads);
     }
     let mut cfg = match a.config.as_str() {
         "libero" => FastWamConfig::libero(),
@@ -191,8 +199,8 @@ pub fn run(a: &FastWamArgs) -> Result<Report> {
     }
     let depth_scale = full_layers / cfg.video_dit.num_layers as f64;
     let opts = RuntimeOptions {
-        device: a.device,
-        dtype: a.dtype,
+        device: a.bench.device,
+        dtype: a.bench.dtype,
     };
     let t0 = Instant::now();
     let (m, weights, recorded) = match &a.model_dir {
@@ -240,7 +248,7 @@ pub fn run(a: &FastWamArgs) -> Result<Report> {
         };
         return Ok(Report {
             config: a.config.clone(),
-            device: format!("{:?} {}", a.device, a.dtype),
+            device: format!("{:?} {}", a.bench.device, a.bench.dtype),
             parameters: tensors,
             build_s,
             weights,
@@ -257,18 +265,22 @@ pub fn run(a: &FastWamArgs) -> Result<Report> {
     let tpf = (lat_h / 2 * lat_w / 2) as f64;
     let lc = 129.0; // 128 text tokens + the proprio token
     let w = (v.num_heads * v.attn_head_dim) as f64;
-    let kind = a.dtype.kind();
+    let kind = a.bench.dtype.kind();
     // Per block: self q, k, v, o and cross q, k, v, o (d·w each), the FFN (2·d·f).
     let per_layer = |d: i64, f: i64| 8.0 * d as f64 * w + 2.0 * d as f64 * f as f64;
     let params =
         full_layers * (per_layer(v.hidden_dim, v.ffn_dim) + per_layer(ac.hidden_dim, ac.ffn_dim));
-    let elem = if a.dtype == DType::F32 { 4.0 } else { 2.0 };
+    let elem = if a.bench.dtype == DType::F32 {
+        4.0
+    } else {
+        2.0
+    };
     let roof = |gflop: f64, weight_params: f64| {
-        if a.peak_tflops <= 0.0 || a.bandwidth_gbs <= 0.0 {
+        if a.bench.peak_tflops <= 0.0 || a.bench.bandwidth_gbs <= 0.0 {
             return 0.0;
         }
-        let compute = gflop / (a.peak_tflops * 1e3) * 1e3;
-        let read = weight_params * elem / (a.bandwidth_gbs * 1e9) * 1e3;
+        let compute = gflop / (a.bench.peak_tflops * 1e3) * 1e3;
+        let read = weight_params * elem / (a.bench.bandwidth_gbs * 1e9) * 1e3;
         compute.max(read)
     };
     let video_params = full_layers * per_layer(v.hidden_dim, v.ffn_dim);
@@ -277,7 +289,7 @@ pub fn run(a: &FastWamArgs) -> Result<Report> {
     let mut modules = Vec::new();
     let mut chunks = Vec::new();
     let mut ratios = Vec::new();
-    for &b in &a.batch {
+    for &b in &a.bench.batch {
         let rand = |shape: &[i64]| Tensor::randn(shape, (Kind::Float, tch::Device::Cpu));
         let text = rand(&[b, 128, cfg.text_dim]);
         let state = rand(&[b, cfg.proprio_dim]);
@@ -320,16 +332,16 @@ pub fn run(a: &FastWamArgs) -> Result<Report> {
                 / 1e9
         };
         let prefill_gflop = video_pass(tpf);
-        let ms = median_ms(a.iters, || {
+        let ms = median_ms(a.bench.iters, || {
             let _ = tch::no_grad(|| m.prefill(&first, &ctx, ChunkMode::FirstFrame));
-            sync(a.device);
+            sync(a.bench.device);
         });
         record("video_prefill", ms, prefill_gflop, video_params);
         let cache = m.prefill(&first, &ctx, ChunkMode::FirstFrame)?;
         let act_gflop = steps * action_pass(tpf);
-        let cached_ms = median_ms(a.iters, || {
+        let cached_ms = median_ms(a.bench.iters, || {
             let _ = m.sample_actions(&cache, &ctx, &noise, None);
-            sync(a.device);
+            sync(a.bench.device);
         });
         record("action_steps", cached_ms, act_gflop, steps * action_params);
         if a.compare_reference {
@@ -339,25 +351,25 @@ pub fn run(a: &FastWamArgs) -> Result<Report> {
             let ref_cache = tch::no_grad(|| {
                 VideoCache::prefill(
                     m.video(),
-                    &first.to_device(a.device).to_kind(kind),
+                    &first.to_device(a.bench.device).to_kind(kind),
                     &ctx.video,
                     false,
                     None,
                 )
             });
-            let ref_ms = median_ms(a.iters, || {
+            let ref_ms = median_ms(a.bench.iters, || {
                 tch::no_grad(|| {
-                    let mut x = noise.to_device(a.device).to_kind(kind);
+                    let mut x = noise.to_device(a.bench.device).to_kind(kind);
                     for i in 0..sched.steps() {
                         // As the reference: the context's embedding and
                         // cross-attention K/V at every step.
                         let actx = ActionContext::new(m.action(), &ctx.context, h);
-                        let t = sched.timestep(i, b, kind, a.device);
+                        let t = sched.timestep(i, b, kind, a.bench.device);
                         let vel = action_velocity(m.action(), &ref_cache, &actx, &x, &t);
                         x = sched.euler(i, &x, &vel);
                     }
                 });
-                sync(a.device);
+                sync(a.bench.device);
             });
             ratios.push((b, cached_ms / ref_ms));
         }
@@ -367,15 +379,15 @@ pub fn run(a: &FastWamArgs) -> Result<Report> {
             continue;
         }
         let dream_gflop = steps * video_pass(3.0 * tpf);
-        let dream_ms = median_ms(a.iters.min(2), || {
+        let dream_ms = median_ms(a.bench.iters.min(2), || {
             let _ = m.dream(&first, &vnoise, &ctx);
-            sync(a.device);
+            sync(a.bench.device);
         });
         record("idm_dream", dream_ms, dream_gflop, steps * video_params);
         let video = m.dream(&first, &vnoise, &ctx)?;
-        let idm_prefill_ms = median_ms(a.iters, || {
+        let idm_prefill_ms = median_ms(a.bench.iters, || {
             let _ = m.prefill(&video, &ctx, ChunkMode::Idm);
-            sync(a.device);
+            sync(a.bench.device);
         });
         let idm_prefill_gflop = video_pass(3.0 * tpf);
         record(
@@ -385,9 +397,9 @@ pub fn run(a: &FastWamArgs) -> Result<Report> {
             video_params,
         );
         let idm_cache = m.prefill(&video, &ctx, ChunkMode::Idm)?;
-        let idm_act_ms = median_ms(a.iters, || {
+        let idm_act_ms = median_ms(a.bench.iters, || {
             let _ = m.sample_actions(&idm_cache, &ctx, &noise, None);
-            sync(a.device);
+            sync(a.bench.device);
         });
         let idm_act_gflop = steps * action_pass(3.0 * tpf);
         record(
@@ -405,7 +417,7 @@ pub fn run(a: &FastWamArgs) -> Result<Report> {
     }
     Ok(Report {
         config: a.config.clone(),
-        device: format!("{:?} {}", a.device, a.dtype),
+        device: format!("{:?} {}", a.bench.device, a.bench.dtype),
         parameters: params,
         build_s,
         weights,

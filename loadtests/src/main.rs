@@ -17,6 +17,7 @@ mod fastwam;
 mod inprocess;
 mod memory;
 mod openpi;
+mod qwen3_vl;
 mod report;
 mod run;
 mod workload;
@@ -38,6 +39,9 @@ enum Cmd {
     Memory(memory::MemoryArgs),
     /// Measure the Fast-WAM experts in process, with random weights.
     Fastwam(fastwam::FastWamArgs),
+    /// Measure the Qwen3-VL text reasoner in process (vision, prefill,
+    /// batched decode), with random weights of Qwen3-VL-4B's shapes.
+    Qwen3vl(qwen3_vl::Qwen3VlArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -54,6 +58,10 @@ fn main() -> anyhow::Result<()> {
         }
         Cmd::Fastwam(args) => {
             let r = fastwam::run(&args)?;
+            println!("{}", serde_json::to_string_pretty(&r)?);
+        }
+        Cmd::Qwen3vl(args) => {
+            let r = qwen3_vl::run(&args)?;
             println!("{}", serde_json::to_string_pretty(&r)?);
         }
         Cmd::InProcess(args) => {

@@ -351,6 +351,62 @@ pub struct Qwen3VlConfig {
 }
 
 impl Qwen3VlConfig {
+    /// Qwen3-VL-4B-Instruct's shapes (real-scale.md; the deepstack levels
+    /// and token ids as the hub's `config.json` has them), for benchmarks
+    /// with random weights. A model directory is always read from its own
+    /// `config.json`.
+    pub fn qwen3_vl_4b() -> Self {
+        Qwen3VlConfig {
+            text_config: TextConfig {
+                vocab_size: 151_936,
+                hidden_size: 2560,
+                intermediate_size: 9728,
+                num_hidden_layers: 36,
+                num_attention_heads: 32,
+                num_key_value_heads: 8,
+                head_dim: 128,
+                rms_norm_eps: 1e-6,
+                hidden_act: "silu".into(),
+                attention_bias: false,
+                rope_theta: Some(5_000_000.0),
+                rope_scaling: Some(RopeParameters {
+                    rope_theta: None,
+                    mrope_section: Some(vec![24, 20, 20]),
+                    mrope_interleaved: Some(true),
+                    rope_type: Some("default".into()),
+                }),
+                rope_parameters: None,
+                max_position_embeddings: 262_144,
+            },
+            vision_config: VisionConfig {
+                depth: 24,
+                hidden_size: 1024,
+                intermediate_size: 4096,
+                num_heads: 16,
+                in_channels: 3,
+                patch_size: 16,
+                spatial_merge_size: 2,
+                temporal_patch_size: 2,
+                out_hidden_size: 2560,
+                num_position_embeddings: 2304,
+                deepstack_visual_indexes: vec![5, 11, 17],
+                hidden_act: "gelu_pytorch_tanh".into(),
+                rope_parameters: None,
+            },
+            image_token_id: 151_655,
+            video_token_id: Some(151_656),
+            vision_start_token_id: 151_652,
+            vision_end_token_id: 151_653,
+            tie_word_embeddings: true,
+        }
+    }
+
+    /// Checks the shapes (as [`load`](Self::load) does).
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        self.text_config.validate()?;
+        self.vision_config.validate(&self.text_config)
+    }
+
     /// Reads and checks `DIR/config.json`.
     pub fn load(dir: &Path) -> Result<Self, ModelError> {
         let c: Qwen3VlConfig = parse(&dir.join("config.json"))?;
