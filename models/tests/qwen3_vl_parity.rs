@@ -186,6 +186,31 @@ fn batched_greedy_decoding_matches_transformers_generate() {
 }
 
 #[test]
+fn decoding_stops_at_any_end_of_sequence_token_as_generate_does() {
+    let c = case();
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(reference().join("case.json")).unwrap())
+            .unwrap();
+    let stop = meta["second_eos"].as_i64().unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("eos");
+    copy_dir(reference(), &dir);
+    edit_json(&dir.join("generation_config.json"), |v| {
+        v["eos_token_id"] = serde_json::json!([v["eos_token_id"].clone(), stop])
+    });
+    let m = load(&dir);
+    let out = m.generate(&prepared(&m, &rows(&c)), 10).unwrap();
+    for (r, g) in out.iter().enumerate() {
+        let theirs = ids(&c[&format!("row{r}.generated_eos")]);
+        // generate keeps the end-of-sequence token; the port reports it as `ended`.
+        assert_eq!(theirs.last(), Some(&stop), "row {r}: {theirs:?}");
+        assert_eq!(g.tokens, theirs[..theirs.len() - 1], "row {r}");
+        assert!(g.ended, "row {r}");
+        assert!(g.tokens.len() < 10, "row {r} stopped early");
+    }
+}
+
+#[test]
 fn a_row_joining_mid_decode_gets_the_tokens_it_gets_alone() {
     let c = case();
     let m = load(reference());

@@ -142,6 +142,7 @@ def main(out):
     improc.save_pretrained(out)
 
     case = {}
+    encs = []
     for r, row in enumerate(ROWS):
         imgs = [image(h, w, s) for h, w, s in row["images"]]
         messages = [{"role": "user", "content": [{"type": "image"} for _ in imgs] + [{"type": "text", "text": row["text"]}]}]
@@ -164,9 +165,18 @@ def main(out):
         with torch.no_grad():
             case[f"row{r}.tied_logits"] = tied(**enc).logits[0].contiguous()
         row["prompt"] = text
+        encs.append(enc)
+    # A second end-of-sequence token, one that both rows' greedy decodes
+    # reach: generate must stop there (it keeps the token; the port drops it).
+    stop = int(case["row1.generated"][2])
+    for r, enc in enumerate(encs):
+        with torch.no_grad():
+            gen = model.generate(**enc, max_new_tokens=10, do_sample=False,
+                                 eos_token_id=[ids["<|im_end|>"], stop])[0, enc["input_ids"].shape[1]:]
+        case[f"row{r}.generated_eos"] = gen.contiguous()
     save_file(case, os.path.join(out, "case.safetensors"))
     with open(os.path.join(out, "case.json"), "w") as fh:
-        json.dump({"rows": ROWS, "specials": ids}, fh, indent=1)
+        json.dump({"rows": ROWS, "specials": ids, "second_eos": stop}, fh, indent=1)
 
 
 if __name__ == "__main__":
