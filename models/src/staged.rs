@@ -221,6 +221,12 @@ pub trait StagedModel: Send + 'static {
 
     /// What the model is.
     fn spec(&self) -> ModelSpec;
+    /// The most rows one text decode may hold (its preallocated KV cache),
+    /// when the model bounds it; the scheduler's text stage never holds
+    /// more than this or `max_batch`, whichever is smaller.
+    fn max_text_rows(&self) -> Option<usize> {
+        None
+    }
     /// The host-side observation converter.
     fn preparer(&self) -> Arc<dyn ObservationPreparer>;
     /// A new episode of `task` with noise seed `seed`.

@@ -211,7 +211,16 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
     };
     let started = tokio::task::block_in_place(|| {
         if args.model.is_fastwam() {
-            start_model(args.model.load_fastwam()?, scheduling)
+            let model = args.model.load_fastwam()?;
+            let (weights, group, rows) = model.memory_plan();
+            let gb = |b: u64| (b as f64 / 1e9 * 100.0).round() / 100.0;
+            tracing::info!(
+                weights_gb = gb(weights),
+                text_decode_cache_gb = gb(group),
+                text_decode_rows = rows,
+                "device memory plan: the weights, and one preallocated KV-cache group per text decode; sessions hold nothing on the device"
+            );
+            start_model(model, scheduling)
         } else {
             start_model(args.model.load()?, scheduling)
         }

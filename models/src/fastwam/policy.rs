@@ -379,6 +379,18 @@ impl FastWamPolicy {
         Ok(emb)
     }
 
+    /// What the loaded model holds on its device, for the start-up log:
+    /// (weight bytes of every file, the bytes of one text-decode KV group
+    /// and its rows; zero without a text reasoner). Sessions hold nothing
+    /// on the device in this family.
+    pub fn memory_plan(&self) -> (u64, u64, usize) {
+        let weights = self.parameters * self.core.kind().elt_size_in_bytes() as u64;
+        match &self.reasoner {
+            Some(r) => (weights, r.group_bytes(), r.config().decode_slots),
+            None => (weights, 0, 0),
+        }
+    }
+
     /// AdaWAM's router, when the directory has one.
     pub fn router(&self) -> Option<&DynamicRouter> {
         self.router.as_ref()

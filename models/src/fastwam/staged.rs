@@ -581,6 +581,11 @@ impl StagedModel for FastWamPolicy {
         }
     }
 
+    /// AdaWAM: one KV-cache group (`adawam.text_reasoner.decode_slots`).
+    fn max_text_rows(&self) -> Option<usize> {
+        self.reasoner().map(|r| r.config().decode_slots)
+    }
+
     fn preparer(&self) -> Arc<dyn ObservationPreparer> {
         Arc::new(Preparer {
             layout: self.layout(),

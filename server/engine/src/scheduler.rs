@@ -998,7 +998,11 @@ impl<M: StagedModel> ExecutorLoop<M> {
     /// decode while it holds fewer than `max_batch`, and each row leaves as
     /// soon as it is done: on to the visual queue, or answered.
     fn text_path(&mut self) {
-        let (rows, metas) = self.text.take(self.cfg.max_batch);
+        let cap = self
+            .model
+            .max_text_rows()
+            .map_or(self.cfg.max_batch, |n| n.clamp(1, self.cfg.max_batch));
+        let (rows, metas) = self.text.take(cap);
         if rows.is_empty() {
             return;
         }
@@ -1039,7 +1043,7 @@ impl<M: StagedModel> ExecutorLoop<M> {
                     yielded += t.elapsed();
                 }
             }
-            let room = self.cfg.max_batch.saturating_sub(decode.active());
+            let room = cap.saturating_sub(decode.active());
             if room > 0 && !self.text.is_empty() {
                 let (rows, metas) = self.text.take(room);
                 record_stage(&self.load, "reason", rows.len());
@@ -1377,6 +1381,8 @@ mod tests {
         flow_steps: usize,
         text_tokens: usize,
         busy: Duration,
+        /// The model's own bound on a decode's rows (its KV cache).
+        text_rows: Option<usize>,
     }
 
     impl FakeModel {
@@ -1407,6 +1413,10 @@ mod tests {
         type Decode = FakeDecode;
         type Imagining = FakePass;
         type Foresight = ();
+
+        fn max_text_rows(&self) -> Option<usize> {
+            self.text_rows
+        }
 
         fn spec(&self) -> ModelSpec {
             ModelSpec {
@@ -1596,7 +1606,7 @@ mod tests {
         text_tokens: usize,
         gated: bool,
     ) -> Harness {
-        build_harness(cfg, flow_steps, text_tokens, gated, Duration::ZERO)
+        build_harness(cfg, flow_steps, text_tokens, gated, Duration::ZERO, None)
     }
 
     fn build_harness(
@@ -1605,6 +1615,7 @@ mod tests {
         text_tokens: usize,
         gated: bool,
         busy: Duration,
+        text_rows: Option<usize>,
     ) -> Harness {
         let log = Arc::new(Mutex::new(Vec::new()));
         let (episode_gate, erx) = mpsc::channel();
@@ -1618,6 +1629,7 @@ mod tests {
             flow_steps,
             text_tokens,
             busy,
+            text_rows,
         };
         let (scheduler, executor) = Scheduler::start(model, cfg).unwrap();
         Harness {
@@ -1818,7 +1830,7 @@ mod tests {
         // calls took is all staging: at least their busy waits, at most the
         // step's whole round trip.
         let busy = Duration::from_millis(3);
-        let h = build_harness(config(), 1, 1, false, busy);
+        let h = build_harness(config(), 1, 1, false, busy, None);
         let sent = Instant::now();
         let steps = h.one_batch(&[PLAIN, PLAIN]).await;
         for s in steps {
@@ -2144,6 +2156,32 @@ mod tests {
                 "reason:2",
                 "token",
                 "perceive:1",
+                "token",
+                "act:2",
+                "reason:1",
+                "token",
+                "token",
+                "act:1"
+            ]
+        );
+    }
+
+    #[tokio::test]
+    async fn a_decode_holds_at_most_the_models_own_row_limit() {
+        // max_batch allows 32 rows; the model's KV cache holds 2.
+        let h = build_harness(config(), 1, 2, true, Duration::ZERO, Some(2));
+        let first = h.one_batch(&[TEXT, TEXT, TEXT]).await;
+        h.until_logged("reason:2").await;
+        h.token_gate.send(()).unwrap();
+        let got = chunks(first).await;
+        assert!(got.iter().all(|c| c.is_ok()));
+        // The third row decodes once the first two have left.
+        assert_eq!(
+            h.full_log(),
+            [
+                "perceive:3",
+                "reason:2",
+                "token",
                 "token",
                 "act:2",
                 "reason:1",
