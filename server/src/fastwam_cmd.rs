@@ -113,7 +113,7 @@ fn chunk_mode(mode: ReasoningMode) -> Result<ChunkMode> {
         ReasoningMode::ActionOnly => Ok(ChunkMode::FirstFrame),
         ReasoningMode::AlwaysVisual => Ok(ChunkMode::Idm),
         other => bail!(
-            "--mode {other}: a Fast-WAM checkpoint has no router; use action_only (first-frame inference) or always_visual (IDM)"
+            "--mode {other}: `adawam run` has no router: it runs the backbone's two inference modes; use action_only (first-frame inference) or always_visual (IDM). An AdaWAM directory's router and text reasoner run under `adawam serve`"
         ),
     }
 }
