@@ -12,27 +12,9 @@
 
 mod common;
 
-use std::path::Path;
-use std::process::Command;
-
 use base64::Engine;
 use common::{metric, Server};
 use serde_json::{json, Value as Json};
-
-fn python(script: &str, args: &[&str]) {
-    let python = std::env::var_os("VIRTUAL_ENV")
-        .map(|v| Path::new(&v).join("bin/python"))
-        .unwrap_or_else(|| "python3".into());
-    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../models/tests")
-        .join(script);
-    let out = Command::new(python).arg(path).args(args).output().unwrap();
-    assert!(
-        out.status.success(),
-        "{script}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-}
 
 async fn get(c: &reqwest::Client, url: String) -> String {
     c.get(url).send().await.unwrap().text().await.unwrap()
@@ -47,12 +29,12 @@ async fn post(c: &reqwest::Client, url: String, body: &Json) -> (u16, Json) {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn an_adawam_directory_serves_all_six_modes_and_the_reasoner_writes_the_subtask() {
     let (tmp, rel) = common::fastwam_release();
-    python(
+    common::model_script(
         "fastwam/adawam_checkpoint.py",
-        &[&rel.display().to_string(), "24"],
+        &[rel.as_os_str(), "24".as_ref()],
     );
     let qwen = tmp.path().join("qwen");
-    python("qwen3_vl/reference.py", &[&qwen.display().to_string()]);
+    common::model_script("qwen3_vl/reference.py", &[&qwen]);
     let model = tmp.path().join("adawam");
     let out = common::convert_fastwam_with(
         &rel,

@@ -221,18 +221,25 @@ pub fn raw_image(h: usize, w: usize, c: usize, fill: u8) -> serde_json::Value {
 pub fn fastwam_release() -> (tempfile::TempDir, PathBuf) {
     let tmp = tempfile::tempdir().unwrap();
     let rel = tmp.path().join("release");
+    model_script("fastwam/release.py", &[&rel]);
+    (tmp, rel)
+}
+
+/// Runs `models/tests/SCRIPT ARGS...` with the project's Python; fails the
+/// test with the script's stderr when it fails.
+pub fn model_script<A: AsRef<std::ffi::OsStr>>(script: &str, args: &[A]) {
     let python = std::env::var_os("VIRTUAL_ENV")
         .map(|v| std::path::Path::new(&v).join("bin/python"))
         .unwrap_or_else(|| "python3".into());
-    let script =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/tests/fastwam/release.py");
-    let out = Command::new(python).arg(script).arg(&rel).output().unwrap();
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../models/tests")
+        .join(script);
+    let out = Command::new(python).arg(&path).args(args).output().unwrap();
     assert!(
         out.status.success(),
-        "release.py: {}",
+        "{script}: {}",
         String::from_utf8_lossy(&out.stderr)
     );
-    (tmp, rel)
 }
 
 /// `adawam convert-fastwam` of a [`fastwam_release`] into `rel/model`:

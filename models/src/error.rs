@@ -35,6 +35,17 @@ impl ConfigError {
     }
 }
 
+/// The first of `fields` (under `section`) that is below 1, as a config error.
+pub(crate) fn at_least_one(section: &str, fields: &[(&str, i64)]) -> Result<(), ConfigError> {
+    match fields.iter().find(|(_, v)| *v < 1) {
+        Some((name, _)) => Err(ConfigError::invalid(
+            format!("{section}.{name}"),
+            "must be at least 1",
+        )),
+        None => Ok(()),
+    }
+}
+
 /// A weights file that does not match the architecture in `config.json`.
 #[derive(Debug, Error)]
 pub enum WeightError {

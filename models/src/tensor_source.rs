@@ -119,29 +119,10 @@ impl TensorSource {
     /// shard holds against the index, is an error naming it.
     pub fn open_sharded(index: &Path, device: Device, kind: Kind) -> Result<Self, ModelError> {
         let bad = |what: String| WeightError::Format(format!("{}: {what}", index.display()));
-        let text = std::fs::read_to_string(index).map_err(|e| ModelError::io(index, e))?;
-        let parsed: serde_json::Value =
-            serde_json::from_str(&text).map_err(|e| bad(format!("not JSON: {e}")))?;
-        let map = parsed
-            .get("weight_map")
-            .and_then(|m| m.as_object())
-            .ok_or_else(|| bad("no `weight_map` object".into()))?;
-        let mut files: Vec<String> = Vec::new();
-        for (name, file) in map {
-            let file = file
-                .as_str()
-                .ok_or_else(|| bad(format!("`weight_map.{name}` is not a file name")))?;
-            if file.contains('/') || file.contains("..") {
-                return Err(bad(format!(
-                    "`weight_map.{name}`: `{file}` is not a file beside the index"
-                ))
-                .into());
-            }
-            if !files.iter().any(|f| f == file) {
-                files.push(file.to_string());
-            }
-        }
-        files.sort();
+        let ShardIndex {
+            weight_map: map,
+            files,
+        } = read_shard_index(index)?;
         let dir = index.parent().unwrap_or(Path::new("."));
         let mut all = BTreeMap::new();
         let mut shards = Vec::with_capacity(files.len());
@@ -149,7 +130,7 @@ impl TensorSource {
             let mut one = BTreeMap::new();
             shards.push(read_shard(&dir.join(file), i, &mut one)?);
             for (name, entry) in one {
-                match map.get(&name).and_then(|f| f.as_str()) {
+                match map.get(&name) {
                     Some(f) if f == file => {}
                     Some(f) => {
                         return Err(bad(format!(
@@ -377,6 +358,44 @@ impl TensorSource {
             .into())
         }
     }
+}
+
+/// A hub `*.safetensors.index.json`: which shard holds each tensor.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ShardIndex {
+    /// Tensor name → shard file name (beside the index).
+    pub weight_map: BTreeMap<String, String>,
+    /// The shard files, sorted, each once.
+    pub files: Vec<String>,
+}
+
+/// Reads and checks an index: every entry names a file beside it.
+pub fn read_shard_index(index: &Path) -> Result<ShardIndex, ModelError> {
+    let bad = |what: String| WeightError::Format(format!("{}: {what}", index.display()));
+    let text = std::fs::read_to_string(index).map_err(|e| ModelError::io(index, e))?;
+    let parsed: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| bad(format!("not JSON: {e}")))?;
+    let map = parsed
+        .get("weight_map")
+        .and_then(|m| m.as_object())
+        .ok_or_else(|| bad("no `weight_map` object".into()))?;
+    let mut weight_map = BTreeMap::new();
+    for (name, file) in map {
+        let file = file
+            .as_str()
+            .ok_or_else(|| bad(format!("`weight_map.{name}` is not a file name")))?;
+        if file.contains('/') || file.contains("..") {
+            return Err(bad(format!(
+                "`weight_map.{name}`: `{file}` is not a file beside the index"
+            ))
+            .into());
+        }
+        weight_map.insert(name.clone(), file.to_string());
+    }
+    let mut files: Vec<String> = weight_map.values().cloned().collect();
+    files.sort();
+    files.dedup();
+    Ok(ShardIndex { weight_map, files })
 }
 
 /// Reads the header of the safetensors file `path`, adding its tensors to

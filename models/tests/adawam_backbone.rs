@@ -13,8 +13,9 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod support;
+
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use adawam_models::fastwam::convert::{convert, AdaWamSources, Sources};
 use adawam_models::fastwam::layout::Layout;
@@ -27,30 +28,6 @@ use adawam_models::{
 };
 use tch::Tensor;
 
-fn python() -> PathBuf {
-    match std::env::var_os("VIRTUAL_ENV") {
-        Some(venv) => Path::new(&venv).join("bin").join("python"),
-        None => PathBuf::from("python3"),
-    }
-}
-
-fn script(name: &str, args: &[&Path], extra: &[&str]) {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests")
-        .join(name);
-    let out = Command::new(python())
-        .arg(&path)
-        .args(args)
-        .args(extra)
-        .output()
-        .expect("run the reference (source scripts/env.sh first)");
-    assert!(
-        out.status.success(),
-        "{name}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-}
-
 struct Fixture {
     _tmp: tempfile::TempDir,
     model: PathBuf,
@@ -61,9 +38,12 @@ fn fixture() -> Fixture {
     let tmp = tempfile::tempdir().unwrap();
     let rel = tmp.path().join("release");
     let qwen = tmp.path().join("qwen");
-    script("fastwam/release.py", &[&rel], &[]);
-    script("fastwam/adawam_checkpoint.py", &[&rel], &["24"]);
-    script("qwen3_vl/reference.py", &[&qwen], &[]);
+    support::run_script("fastwam/release.py", &[&rel]);
+    support::run_script(
+        "fastwam/adawam_checkpoint.py",
+        &[rel.as_os_str(), "24".as_ref()],
+    );
+    support::run_script("qwen3_vl/reference.py", &[&qwen]);
     let model = tmp.path().join("adawam");
     let src = Sources {
         checkpoint: rel.join("adawam.pt"),
@@ -94,16 +74,6 @@ fn fixture() -> Fixture {
     }
 }
 
-fn image(t: &Tensor) -> ImageU8 {
-    let (h, w, c) = t.size3().unwrap();
-    ImageU8 {
-        height: h as usize,
-        width: w as usize,
-        channels: c as usize,
-        data: Vec::<u8>::try_from(t.flatten(0, -1)).unwrap(),
-    }
-}
-
 fn observations(rel: &Path) -> Vec<Observation> {
     let c: std::collections::HashMap<String, Tensor> =
         Tensor::read_safetensors(rel.join("expected.safetensors"))
@@ -117,9 +87,12 @@ fn observations(rel: &Path) -> Vec<Observation> {
             images: vec![
                 (
                     "agentview".to_string(),
-                    image(&c["input.agentview"].get(i as i64)),
+                    support::image(&c["input.agentview"].get(i as i64)),
                 ),
-                ("wrist".to_string(), image(&c["input.wrist"].get(i as i64))),
+                (
+                    "wrist".to_string(),
+                    support::image(&c["input.wrist"].get(i as i64)),
+                ),
             ],
             state: meta["states"][i]
                 .as_array()

@@ -17,9 +17,10 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod support;
+
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use adawam_models::fastwam::convert::{convert, Sources};
 use adawam_models::fastwam::layout::Layout;
@@ -34,14 +35,6 @@ use adawam_models::tensor_source::TensorSource;
 use adawam_models::{DType, ImageU8, ModelError, RuntimeOptions, WeightError};
 use tch::{Kind, Tensor};
 
-/// The project's Python (the virtual environment of `scripts/env.sh`).
-fn python() -> PathBuf {
-    match std::env::var_os("VIRTUAL_ENV") {
-        Some(venv) => Path::new(&venv).join("bin").join("python"),
-        None => PathBuf::from("python3"),
-    }
-}
-
 /// Runs `models/tests/fastwam/SCRIPT ARGS... DIR` into a fresh directory.
 fn run_reference(script: &str, args: &[&str]) -> (tempfile::TempDir, PathBuf) {
     let tmp = tempfile::Builder::new()
@@ -49,21 +42,9 @@ fn run_reference(script: &str, args: &[&str]) -> (tempfile::TempDir, PathBuf) {
         .tempdir()
         .unwrap();
     let dir = tmp.path().join("model");
-    let script = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fastwam")
-        .join(script);
-    let out = Command::new(python())
-        .arg(&script)
-        .args(args)
-        .arg(&dir)
-        .output()
-        .expect("run the PyTorch reference (source scripts/env.sh first)");
-    assert!(
-        out.status.success(),
-        "{} failed:\n{}",
-        script.display(),
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let mut all: Vec<&std::ffi::OsStr> = args.iter().map(std::ffi::OsStr::new).collect();
+    all.push(dir.as_os_str());
+    support::run_script(&format!("fastwam/{script}"), &all);
     (tmp, dir)
 }
 
@@ -83,22 +64,12 @@ fn case(dir: &Path) -> HashMap<String, Tensor> {
     read(&dir.join("case.safetensors"))
 }
 
-fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
-    assert_eq!(a.size(), b.size());
-    f64::try_from(
-        (a.to_kind(Kind::Double) - b.to_kind(Kind::Double))
-            .abs()
-            .max(),
-    )
-    .unwrap()
-}
-
 fn mean_abs(a: &Tensor) -> f64 {
     f64::try_from(a.to_kind(Kind::Double).abs().mean(Kind::Double)).unwrap()
 }
 
 fn assert_close(name: &str, ours: &Tensor, theirs: &Tensor, tol: f64) {
-    let d = max_diff(ours, theirs);
+    let d = support::max_diff(ours, theirs);
     assert!(d <= tol, "{name}: max abs diff {d:e} > {tol:e}");
 }
 
@@ -202,7 +173,7 @@ fn real_time_chunking_guidance_matches_the_reference() {
     // Not inert: the guided chunk follows the prefix where the plain one
     // does not, over the delay most of all.
     let plain = &c["output.first_frame.actions"];
-    let off = |x: &Tensor, n: i64| max_diff(&x.narrow(1, 0, n), &prefix.narrow(1, 0, n));
+    let off = |x: &Tensor, n: i64| support::max_diff(&x.narrow(1, 0, n), &prefix.narrow(1, 0, n));
     assert!(
         off(&guided, 2) < 0.5 * off(plain, 2),
         "{} vs {}",
@@ -505,16 +476,6 @@ fn the_vae_encoder_matches_diffusers_autoencoder_kl_wan() {
     assert_close("VAE decoder vs diffusers", &px, &c["decoded"], TOL);
 }
 
-fn image(t: &Tensor) -> ImageU8 {
-    let (h, w, c) = t.size3().unwrap();
-    ImageU8 {
-        height: h as usize,
-        width: w as usize,
-        channels: c as usize,
-        data: Vec::<u8>::try_from(t.flatten(0, -1)).unwrap(),
-    }
-}
-
 fn release_sources(rel: &Path) -> Sources {
     Sources {
         checkpoint: rel.join("checkpoint.pt"),
@@ -553,8 +514,14 @@ fn a_release_in_the_published_layout_converts_loads_and_matches_upstream_actions
     let images: Vec<Vec<(String, ImageU8)>> = (0..2)
         .map(|i| {
             vec![
-                ("agentview".to_string(), image(&c["input.agentview"].get(i))),
-                ("wrist".to_string(), image(&c["input.wrist"].get(i))),
+                (
+                    "agentview".to_string(),
+                    support::image(&c["input.agentview"].get(i)),
+                ),
+                (
+                    "wrist".to_string(),
+                    support::image(&c["input.wrist"].get(i)),
+                ),
             ]
         })
         .collect();

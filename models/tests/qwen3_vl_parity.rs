@@ -12,21 +12,15 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod support;
+
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::sync::OnceLock;
 
 use adawam_models::qwen3_vl::{PreparedPrompt, Qwen3Vl};
 use adawam_models::{ImageU8, ModelError, RuntimeOptions};
 use tch::{Kind, Tensor};
-
-fn python() -> PathBuf {
-    match std::env::var_os("VIRTUAL_ENV") {
-        Some(venv) => Path::new(&venv).join("bin").join("python"),
-        None => PathBuf::from("python3"),
-    }
-}
 
 /// The reference directory, written once per test binary.
 fn reference() -> &'static Path {
@@ -37,18 +31,7 @@ fn reference() -> &'static Path {
             .tempdir()
             .unwrap();
         let dir = tmp.path().join("model");
-        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/qwen3_vl/reference.py");
-        let out = Command::new(python())
-            .arg(&script)
-            .arg(&dir)
-            .output()
-            .expect("run the transformers reference (source scripts/env.sh first)");
-        assert!(
-            out.status.success(),
-            "{} failed:\n{}",
-            script.display(),
-            String::from_utf8_lossy(&out.stderr)
-        );
+        support::run_script("qwen3_vl/reference.py", &[&dir]);
         (tmp, dir)
     })
     .1
@@ -78,29 +61,10 @@ fn rows(c: &HashMap<String, Tensor>) -> Vec<Row> {
         .map(|(r, row)| Row {
             text: row["text"].as_str().unwrap().to_string(),
             images: (0..row["images"].as_array().unwrap().len())
-                .map(|i| {
-                    let t = &c[&format!("row{r}.image{i}")];
-                    let (h, w, ch) = t.size3().unwrap();
-                    ImageU8 {
-                        height: h as usize,
-                        width: w as usize,
-                        channels: ch as usize,
-                        data: Vec::<u8>::try_from(t.flatten(0, -1)).unwrap(),
-                    }
-                })
+                .map(|i| support::image(&c[&format!("row{r}.image{i}")]))
                 .collect(),
         })
         .collect()
-}
-
-fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
-    assert_eq!(a.size(), b.size());
-    f64::try_from(
-        (a.to_kind(Kind::Double) - b.to_kind(Kind::Double))
-            .abs()
-            .max(),
-    )
-    .unwrap()
 }
 
 fn ids(t: &Tensor) -> Vec<i64> {
@@ -137,7 +101,7 @@ fn the_processor_matches_transformers() {
             ids(&c[&format!("row{r}.image_grid_thw")]),
             "row {r}: grids"
         );
-        let d = max_diff(&p.pixel_values, &c[&format!("row{r}.pixel_values")]);
+        let d = support::max_diff(&p.pixel_values, &c[&format!("row{r}.pixel_values")]);
         assert!(d <= 1e-5, "row {r}: pixel values differ by {d:e}");
         assert_eq!(
             ids(&p.positions),
@@ -162,7 +126,7 @@ fn batched_logits_match_transformers_in_f32() {
         // Not inert: the logits spread far beyond the tolerance.
         let spread = f64::try_from(theirs.std(true)).unwrap();
         assert!(spread > 0.5, "row {r}: logits std {spread}");
-        let d = max_diff(l, theirs);
+        let d = support::max_diff(l, theirs);
         eprintln!("row {r}: max |logit difference| {d:e}, logits std {spread:.3}");
         assert!(d <= 1e-4, "row {r}: logits differ by {d:e} (std {spread})");
     }
@@ -263,7 +227,7 @@ fn a_tied_checkpoint_without_lm_head_loads_and_matches() {
     let m = load(&dir);
     let logits = m.prompt_logits(&prepared(&m, &rows(&c))).unwrap();
     for (r, l) in logits.iter().enumerate() {
-        let d = max_diff(l, &c[&format!("row{r}.tied_logits")]);
+        let d = support::max_diff(l, &c[&format!("row{r}.tied_logits")]);
         assert!(d <= 1e-4, "row {r}: tied logits differ by {d:e}");
     }
 }

@@ -104,19 +104,7 @@ fn reasoner_files(dir: &Path) -> Result<Vec<PathBuf>, ModelError> {
     }
     let index = dir.join(crate::qwen3_vl::WEIGHTS_INDEX);
     if index.is_file() {
-        let text = std::fs::read_to_string(&index).map_err(|e| ModelError::io(&index, e))?;
-        let v: serde_json::Value =
-            serde_json::from_str(&text).map_err(|e| fail(&index, format!("not JSON: {e}")))?;
-        let mut shards: Vec<String> = v["weight_map"]
-            .as_object()
-            .map(|m| {
-                m.values()
-                    .filter_map(|f| f.as_str().map(String::from))
-                    .collect()
-            })
-            .unwrap_or_default();
-        shards.sort();
-        shards.dedup();
+        let shards = crate::tensor_source::read_shard_index(&index)?.files;
         files.push(index);
         files.extend(shards.into_iter().map(|s| dir.join(s)));
     } else {
@@ -321,6 +309,25 @@ fn t5_config(raw: &Raw, path: &Path) -> Result<TextEncoderConfig, ModelError> {
 /// The result loads with [`super::FastWamPolicy::load`], strictly.
 pub fn convert(src: &Sources, out: &Path) -> Result<Report, ModelError> {
     std::fs::create_dir_all(out).map_err(|e| ModelError::io(out, e))?;
+    // AdaWAM's additions first: a missing reasoner file fails before the
+    // experts are read.
+    let (router, adawam, reasoner) = match &src.adawam {
+        Some(a) => {
+            let router = read_tensors(&src.checkpoint, Some("router"))?;
+            let fc1 = shape(&router, &src.checkpoint, "fc1.weight")?;
+            let config = super::model::AdaWamConfig {
+                router: super::router::RouterConfig {
+                    hidden: fc1[0],
+                    text_threshold: a.thresholds.0,
+                    visual_threshold: a.thresholds.1,
+                },
+                text_reasoner: a.reasoner.clone(),
+            };
+            let files = reasoner_files(&a.text_reasoner)?;
+            (Some(router), Some(config), files)
+        }
+        None => (None, None, Vec::new()),
+    };
     let mot = read_tensors(&src.checkpoint, Some("mot"))?;
     let proprio = read_tensors(&src.checkpoint, Some("proprio_encoder"))?;
     let (video, action, text_dim) = expert_configs(&mot, &src.checkpoint, src.attn_head_dim)?;
@@ -344,24 +351,6 @@ pub fn convert(src: &Sources, out: &Path) -> Result<Report, ModelError> {
         .and_then(|t| t.check_vocab(t5_cfg.vocab))
         .map_err(|e| ModelError::Tokenizer(format!("{}: {e}", tok_path.display())))?;
 
-    let router = match &src.adawam {
-        Some(_) => Some(read_tensors(&src.checkpoint, Some("router"))?),
-        None => None,
-    };
-    let adawam = match (&src.adawam, &router) {
-        (Some(a), Some(r)) => {
-            let fc1 = shape(r, &src.checkpoint, "fc1.weight")?;
-            Some(super::model::AdaWamConfig {
-                router: super::router::RouterConfig {
-                    hidden: fc1[0],
-                    text_threshold: a.thresholds.0,
-                    visual_threshold: a.thresholds.1,
-                },
-                text_reasoner: a.reasoner.clone(),
-            })
-        }
-        _ => None,
-    };
     let config = FastWamConfig {
         family: if adawam.is_some() {
             super::model::ADAWAM_FAMILY.into()
@@ -400,11 +389,10 @@ pub fn convert(src: &Sources, out: &Path) -> Result<Report, ModelError> {
     if let Some(r) = router {
         model.extend(r.into_iter().map(|(k, v)| (format!("router.{k}"), v)));
     }
-    if let Some(a) = &src.adawam {
-        let files = reasoner_files(&a.text_reasoner)?;
-        let dest = out.join(&a.reasoner.dir);
+    if let Some(a) = &config.adawam {
+        let dest = out.join(&a.text_reasoner.dir);
         std::fs::create_dir_all(&dest).map_err(|e| ModelError::io(&dest, e))?;
-        for f in files {
+        for f in reasoner {
             let name = f.file_name().map(PathBuf::from).unwrap_or_default();
             std::fs::copy(&f, dest.join(&name)).map_err(|e| ModelError::io(&f, e))?;
         }

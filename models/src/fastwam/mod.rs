@@ -49,19 +49,7 @@ pub mod tokenizer;
 pub mod vae;
 pub mod video_dit;
 
-/// The first of `fields` (under `section`) that is below 1, as a config error.
-pub(crate) fn at_least_one(
-    section: &str,
-    fields: &[(&str, i64)],
-) -> Result<(), crate::error::ConfigError> {
-    match fields.iter().find(|(_, v)| *v < 1) {
-        Some((name, _)) => Err(crate::error::ConfigError::invalid(
-            format!("{section}.{name}"),
-            "must be at least 1",
-        )),
-        None => Ok(()),
-    }
-}
+pub(crate) use crate::error::at_least_one;
 
 /// The sinusoid width and the norm epsilon every Wan expert has, checked
 /// under `section`.

@@ -247,13 +247,8 @@ impl FastWamPolicy {
                 })
             });
             let core = FastWam::from_source(config.clone(), src)?;
-            if let Some(a) = &config.adawam {
-                parameters += crate::qwen3_vl::open_weights(
-                    &dir.join(&a.text_reasoner.dir),
-                    Device::Cpu,
-                    Kind::Float,
-                )?
-                .elements();
+            if let Some(r) = &reasoner {
+                parameters += r.model().parameter_count();
             }
             let mut src = TensorSource::open(&dir.join(VAE_FILE), device, kind)?;
             parameters += src.elements();

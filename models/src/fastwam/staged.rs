@@ -276,7 +276,8 @@ impl FastWamPolicy {
         let took = elapsed(t0);
         // The router's probabilities, `[B, 2]` on the CPU.
         let t1 = Instant::now();
-        let probs: Option<Vec<f32>> = match self.router() {
+        // Per row, the router's (<TR>, <VR>) probabilities, when there is one.
+        let probs: Option<Vec<(f32, f32)>> = match self.router() {
             Some(router) => {
                 let tasks = rows
                     .iter()
@@ -293,14 +294,14 @@ impl FastWamPolicy {
                         p.flatten(0, -1).to_device(tch::Device::Cpu),
                     )?)
                 })?;
-                Some(p)
+                Some(p.chunks(2).map(|c| (c[0], c[1])).collect())
             }
             None => None,
         };
-        let router_time = elapsed(t1);
-        let thresholds = self
-            .router()
-            .map(|r| (r.config().text_threshold, r.config().visual_threshold));
+        let router_time = match probs {
+            Some(_) => elapsed(t1),
+            None => Duration::ZERO,
+        };
         let layout = self.layout();
         let has_reasoner = self.reasoner().is_some();
         rows.into_iter()
@@ -309,32 +310,27 @@ impl FastWamPolicy {
             .enumerate()
             .map(
                 |(i, (((episode, obs, noise, mode, return_dreams), text), subtask))| {
-                    let (router, own) = match (&probs, thresholds) {
-                        (Some(p), Some((tt, vt))) => {
-                            let (tp, vp) = (p[2 * i], p[2 * i + 1]);
-                            let (text_bit, visual) = mode.decide(tp > tt, vp > vt);
-                            (
-                                RouterDecision {
-                                    text_prob: tp,
-                                    visual_prob: vp,
-                                    text: text_bit,
-                                    visual,
-                                },
-                                true,
-                            )
+                    let router = match (self.router(), &probs) {
+                        (Some(r), Some(p)) => {
+                            let ((tp, vp), c) = (p[i], r.config());
+                            let (text_bit, visual) =
+                                mode.decide(tp > c.text_threshold, vp > c.visual_threshold);
+                            RouterDecision {
+                                text_prob: tp,
+                                visual_prob: vp,
+                                text: text_bit,
+                                visual,
+                            }
                         }
                         _ => {
                             // No router: the bits are the mode's, the probabilities those bits.
                             let (text_bit, visual) = mode.decide(false, false);
-                            (
-                                RouterDecision {
-                                    text_prob: f32::from(u8::from(text_bit)),
-                                    visual_prob: f32::from(u8::from(visual)),
-                                    text: text_bit,
-                                    visual,
-                                },
-                                false,
-                            )
+                            RouterDecision {
+                                text_prob: f32::from(u8::from(text_bit)),
+                                visual_prob: f32::from(u8::from(visual)),
+                                text: text_bit,
+                                visual,
+                            }
                         }
                     };
                     let views = if router.text && has_reasoner {
@@ -356,7 +352,7 @@ impl FastWamPolicy {
                         prefix: obs.prefix.clone(),
                         timings: ModuleTimings {
                             encoder: took,
-                            router: if own { router_time } else { Duration::ZERO },
+                            router: router_time,
                             ..ModuleTimings::default()
                         },
                     })
@@ -702,7 +698,7 @@ impl StagedModel for FastWamPolicy {
             }
             p.reasoned = Some(g.ended);
             p.views = Vec::new();
-            p.timings.text_reasoner = decode.started().elapsed() + elapsed(t0);
+            p.timings.text_reasoner = decode.compute(*i) + elapsed(t0);
         }
         Ok(())
     }

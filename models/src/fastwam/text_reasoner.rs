@@ -22,14 +22,14 @@
 //! finish.
 
 use std::path::Path;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ConfigError, ModelError};
 use crate::observation::ImageU8;
 use crate::qwen3_vl::{ContinuousDecoder, Generation, PreparedPrompt, Qwen3Vl};
-use crate::runtime::RuntimeOptions;
+use crate::runtime::{stopwatch, RuntimeOptions};
 use crate::staged::Decoding;
 
 /// The reasoner's user text: `{task}` and `{subtask}` are replaced.
@@ -95,16 +95,15 @@ impl TextReasonerConfig {
                 ),
             ));
         }
-        for (n, v) in [
-            ("max_new_tokens", self.max_new_tokens),
-            ("decode_slots", self.decode_slots),
-            ("max_prompt_tokens", self.max_prompt_tokens),
-        ] {
-            if v == 0 {
-                return Err(ConfigError::invalid(f(n), "must be at least 1"));
-            }
-        }
-        Ok(())
+        let n = |v: usize| i64::try_from(v).unwrap_or(i64::MAX);
+        super::at_least_one(
+            "adawam.text_reasoner",
+            &[
+                ("max_new_tokens", n(self.max_new_tokens)),
+                ("decode_slots", n(self.decode_slots)),
+                ("max_prompt_tokens", n(self.max_prompt_tokens)),
+            ],
+        )
     }
 }
 
@@ -200,10 +199,16 @@ impl TextReasoner {
         decode: &mut ReasonerDecode,
         prompts: &[PreparedPrompt],
     ) -> Result<(), ModelError> {
+        let first = decode.results.len();
+        decode.results.extend(prompts.iter().map(|_| None));
+        decode
+            .compute
+            .extend(prompts.iter().map(|_| Duration::ZERO));
+        let elapsed = stopwatch(self.model.text().device());
         let mut rest: Vec<(u64, &PreparedPrompt)> = prompts
             .iter()
             .enumerate()
-            .map(|(i, p)| ((decode.results.len() + i) as u64, p))
+            .map(|(i, p)| ((first + i) as u64, p))
             .collect();
         while !rest.is_empty() {
             let g = match decode.groups.iter().position(|g| g.free_slots() > 0) {
@@ -215,17 +220,23 @@ impl TextReasoner {
             };
             let take = decode.groups[g].free_slots().min(rest.len());
             let now: Vec<(u64, &PreparedPrompt)> = rest.drain(..take).collect();
+            let t0 = Instant::now();
             decode.groups[g].admit(&self.model, &now)?;
+            decode.charge(now.iter().map(|(id, _)| *id), elapsed(t0));
         }
-        decode.results.extend(prompts.iter().map(|_| None));
         Ok(())
     }
 
     /// One token for every active row; the indices of the rows that finished.
     pub fn advance(&self, decode: &mut ReasonerDecode) -> Result<Vec<usize>, ModelError> {
+        let elapsed = stopwatch(self.model.text().device());
         let mut done = Vec::new();
-        for g in &mut decode.groups {
-            for f in g.step(&self.model)? {
+        for g in 0..decode.groups.len() {
+            let ids: Vec<u64> = decode.groups[g].ids().collect();
+            let t0 = Instant::now();
+            let finished = decode.groups[g].step(&self.model)?;
+            decode.charge(ids.into_iter(), elapsed(t0));
+            for f in finished {
                 let i = f.id as usize;
                 if let Some(slot) = decode.results.get_mut(i) {
                     *slot = Some(f.generation);
@@ -238,21 +249,13 @@ impl TextReasoner {
 }
 
 /// A text decode in flight (the staged model's `Decode`).
-#[derive(Debug)]
+#[derive(Debug, Default)]
 pub struct ReasonerDecode {
     groups: Vec<ContinuousDecoder>,
     results: Vec<Option<Generation>>,
-    started: Instant,
-}
-
-impl Default for ReasonerDecode {
-    fn default() -> Self {
-        ReasonerDecode {
-            groups: Vec::new(),
-            results: Vec::new(),
-            started: Instant::now(),
-        }
-    }
+    /// Per row: the wall time of the batched calls (its prefill, the decode
+    /// steps it took part in) it shared.
+    compute: Vec<Duration>,
 }
 
 impl ReasonerDecode {
@@ -261,9 +264,18 @@ impl ReasonerDecode {
         self.results.get_mut(i).and_then(Option::take)
     }
 
-    /// When the decode began.
-    pub fn started(&self) -> Instant {
-        self.started
+    /// Row `i`'s share of the text stage: the wall time of every batched
+    /// call it took part in.
+    pub fn compute(&self, i: usize) -> Duration {
+        self.compute.get(i).copied().unwrap_or_default()
+    }
+
+    fn charge(&mut self, ids: impl Iterator<Item = u64>, took: Duration) {
+        for id in ids {
+            if let Some(c) = self.compute.get_mut(id as usize) {
+                *c += took;
+            }
+        }
     }
 }
 

@@ -125,22 +125,18 @@ impl TextConfig {
 
     fn validate(&self) -> Result<(), ConfigError> {
         let f = |name: &str| format!("config.json: text_config.{name}");
-        for (name, v) in [
-            ("vocab_size", self.vocab_size),
-            ("hidden_size", self.hidden_size),
-            ("intermediate_size", self.intermediate_size),
-            ("num_hidden_layers", self.num_hidden_layers),
-            ("num_attention_heads", self.num_attention_heads),
-            ("num_key_value_heads", self.num_key_value_heads),
-            ("head_dim", self.head_dim),
-        ] {
-            if v <= 0 {
-                return Err(ConfigError::invalid(
-                    f(name),
-                    format!("{v} is not positive"),
-                ));
-            }
-        }
+        crate::error::at_least_one(
+            "config.json: text_config",
+            &[
+                ("vocab_size", self.vocab_size),
+                ("hidden_size", self.hidden_size),
+                ("intermediate_size", self.intermediate_size),
+                ("num_hidden_layers", self.num_hidden_layers),
+                ("num_attention_heads", self.num_attention_heads),
+                ("num_key_value_heads", self.num_key_value_heads),
+                ("head_dim", self.head_dim),
+            ],
+        )?;
         if self.num_attention_heads % self.num_key_value_heads != 0 {
             return Err(ConfigError::invalid(
                 f("num_key_value_heads"),
@@ -263,23 +259,19 @@ impl VisionConfig {
 
     fn validate(&self, text: &TextConfig) -> Result<(), ConfigError> {
         let f = |name: &str| format!("config.json: vision_config.{name}");
-        for (name, v) in [
-            ("depth", self.depth),
-            ("hidden_size", self.hidden_size),
-            ("intermediate_size", self.intermediate_size),
-            ("num_heads", self.num_heads),
-            ("in_channels", self.in_channels),
-            ("patch_size", self.patch_size),
-            ("spatial_merge_size", self.spatial_merge_size),
-            ("temporal_patch_size", self.temporal_patch_size),
-        ] {
-            if v <= 0 {
-                return Err(ConfigError::invalid(
-                    f(name),
-                    format!("{v} is not positive"),
-                ));
-            }
-        }
+        crate::error::at_least_one(
+            "config.json: vision_config",
+            &[
+                ("depth", self.depth),
+                ("hidden_size", self.hidden_size),
+                ("intermediate_size", self.intermediate_size),
+                ("num_heads", self.num_heads),
+                ("in_channels", self.in_channels),
+                ("patch_size", self.patch_size),
+                ("spatial_merge_size", self.spatial_merge_size),
+                ("temporal_patch_size", self.temporal_patch_size),
+            ],
+        )?;
         if self.hidden_size % self.num_heads != 0 || self.head_dim() % 4 != 0 {
             return Err(ConfigError::invalid(
                 f("num_heads"),
@@ -410,8 +402,7 @@ impl Qwen3VlConfig {
     /// Reads and checks `DIR/config.json`.
     pub fn load(dir: &Path) -> Result<Self, ModelError> {
         let c: Qwen3VlConfig = parse(&dir.join("config.json"))?;
-        c.text_config.validate()?;
-        c.vision_config.validate(&c.text_config)?;
+        c.validate()?;
         Ok(c)
     }
 }

@@ -78,9 +78,9 @@ impl ContinuousDecoder {
         self.free.len()
     }
 
-    /// The cache's bytes.
-    pub fn cache_bytes(&self) -> u64 {
-        self.cache.bytes_held()
+    /// The caller's ids of the rows still decoding.
+    pub fn ids(&self) -> impl Iterator<Item = u64> + '_ {
+        self.rows.iter().map(|r| r.id)
     }
 
     /// Rows still decoding.
@@ -124,13 +124,7 @@ impl ContinuousDecoder {
                 .iter()
                 .zip(prompts)
                 .zip(&slots)
-                .map(|((e, (_, p)), &slot)| PrefillRow {
-                    slot,
-                    embeds: &e.embeds,
-                    positions: &p.positions,
-                    visual: Some(&e.visual),
-                    deepstack: &e.deepstack,
-                })
+                .map(|((e, (_, p)), &slot)| e.row(slot, p))
                 .collect();
             let hidden = model.text().prefill(cache, &rows);
             let last: Vec<Tensor> = prompts

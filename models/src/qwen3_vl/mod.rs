@@ -56,6 +56,19 @@ pub struct PromptEmbedding {
     pub deepstack: Vec<Tensor>,
 }
 
+impl PromptEmbedding {
+    /// `prompt`'s prefill row into cache slot `slot`.
+    pub fn row<'a>(&'a self, slot: i64, prompt: &'a PreparedPrompt) -> text::PrefillRow<'a> {
+        text::PrefillRow {
+            slot,
+            embeds: &self.embeds,
+            positions: &prompt.positions,
+            visual: Some(&self.visual),
+            deepstack: &self.deepstack,
+        }
+    }
+}
+
 /// Qwen3-VL with its processor.
 #[derive(Debug)]
 pub struct Qwen3Vl {
@@ -63,6 +76,7 @@ pub struct Qwen3Vl {
     vision: VisionTower,
     text: TextModel,
     processor: Processor,
+    parameters: u64,
 }
 
 /// Opens the weights of `dir`: the shards of its index when it has one,
@@ -94,6 +108,7 @@ impl Qwen3Vl {
         processor: Processor,
         mut src: TensorSource,
     ) -> Result<Self, ModelError> {
+        let parameters = src.elements();
         let vision = src.scoped("model.visual", |s| {
             VisionTower::take(s, &config.vision_config)
         });
@@ -104,7 +119,13 @@ impl Qwen3Vl {
             vision,
             text,
             processor,
+            parameters,
         })
+    }
+
+    /// Parameters of the checkpoint's tensors (0 for random weights).
+    pub fn parameter_count(&self) -> u64 {
+        self.parameters
     }
 
     /// The configuration.
@@ -122,11 +143,6 @@ impl Qwen3Vl {
         &self.text
     }
 
-    /// The vision tower.
-    pub fn vision(&self) -> &VisionTower {
-        &self.vision
-    }
-
     /// Runs the vision tower and places its tokens in the prompt.
     pub fn embed_prompt(&self, prompt: &PreparedPrompt) -> Result<PromptEmbedding, ModelError> {
         guarded(|| {
@@ -136,18 +152,9 @@ impl Qwen3Vl {
             let visual = ids.eq(self.config.image_token_id);
             let mut deepstack = Vec::new();
             if !prompt.grids.is_empty() {
+                // `Processor::prepare` made one `<|image_pad|>` per visual
+                // token (and refused a text holding its own).
                 let out = self.vision.forward(&prompt.pixel_values, &prompt.grids);
-                let want = prompt
-                    .grids
-                    .iter()
-                    .map(|g| self.vision.tokens(*g))
-                    .sum::<i64>();
-                let have = i64::try_from(visual.sum(Kind::Int64)).map_err(ModelError::Torch)?;
-                if want != have {
-                    return Err(ModelError::InvalidRequest(format!(
-                        "the prompt has {have} `<|image_pad|>` tokens for {want} visual tokens"
-                    )));
-                }
                 let m = visual.unsqueeze(-1).expand_as(&embeds);
                 embeds = embeds.masked_scatter(&m, &out.embeds.to_kind(embeds.kind()));
                 deepstack = out.deepstack;
@@ -178,13 +185,7 @@ impl Qwen3Vl {
                 .iter()
                 .zip(prompts)
                 .enumerate()
-                .map(|(i, (e, p))| text::PrefillRow {
-                    slot: i as i64,
-                    embeds: &e.embeds,
-                    positions: &p.positions,
-                    visual: Some(&e.visual),
-                    deepstack: &e.deepstack,
-                })
+                .map(|(i, (e, p))| e.row(i as i64, p))
                 .collect();
             let hidden = self.text.prefill(&mut cache, &rows);
             Ok(prompts

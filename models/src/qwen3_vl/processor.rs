@@ -163,11 +163,6 @@ impl Processor {
         &self.eos
     }
 
-    /// The image processor's settings.
-    pub fn image_config(&self) -> &ImageProcessorConfig {
-        &self.image
-    }
-
     /// The prompt text for `images` images of `tokens[i]` merged tokens each.
     pub fn prompt_text(tokens: &[i64], text: &str) -> String {
         let mut s = format!("{IM_START}user\n");

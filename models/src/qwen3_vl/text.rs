@@ -77,24 +77,18 @@ impl KvCache {
         (per * slots * capacity) as u64 * kind.elt_size_in_bytes() as u64
     }
 
-    /// Bytes this cache holds.
-    pub fn bytes_held(&self) -> u64 {
-        self.k
-            .iter()
-            .chain(&self.v)
-            .map(|t| (t.numel() * t.kind().elt_size_in_bytes()) as u64)
-            .sum()
-    }
-
-    /// Number of slots.
-    pub fn slots(&self) -> i64 {
-        self.k.first().map(|t| t.size()[0]).unwrap_or(0)
-    }
-
     /// Positions per slot.
     pub fn capacity(&self) -> i64 {
         self.capacity
     }
+}
+
+/// `[rows, keys]` bool: key `j` of row `i` may be attended when
+/// `j < visible[i]`.
+fn key_mask(visible: &[i64], keys: i64, dev: Device) -> Tensor {
+    Tensor::arange(keys, (Kind::Int64, dev))
+        .unsqueeze(0)
+        .lt_tensor(&Tensor::from_slice(visible).to_device(dev).unsqueeze(1))
 }
 
 /// One prompt row of a prefill.
@@ -235,10 +229,11 @@ impl TextModel {
         (full.cos().to_kind(kind), full.sin().to_kind(kind))
     }
 
-    /// One layer's attention and MLP over `x` `[B, L, D]`; the new keys and
-    /// values `[B, kv, L, hd]` are returned for the cache. `past` holds the
-    /// cached keys and values to attend over besides (decode) and `mask`
-    /// says which keys each query may see, `[B, 1, L, keys]`.
+    /// One layer's attention and MLP over `x` `[B, L, D]`. `keys` gets the
+    /// layer's new keys and values `[B, kv, L, hd]`, writes them into the
+    /// cache, and returns the keys and values to attend over (the new ones
+    /// in a prefill, the rows' cached ones in a decode); `mask` says which
+    /// keys each query may see, `[B, 1, L, keys]`.
     fn layer(
         &self,
         layer: &DecoderLayer,
@@ -332,13 +327,7 @@ impl TextModel {
         );
         let (cos, sin) = self.rotary(&positions, kind);
         // Causal, and no key past the row's own length.
-        let valid = Tensor::stack(
-            &lens
-                .iter()
-                .map(|&l| Tensor::arange(lmax, (Kind::Int64, dev)).lt(l))
-                .collect::<Vec<_>>(),
-            0,
-        );
+        let valid = key_mask(&lens, lmax, dev);
         let causal = Tensor::ones([lmax, lmax], (Kind::Bool, dev)).tril(0);
         let mask = causal
             .unsqueeze(0)
@@ -413,17 +402,12 @@ impl TextModel {
             .view([1, -1, 1])
             .expand([3, rows.len() as i64, 1], false);
         let (cos, sin) = self.rotary(&positions, kind);
-        let keys = rows.iter().map(|r| r.cached + 1).max().unwrap_or(1);
+
         let slots =
             Tensor::from_slice(&rows.iter().map(|r| r.slot).collect::<Vec<_>>()).to_device(dev);
-        let mask = Tensor::stack(
-            &rows
-                .iter()
-                .map(|r| Tensor::arange(keys, (Kind::Int64, dev)).le(r.cached))
-                .collect::<Vec<_>>(),
-            0,
-        )
-        .view([rows.len() as i64, 1, 1, keys]);
+        let seen: Vec<i64> = rows.iter().map(|r| r.cached + 1).collect();
+        let keys = seen.iter().copied().max().unwrap_or(1);
+        let mask = key_mask(&seen, keys, dev).view([rows.len() as i64, 1, 1, keys]);
         for (i, layer) in self.layers.iter().enumerate() {
             let (kc, vc) = (&cache.k[i], &cache.v[i]);
             x = self.layer(

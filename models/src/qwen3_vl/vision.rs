@@ -261,13 +261,13 @@ impl VisionTower {
         }
     }
 
-    /// The learned positions of an `h × w` grid, `[h·w, D]` in block order.
-    fn positions(&self, h: i64, w: i64) -> Tensor {
+    /// The learned positions of an `h × w` grid's patches in `order`
+    /// (its [`block_order`]), `[h·w, D]`.
+    fn positions(&self, order: &[(i64, i64)], h: i64, w: i64) -> Tensor {
         let side = self.config.grid_side();
-        let order = block_order(h, w, self.config.spatial_merge_size);
         let mut idx = Vec::with_capacity(order.len() * 4);
         let mut wts = Vec::with_capacity(order.len() * 4);
-        for &(r, c) in &order {
+        for &(r, c) in order {
             for (hr, hw) in taps(r, h, side) {
                 for (wc, ww) in taps(c, w, side) {
                     idx.push(hr * side + wc);
@@ -288,9 +288,8 @@ impl VisionTower {
             .sum_dim_intlist(1, false, Kind::Float)
     }
 
-    /// Rotary `cos`, `sin` of an `h × w` grid, `[h·w, head_dim]` in block order.
-    fn rotary(&self, h: i64, w: i64) -> (Tensor, Tensor) {
-        let order = block_order(h, w, self.config.spatial_merge_size);
+    /// Rotary `cos`, `sin` of the patches at `order`, `[h·w, head_dim]`.
+    fn rotary(&self, order: &[(i64, i64)]) -> (Tensor, Tensor) {
         let dev = self.inv_freq.device();
         let rows = Tensor::from_slice(&order.iter().map(|p| p.0 as f32).collect::<Vec<_>>())
             .to_device(dev);
@@ -337,10 +336,10 @@ impl VisionTower {
             let x = Tensor::cat(&parts, 0)
                 .to_kind(kind)
                 .view([same.len() as i64 * frames, l, -1]);
-            let pos = self.positions(g[1], g[2]).to_kind(kind);
-            let (cos, sin) = self.rotary(g[1], g[2]);
+            let order = block_order(g[1], g[2], c.spatial_merge_size);
+            let pos = self.positions(&order, g[1], g[2]).to_kind(kind);
+            let (cos, sin) = self.rotary(&order);
             let mut h = self.patch_embed.forward(&x) + pos.unsqueeze(0);
-            let mut level = 0;
             let mut deep: Vec<Tensor> = Vec::with_capacity(levels);
             for (b, block) in self.blocks.iter().enumerate() {
                 h = block.forward(&h, &cos, &sin);
@@ -350,10 +349,8 @@ impl VisionTower {
                     .position(|&d| d == b as i64)
                 {
                     deep.push(self.deepstack[k].forward(&h.reshape([-1, c.hidden_size])));
-                    level += 1;
                 }
             }
-            debug_assert_eq!(level, levels);
             let merged = self.merger.forward(&h.reshape([-1, c.hidden_size]));
             let per = frames * l / merge2;
             for (n, &j) in same.iter().enumerate() {
@@ -372,12 +369,6 @@ impl VisionTower {
             embeds: cat(embeds),
             deepstack: stacks.into_iter().map(cat).collect(),
         }
-    }
-
-    /// Merged tokens of a `(t, h, w)` grid.
-    pub fn tokens(&self, grid: [i64; 3]) -> i64 {
-        let m = self.config.spatial_merge_size;
-        grid[0] * grid[1] * grid[2] / (m * m)
     }
 }
 
