@@ -149,4 +149,113 @@ async fn an_adawam_directory_serves_all_six_modes_and_the_reasoner_writes_the_su
         "{text}"
     );
     assert!(metric(&text, "adawam_router_fires_total{bit=\"text\"}") >= 1.0);
+    drop(server);
+
+    // The device memory plan: on a device sized for two and a half
+    // sessions beside the weights, buffers and one batch, a third session
+    // is refused with a 429 that names the plan; on one with room for a
+    // batch of 1 only, --max-batch 4 fails the start-up, naming the parts
+    // and the batch that fits.
+    let plan = info["memory_plan"].clone();
+    let bytes = |k: &str| plan[k].as_u64().unwrap_or_else(|| panic!("{k}: {plan}"));
+    let te = &v["pipeline"]["text_encoder"];
+    let (max_len, text_dim) = (
+        te["max_len"].as_u64().unwrap(),
+        v["text_dim"].as_u64().unwrap(),
+    );
+    assert_eq!(
+        bytes("per_session_bytes"),
+        2 * (max_len + 1) * text_dim * 4,
+        "two cached f32 prompt embeddings and their averages per session: {plan}"
+    );
+    for k in [
+        "weights_bytes",
+        "reserved_bytes",
+        "fast_row_bytes",
+        "visual_row_bytes",
+        "text_row_bytes",
+    ] {
+        assert!(bytes(k) > 0, "{k}: {plan}");
+    }
+    assert_eq!(info["session_limit"], 10_000, "{info}");
+    assert_eq!(info["session_limit_bound"], "--max-sessions", "{info}");
+    // One row of each stage at --max-batch 1.
+    let fixed = bytes("weights_bytes")
+        + bytes("reserved_bytes")
+        + bytes("fast_row_bytes")
+        + bytes("visual_row_bytes")
+        + bytes("text_row_bytes");
+    let device_gb = |sessions_bytes: u64| format!("{}", (fixed + sessions_bytes) as f64 / 1e9);
+    let two = device_gb(bytes("per_session_bytes") * 5 / 2);
+    let server = Server::start(&[
+        "--model-dir",
+        &model.display().to_string(),
+        "--max-batch",
+        "1",
+        "--device-memory-gb",
+        &two,
+        "--device-memory-utilization",
+        "1",
+    ]);
+    let base = server.http.clone();
+    let info: Json = serde_json::from_str(&get(&c, format!("{base}/v1/model")).await).unwrap();
+    assert_eq!(info["session_limit"], 2, "{info}");
+    assert!(
+        info["session_limit_bound"]
+            .as_str()
+            .unwrap()
+            .contains("device memory plan"),
+        "{info}"
+    );
+    let text = get(&c, format!("{base}/metrics")).await;
+    assert_eq!(metric(&text, "adawam_session_limit"), 2.0, "{text}");
+    let new_session = json!({"task": task});
+    let create = || post(&c, format!("{base}/v1/sessions"), &new_session);
+    let mut held = Vec::new();
+    for _ in 0..2 {
+        let (status, s) = create().await;
+        assert_eq!(status, 201, "{s}");
+        held.push(s["session_id"].as_str().unwrap().to_string());
+    }
+    let (status, e) = create().await;
+    assert_eq!(status, 429, "{e}");
+    let msg = e["error"]["message"].as_str().unwrap();
+    assert!(
+        msg.contains("maximum of 2 sessions") && msg.contains("device memory plan"),
+        "{msg}"
+    );
+    // Both sessions still step; closing one makes room.
+    for id in &held {
+        let (status, a) = post(&c, format!("{base}/v1/sessions/{id}/act"), &body).await;
+        assert_eq!(status, 200, "{a}");
+    }
+    let r = c
+        .delete(format!("{base}/v1/sessions/{}", held[0]))
+        .send()
+        .await
+        .unwrap();
+    assert!(r.status().is_success(), "{}", r.status());
+    assert_eq!(create().await.0, 201);
+    drop(server);
+
+    let out = common::serve_command(&[
+        "--model-dir",
+        &model.display().to_string(),
+        "--max-batch",
+        "4",
+        "--device-memory-gb",
+        &device_gb(bytes("per_session_bytes") * 3 / 2),
+        "--device-memory-utilization",
+        "1",
+    ])
+    .output()
+    .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(
+        err.contains("does not fit")
+            && err.contains("a batch of 4")
+            && err.contains("a batch of at most 1 (--max-batch) fits"),
+        "{err}"
+    );
 }

@@ -9,6 +9,8 @@
 //! | `run` | N robots over gRPC, HTTP or the openpi WebSocket, closed loop at a control rate or open loop with Poisson arrivals, with a mix of reasoning modes and image sizes; reports throughput, latency p50/p90/p99/max, errors by code, `<TR>`/`<VR>` fire rates, queue against compute time; writes `summary.json`, `latency_cdf.png`, `timeline.png` ([`run`], [`report`]) |
 //! | `in-process` | the same model's batched step without a server, the reference for serving overhead ([`inprocess`]) |
 //! | `memory` | the server's RSS per active and per idle session ([`memory`]) |
+//! | `fastwam`, `qwen3vl` | the real-scale modules in process with random weights, against the roofline ([`fastwam`], [`qwen3_vl`]) |
+//! | `plan` | the whole real AdaWAM configuration built with random weights, and its device memory plan ([`plan`]) |
 //!
 //! `docs/performance.md` lists the exact commands behind each figure
 //! (`loadtests/figures.sh` runs them all).
@@ -17,6 +19,7 @@ mod fastwam;
 mod inprocess;
 mod memory;
 mod openpi;
+mod plan;
 mod qwen3_vl;
 mod report;
 mod run;
@@ -42,6 +45,9 @@ enum Cmd {
     /// Measure the Qwen3-VL text reasoner in process (vision, prefill,
     /// batched decode), with random weights of Qwen3-VL-4B's shapes.
     Qwen3vl(qwen3_vl::Qwen3VlArgs),
+    /// Build the whole real AdaWAM configuration with random weights and
+    /// print its device memory plan.
+    Plan(plan::PlanArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -62,6 +68,10 @@ fn main() -> anyhow::Result<()> {
         }
         Cmd::Qwen3vl(args) => {
             let r = qwen3_vl::run(&args)?;
+            println!("{}", serde_json::to_string_pretty(&r)?);
+        }
+        Cmd::Plan(args) => {
+            let r = plan::run(&args)?;
             println!("{}", serde_json::to_string_pretty(&r)?);
         }
         Cmd::InProcess(args) => {

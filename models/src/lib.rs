@@ -27,6 +27,7 @@
 //! | shared layers (attention, adaLN DiT block) | [`nn`] |
 //! | `config.json`, presets, weights, loading | [`config`], [`presets`], [`weights`], [`model`] |
 //! | device and dtype | [`runtime`] |
+//! | the device memory plan: weights, caches, batch rows, sessions; the session limit of a device | [`memory_plan`] |
 //! | stage-1 / stage-2 objectives (§3.3): L_FM + λ Σ L_BCE, L_NLL | [`training`] |
 //! | Fast-WAM (the real backbone): video expert, action expert, mixture-of-transformers attention | [`fastwam`] |
 //! | checkpoint tensors by name, strict, read one at a time | [`tensor_source`] |
@@ -55,6 +56,7 @@ pub mod episode;
 pub mod error;
 pub mod fastwam;
 pub mod flow;
+pub mod memory_plan;
 pub mod mode;
 pub mod model;
 pub mod named_layers;

@@ -25,6 +25,7 @@ use serde::Serialize;
 
 use crate::config::{ActionSpec, ObservationSpec};
 use crate::error::ModelError;
+use crate::memory_plan::MemoryPlan;
 use crate::mode::ReasoningMode;
 use crate::observation::{Observation, PreparedObservation};
 use crate::step::{ModuleTimings, RouterDecision, StepOutput, StepRequest};
@@ -227,6 +228,15 @@ pub trait StagedModel: Send + 'static {
     fn max_text_rows(&self) -> Option<usize> {
         None
     }
+    /// What the loaded model holds on its device, when the family
+    /// describes it ([`crate::memory_plan`]); the server derives its
+    /// session limit from it.
+    fn memory_plan(&self) -> Option<MemoryPlan> {
+        None
+    }
+    /// Sizes the model's per-session caches for at most `sessions`
+    /// sessions (the limit the server enforces).
+    fn hold_sessions(&self, _sessions: usize) {}
     /// The host-side observation converter.
     fn preparer(&self) -> Arc<dyn ObservationPreparer>;
     /// A new episode of `task` with noise seed `seed`.

@@ -256,12 +256,13 @@ impl TensorSource {
         }
     }
 
-    /// Whether the file holds `name` (under the current prefix); a random
-    /// source holds everything. For optional tensors (a tied `lm_head`).
+    /// Whether the file holds `name` (under the current prefix). For
+    /// optional tensors (a tied `lm_head`): a random source holds none, so
+    /// a tied configuration builds tied, as its hub checkpoint is.
     pub fn contains(&self, name: &str) -> bool {
         match &self.backend {
             Backend::File { index, .. } => index.contains_key(&self.full_name(name)),
-            Backend::Random { .. } => true,
+            Backend::Random { .. } => false,
         }
     }
 

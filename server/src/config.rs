@@ -169,9 +169,20 @@ pub struct ServeArgs {
     /// Idle seconds after which a session expires.
     #[arg(long, env = "ADAWAM_SESSION_TTL_SECS", default_value_t = 600)]
     pub session_ttl_secs: u64,
-    /// Most sessions held at once.
+    /// Most sessions held at once. With a model that describes its device
+    /// memory (Fast-WAM, AdaWAM), the server holds at most what the device
+    /// plan allows, if that is fewer (the start-up log gives both).
     #[arg(long, env = "ADAWAM_MAX_SESSIONS", default_value_t = 10_000)]
     pub max_sessions: usize,
+    /// The device's memory in GB, for the session limit of the device
+    /// memory plan (80: an H100 or A100 80 GB; 141 for an H200).
+    #[arg(long, env = "ADAWAM_DEVICE_MEMORY_GB", default_value_t = 80.0)]
+    pub device_memory_gb: f64,
+    /// The share of --device-memory-gb the plan may fill, in (0, 1]; the
+    /// rest is for the CUDA context, the allocator's fragmentation and
+    /// libraries' workspaces.
+    #[arg(long, env = "ADAWAM_DEVICE_MEMORY_UTILIZATION", default_value_t = 0.9)]
+    pub device_memory_utilization: f64,
     /// openpi WebSocket port (0 = any free port).
     #[arg(long, env = "ADAWAM_OPENPI_PORT", default_value_t = 8000)]
     pub openpi_port: u16,

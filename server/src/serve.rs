@@ -10,6 +10,7 @@ use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use adawam_models::memory_plan::{DeviceBudget, GB};
 use adawam_models::{ObservationPreparer, ReasoningMode, StagedModel};
 use adawam_proto::v1::policy_service_server::PolicyServiceServer;
 use anyhow::{Context, Result};
@@ -166,13 +167,77 @@ struct Started {
     executor: adawam_engine::scheduler::Executor,
     info: ModelInfo,
     preparer: Arc<dyn ObservationPreparer>,
+    /// The session limit, and what sets it.
+    sessions: (usize, String),
+}
+
+/// The session limit: `--max-sessions`, or fewer when the model's device
+/// memory plan on `--device-memory-gb` holds fewer; logs the plan. An
+/// error when the weights and one full batch do not fit.
+fn session_limit<M: StagedModel>(
+    model: &M,
+    args: &ServeArgs,
+    max_batch: usize,
+) -> Result<(usize, String)> {
+    let flag = (args.max_sessions, "--max-sessions".to_string());
+    let Some(plan) = model.memory_plan() else {
+        return Ok(flag);
+    };
+    anyhow::ensure!(
+        args.device_memory_gb.is_finite() && args.device_memory_gb > 0.0,
+        "--device-memory-gb: {} is not a positive number",
+        args.device_memory_gb
+    );
+    let budget = DeviceBudget {
+        bytes: (args.device_memory_gb * GB) as u64,
+        utilization: args.device_memory_utilization,
+        max_batch,
+    };
+    let cap = plan
+        .capacity(&budget)
+        .map_err(|e| anyhow::anyhow!("{e} (--device-memory-gb, --device-memory-utilization)"))?;
+    let gb = |b: u64| (b as f64 / GB * 1000.0).round() / 1000.0;
+    let fits = cap.sessions.unwrap_or(usize::MAX);
+    tracing::info!(
+        device_gb = args.device_memory_gb,
+        usable_gb = gb(cap.usable),
+        weights_gb = gb(plan.weights),
+        reserved_gb = gb(plan.reserved),
+        batch_gb = gb(cap.batch),
+        max_batch,
+        per_session_mb = gb(plan.per_session * 1000),
+        sessions_that_fit = cap.sessions,
+        "device memory plan"
+    );
+    Ok(if fits < args.max_sessions {
+        (
+            fits,
+            format!(
+                "the device memory plan: {} GB × {} usable, {} GB after the weights, buffers and one full batch, {} MB per session",
+                args.device_memory_gb,
+                args.device_memory_utilization,
+                gb(cap.usable.saturating_sub(cap.fixed)),
+                gb(plan.per_session * 1000),
+            ),
+        )
+    } else {
+        flag
+    })
 }
 
 /// Starts the executor on any family's model.
-fn start_model<M: StagedModel>(model: M, cfg: SchedulerConfig) -> Result<Started> {
+fn start_model<M: StagedModel>(
+    model: M,
+    cfg: SchedulerConfig,
+    args: &ServeArgs,
+) -> Result<Started> {
+    let sessions = session_limit(&model, args, cfg.max_batch)?;
+    model.hold_sessions(sessions.0);
+    tracing::info!(sessions = sessions.0, bound = %sessions.1, "session limit");
     let info = ModelInfo {
         spec: model.spec(),
         version: env!("CARGO_PKG_VERSION").to_string(),
+        memory: model.memory_plan(),
     };
     let preparer = model.preparer();
     let (scheduler, executor) =
@@ -182,6 +247,7 @@ fn start_model<M: StagedModel>(model: M, cfg: SchedulerConfig) -> Result<Started
         executor,
         info,
         preparer,
+        sessions,
     })
 }
 
@@ -211,18 +277,9 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
     };
     let started = tokio::task::block_in_place(|| {
         if args.model.is_fastwam() {
-            let model = args.model.load_fastwam()?;
-            let (weights, group, rows) = model.memory_plan();
-            let gb = |b: u64| (b as f64 / 1e9 * 100.0).round() / 100.0;
-            tracing::info!(
-                weights_gb = gb(weights),
-                text_decode_cache_gb = gb(group),
-                text_decode_rows = rows,
-                "device memory plan: the weights, and one preallocated KV-cache group per text decode; sessions hold nothing on the device"
-            );
-            start_model(model, scheduling)
+            start_model(args.model.load_fastwam()?, scheduling, &args)
         } else {
-            start_model(args.model.load()?, scheduling)
+            start_model(args.model.load()?, scheduling, &args)
         }
     })?;
     let Started {
@@ -230,6 +287,7 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
         executor,
         info,
         preparer,
+        sessions,
     } = started;
     let openpi_mode = args
         .openpi_mode
@@ -257,7 +315,8 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
         None => None,
     };
     let core = Arc::new(PolicyCore::new(
-        SessionStore::new(args.max_sessions, args.session_ttl())
+        SessionStore::new(sessions.0, args.session_ttl())
+            .with_bound(sessions.1)
             .with_tenant_limit(args.max_sessions_per_key),
         store,
         scheduler,

@@ -110,6 +110,25 @@ impl Rope {
     }
 }
 
+/// Elements one Wan block holds at its peak, per sample, over `tokens`
+/// tokens of width `width` (attention width `attn`, feed-forward `ffn`,
+/// `heads` heads) attending to `keys` keys and cross-attending to `context`
+/// tokens: the input and its modulated norms, q/k/v and both attentions'
+/// outputs, the feed-forward's hidden layer before and after its GELU, and
+/// every attention score (as libtorch's math kernel materializes them: an
+/// upper bound for the fused kernels). For [`crate::memory_plan`].
+pub fn block_activation_elements(
+    tokens: i64,
+    width: i64,
+    attn: i64,
+    ffn: i64,
+    heads: i64,
+    keys: i64,
+    context: i64,
+) -> i64 {
+    tokens * (4 * width + 6 * attn + 2 * ffn) + heads * tokens * (keys + context)
+}
+
 /// Keys and values of one attention layer, split into heads:
 /// `[B, heads, L, head_dim]` each.
 #[derive(Debug)]

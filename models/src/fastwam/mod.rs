@@ -23,6 +23,7 @@
 //! | config, loader, proprio encoder, one chunk | [`model`] | `proprio_encoder.*` |
 //! | LIBERO / RoboTwin views, canvas, normalization, gripper | [`layout`] | `dataset_stats.json` |
 //! | observation → actions: prompt cache, VAE, chunk, de-normalization | [`policy`] | |
+//! | the device memory plan from the shapes (weights, caches, rows, sessions) | [`memory`] | |
 //! | the staged step the scheduler serves (perceive, imagine, act; episodes) | [`staged`] | |
 //! | the released files → a model directory | [`convert`] | `*.pt`, `*.pth`, `*.safetensors` |
 //! | AdaWAM: the Dynamic Router on `[pooled z_t ‖ e_l ‖ e_c]` | [`router`] | `router.*` |
@@ -38,6 +39,7 @@ pub mod convert;
 pub mod flow;
 pub mod layers;
 pub mod layout;
+pub mod memory;
 pub mod model;
 pub mod mot;
 pub mod policy;

@@ -43,6 +43,9 @@ pub struct AdaWamConfig {
     pub text_reasoner: super::text_reasoner::TextReasonerConfig,
 }
 
+/// Latent frames an IDM chunk denoises: the current one and two future ones.
+pub const IDM_FRAMES: i64 = 3;
+
 /// A Fast-WAM `config.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -16,6 +16,7 @@ use lru::LruCache;
 use tch::{Device, Kind, Tensor};
 
 use super::layout::Layout;
+use super::memory::ReasonerShapes;
 use super::model::{ChunkMode, FastWam, FastWamConfig, PipelineConfig};
 use super::router::DynamicRouter;
 use super::staged::FastWamEpisode;
@@ -25,6 +26,7 @@ use super::tokenizer::{prompt, PromptTokenizer};
 use super::vae::{WanVaeDecoder, WanVaeEncoder};
 use crate::error::{ConfigError, ModelError};
 use crate::flow::{seeded_noise, NoiseStream};
+use crate::memory_plan::MemoryPlan;
 use crate::mode::ReasoningMode;
 use crate::model::{CONFIG_FILE, TOKENIZER_FILE, WEIGHTS_FILE};
 use crate::observation::{ImageU8, Observation};
@@ -374,15 +376,48 @@ impl FastWamPolicy {
         Ok(emb)
     }
 
-    /// What the loaded model holds on its device, for the start-up log:
-    /// (weight bytes of every file, the bytes of one text-decode KV group
-    /// and its rows; zero without a text reasoner). Sessions hold nothing
-    /// on the device in this family.
-    pub fn memory_plan(&self) -> (u64, u64, usize) {
-        let weights = self.parameters * self.core.kind().elt_size_in_bytes() as u64;
-        match &self.reasoner {
-            Some(r) => (weights, r.group_bytes(), r.config().decode_slots),
-            None => (weights, 0, 0),
+    /// What the loaded model holds on its device ([`super::memory`]): its
+    /// weights as loaded, and the caches, batch rows and sessions from its
+    /// shapes.
+    pub fn memory_plan(&self) -> MemoryPlan {
+        let kind = self.core.kind();
+        let weights = self.parameters * kind.elt_size_in_bytes() as u64;
+        let views = self.pipeline.layout.views();
+        let reasoner = self.reasoner.as_ref().map(|r| {
+            let image = r.model().processor().image_config();
+            let bound = r.config().max_prompt_tokens as i64 * image.merge_size * image.merge_size;
+            let patches_per_view = views
+                .iter()
+                .map(|v| {
+                    image
+                        .patches(i64::from(v.size.0), i64::from(v.size.1))
+                        .unwrap_or(bound)
+                })
+                .max()
+                .unwrap_or(0);
+            ReasonerShapes {
+                model: r.model().config(),
+                reasoner: r.config(),
+                views: views.len() as i64,
+                patches_per_view,
+            }
+        });
+        super::memory::plan(
+            self.config(),
+            (&self.pipeline).into(),
+            reasoner,
+            weights,
+            kind,
+        )
+    }
+
+    /// Sizes the prompt cache for `sessions` sessions: two embeddings each
+    /// (the task and the subtask in force), which the memory plan counts per
+    /// session; so no live session's prompts are evicted by the others'.
+    pub fn hold_sessions(&self, sessions: usize) {
+        if let Ok(mut c) = self.prompts.lock() {
+            let n = sessions.saturating_mul(2).max(1);
+            c.resize(NonZeroUsize::new(n).unwrap_or(NonZeroUsize::MIN));
         }
     }
 

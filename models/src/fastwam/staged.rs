@@ -35,6 +35,7 @@ use super::text_reasoner::ReasonerDecode;
 use crate::config::{ActionSpec, ObservationSpec};
 use crate::error::ModelError;
 use crate::flow::NoiseStream;
+use crate::memory_plan::MemoryPlan;
 use crate::mode::ReasoningMode;
 use crate::observation::ImageU8;
 use crate::observation::{check_state, Observation, PreparedObservation};
@@ -48,8 +49,7 @@ use crate::step::{
     ActionChunk, DreamFrame, ModuleTimings, RouterDecision, StepOutput, StepRequest,
 };
 
-/// Latent frames an IDM chunk denoises: the current one and two future ones.
-pub const IDM_FRAMES: i64 = 3;
+pub use super::model::IDM_FRAMES;
 
 const SNAPSHOT_FORMAT: &str = "fastwam-episode";
 const SNAPSHOT_VERSION: u32 = 1;
@@ -580,6 +580,14 @@ impl StagedModel for FastWamPolicy {
     /// AdaWAM: one KV-cache group (`adawam.text_reasoner.decode_slots`).
     fn max_text_rows(&self) -> Option<usize> {
         self.reasoner().map(|r| r.config().decode_slots)
+    }
+
+    fn memory_plan(&self) -> Option<MemoryPlan> {
+        Some(FastWamPolicy::memory_plan(self))
+    }
+
+    fn hold_sessions(&self, sessions: usize) {
+        FastWamPolicy::hold_sessions(self, sessions);
     }
 
     fn preparer(&self) -> Arc<dyn ObservationPreparer> {

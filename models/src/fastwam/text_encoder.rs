@@ -54,6 +54,15 @@ impl TextEncoderConfig {
         }
     }
 
+    /// Elements one prompt's encoder pass holds at its peak: a layer's
+    /// input and norm, q/k/v and the attention's output, the gated
+    /// feed-forward's three hidden tensors, and the scores with their
+    /// relative-position bias. For [`crate::memory_plan`].
+    pub fn encode_activation_elements(&self) -> i64 {
+        let l = self.max_len;
+        l * (2 * self.dim + 4 * self.dim_attn + 3 * self.dim_ffn) + 2 * self.num_heads * l * l
+    }
+
     /// Checks the fields; the error names the first bad one.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let f = |n: &str| format!("text_encoder.{n}");

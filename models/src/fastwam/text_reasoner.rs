@@ -182,17 +182,6 @@ impl TextReasoner {
         )
     }
 
-    /// Bytes of one cache group.
-    pub fn group_bytes(&self) -> u64 {
-        let c = &self.config;
-        crate::qwen3_vl::KvCache::bytes(
-            &self.model.config().text_config,
-            c.decode_slots as i64,
-            (c.max_prompt_tokens + c.max_new_tokens) as i64,
-            self.model.text().kind(),
-        )
-    }
-
     /// Adds rows (prepared prompts) to `decode`; they take the next indices.
     pub fn join(
         &self,

@@ -45,6 +45,24 @@ pub struct VaeConfig {
 }
 
 impl VaeConfig {
+    /// The Wan2.2 VAE's shapes (`VideoVAE38_`: dim 160, z 48, stages
+    /// [1, 2, 4, 4], pixel patch 2, decoder 256), with latent statistics 0
+    /// and 1: for benchmarks with random weights. A model directory carries
+    /// the release's statistics.
+    pub fn wan22() -> Self {
+        VaeConfig {
+            dim: 160,
+            z_dim: 48,
+            dim_mult: vec![1, 2, 4, 4],
+            num_res_blocks: 2,
+            temporal_downsample: vec![false, true, true],
+            patch_size: 2,
+            decoder_dim: Some(256),
+            latents_mean: vec![0.0; 48],
+            latents_std: vec![1.0; 48],
+        }
+    }
+
     /// Checks the fields; the error names the first bad one.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let f = |n: &str| format!("vae.{n}");
@@ -94,6 +112,25 @@ impl VaeConfig {
             ));
         }
         Ok(())
+    }
+
+    /// Elements the encoder holds at its peak for one `height × width`
+    /// image: six tensors of its first stage (the patchified image at
+    /// `dim` channels: a residual block's input, norms, convolution outputs
+    /// and the causal padding's copy). For [`crate::memory_plan`].
+    pub fn encode_activation_elements(&self, height: i64, width: i64) -> i64 {
+        let p = self.patch_size.max(1);
+        6 * (height / p) * (width / p) * self.dim
+    }
+
+    /// Elements the decoder holds at its peak while it decodes one latent
+    /// frame (four video frames) of a `height × width` video: six tensors
+    /// of its last stage at `decoder_dim` channels; 0 without a decoder.
+    /// For [`crate::memory_plan`].
+    pub fn decode_activation_elements(&self, height: i64, width: i64) -> i64 {
+        let p = self.patch_size.max(1);
+        self.decoder_dim
+            .map_or(0, |d| 6 * 4 * (height / p) * (width / p) * d)
     }
 
     /// Total spatial stride: the patch times 2 per downsampling stage (16).

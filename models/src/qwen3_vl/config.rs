@@ -343,6 +343,26 @@ pub struct Qwen3VlConfig {
 }
 
 impl Qwen3VlConfig {
+    /// Elements one prefill row holds at its peak: a prompt of `tokens`
+    /// tokens through a decoder layer (input, norm, q, k and v with the KV
+    /// heads repeated, the attention's output, SwiGLU's three hidden
+    /// tensors, every score), or `images` images of `patches` patches each
+    /// through a vision block (per-image attention), whichever is larger;
+    /// and the last position's logits in float32. For
+    /// [`crate::memory_plan`].
+    pub fn prefill_activation_elements(&self, tokens: i64, images: i64, patches: i64) -> i64 {
+        let t = &self.text_config;
+        let q = t.num_attention_heads * t.head_dim;
+        let kv = t.num_key_value_heads * t.head_dim;
+        let text = tokens * (2 * t.hidden_size + 4 * q + 2 * kv + 3 * t.intermediate_size)
+            + t.num_attention_heads * tokens * tokens;
+        let v = &self.vision_config;
+        let n = images * patches;
+        let vision = n * (8 * v.hidden_size + 2 * v.intermediate_size)
+            + v.num_heads * images * patches * patches;
+        text.max(vision) + 2 * t.vocab_size
+    }
+
     /// Qwen3-VL-4B-Instruct's shapes (real-scale.md; the deepstack levels
     /// and token ids as the hub's `config.json` has them), for benchmarks
     /// with random weights. A model directory is always read from its own
@@ -461,6 +481,40 @@ pub struct ImageProcessorConfig {
 }
 
 impl ImageProcessorConfig {
+    /// Qwen3-VL's hub `preprocessor_config.json` (patch 16, merge 2, two
+    /// frames per temporal patch, 65 536 to 16 777 216 pixels, mean and
+    /// standard deviation 0.5), for benchmarks; a model directory is always
+    /// read from its own file.
+    pub fn qwen3_vl() -> Self {
+        ImageProcessorConfig {
+            patch_size: 16,
+            merge_size: 2,
+            temporal_patch_size: 2,
+            min_pixels: 65_536,
+            max_pixels: 16_777_216,
+            image_mean: [0.5; 3],
+            image_std: [0.5; 3],
+            rescale_factor: 1.0 / 255.0,
+        }
+    }
+
+    /// The size `smart_resize` gives an image of `height × width`.
+    pub fn resized(&self, height: i64, width: i64) -> Result<(i64, i64), String> {
+        crate::qwen3_vl::processor::smart_resize(
+            height,
+            width,
+            self.patch_size * self.merge_size,
+            self.min_pixels,
+            self.max_pixels,
+        )
+    }
+
+    /// The vision tower's patches for an image of `height × width`.
+    pub fn patches(&self, height: i64, width: i64) -> Result<i64, String> {
+        let (h, w) = self.resized(height, width)?;
+        Ok((h / self.patch_size) * (w / self.patch_size))
+    }
+
     /// Reads `DIR/preprocessor_config.json` and checks it against the model.
     pub fn load(dir: &Path, vision: &VisionConfig) -> Result<Self, ModelError> {
         let p: PreprocessorFile = parse(&dir.join("preprocessor_config.json"))?;

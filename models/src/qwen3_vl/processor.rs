@@ -195,18 +195,12 @@ impl Processor {
             }
             .into());
         }
-        let factor = c.patch_size * c.merge_size;
-        let (rh, rw) = smart_resize(
-            image.height as i64,
-            image.width as i64,
-            factor,
-            c.min_pixels,
-            c.max_pixels,
-        )
-        .map_err(|reason| ObservationError::Image {
-            camera: camera.to_string(),
-            reason,
-        })?;
+        let (rh, rw) = c
+            .resized(image.height as i64, image.width as i64)
+            .map_err(|reason| ObservationError::Image {
+                camera: camera.to_string(),
+                reason,
+            })?;
         // On the CPU, in 8 bits, as torchvision resizes an 8-bit image
         // (libtorch's native uint8 kernel, integer weights).
         let x = Tensor::from_slice(&image.data)
@@ -236,6 +230,11 @@ impl Processor {
             .expand(&[gh / m, gw / m, m, m, 3, t, p, p][..], false)
             .reshape([gh * gw, 3 * t * p * p]);
         Ok((patches, [1, gh, gw]))
+    }
+
+    /// The image settings of `preprocessor_config.json`.
+    pub fn image_config(&self) -> &ImageProcessorConfig {
+        &self.image
     }
 
     /// Tokenizes `text` (special tokens inside it are honoured).

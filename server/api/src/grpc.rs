@@ -364,14 +364,12 @@ impl PolicyService for GrpcPolicy {
         &self,
         _req: Request<pb::GetModelInfoRequest>,
     ) -> Result<Response<pb::ModelInfo>, Status> {
-        observed("GetModelInfo", async {
-            Ok(model_info_to_pb(self.core.model_info()))
-        })
-        .await
+        observed("GetModelInfo", async { Ok(model_info_to_pb(&self.core)) }).await
     }
 }
 
-fn model_info_to_pb(i: &adawam_engine::core::ModelInfo) -> pb::ModelInfo {
+fn model_info_to_pb(core: &adawam_engine::core::PolicyCore) -> pb::ModelInfo {
+    let i = core.model_info();
     let c = &i.spec;
     pb::ModelInfo {
         name: c.name.clone(),
@@ -391,6 +389,8 @@ fn model_info_to_pb(i: &adawam_engine::core::ModelInfo) -> pb::ModelInfo {
         parameters: c.parameters,
         device: c.device.clone(),
         dtype: c.dtype.clone(),
+        session_limit: core.sessions().max() as u64,
+        session_limit_bound: core.sessions().bound().to_string(),
     }
 }
 

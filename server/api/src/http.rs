@@ -301,6 +301,44 @@ pub struct ModelBody {
     /// The full config.json.
     #[schema(value_type = Object)]
     config: serde_json::Value,
+    /// The most sessions this server holds.
+    session_limit: usize,
+    /// What sets `session_limit`: `--max-sessions`, or the device memory
+    /// plan when it holds fewer.
+    session_limit_bound: String,
+    /// What the model holds on its device (families that describe it).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    memory_plan: Option<MemoryPlanBody>,
+}
+
+/// The device memory plan, in bytes (docs/performance.md): weights,
+/// buffers held whatever the load, each kind of batch row at its peak, and
+/// what one session keeps on the device.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct MemoryPlanBody {
+    weights_bytes: u64,
+    reserved_bytes: u64,
+    fast_row_bytes: u64,
+    visual_row_bytes: u64,
+    text_row_bytes: u64,
+    /// The most rows the text stage holds at once, when the model bounds it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    text_rows: Option<usize>,
+    per_session_bytes: u64,
+}
+
+impl From<&adawam_models::memory_plan::MemoryPlan> for MemoryPlanBody {
+    fn from(p: &adawam_models::memory_plan::MemoryPlan) -> Self {
+        MemoryPlanBody {
+            weights_bytes: p.weights,
+            reserved_bytes: p.reserved,
+            fast_row_bytes: p.fast_row,
+            visual_row_bytes: p.visual_row,
+            text_row_bytes: p.text_row,
+            text_rows: p.text_rows,
+            per_session_bytes: p.per_session,
+        }
+    }
 }
 
 /// An error.
@@ -724,6 +762,9 @@ async fn model(State(st): State<HttpState>, headers: HeaderMap) -> Reply {
             device: c.device.clone(),
             dtype: c.dtype.clone(),
             config: c.config.clone(),
+            session_limit: st.core.sessions().max(),
+            session_limit_bound: st.core.sessions().bound().to_string(),
+            memory_plan: i.memory.as_ref().map(MemoryPlanBody::from),
         },
     )
 }
@@ -747,7 +788,11 @@ async fn readyz(State(st): State<HttpState>) -> (StatusCode, &'static str) {
 /// Prometheus metrics.
 #[utoipa::path(get, path = "/metrics", responses((status = 200, description = "Prometheus text format", content_type = "text/plain")))]
 async fn metrics_text(State(st): State<HttpState>) -> Response {
-    metrics::record_gauges(st.core.sessions().len(), st.core.queue_depth());
+    metrics::record_gauges(
+        st.core.sessions().len(),
+        st.core.sessions().max(),
+        st.core.queue_depth(),
+    );
     let mut r = st.prometheus.render().into_response();
     r.headers_mut().insert(
         header::CONTENT_TYPE,
@@ -803,6 +848,7 @@ impl utoipa::Modify for ApiKeyScheme {
         ComputeBody,
         DreamBody,
         ModelBody,
+        MemoryPlanBody,
         ErrorBody,
         ErrorDetail
     ))

@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use adawam_engine::metrics::{
     describe, register, ACTIVE_SESSIONS, BATCH_SIZE, QUEUE_DEPTH, REQUESTS, REQUEST_DURATION,
-    REQUEST_OVERHEAD,
+    REQUEST_OVERHEAD, SESSION_LIMIT,
 };
 use adawam_engine::response::ChunkView;
 
@@ -43,9 +43,11 @@ pub fn request(api: &'static str, method: &'static str, outcome: &'static str, s
     metrics::histogram!(REQUEST_DURATION, "api" => api, "method" => method).record(seconds);
 }
 
-/// Sets the gauges that are read off the core: sessions held and steps queued.
-pub fn record_gauges(sessions: usize, queue_depth: usize) {
+/// Sets the gauges that are read off the core: sessions held, their
+/// limit, and steps queued.
+pub fn record_gauges(sessions: usize, limit: usize, queue_depth: usize) {
     metrics::gauge!(ACTIVE_SESSIONS).set(sessions as f64);
+    metrics::gauge!(SESSION_LIMIT).set(limit as f64);
     metrics::gauge!(QUEUE_DEPTH).set(queue_depth as f64);
 }
 

@@ -93,7 +93,10 @@ mod tests {
                 tonic::Code::FailedPrecondition,
             ),
             (
-                EngineError::TooManySessions(3),
+                EngineError::TooManySessions {
+                    max: 3,
+                    bound: "--max-sessions".into(),
+                },
                 429,
                 tonic::Code::ResourceExhausted,
             ),

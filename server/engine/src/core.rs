@@ -100,6 +100,9 @@ pub struct ModelInfo {
     pub spec: ModelSpec,
     /// Server version.
     pub version: String,
+    /// What the model holds on its device, when its family describes it
+    /// (the session limit derives from it).
+    pub memory: Option<adawam_models::memory_plan::MemoryPlan>,
 }
 
 /// Limits and switches of the core.
@@ -851,6 +854,7 @@ mod tests {
         let info = ModelInfo {
             spec: model.spec(),
             version: String::new(),
+            memory: None,
         };
         let preparer = model.preparer();
         let (scheduler, _executor) = crate::scheduler::Scheduler::start(

@@ -31,8 +31,15 @@ pub enum EngineError {
         current: u64,
     },
     /// The session limit is reached.
-    #[error("the server holds its maximum of {0} sessions; close idle ones or retry later")]
-    TooManySessions(usize),
+    #[error(
+        "the server holds its maximum of {max} sessions ({bound}); close idle ones or retry later"
+    )]
+    TooManySessions {
+        /// The limit.
+        max: usize,
+        /// What sets it (the flag, or the device memory plan).
+        bound: String,
+    },
     /// The API key's session limit is reached.
     #[error("the API key `{tenant}` holds its maximum of {max} sessions on this server; close idle ones or retry later")]
     TooManySessionsForKey {
@@ -120,7 +127,7 @@ impl EngineError {
             EngineError::SessionNotFound(_) => "NOT_FOUND",
             EngineError::Busy(_) => "FAILED_PRECONDITION",
             EngineError::StepMismatch { .. } => "STEP_MISMATCH",
-            EngineError::TooManySessions(_)
+            EngineError::TooManySessions { .. }
             | EngineError::TooManySessionsForKey { .. }
             | EngineError::RateLimited { .. }
             | EngineError::QueueFull(_)
@@ -145,7 +152,7 @@ impl EngineError {
             | EngineError::KeyQueueFull { .. }
             | EngineError::VisualBacklogFull(_)
             | EngineError::TextBacklogFull(_)
-            | EngineError::TooManySessions(_)
+            | EngineError::TooManySessions { .. }
             | EngineError::TooManySessionsForKey { .. }
             | EngineError::StoreUnavailable(_)
             | EngineError::WarmingUp => Some(1),

@@ -14,6 +14,7 @@
 //! | `adawam_router_fires_total` | counter | `bit` (text, visual) |
 //! | `adawam_chunks_total` | counter | |
 //! | `adawam_active_sessions` | gauge | |
+//! | `adawam_session_limit` | gauge of the most sessions this server holds (`--max-sessions`, or fewer where the device memory plan holds fewer) | |
 //! | `adawam_queue_depth` | gauge | |
 //! | `adawam_ready` | gauge (1 when serving) | |
 //! | `adawam_video_dit_preemptions_total` | counter of fast-path batches run between the flow steps of a VideoDiT pass | |
@@ -46,6 +47,8 @@ pub const ROUTER_FIRES: &str = "adawam_router_fires_total";
 pub const CHUNKS: &str = "adawam_chunks_total";
 /// Sessions held.
 pub const ACTIVE_SESSIONS: &str = "adawam_active_sessions";
+/// The most sessions held at once.
+pub const SESSION_LIMIT: &str = "adawam_session_limit";
 /// Requests waiting in the scheduler queue.
 pub const QUEUE_DEPTH: &str = "adawam_queue_depth";
 /// 1 when ready.
@@ -139,7 +142,7 @@ pub fn register() {
     ] {
         counter!(name).absolute(0);
     }
-    for name in [ACTIVE_SESSIONS, QUEUE_DEPTH, READY] {
+    for name in [ACTIVE_SESSIONS, SESSION_LIMIT, QUEUE_DEPTH, READY] {
         gauge!(name).set(0.0);
     }
 }
@@ -171,6 +174,10 @@ pub fn describe() {
     describe_counter!(ROUTER_FIRES, "Chunks whose <TR> or <VR> fired.");
     describe_counter!(CHUNKS, "Action chunks produced.");
     describe_gauge!(ACTIVE_SESSIONS, "Sessions held.");
+    describe_gauge!(
+        SESSION_LIMIT,
+        "The most sessions held at once (--max-sessions, or fewer where the device memory plan holds fewer)."
+    );
     describe_gauge!(QUEUE_DEPTH, "Requests waiting in the scheduler queue.");
     describe_counter!(
         PREEMPTIONS,
@@ -249,6 +256,7 @@ pub const ALL: &[&str] = &[
     ROUTER_FIRES,
     CHUNKS,
     ACTIVE_SESSIONS,
+    SESSION_LIMIT,
     QUEUE_DEPTH,
     READY,
     PREEMPTIONS,

@@ -117,6 +117,7 @@ pub struct SessionStore {
     count: AtomicUsize,
     per_tenant: DashMap<Tenant, usize>,
     max: usize,
+    bound: String,
     max_per_tenant: usize,
     ttl: Duration,
 }
@@ -129,9 +130,27 @@ impl SessionStore {
             count: AtomicUsize::new(0),
             per_tenant: DashMap::new(),
             max,
+            bound: "--max-sessions".into(),
             max_per_tenant: usize::MAX,
             ttl,
         }
+    }
+
+    /// Says what set the limit, in the error past it (default:
+    /// `--max-sessions`).
+    pub fn with_bound(mut self, bound: impl Into<String>) -> Self {
+        self.bound = bound.into();
+        self
+    }
+
+    /// The most sessions held at once.
+    pub fn max(&self) -> usize {
+        self.max
+    }
+
+    /// What set [`max`](Self::max).
+    pub fn bound(&self) -> &str {
+        &self.bound
     }
 
     /// Also limits each tenant to `max` sessions (0: no per-tenant limit).
@@ -185,7 +204,10 @@ impl SessionStore {
         loop {
             if cur >= self.max {
                 self.release_tenant(owner);
-                return Err(EngineError::TooManySessions(self.max));
+                return Err(EngineError::TooManySessions {
+                    max: self.max,
+                    bound: self.bound.clone(),
+                });
             }
             match self.count.compare_exchange_weak(
                 cur,
@@ -502,7 +524,10 @@ mod tests {
         let r = store.reserve(&anon()).unwrap();
         assert_eq!(
             store.reserve(&anon()).unwrap_err(),
-            EngineError::TooManySessions(1)
+            EngineError::TooManySessions {
+                max: 1,
+                bound: "--max-sessions".into()
+            }
         );
         drop(r);
         assert_eq!(store.len(), 0, "an unused reservation gives its slot back");
