@@ -18,7 +18,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use adawam_models::qwen3_vl::{PreparedPrompt, Qwen3Vl};
+use adawam_models::qwen3_vl::{chat_template, PreparedPrompt, Qwen3Vl};
 use adawam_models::{ImageU8, ModelError, RuntimeOptions};
 use tch::{Kind, Tensor};
 
@@ -230,6 +230,41 @@ fn a_tied_checkpoint_without_lm_head_loads_and_matches() {
         let d = support::max_diff(l, &c[&format!("row{r}.tied_logits")]);
         assert!(d <= 1e-4, "row {r}: tied logits differ by {d:e}");
     }
+}
+
+#[test]
+fn the_checkpoints_chat_template_renders_as_transformers_renders_it() {
+    // The same Qwen-style template, rendered by transformers (jinja2) in
+    // the reference and by the port's engine here.
+    let template = std::fs::read_to_string(reference().join("chat_template.jinja")).unwrap();
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(reference().join("case.json")).unwrap())
+            .unwrap();
+    for (r, row) in meta["rows"].as_array().unwrap().iter().enumerate() {
+        let images = row["images"].as_array().unwrap().len();
+        let text = row["text"].as_str().unwrap();
+        assert_eq!(
+            chat_template::render(&template, images, text).unwrap(),
+            row["prompt"].as_str().unwrap(),
+            "row {r}"
+        );
+    }
+    // A checkpoint whose template opens with a system turn is refused at
+    // load, naming the file.
+    let tmp = tempfile::tempdir().unwrap();
+    let d = tmp.path().join("system");
+    copy_dir(reference(), &d);
+    std::fs::write(
+        d.join("chat_template.jinja"),
+        format!("<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n{template}"),
+    )
+    .unwrap();
+    let e = load_err(&d);
+    assert!(
+        e.contains("chat_template.jinja: chat_template")
+            && e.contains("does not match the checkpoint"),
+        "{e}"
+    );
 }
 
 fn load_err(dir: &Path) -> String {

@@ -8,6 +8,7 @@
 //! |---|---|
 //! | `config.json`, `preprocessor_config.json`, `generation_config.json` | [`config`] |
 //! | image processor, chat prompt, tokenizer, M-RoPE positions | [`processor`] |
+//! | the checkpoint's Jinja chat template, checked against the prompt at load | [`chat_template`] |
 //! | vision tower: patch embedding, position table, 2-D RoPE, blocks, mergers | [`vision`] |
 //! | language model: GQA with q/k norm, interleaved M-RoPE, deepstack, logits; the slotted KV cache | [`text`] |
 //! | batched greedy decoding, rows joining and leaving between steps | [`generate`] |
@@ -20,6 +21,7 @@
 //! misshapen or unexpected tensor is named. Parity with transformers is
 //! tested in `models/tests/qwen3_vl_parity.rs`.
 
+pub mod chat_template;
 pub mod config;
 pub mod generate;
 pub mod processor;

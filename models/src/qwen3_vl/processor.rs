@@ -14,7 +14,9 @@
 //! where `Nᵢ` is the image's merged tokens (`grid_h · grid_w / merge²`).
 //! It is what Qwen3-VL's chat template renders for one user message whose
 //! content lists the images and then the text (transformers'
-//! `apply_chat_template(..., add_generation_prompt=True)`).
+//! `apply_chat_template(..., add_generation_prompt=True)`); a checkpoint
+//! whose own template renders anything else is refused at load
+//! ([`super::chat_template`]).
 //!
 //! **Resizing** follows transformers' torchvision image processor: the
 //! image becomes `(h, w)` from `smart_resize` (multiples of patch × merge,
@@ -133,6 +135,9 @@ impl Processor {
         let tokenizer = Tokenizer::from_file(&path)
             .map_err(|e| ModelError::Tokenizer(format!("{}: {e}", path.display())))?;
         let image = ImageProcessorConfig::load(dir, &config.vision_config)?;
+        if let Some((template, file)) = super::chat_template::read(dir)? {
+            super::chat_template::check(&template, &file)?;
+        }
         let image_token = token_id(&tokenizer, IMAGE_PAD, Some(config.image_token_id))?;
         token_id(&tokenizer, VISION_START, Some(config.vision_start_token_id))?;
         token_id(&tokenizer, VISION_END, Some(config.vision_end_token_id))?;

@@ -4,13 +4,14 @@ image processor), on a tiny random configuration in the hub's layout.
 
 Writes into DIR:
   * a model directory in the hub's layout: config.json, generation_config.json,
-    preprocessor_config.json, tokenizer.json, and the weights as several
+    preprocessor_config.json, tokenizer.json, chat_template.jinja, and the weights as several
     safetensors shards with model.safetensors.index.json (written by
     `save_pretrained`, so the names and the sharding are transformers' own);
   * case.safetensors: per prompt row, the processor's input ids, pixel
     values, image grids and multimodal positions, the logits of every prompt
     position, and the greedy tokens of `generate`;
-  * case.json: the prompts (task, subtask, images) as the Rust side rebuilds them.
+  * case.json: the prompts (task, subtask, images) as the Rust side rebuilds them,
+    each with the text transformers' apply_chat_template rendered for it.
 
 Weights are redrawn N(0, 1/fan_in) (norm scales 1 + N(0, 0.1), biases and
 position tables N(0, 0.5)), so that a wrong layer moves the output.
@@ -75,13 +76,48 @@ def image(h, w, seed):
 
 # The reasoner's prompt, as docs/models/qwen3-vl.md specifies it (the Rust
 # side builds the same text from its own code).
-CHAT_TEMPLATE = (
-    "{% for message in messages %}<|im_start|>{{ message['role'] }}\n"
-    "{% for item in message['content'] %}"
-    "{% if item['type'] == 'image' %}<|vision_start|><|image_pad|><|vision_end|>"
-    "{% else %}{{ item['text'] }}{% endif %}{% endfor %}<|im_end|>\n{% endfor %}"
-    "{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}"
-)
+# A chat template in the style Qwen's checkpoints ship (written for this
+# test, not copied): a system turn only when given, string or list content,
+# image and video items with optional ids, namespaces, Python string
+# methods, raise_exception. Saved as chat_template.jinja, which the port
+# renders at load with its own Jinja engine and checks against its prompt.
+CHAT_TEMPLATE = """{%- set image_count = namespace(value=0) %}
+{%- set video_count = namespace(value=0) %}
+{%- if messages[0].role == 'system' %}
+    {{- '<|im_start|>system\n' }}
+    {%- if messages[0].content is string %}{{- messages[0].content }}{%- else %}{%- for c in messages[0].content %}{{- c.text }}{%- endfor %}{%- endif %}
+    {{- '<|im_end|>\n' }}
+{%- endif %}
+{%- for message in messages %}
+    {%- if message.role == 'user' or (message.role == 'system' and not loop.first) %}
+        {{- '<|im_start|>' + message.role + '\n' }}
+        {%- if message.content is string %}
+            {{- message.content }}
+        {%- else %}
+            {%- for content in message.content %}
+                {%- if content.type == 'image' or 'image' in content %}
+                    {%- set image_count.value = image_count.value + 1 %}
+                    {%- if add_vision_id %}Picture {{ image_count.value }}: {% endif -%}
+                    <|vision_start|><|image_pad|><|vision_end|>
+                {%- elif content.type == 'video' or 'video' in content %}
+                    {%- set video_count.value = video_count.value + 1 %}
+                    <|vision_start|><|video_pad|><|vision_end|>
+                {%- elif 'text' in content %}
+                    {{- content.text.strip(' ') if content.text.startswith(' ') else content.text }}
+                {%- endif %}
+            {%- endfor %}
+        {%- endif %}
+        {{- '<|im_end|>\n' }}
+    {%- elif message.role == 'assistant' %}
+        {{- '<|im_start|>assistant\n' + message.content.split('</think>')[-1].lstrip('\n') + '<|im_end|>\n' }}
+    {%- else %}
+        {{- raise_exception('unknown role ' + message.role) }}
+    {%- endif %}
+{%- endfor %}
+{%- if add_generation_prompt %}
+    {{- '<|im_start|>assistant\n' }}
+{%- endif %}
+"""
 
 ROWS = [
     {"text": "task: put the red cube in the basket, then pick up the green ball. subtask: pick the red cube. next subtask:",
@@ -140,6 +176,8 @@ def main(out):
     model.generation_config.pad_token_id = ids["<|endoftext|>"]
     model.save_pretrained(out, max_shard_size="60KB", safe_serialization=True)
     improc.save_pretrained(out)
+    with open(os.path.join(out, "chat_template.jinja"), "w") as fh:
+        fh.write(CHAT_TEMPLATE)
 
     case = {}
     encs = []
