@@ -54,6 +54,13 @@ async fn grpc_and_http_sessions_agree_and_errors_are_typed() {
             assert_eq!(ca.client_timestamp, Some(3.0));
             assert_eq!(ca.router.visual, cb.router.visual, "{mode}");
             assert_eq!(ca.subtask, cb.subtask, "{mode}");
+            // The default carries its input reference: both transports
+            // report the same novelty of the same observation.
+            let (na, nb) = (ca.router.input_novelty, cb.router.input_novelty);
+            assert!(
+                matches!((na, nb), (Some(x), Some(y)) if x > 0.0 && (x - y).abs() <= 1e-4),
+                "{mode}: {na:?} {nb:?}"
+            );
             let d = ca
                 .actions
                 .iter()

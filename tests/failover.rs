@@ -317,6 +317,7 @@ async fn the_store_rejects_writes_from_an_out_of_date_version() {
             visual_prob: 0.7,
             text: false,
             visual: true,
+            input_novelty: None,
         },
         visual_skipped: false,
         text_skipped: false,

@@ -219,6 +219,12 @@ async fn http_session_lifecycle() {
         (Some(0), Some(16), Some(7))
     );
     assert_eq!(c["router"]["visual"], true);
+    assert!(
+        c["router"]["input_novelty"]
+            .as_f64()
+            .is_some_and(|n| n > 0.0),
+        "{c}"
+    );
     assert!(actions(&c).iter().all(|v| v.is_finite()));
     assert!(c["compute_ms"]["video_dit"].as_f64().unwrap() > 0.0);
     let first = actions(&c);

@@ -87,6 +87,9 @@ pub struct Router {
     /// `<TR>` ran and the reasoner's answer hit its token limit: the
     /// subtask is cut.
     pub subtask_truncated: bool,
+    /// How unlike the model's training frames the observation was (about
+    /// 1 or below in distribution), when the model reports it.
+    pub input_novelty: Option<f32>,
 }
 
 /// One action chunk.
@@ -323,6 +326,7 @@ fn chunk_from_pb(c: pb::ActionChunk) -> ActionChunk {
             visual_skipped: r.visual_skipped,
             text_skipped: r.text_skipped,
             subtask_truncated: r.subtask_truncated,
+            input_novelty: r.input_novelty,
         },
         subtask: c.subtask,
         queue_ms: c.queue_ms,
@@ -361,6 +365,7 @@ fn chunk_from_json(v: &serde_json::Value) -> Result<ActionChunk, ClientError> {
             visual_skipped: v["router"]["visual_skipped"].as_bool().unwrap_or(false),
             text_skipped: v["router"]["text_skipped"].as_bool().unwrap_or(false),
             subtask_truncated: v["router"]["subtask_truncated"].as_bool().unwrap_or(false),
+            input_novelty: num("/router/input_novelty").map(|n| n as f32),
         },
         subtask: v["subtask"].as_str().unwrap_or_default().to_string(),
         queue_ms: num("/queue_ms").unwrap_or(0.0),

@@ -160,6 +160,29 @@ pub struct RouterConfig {
     pub text_threshold: f32,
     /// `<VR>` fires when its probability is at least this.
     pub visual_threshold: f32,
+    /// What the router's pooled visual latent looked like on the training
+    /// frames, for the input-novelty signal of every reply
+    /// ([`crate::router::input_novelty`]); absent: no signal.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub input_reference: Option<InputReference>,
+}
+
+/// Per-channel statistics of the pooled visual latent (`mean over tokens
+/// of z_t`) over a model's held-out training frames, and the 99th
+/// percentile of their RMS z-score: a reply's input novelty is its own RMS
+/// z-score over that percentile (1: as unusual as the 1% most unusual
+/// training frame).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InputReference {
+    /// Per-channel mean (`visual_encoder.latent_channels` values).
+    pub latent_mean: Vec<f32>,
+    /// Per-channel standard deviation (as many, positive).
+    pub latent_std: Vec<f32>,
+    /// The 99th percentile of the reference frames' RMS z-score (positive).
+    pub novelty_p99: f32,
+    /// Frames the statistics were taken over.
+    pub frames: usize,
 }
 
 /// Text Reasoning Module V_ω: a causal decoder over
@@ -411,6 +434,35 @@ impl ModelConfig {
         positive("router.hidden", self.router.hidden)?;
         probability("router.text_threshold", self.router.text_threshold)?;
         probability("router.visual_threshold", self.router.visual_threshold)?;
+        if let Some(r) = &self.router.input_reference {
+            let c = self.visual_encoder.latent_channels;
+            for (name, v) in [
+                ("latent_mean", &r.latent_mean),
+                ("latent_std", &r.latent_std),
+            ] {
+                if v.len() != c {
+                    return Err(bad(
+                        format!("router.input_reference.{name}"),
+                        format!("has {} values, the latent has {c} channels", v.len()),
+                    ));
+                }
+            }
+            if r.latent_mean.iter().any(|m| !m.is_finite()) {
+                return Err(bad("router.input_reference.latent_mean", "must be finite"));
+            }
+            if r.latent_std.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
+                return Err(bad(
+                    "router.input_reference.latent_std",
+                    "must be positive and finite",
+                ));
+            }
+            if !(r.novelty_p99.is_finite() && r.novelty_p99 > 0.0) {
+                return Err(bad(
+                    "router.input_reference.novelty_p99",
+                    "must be positive and finite",
+                ));
+            }
+        }
 
         let tr = &self.text_reasoner;
         heads("text_reasoner", tr.dim, tr.heads)?;
@@ -583,6 +635,29 @@ mod tests {
             ),
             ("format_version", Box::new(|c| c.format_version = 99)),
             ("action.chunk_len", Box::new(|c| c.action.chunk_len = 0)),
+            (
+                "router.input_reference.latent_std",
+                Box::new(|c| {
+                    let n = c.visual_encoder.latent_channels;
+                    c.router.input_reference = Some(InputReference {
+                        latent_mean: vec![0.0; n],
+                        latent_std: vec![0.0; n],
+                        novelty_p99: 1.0,
+                        frames: 2,
+                    })
+                }),
+            ),
+            (
+                "router.input_reference.latent_mean",
+                Box::new(|c| {
+                    c.router.input_reference = Some(InputReference {
+                        latent_mean: vec![0.0; 1],
+                        latent_std: vec![1.0; 1],
+                        novelty_p99: 1.0,
+                        frames: 2,
+                    })
+                }),
+            ),
         ];
         for (field, mutate) in cases {
             let mut c = crate::presets::tiny();

@@ -278,6 +278,14 @@ impl AdaWam {
                 .to_device(Device::Cpu)
                 .reshape([-1]),
         )?;
+        // The router's visual input against the training frames' (one
+        // small reduction; part of the router's time).
+        let novelty = match &cfg.router.input_reference {
+            Some(r) => Some(Vec::<f32>::try_from(
+                router::input_novelty(r, &z).to_device(Device::Cpu),
+            )?),
+            None => None,
+        };
         let t_router = elapsed(t0);
         self.invocations.record(Module::Router, b);
         let decisions: Vec<RouterDecision> = batch
@@ -295,6 +303,7 @@ impl AdaWam {
                     visual_prob: vp,
                     text,
                     visual,
+                    input_novelty: novelty.as_ref().map(|n| n[i]),
                 }
             })
             .collect();

@@ -60,6 +60,7 @@ pub fn tiny() -> ModelConfig {
             hidden: 128,
             text_threshold: 0.5,
             visual_threshold: 0.5,
+            input_reference: None,
         },
         text_reasoner: TextReasonerConfig {
             dim: 96,
@@ -150,6 +151,7 @@ pub fn real_scale_libero() -> ModelConfig {
             hidden: 1024,
             text_threshold: 0.5,
             visual_threshold: 0.5,
+            input_reference: None,
         },
         text_reasoner: TextReasonerConfig {
             dim: 2560,

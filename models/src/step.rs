@@ -35,6 +35,12 @@ pub struct RouterDecision {
     pub text: bool,
     /// Whether the VideoDiT ran for this chunk.
     pub visual: bool,
+    /// How unlike the training frames the router's visual input is (its
+    /// pooled latent's RMS z-score over the training frames' 99th
+    /// percentile: about 1 or below in distribution), when the model
+    /// carries the reference (`router.input_reference`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub input_novelty: Option<f32>,
 }
 
 /// Wall time of each module's batched call that this sample took part in.

@@ -347,6 +347,39 @@ impl AdaWam {
     pub fn set_normalization(&mut self, n: crate::config::Normalization) {
         self.config.normalization = n;
     }
+
+    /// Fits `router.input_reference` (the input-novelty signal of every
+    /// reply) to reference frames `images` `[F, cams, 3, H, W]` in [-1, 1]
+    /// (held-out frames of the training distribution), encoded 256 at a
+    /// time, and sets it.
+    pub fn fit_input_reference(
+        &mut self,
+        images: &Tensor,
+    ) -> Result<crate::config::InputReference, crate::ModelError> {
+        let (dev, kind) = (self.device, self.kind);
+        let frames = images.size().first().copied().unwrap_or(0);
+        if frames < 2 {
+            return Err(crate::ModelError::InvalidRequest(format!(
+                "the input reference needs at least 2 frames, got {frames}"
+            )));
+        }
+        let latents = tch::no_grad(|| {
+            let parts: Vec<Tensor> = (0..frames)
+                .step_by(256)
+                .map(|at| {
+                    let n = (frames - at).min(256);
+                    self.visual_encoder
+                        .encode(&images.narrow(0, at, n).to_device(dev).to_kind(kind))
+                        .to_kind(Kind::Float)
+                        .to_device(tch::Device::Cpu)
+                })
+                .collect();
+            Tensor::cat(&parts, 0)
+        });
+        let r = router::fit_input_reference(&latents)?;
+        self.config.router.input_reference = Some(r.clone());
+        Ok(r)
+    }
 }
 
 /// A flow-matching pair for data `x1` `[B, ...]`: per-row τ ~ U(0, 1), the

@@ -105,6 +105,32 @@ pub fn episode(seed: u64, split: Split, data: &DataConfig, model: &ModelConfig) 
     }
 }
 
+/// One frame's cameras (HWC RGB each) as the encoder reads them, CHW in
+/// [-1, 1] (`x / 127.5 − 1`), appended to `out`.
+fn pixels(px: &[u8], cams: usize, size: usize, out: &mut Vec<f32>) {
+    let hw = size * size;
+    for c in 0..cams {
+        let img = &px[c * hw * 3..(c + 1) * hw * 3];
+        for ch in 0..3 {
+            out.extend((0..hw).map(|i| f32::from(img[i * 3 + ch]) / 127.5 - 1.0));
+        }
+    }
+}
+
+/// Every frame of `eps` as the encoder reads it: `[F, cams, 3, H, W]`,
+/// `x / 127.5 − 1`, cameras in the model's order.
+pub fn frame_images(eps: &[Episode], model: &ModelConfig) -> Tensor {
+    let size = model.observation.image_height;
+    let cams = model.observation.cameras.len();
+    let mut out = Vec::new();
+    let mut frames = 0i64;
+    for px in eps.iter().flat_map(|e| &e.frames) {
+        pixels(px, cams, size, &mut out);
+        frames += 1;
+    }
+    Tensor::from_slice(&out).view([frames, cams as i64, 3, size as i64, size as i64])
+}
+
 /// Episodes of the seeds `seeds` of `split`.
 pub fn episodes(
     seeds: std::ops::Range<u64>,
@@ -290,14 +316,12 @@ impl<'a> Sampler<'a> {
 
     /// Pixels of frame `t` of `ep` as CHW floats in [-1, 1], appended to `out`.
     fn push_frame(&self, ep: &Episode, t: usize, out: &mut Vec<f32>) {
-        let px = &ep.frames[t.min(ep.frames.len() - 1)];
-        let hw = self.size * self.size;
-        for c in 0..self.cams {
-            let img = &px[c * hw * 3..(c + 1) * hw * 3];
-            for ch in 0..3 {
-                out.extend((0..hw).map(|i| f32::from(img[i * 3 + ch]) / 127.5 - 1.0));
-            }
-        }
+        pixels(
+            &ep.frames[t.min(ep.frames.len() - 1)],
+            self.cams,
+            self.size,
+            out,
+        );
     }
 
     fn images(&self, v: Vec<f32>, lead: &[i64]) -> Tensor {

@@ -427,14 +427,24 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     }
     model.unfreeze();
     let stage2_seconds = t2.elapsed().as_secs_f64();
+    let (stage1_samples, stage2_samples) = (train_s.stage1_len(), train_s.stage2_len());
+    drop((train_s, val_s));
+    let reference = model.fit_input_reference(&data::frame_images(&val_eps, &model_cfg))?;
+    log.line(
+        &quiet,
+        &format!(
+            "input reference: {} validation frames, novelty p99 {:.3} (RMS z-score of the pooled latent)",
+            reference.frames, reference.novelty_p99
+        ),
+    )?;
     model.save_dir(out)?;
     curves.write(out)?;
     curves.plot(out)?;
     let report = Report {
         parameters: model.parameter_count(),
         demos: train_eps.len(),
-        stage1_samples: train_s.stage1_len(),
-        stage2_samples: train_s.stage2_len(),
+        stage1_samples,
+        stage2_samples,
         data_seconds,
         stage1_seconds,
         stage2_seconds,
@@ -457,6 +467,35 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
         ),
     )?;
     Ok(report)
+}
+
+/// Fits the input-novelty reference of the trained model directory `dir`
+/// to the validation demonstrations `cfg` makes (as [`train`] does at its
+/// end) and rewrites only its `config.json`: for a model trained before the
+/// reference existed.
+pub fn fit_input_reference(
+    cfg: &TrainConfig,
+    dir: &Path,
+) -> Result<adawam_models::config::InputReference, TrainError> {
+    if cfg.threads > 0 {
+        tch::set_num_threads(cfg.threads as i32);
+    }
+    let mut model = AdaWam::load_dir(dir, &Default::default())?;
+    let model_cfg = model.config().clone();
+    let val_eps: Vec<_> = (0..cfg.data.validation_demos as u64)
+        .map(|s| {
+            data::episode(
+                data::VALIDATION_SEED + s,
+                Split::Seen,
+                &cfg.data,
+                &model_cfg,
+            )
+        })
+        .collect();
+    let reference = model.fit_input_reference(&data::frame_images(&val_eps, &model_cfg))?;
+    let p = dir.join(adawam_models::model::CONFIG_FILE);
+    std::fs::write(&p, model.config().to_json() + "\n").map_err(io(&p))?;
+    Ok(reference)
 }
 
 /// Stage-1 validation on fixed positions, with fixed noise.
@@ -550,5 +589,91 @@ mod tests {
         assert_eq!(report.demos, committed.data.demos);
         let model = AdaWam::load_embedded(&Default::default()).unwrap();
         assert_eq!(report.parameters, model.parameter_count());
+    }
+
+    /// The novelty of each observation through the served step.
+    fn novelty(model: &AdaWam, images: &[Vec<u8>], state: &[f32]) -> Vec<f32> {
+        use adawam_models::{ImageU8, Observation, ReasoningMode, StagedModel, StepRequest};
+        let spec = &model.config().observation;
+        let size = spec.image_height;
+        let ep = model.new_episode("pick up the red cube", 1).unwrap();
+        images
+            .iter()
+            .map(|px| {
+                let obs = Observation {
+                    images: spec
+                        .cameras
+                        .iter()
+                        .enumerate()
+                        .map(|(c, name)| {
+                            let n = size * size * 3;
+                            let img = ImageU8 {
+                                height: size,
+                                width: size,
+                                channels: 3,
+                                data: px[c * n..(c + 1) * n].to_vec(),
+                            };
+                            (name.clone(), img)
+                        })
+                        .collect(),
+                    state: state.to_vec(),
+                };
+                let prepared = model.prepare(&obs).unwrap();
+                let out = model
+                    .step(&[StepRequest {
+                        episode: &ep,
+                        observation: &prepared,
+                        mode: ReasoningMode::ActionOnly,
+                        return_dreams: false,
+                    }])
+                    .unwrap();
+                out[0]
+                    .chunk
+                    .router
+                    .input_novelty
+                    .expect("the default carries a reference")
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_default_scores_unseen_world_frames_low_and_noise_images_high() {
+        let cfg = TrainConfig::from_toml(include_str!("../tiny.toml")).unwrap();
+        let model = AdaWam::load_embedded(&Default::default()).unwrap();
+        let mc = model.config().clone();
+        // Seeds of neither the training nor the validation demonstrations.
+        let eps = data::episodes(3_000_000..3_000_002, Split::Seen, &cfg.data, &mc);
+        let frames: Vec<Vec<u8>> = eps
+            .iter()
+            .flat_map(|e| e.frames.iter().step_by(10).cloned())
+            .collect();
+        let state = eps[0].states[0].clone();
+        let world = novelty(&model, &frames, &state);
+        let mut sorted = world.clone();
+        sorted.sort_by(f32::total_cmp);
+        let median = sorted[sorted.len() / 2];
+        assert!(
+            median < 1.0,
+            "world frames: median novelty {median} ({world:?})"
+        );
+        let mut rng = 0x9e3779b97f4a7c15u64;
+        let noise: Vec<Vec<u8>> = (0..4)
+            .map(|_| {
+                (0..frames[0].len())
+                    .map(|_| {
+                        rng ^= rng << 13;
+                        rng ^= rng >> 7;
+                        rng ^= rng << 17;
+                        (rng >> 56) as u8
+                    })
+                    .collect()
+            })
+            .collect();
+        let far = novelty(&model, &noise, &state);
+        assert!(
+            far.iter().all(|&n| n > 3.0 * sorted[sorted.len() - 1]),
+            "noise images: {far:?}; world frames at most {}",
+            sorted[sorted.len() - 1]
+        );
     }
 }

@@ -19,12 +19,28 @@ struct Args {
     /// Draw no progress bars.
     #[arg(long)]
     no_progress: bool,
+    /// Do not train: fit the input-novelty reference of the trained model
+    /// directory `--out` to the config's validation demonstrations and
+    /// rewrite its config.json.
+    #[arg(long)]
+    fit_input_reference: bool,
 }
 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     let cfg = adawam_training::TrainConfig::from_file(&args.config)
         .with_context(|| format!("reading {}", args.config.display()))?;
+    if args.fit_input_reference {
+        let r = adawam_training::fit_input_reference(&cfg, &args.out)
+            .with_context(|| format!("fitting the input reference of {}", args.out.display()))?;
+        println!(
+            "input reference of {}: {} frames, novelty p99 {:.3}",
+            args.out.display(),
+            r.frames,
+            r.novelty_p99
+        );
+        return Ok(());
+    }
     let report = adawam_training::train(
         &cfg,
         &args.out,

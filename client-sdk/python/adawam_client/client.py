@@ -35,6 +35,9 @@ class ActionChunk:
     text_skipped: bool = False
     #: <TR> ran and the reasoner's answer hit its token limit (the subtask is cut).
     subtask_truncated: bool = False
+    #: How unlike the model's training frames the observation was (about 1
+    #: or below in distribution), when the model reports it.
+    input_novelty: Optional[float] = None
     #: The server answered a resend of an already applied step with its
     #: stored reply (exactly-once steps): nothing was computed.
     replayed: bool = False
@@ -240,6 +243,7 @@ class Session:
             visual_skipped=c["router"].get("visual_skipped", False),
             text_skipped=c["router"].get("text_skipped", False),
             subtask_truncated=c["router"].get("subtask_truncated", False),
+            input_novelty=c["router"].get("input_novelty"),
             replayed=c.get("replayed", False),
             prefix_follow=c.get("prefix_follow"),
         )

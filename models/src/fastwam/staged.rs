@@ -320,6 +320,7 @@ impl FastWamPolicy {
                                 visual_prob: vp,
                                 text: text_bit,
                                 visual,
+                                input_novelty: None,
                             }
                         }
                         _ => {
@@ -330,6 +331,7 @@ impl FastWamPolicy {
                                 visual_prob: f32::from(u8::from(visual)),
                                 text: text_bit,
                                 visual,
+                                input_novelty: None,
                             }
                         }
                     };

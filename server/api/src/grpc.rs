@@ -173,6 +173,7 @@ fn chunk_to_pb(c: ChunkView) -> pb::ActionChunk {
             visual_skipped: c.visual_skipped,
             text_skipped: c.text_skipped,
             subtask_truncated: c.subtask_truncated,
+            input_novelty: c.router.input_novelty,
         }),
         subtask: c.subtask,
         queue_ms: ms(c.queue),

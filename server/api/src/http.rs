@@ -174,6 +174,11 @@ pub struct RouterBody {
     /// `<TR>` ran and the reasoner's answer hit its token limit without an
     /// end-of-sequence token: the subtask is the cut answer.
     subtask_truncated: bool,
+    /// How unlike the model's training frames this observation is (about
+    /// 1 or below in distribution; docs/api.md), when the model carries
+    /// the reference.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    input_novelty: Option<f32>,
 }
 
 /// Per-module compute, milliseconds.
@@ -249,6 +254,7 @@ impl From<ChunkView> for ChunkBody {
                 visual_skipped: c.visual_skipped,
                 text_skipped: c.text_skipped,
                 subtask_truncated: c.subtask_truncated,
+                input_novelty: c.router.input_novelty,
             },
             subtask: c.subtask,
             queue_ms: ms(c.queue),

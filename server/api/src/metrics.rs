@@ -6,8 +6,8 @@ use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
 use std::time::Duration;
 
 use adawam_engine::metrics::{
-    describe, register, ACTIVE_SESSIONS, BATCH_SIZE, QUEUE_DEPTH, REQUESTS, REQUEST_DURATION,
-    REQUEST_OVERHEAD, SESSION_LIMIT,
+    describe, register, ACTIVE_SESSIONS, BATCH_SIZE, INPUT_NOVELTY, QUEUE_DEPTH, REQUESTS,
+    REQUEST_DURATION, REQUEST_OVERHEAD, SESSION_LIMIT,
 };
 use adawam_engine::response::ChunkView;
 
@@ -22,6 +22,8 @@ const OVERHEAD_BUCKETS: &[f64] = &[
     0.0006, 0.0007, 0.0008, 0.001, 0.0015, 0.0025, 0.005, 0.01, 0.1, 1.0,
 ];
 const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0];
+/// Input novelty: 1 is the training frames' 99th percentile.
+const NOVELTY_BUCKETS: &[f64] = &[0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 5.0, 10.0, 20.0, 50.0];
 
 /// Installs the global Prometheus recorder and describes and registers
 /// every metric.
@@ -30,6 +32,7 @@ pub fn install() -> Result<PrometheusHandle, metrics_exporter_prometheus::BuildE
         .set_buckets_for_metric(Matcher::Full(REQUEST_OVERHEAD.into()), OVERHEAD_BUCKETS)?
         .set_buckets_for_metric(Matcher::Suffix("_seconds".into()), SECONDS_BUCKETS)?
         .set_buckets_for_metric(Matcher::Full(BATCH_SIZE.into()), BATCH_BUCKETS)?
+        .set_buckets_for_metric(Matcher::Full(INPUT_NOVELTY.into()), NOVELTY_BUCKETS)?
         .install_recorder()?;
     describe();
     register();

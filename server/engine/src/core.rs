@@ -642,6 +642,9 @@ impl PolicyCore {
             (true, false) => (dreams, Vec::new()),
             (false, _) => (Vec::new(), dreams),
         };
+        if let Some(n) = chunk.router.input_novelty {
+            metrics::histogram!(m::INPUT_NOVELTY).record(f64::from(n));
+        }
         let reply = ChunkView {
             session_id: session_id.to_string(),
             step: chunk.step,

@@ -529,6 +529,7 @@ mod tests {
                 visual_prob: if visual { 0.75 } else { 0.1 },
                 text: false,
                 visual,
+                input_novelty: None,
             },
             visual_skipped: false,
             text_skipped: false,

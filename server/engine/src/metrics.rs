@@ -13,6 +13,7 @@
 //! | `adawam_batch_size` | histogram | `stage` (perceive, imagine, act) |
 //! | `adawam_router_fires_total` | counter | `bit` (text, visual) |
 //! | `adawam_chunks_total` | counter | |
+//! | `adawam_input_novelty` | histogram of each chunk's input novelty (models with a reference: 1 ≈ the training frames' 99th percentile) | |
 //! | `adawam_active_sessions` | gauge | |
 //! | `adawam_session_limit` | gauge of the most sessions this server holds (`--max-sessions`, or fewer where the device memory plan holds fewer) | |
 //! | `adawam_queue_depth` | gauge | |
@@ -45,6 +46,8 @@ pub const BATCH_SIZE: &str = "adawam_batch_size";
 pub const ROUTER_FIRES: &str = "adawam_router_fires_total";
 /// Chunks produced.
 pub const CHUNKS: &str = "adawam_chunks_total";
+/// Each chunk's input novelty.
+pub const INPUT_NOVELTY: &str = "adawam_input_novelty";
 /// Sessions held.
 pub const ACTIVE_SESSIONS: &str = "adawam_active_sessions";
 /// The most sessions held at once.
@@ -173,6 +176,10 @@ pub fn describe() {
     );
     describe_counter!(ROUTER_FIRES, "Chunks whose <TR> or <VR> fired.");
     describe_counter!(CHUNKS, "Action chunks produced.");
+    describe_histogram!(
+        INPUT_NOVELTY,
+        "Each chunk's input novelty: the router's pooled visual latent against the training frames (1 = their 99th percentile)."
+    );
     describe_gauge!(ACTIVE_SESSIONS, "Sessions held.");
     describe_gauge!(
         SESSION_LIMIT,
@@ -255,6 +262,7 @@ pub const ALL: &[&str] = &[
     BATCH_SIZE,
     ROUTER_FIRES,
     CHUNKS,
+    INPUT_NOVELTY,
     ACTIVE_SESSIONS,
     SESSION_LIMIT,
     QUEUE_DEPTH,

@@ -123,6 +123,7 @@ mod tests {
                 visual_prob: 0.9,
                 text: false,
                 visual: true,
+                input_novelty: None,
             },
             visual_skipped: false,
             text_skipped: true,

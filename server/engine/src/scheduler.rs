@@ -1478,6 +1478,7 @@ mod tests {
                             visual_prob: 0.0,
                             text,
                             visual,
+                            input_novelty: None,
                         },
                         subtask: r.episode.task.clone(),
                     }
