@@ -178,16 +178,22 @@ fn bad_arguments_fail_with_a_message_that_names_the_problem() {
     assert!(stderr(&out).contains("junk.png"), "{}", stderr(&out));
 }
 
-#[test]
-fn the_tensor_table_in_the_docs_matches_the_model() {
+/// `adawam inspect --markdown` (the default's tensor table) and
+/// docs/model-format.md.
+fn tensor_table_and_doc() -> (String, String) {
     let out = adawam(&["inspect", "--markdown"]);
     assert!(out.status.success(), "{}", stderr(&out));
-    let table = String::from_utf8_lossy(&out.stdout).into_owned();
     let doc = std::fs::read_to_string(concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/../docs/model-format.md"
     ))
     .unwrap();
+    (String::from_utf8_lossy(&out.stdout).into_owned(), doc)
+}
+
+#[test]
+fn the_tensor_table_in_the_docs_matches_the_model() {
+    let (table, doc) = tensor_table_and_doc();
     let begin = doc
         .find("<!-- tensor-table:begin -->\n")
         .expect("begin marker")
@@ -198,6 +204,78 @@ fn the_tensor_table_in_the_docs_matches_the_model() {
         table,
         "docs/model-format.md is stale: regenerate with `adawam inspect --markdown`"
     );
+}
+
+/// Whether `name` matches `pattern`, segment by segment (`.`): `{i}` is
+/// any index, `{a,b}` any of its alternatives, anything else itself.
+fn matches_pattern(pattern: &str, name: &str) -> bool {
+    let (p, n): (Vec<&str>, Vec<&str>) = (pattern.split('.').collect(), name.split('.').collect());
+    p.len() == n.len()
+        && p.iter().zip(&n).all(|(p, n)| {
+            match p.strip_prefix('{').and_then(|p| p.strip_suffix('}')) {
+                Some("i") => !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()),
+                Some(alts) => alts.split(',').any(|a| a == *n),
+                None => p == n,
+            }
+        })
+}
+
+#[test]
+fn the_tensor_patterns_in_the_docs_cover_the_model_exactly() {
+    let (table, doc) = tensor_table_and_doc();
+    let names: Vec<String> = table
+        .lines()
+        .filter_map(|l| l.strip_prefix("| `"))
+        .filter_map(|l| l.split('`').next().map(str::to_string))
+        .collect();
+    assert!(names.len() > 100, "{} tensors", names.len());
+    let begin = doc
+        .find("<!-- tensor-patterns:begin -->")
+        .expect("begin marker");
+    let end = doc
+        .find("<!-- tensor-patterns:end -->")
+        .expect("end marker");
+    // (the row's patterns, whether it is optional)
+    let rows: Vec<(Vec<String>, bool)> = doc[begin..end]
+        .lines()
+        .filter(|l| l.starts_with("| `"))
+        .map(|l| {
+            let cells: Vec<&str> = l.split(" | ").collect();
+            let patterns = cells[0]
+                .split('`')
+                .skip(1)
+                .step_by(2)
+                .map(str::to_string)
+                .collect();
+            (
+                patterns,
+                cells.get(1).is_some_and(|c| c.contains("*optional*")),
+            )
+        })
+        .collect();
+    assert!(rows.len() > 30, "{} rows", rows.len());
+    for n in &names {
+        let hits: Vec<&Vec<String>> = rows
+            .iter()
+            .filter(|(ps, _)| ps.iter().any(|p| matches_pattern(p, n)))
+            .map(|(ps, _)| ps)
+            .collect();
+        assert_eq!(
+            hits.len(),
+            1,
+            "docs/model-format.md: `{n}` matches {} rows of the by-module table: {hits:?}",
+            hits.len()
+        );
+    }
+    for (ps, optional) in &rows {
+        assert!(
+            *optional
+                || names
+                    .iter()
+                    .any(|n| ps.iter().any(|p| matches_pattern(p, n))),
+            "docs/model-format.md: no tensor of the default matches the row {ps:?}"
+        );
+    }
 }
 
 #[test]
