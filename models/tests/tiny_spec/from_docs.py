@@ -1,12 +1,16 @@
-"""The tiny family's perception, written from docs/model-format.md alone
-("The forward pass, numerically" and the tensor tables), to check that the
-specification is complete: pixels -> visual encoder -> latent tokens, the
-task through the text encoder, the router's probabilities and the input
-novelty. It reads no project code, only the model directory's files.
+"""The tiny family's action-only chunk, written from docs/model-format.md
+alone ("The forward pass, numerically" and the tensor tables), to check
+that the specification is complete: pixels -> visual encoder -> latent
+tokens and keypoint features, the task through the text encoder, the
+router's probabilities and the input novelty, then the ActionDiT (context,
+keypoints, global conditioning, adaLN blocks, the flow grid) from the
+given initial noise to de-normalized actions. It reads no project code,
+only the model directory's files.
 
 Usage: python from_docs.py MODEL_DIR CASE_JSON OUT_JSON
-  CASE_JSON: {"task": str, "images": {camera: [h*w*3 ints, HWC]}}
-  OUT_JSON:  {"text_prob", "visual_prob", "input_novelty"}
+  CASE_JSON: {"task": str, "images": {camera: [h*w*3 ints, HWC]},
+              "state": [S floats], "action_noise": [H*A floats]}
+  OUT_JSON:  {"text_prob", "visual_prob", "input_novelty", "actions": [H*A]}
 """
 import json
 import math
@@ -59,13 +63,16 @@ def main(model_dir, case_path, out_path):
     H, W = obs["image_height"], obs["image_width"]
 
     # Pixels: CHW, v / 127.5 - 1; the visual encoder per camera.
-    tokens = []
+    tokens, features = [], []
+    ve = cfg["visual_encoder"]
     for cam in obs["cameras"]:
         px = torch.tensor(case["images"][cam], dtype=torch.float64).view(H, W, 3).permute(2, 0, 1)
         x = (px / 127.5 - 1.0).unsqueeze(0)
-        for i in range(len(cfg["visual_encoder"]["stages"])):
+        for i in range(len(ve["stages"])):
             x = gelu(F.conv2d(x, w[f"visual_encoder.encoder.{i}.weight"], w[f"visual_encoder.encoder.{i}.bias"],
                               stride=2, padding=1))
+            if i == ve.get("keypoint_stage", 0):
+                features.append(x[0])  # [c_k, h, w]
         z = F.conv2d(x, w["visual_encoder.to_latent.weight"], w["visual_encoder.to_latent.bias"])
         tokens.append(z[0].flatten(1).T)  # [h*w, C], row-major cells
     z = torch.cat(tokens, 0)  # [N, C]
@@ -83,6 +90,7 @@ def main(model_dir, case_path, out_path):
     for i in range(te["layers"]):
         x = transformer_block(w, x, f"text_encoder.blocks.{i}", te["heads"], valid)
     x = layer_norm(w, x, "text_encoder.norm")
+    task_tokens, task_valid = x, valid
     pooled_task = x[valid].mean(0)
 
     # The router on [mean of z ‖ pooled task ‖ pooled subtask (the task at step 0)].
@@ -95,11 +103,108 @@ def main(model_dir, case_path, out_path):
     mean = torch.tensor(ref["latent_mean"], dtype=torch.float64)
     std = torch.tensor(ref["latent_std"], dtype=torch.float64)
     novelty = torch.sqrt((((p - mean) / std) ** 2).mean()) / ref["novelty_p99"]
+    actions = action_chunk(cfg, w, z, features, task_tokens, task_valid, pooled_task, case)
     json.dump({
         "text_prob": probs[0].item(),
         "visual_prob": probs[1].item(),
         "input_novelty": novelty.item(),
+        "actions": actions.flatten().tolist(),
     }, open(out_path, "w"))
+
+
+def plain_norm(x):
+    # The adaLN norms: no affine, eps 1e-6.
+    return F.layer_norm(x, x.shape[-1:], None, None, 1e-6)
+
+
+def timestep(w, tau, name, dim):
+    half = dim // 2
+    freqs = torch.exp(torch.arange(half, dtype=torch.float64) * (-math.log(10000.0) / half))
+    a = 1000.0 * tau * freqs
+    e = torch.cat([torch.cos(a), torch.sin(a)])
+    return linear(w, F.silu(linear(w, e, f"{name}.fc1")), f"{name}.fc2")
+
+
+def dit_block(w, x, name, heads, cond, ctx, ctx_valid):
+    m = linear(w, F.silu(cond), f"{name}.ada")
+    sh1, sc1, g1, sh2, sc2, g2 = m.chunk(6)
+    h = plain_norm(x) * (1 + sc1) + sh1
+    x = x + g1 * attention(w, h, h, f"{name}.attn", heads, torch.ones(x.shape[0], dtype=torch.bool))
+    x = x + attention(w, layer_norm(w, x, f"{name}.norm_cross"), ctx, f"{name}.cross", heads, ctx_valid)
+    h = plain_norm(x) * (1 + sc2) + sh2
+    return x + g2 * linear(w, gelu(linear(w, h, f"{name}.mlp.fc1")), f"{name}.mlp.fc2")
+
+
+def keypoints(w, cfg, features, pooled_subtask):
+    a = cfg["action_dit"]
+    toks, coords = [], []
+    for f in features:  # per camera, in camera order
+        c, h, wd = f.shape
+        cells = f.view(c, h * wd).T  # [hw, c]
+        keys = linear(w, cells, "action_dit.keypoints.key")
+        queries = []
+        if a["keypoints"] > 0:
+            queries.append(w["action_dit.keypoints.queries"])
+        if a["subtask_keypoints"] > 0:
+            queries.append(linear(w, pooled_subtask, "action_dit.keypoints.subtask_query").view(
+                a["subtask_keypoints"], -1))
+        q = torch.cat(queries, 0)  # [M, c_k]
+        p = torch.softmax(q @ keys.T / math.sqrt(keys.shape[1]), -1)  # [M, hw]
+        grid = p.view(-1, h, wd)
+        xs = (2 * torch.arange(wd, dtype=torch.float64) + 1) / wd - 1
+        ys = (2 * torch.arange(h, dtype=torch.float64) + 1) / h - 1
+
+        def moment(marginal, g):
+            mean = (marginal * g).sum(-1)
+            var = (marginal * g * g).sum(-1) - mean * mean
+            return mean, torch.sqrt(var.clamp_min(0) + 1e-6)
+
+        mx, sx = moment(grid.sum(1), xs)
+        my, sy = moment(grid.sum(2), ys)
+        kp = torch.stack([mx, my, sx, sy], -1)  # [M, 4]
+        coords.append(kp)
+        toks.append(linear(w, kp, "action_dit.keypoints.coords") + linear(w, p @ cells, "action_dit.keypoints.value"))
+    return torch.cat(toks, 0) + w["action_dit.keypoints.pos"], torch.cat(coords, 0)
+
+
+def action_chunk(cfg, w, z, features, sub_tokens, sub_valid, pooled_subtask, case):
+    a = cfg["action_dit"]
+    norm = cfg["normalization"]
+    state = (torch.tensor(case["state"], dtype=torch.float64) - torch.tensor(norm["state_mean"], dtype=torch.float64)) \
+        / torch.tensor(norm["state_std"], dtype=torch.float64)
+    types = w["action_dit.types"]
+    parts = [linear(w, z, "action_dit.ctx_latent") + w["action_dit.latent_pos"] + types[0]]
+    coords = None
+    if a["keypoints"] + a["subtask_keypoints"] > 0:
+        kp_tokens, coords = keypoints(w, cfg, features, pooled_subtask)
+        parts.append(kp_tokens)
+    parts.append((linear(w, state, "action_dit.ctx_state") + types[1]).unsqueeze(0))
+    parts.append(linear(w, sub_tokens, "action_dit.ctx_text") + types[2])
+    ctx = torch.cat(parts, 0)
+    fixed = ctx.shape[0] - sub_tokens.shape[0]
+    ctx_valid = torch.cat([torch.ones(fixed, dtype=torch.bool), sub_valid])
+    for i in range(a["context_layers"]):
+        ctx = transformer_block(w, ctx, f"action_dit.ctx_blocks.{i}", a["heads"], ctx_valid)
+    ctx = layer_norm(w, ctx, "action_dit.ctx_norm")
+    glob = 0
+    if a.get("global_condition"):
+        g_in = torch.cat([state] + ([coords.flatten()] if coords is not None else []))
+        glob = linear(w, gelu(linear(w, g_in, "action_dit.global.fc1")), "action_dit.global.fc2")
+    H, A = cfg["action"]["chunk_len"], cfg["action"]["action_dim"]
+    x = torch.tensor(case["action_noise"], dtype=torch.float64).view(H, A)
+    steps, shift = a["flow"]["steps"], a["flow"]["shift"]
+    sig = [1 - i / steps for i in range(steps + 1)]
+    ts = [1 - shift * s / (1 + (shift - 1) * s) for s in sig]
+    for i in range(steps):
+        cond = timestep(w, ts[i], "action_dit.t_embed", a["timestep_dim"]) + glob
+        h = linear(w, x, "action_dit.action_in") + w["action_dit.action_pos"]
+        for b in range(a["layers"]):
+            h = dit_block(w, h, f"action_dit.blocks.{b}", a["heads"], cond, ctx, ctx_valid)
+        m = linear(w, F.silu(cond), "action_dit.head.ada")
+        shift_h, scale_h = m.chunk(2)
+        v = linear(w, plain_norm(h) * (1 + scale_h) + shift_h, "action_dit.head.out")
+        x = x + v * (ts[i + 1] - ts[i])
+    return x * torch.tensor(norm["action_std"], dtype=torch.float64) + torch.tensor(norm["action_mean"], dtype=torch.float64)
 
 
 if __name__ == "__main__":
