@@ -2,8 +2,10 @@
 //! implementation of the tiny family's action-only chunk written from the
 //! docs alone (it reads only the model directory's files), must give the
 //! router probabilities, the input novelty and the actions the Rust model
-//! gives, on the shipped default, within 1e-5 (from the same initial noise,
-//! which the test draws with the model's own seeded stream and passes on).
+//! gives, on the shipped default, within 1e-5: of an action-only chunk and
+//! of a `<VR>` chunk (the VideoDiT's dream, then the ActionDiT on it), from
+//! the same initial noise, which the test draws with the model's own seeded
+//! streams and passes on.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -38,6 +40,13 @@ fn an_implementation_from_the_docs_alone_gives_the_same_router_novelty_and_actio
             NoiseStream::Action,
             chunk.chunk_len * chunk.action_dim,
         );
+        let c = model.config();
+        let video_noise = seeded_noise(
+            1,
+            0,
+            NoiseStream::Video,
+            c.video_dit.future_frames * c.tokens_per_frame() * c.visual_encoder.latent_channels,
+        );
         std::fs::write(
             &case,
             serde_json::json!({
@@ -45,6 +54,7 @@ fn an_implementation_from_the_docs_alone_gives_the_same_router_novelty_and_actio
                 "images": images,
                 "state": obs.state,
                 "action_noise": noise,
+                "video_noise": video_noise,
             })
             .to_string(),
         )
@@ -57,28 +67,41 @@ fn an_implementation_from_the_docs_alone_gives_the_same_router_novelty_and_actio
             serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
         let episode = model.new_episode(task, 1).unwrap();
         let prepared = model.prepare(&obs).unwrap();
-        let got = model
-            .step(&[StepRequest {
-                episode: &episode,
-                observation: &prepared,
-                mode: ReasoningMode::ActionOnly,
-                return_dreams: false,
-            }])
-            .unwrap();
-        let actions = &got[0].chunk.actions;
-        let theirs: Vec<f64> = want["actions"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.as_f64().unwrap())
-            .collect();
-        assert_eq!(actions.len(), theirs.len());
-        let d = actions
-            .iter()
-            .zip(&theirs)
-            .map(|(a, b)| (f64::from(*a) - b).abs())
-            .fold(0.0, f64::max);
-        assert!(d <= 1e-5, "{task}: actions differ from the docs' by {d:e}");
+        let step = |mode| {
+            model
+                .step(&[StepRequest {
+                    episode: &episode,
+                    observation: &prepared,
+                    mode,
+                    return_dreams: false,
+                }])
+                .unwrap()
+        };
+        let got = step(ReasoningMode::ActionOnly);
+        let dreamed = step(ReasoningMode::Forced {
+            text: false,
+            visual: true,
+        });
+        for (key, chunk) in [
+            ("actions", &got[0].chunk),
+            ("actions_with_foresight", &dreamed[0].chunk),
+        ] {
+            let theirs: Vec<f64> = want[key]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
+            assert_eq!(chunk.actions.len(), theirs.len());
+            let d = chunk
+                .actions
+                .iter()
+                .zip(&theirs)
+                .map(|(a, b)| (f64::from(*a) - b).abs())
+                .fold(0.0, f64::max);
+            assert!(d <= 1e-5, "{task}: {key} differ from the docs' by {d:e}");
+        }
+        assert!(dreamed[0].chunk.router.visual);
         let r = got[0].chunk.router;
         for (name, mine) in [
             ("text_prob", f64::from(r.text_prob)),

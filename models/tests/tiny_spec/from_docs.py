@@ -4,13 +4,18 @@ that the specification is complete: pixels -> visual encoder -> latent
 tokens and keypoint features, the task through the text encoder, the
 router's probabilities and the input novelty, then the ActionDiT (context,
 keypoints, global conditioning, adaLN blocks, the flow grid) from the
-given initial noise to de-normalized actions. It reads no project code,
+given initial noise to de-normalized actions; and the <VR> chunk: the
+VideoDiT's prefill of the history window and its dream, then the ActionDiT
+with the foresight tokens. It reads no project code,
 only the model directory's files.
 
 Usage: python from_docs.py MODEL_DIR CASE_JSON OUT_JSON
   CASE_JSON: {"task": str, "images": {camera: [h*w*3 ints, HWC]},
-              "state": [S floats], "action_noise": [H*A floats]}
-  OUT_JSON:  {"text_prob", "visual_prob", "input_novelty", "actions": [H*A]}
+              "state": [S floats], "action_noise": [H*A floats],
+              "video_noise": [K*N*C floats]}
+  OUT_JSON:  {"text_prob", "visual_prob", "input_novelty", "actions": [H*A],
+              "actions_with_foresight": [H*A] (the <VR> chunk: the dream, then
+              the ActionDiT on it)}
 """
 import json
 import math
@@ -103,13 +108,65 @@ def main(model_dir, case_path, out_path):
     mean = torch.tensor(ref["latent_mean"], dtype=torch.float64)
     std = torch.tensor(ref["latent_std"], dtype=torch.float64)
     novelty = torch.sqrt((((p - mean) / std) ** 2).mean()) / ref["novelty_p99"]
-    actions = action_chunk(cfg, w, z, features, task_tokens, task_valid, pooled_task, case)
+    actions = action_chunk(cfg, w, z, features, task_tokens, task_valid, pooled_task, case, None)
+    foresight = dream(cfg, w, z, task_tokens, task_valid, pooled_task, case)
+    actions_vr = action_chunk(cfg, w, z, features, task_tokens, task_valid, pooled_task, case, foresight)
     json.dump({
         "text_prob": probs[0].item(),
         "visual_prob": probs[1].item(),
         "input_novelty": novelty.item(),
         "actions": actions.flatten().tolist(),
+        "actions_with_foresight": actions_vr.flatten().tolist(),
     }, open(out_path, "w"))
+
+
+def dream(cfg, w, z, sub_tokens, sub_valid, pooled_sub, case):
+    """The VideoDiT at an episode's first chunk: the history window is
+    T - 1 padding frames and z_t."""
+    v = cfg["video_dit"]
+    T, K, heads = v["history_frames"], v["future_frames"], v["heads"]
+    N, C = z.shape
+    hist = torch.cat([torch.zeros(T - 1, N, C, dtype=z.dtype), z.unsqueeze(0)]).reshape(T * N, C)
+    tok_valid = torch.tensor([False] * ((T - 1) * N) + [True] * N)
+
+    def embed(lat, first, frames):
+        pos = w["video_dit.temporal_pos"][first:first + frames].unsqueeze(1) + w["video_dit.spatial_pos"].unsqueeze(0)
+        return linear(w, lat, "video_dit.in_proj") + pos.reshape(frames * N, -1)
+
+    text_cond = linear(w, pooled_sub, "video_dit.text_cond")
+
+    def block(x, name, cond, prefix, self_valid):
+        m = linear(w, F.silu(cond), f"{name}.ada")
+        sh1, sc1, g1, sh2, sc2, g2 = m.chunk(6)
+        h = plain_norm(x) * (1 + sc1) + sh1
+        keys = h if prefix is None else torch.cat([prefix, h])
+        x = x + g1 * attention(w, h, keys, f"{name}.attn", heads, self_valid)
+        x = x + attention(w, layer_norm(w, x, f"{name}.norm_cross"), sub_tokens, f"{name}.cross", heads, sub_valid)
+        h2 = plain_norm(x) * (1 + sc2) + sh2
+        return x + g2 * linear(w, gelu(linear(w, h2, f"{name}.mlp.fc1")), f"{name}.mlp.fc2"), h
+
+    # The prefill of the clean history (tau = 1); each block's self-attention input is kept.
+    x = embed(hist, 0, T)
+    cond = timestep(w, 1.0, "video_dit.t_embed", v["timestep_dim"]) + text_cond
+    prefixes = []
+    for b in range(v["layers"]):
+        x, h = block(x, f"video_dit.blocks.{b}", cond, None, tok_valid)
+        prefixes.append(h)
+    # The dream: K future frames from the given noise.
+    xf = torch.tensor(case["video_noise"], dtype=torch.float64).view(K * N, C)
+    steps, shift = v["flow"]["steps"], v["flow"]["shift"]
+    ts = [1 - shift * s / (1 + (shift - 1) * s) for s in [1 - i / steps for i in range(steps + 1)]]
+    self_valid = torch.cat([tok_valid, torch.ones(K * N, dtype=torch.bool)])
+    for i in range(steps):
+        cond = timestep(w, ts[i], "video_dit.t_embed", v["timestep_dim"]) + text_cond
+        h = embed(xf, T, K)
+        for b in range(v["layers"]):
+            h, _ = block(h, f"video_dit.blocks.{b}", cond, prefixes[b], self_valid)
+        m = linear(w, F.silu(cond), "video_dit.head.ada")
+        shift_h, scale_h = m.chunk(2)
+        vel = linear(w, plain_norm(h) * (1 + scale_h) + shift_h, "video_dit.head.out")
+        xf = xf + vel * (ts[i + 1] - ts[i])
+    return xf  # [K*N, C]
 
 
 def plain_norm(x):
@@ -167,7 +224,7 @@ def keypoints(w, cfg, features, pooled_subtask):
     return torch.cat(toks, 0) + w["action_dit.keypoints.pos"], torch.cat(coords, 0)
 
 
-def action_chunk(cfg, w, z, features, sub_tokens, sub_valid, pooled_subtask, case):
+def action_chunk(cfg, w, z, features, sub_tokens, sub_valid, pooled_subtask, case, foresight):
     a = cfg["action_dit"]
     norm = cfg["normalization"]
     state = (torch.tensor(case["state"], dtype=torch.float64) - torch.tensor(norm["state_mean"], dtype=torch.float64)) \
@@ -180,9 +237,13 @@ def action_chunk(cfg, w, z, features, sub_tokens, sub_valid, pooled_subtask, cas
         parts.append(kp_tokens)
     parts.append((linear(w, state, "action_dit.ctx_state") + types[1]).unsqueeze(0))
     parts.append(linear(w, sub_tokens, "action_dit.ctx_text") + types[2])
+    fixed = sum(p.shape[0] for p in parts) - sub_tokens.shape[0]
+    valid = [torch.ones(fixed, dtype=torch.bool), sub_valid]
+    if foresight is not None:
+        parts.append(linear(w, foresight, "action_dit.ctx_foresight") + w["action_dit.foresight_pos"] + types[3])
+        valid.append(torch.ones(foresight.shape[0], dtype=torch.bool))
     ctx = torch.cat(parts, 0)
-    fixed = ctx.shape[0] - sub_tokens.shape[0]
-    ctx_valid = torch.cat([torch.ones(fixed, dtype=torch.bool), sub_valid])
+    ctx_valid = torch.cat(valid)
     for i in range(a["context_layers"]):
         ctx = transformer_block(w, ctx, f"action_dit.ctx_blocks.{i}", a["heads"], ctx_valid)
     ctx = layer_norm(w, ctx, "action_dit.ctx_norm")
