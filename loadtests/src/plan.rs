@@ -20,7 +20,7 @@ use adawam_models::fastwam::text_reasoner::TextReasonerConfig;
 use adawam_models::fastwam::vae::{VaeConfig, WanVaeDecoder, WanVaeEncoder};
 use adawam_models::fastwam::{FastWam, FastWamConfig};
 use adawam_models::memory_plan::{DeviceBudget, MemoryPlan, GB};
-use adawam_models::qwen3_vl::{ImageProcessorConfig, Qwen3VlConfig, TextModel, VisionTower};
+use adawam_models::qwen3_vl::{ImageProcessorConfig, Qwen3VlConfig};
 use adawam_models::tensor_source::TensorSource;
 use adawam_models::DType;
 use anyhow::{bail, Context, Result};
@@ -158,12 +158,7 @@ fn peak_rss_gb() -> f64 {
 /// Elements drawn under `prefix` (all, and those under `prefix{layers}`).
 fn count(rec: &adawam_models::tensor_source::Recorded, prefix: &str, layers: &str) -> (f64, f64) {
     let t = rec.borrow();
-    let sum = |p: &str| -> f64 {
-        t.iter()
-            .filter(|(n, _)| n.starts_with(p))
-            .map(|(_, x)| x.numel() as f64)
-            .sum()
-    };
+    let sum = |p: &str| crate::qwen3_vl::elements(&t, p);
     (sum(prefix), sum(&format!("{prefix}{layers}")))
 }
 
@@ -273,12 +268,7 @@ pub fn run(a: &PlanArgs) -> Result<Report> {
     }
     q.validate().context("the reasoner's config")?;
     let t0 = Instant::now();
-    let (mut src, rec) = TensorSource::random_recorded(5, dev, kind);
-    let (vision, text) = tch::no_grad(|| {
-        let v = src.scoped("model.visual", |s| VisionTower::take(s, &q.vision_config));
-        let t = TextModel::take(&mut src, &q.text_config, q.tie_word_embeddings);
-        (v, t)
-    });
+    let (vision, text, rec) = crate::qwen3_vl::random_model(&q, 5, dev, kind);
     let (_, vis_blocks) = count(&rec, "model.visual.", "blocks.");
     let (_, txt_layers) = count(&rec, "model.language_model.", "layers.");
     let (everything, _) = count(&rec, "", "");
@@ -305,15 +295,6 @@ pub fn run(a: &PlanArgs) -> Result<Report> {
     };
     reasoner.validate().context("--decode-slots")?;
     let image = ImageProcessorConfig::qwen3_vl();
-    let views = layout.views();
-    let patches_per_view = views
-        .iter()
-        .map(|v| image.patches(i64::from(v.size.0), i64::from(v.size.1)))
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(|e| anyhow::anyhow!("a view: {e}"))?
-        .into_iter()
-        .max()
-        .unwrap_or(0);
     let p = plan(
         &full,
         PipelineShapes {
@@ -321,12 +302,9 @@ pub fn run(a: &PlanArgs) -> Result<Report> {
             text_encoder: &te_full,
             vae: &vae_cfg,
         },
-        Some(ReasonerShapes {
-            model: &q_full,
-            reasoner: &reasoner,
-            views: views.len() as i64,
-            patches_per_view,
-        }),
+        Some(ReasonerShapes::for_layout(
+            &q_full, &reasoner, &image, layout,
+        )),
         (parameters * elt) as u64,
         kind,
     );

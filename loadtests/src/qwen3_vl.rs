@@ -9,7 +9,7 @@ use std::time::Instant;
 
 use adawam_models::qwen3_vl::text::{DecodeRow, PrefillRow};
 use adawam_models::qwen3_vl::{Qwen3VlConfig, TextModel, VisionTower};
-use adawam_models::tensor_source::TensorSource;
+use adawam_models::tensor_source::{Recorded, TensorSource};
 use anyhow::{Context, Result};
 use serde::Serialize;
 use tch::{Kind, Tensor};
@@ -72,7 +72,7 @@ pub struct Report {
 }
 
 /// Elements of the drawn tensors whose names start with `prefix`.
-fn elements(t: &[(String, Tensor)], prefix: &str) -> f64 {
+pub(crate) fn elements(t: &[(String, Tensor)], prefix: &str) -> f64 {
     t.iter()
         .filter(|(n, _)| n.starts_with(prefix))
         .map(|(_, t)| t.numel() as f64)
@@ -83,6 +83,23 @@ fn sync(device: tch::Device) {
     if let tch::Device::Cuda(i) = device {
         tch::Cuda::synchronize(i as i64);
     }
+}
+
+/// Qwen3-VL's vision tower and language model of `cfg` with seeded random
+/// weights under the hub's names, and the tensors drawn (shared by
+/// `qwen3vl` and `plan`).
+pub fn random_model(
+    cfg: &Qwen3VlConfig,
+    seed: i64,
+    dev: tch::Device,
+    kind: Kind,
+) -> (VisionTower, TextModel, Recorded) {
+    let (mut src, rec) = TensorSource::random_recorded(seed, dev, kind);
+    tch::no_grad(|| {
+        let vision = src.scoped("model.visual", |s| VisionTower::take(s, &cfg.vision_config));
+        let text = TextModel::take(&mut src, &cfg.text_config, cfg.tie_word_embeddings);
+        (vision, text, rec)
+    })
 }
 
 /// Runs the measurements.
@@ -102,12 +119,7 @@ pub fn run(a: &Qwen3VlArgs) -> Result<Report> {
     let text_scale = full_text as f64 / cfg.text_config.num_hidden_layers as f64;
     let vision_scale = full_vision as f64 / cfg.vision_config.depth as f64;
     let t0 = Instant::now();
-    let (mut src, rec) = TensorSource::random_recorded(7, dev, kind);
-    let (text, vision) = tch::no_grad(|| {
-        let vision = src.scoped("model.visual", |s| VisionTower::take(s, &cfg.vision_config));
-        let text = TextModel::take(&mut src, &cfg.text_config, cfg.tie_word_embeddings);
-        (text, vision)
-    });
+    let (vision, text, rec) = random_model(&cfg, 7, dev, kind);
     let build_s = t0.elapsed().as_secs_f64();
     let tensors = rec.borrow();
     let per_layer = |prefix: &str| elements(&tensors, prefix);

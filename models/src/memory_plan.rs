@@ -128,20 +128,18 @@ impl MemoryPlan {
             return Err(PlanError::Utilization(u));
         }
         let usable = (budget.bytes as f64 * u) as u64;
-        let batch = self.batch_bytes(budget.max_batch.max(1));
-        let fixed = self
-            .weights
-            .saturating_add(self.reserved)
-            .saturating_add(batch);
-        let room = usable.saturating_sub(fixed);
-        if fixed > usable || (self.per_session > 0 && room < self.per_session) {
-            let fits = (1..budget.max_batch.max(1)).rev().find(|&b| {
-                let f = self
-                    .weights
-                    .saturating_add(self.reserved)
-                    .saturating_add(self.batch_bytes(b));
-                usable.saturating_sub(f) >= self.per_session.max(1) && f <= usable
-            });
+        let max_batch = budget.max_batch.max(1);
+        // The weights, buffers and one batch of `b` rows, and whether they
+        // leave room for one session.
+        let fixed_at = |b: usize| {
+            self.weights
+                .saturating_add(self.reserved)
+                .saturating_add(self.batch_bytes(b))
+        };
+        let fits = |b: usize| fixed_at(b).saturating_add(self.per_session) <= usable;
+        let (batch, fixed) = (self.batch_bytes(max_batch), fixed_at(max_batch));
+        if !fits(max_batch) {
+            let largest = (1..max_batch).rev().find(|&b| fits(b));
             return Err(PlanError::DoesNotFit {
                 usable: gb(usable),
                 device: gb(budget.bytes),
@@ -149,14 +147,15 @@ impl MemoryPlan {
                 weights: gb(self.weights),
                 reserved: gb(self.reserved),
                 batch: gb(batch),
-                max_batch: budget.max_batch.max(1),
+                max_batch,
                 per_session: gb(self.per_session),
-                hint: match fits {
+                hint: match largest {
                     Some(b) => format!("; a batch of at most {b} (--max-batch) fits"),
                     None => "; no batch size fits: use a larger device".into(),
                 },
             });
         }
+        let room = usable - fixed;
         let sessions = (self.per_session > 0)
             .then(|| usize::try_from(room / self.per_session).unwrap_or(usize::MAX));
         Ok(Capacity {

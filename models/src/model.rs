@@ -238,11 +238,17 @@ impl AdaWam {
     pub fn save_dir(&self, dir: impl AsRef<Path>) -> Result<(), ModelError> {
         let dir = dir.as_ref();
         std::fs::create_dir_all(dir).map_err(|e| ModelError::io(dir, e))?;
-        let p = dir.join(CONFIG_FILE);
-        std::fs::write(&p, self.config.to_json() + "\n").map_err(|e| ModelError::io(&p, e))?;
+        self.save_config(dir)?;
         let p = dir.join(TOKENIZER_FILE);
         std::fs::write(&p, &self.tokenizer_json).map_err(|e| ModelError::io(&p, e))?;
         weights::save(&self.vs, &dir.join(WEIGHTS_FILE))
+    }
+
+    /// Writes only `config.json` into the existing directory `dir` (for a
+    /// config change that leaves the weights as they are).
+    pub fn save_config(&self, dir: impl AsRef<Path>) -> Result<(), ModelError> {
+        let p = dir.as_ref().join(CONFIG_FILE);
+        std::fs::write(&p, self.config.to_json() + "\n").map_err(|e| ModelError::io(&p, e))
     }
 
     /// Converts every parameter to `kind` (f32, bf16 or f16).

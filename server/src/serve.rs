@@ -10,7 +10,7 @@ use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use adawam_models::memory_plan::{DeviceBudget, GB};
+use adawam_models::memory_plan::{DeviceBudget, MemoryPlan, GB};
 use adawam_models::{ObservationPreparer, ReasoningMode, StagedModel};
 use adawam_proto::v1::policy_service_server::PolicyServiceServer;
 use anyhow::{Context, Result};
@@ -174,13 +174,13 @@ struct Started {
 /// The session limit: `--max-sessions`, or fewer when the model's device
 /// memory plan on `--device-memory-gb` holds fewer; logs the plan. An
 /// error when the weights and one full batch do not fit.
-fn session_limit<M: StagedModel>(
-    model: &M,
+fn session_limit(
+    plan: Option<&MemoryPlan>,
     args: &ServeArgs,
     max_batch: usize,
 ) -> Result<(usize, String)> {
     let flag = (args.max_sessions, "--max-sessions".to_string());
-    let Some(plan) = model.memory_plan() else {
+    let Some(plan) = plan else {
         return Ok(flag);
     };
     anyhow::ensure!(
@@ -197,6 +197,7 @@ fn session_limit<M: StagedModel>(
         .capacity(&budget)
         .map_err(|e| anyhow::anyhow!("{e} (--device-memory-gb, --device-memory-utilization)"))?;
     let gb = |b: u64| (b as f64 / GB * 1000.0).round() / 1000.0;
+    let per_session_mb = gb(plan.per_session * 1000);
     let fits = cap.sessions.unwrap_or(usize::MAX);
     tracing::info!(
         device_gb = args.device_memory_gb,
@@ -205,7 +206,7 @@ fn session_limit<M: StagedModel>(
         reserved_gb = gb(plan.reserved),
         batch_gb = gb(cap.batch),
         max_batch,
-        per_session_mb = gb(plan.per_session * 1000),
+        per_session_mb,
         sessions_that_fit = cap.sessions,
         "device memory plan"
     );
@@ -217,7 +218,7 @@ fn session_limit<M: StagedModel>(
                 args.device_memory_gb,
                 args.device_memory_utilization,
                 gb(cap.usable.saturating_sub(cap.fixed)),
-                gb(plan.per_session * 1000),
+                per_session_mb,
             ),
         )
     } else {
@@ -231,13 +232,14 @@ fn start_model<M: StagedModel>(
     cfg: SchedulerConfig,
     args: &ServeArgs,
 ) -> Result<Started> {
-    let sessions = session_limit(&model, args, cfg.max_batch)?;
+    let memory = model.memory_plan();
+    let sessions = session_limit(memory.as_ref(), args, cfg.max_batch)?;
     model.hold_sessions(sessions.0);
     tracing::info!(sessions = sessions.0, bound = %sessions.1, "session limit");
     let info = ModelInfo {
         spec: model.spec(),
         version: env!("CARGO_PKG_VERSION").to_string(),
-        memory: model.memory_plan(),
+        memory,
     };
     let preparer = model.preparer();
     let (scheduler, executor) =

@@ -493,8 +493,7 @@ pub fn fit_input_reference(
         })
         .collect();
     let reference = model.fit_input_reference(&data::frame_images(&val_eps, &model_cfg))?;
-    let p = dir.join(adawam_models::model::CONFIG_FILE);
-    std::fs::write(&p, model.config().to_json() + "\n").map_err(io(&p))?;
+    model.save_config(dir)?;
     Ok(reference)
 }
 

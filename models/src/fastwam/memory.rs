@@ -21,7 +21,7 @@ use super::text_encoder::TextEncoderConfig;
 use super::text_reasoner::TextReasonerConfig;
 use super::vae::VaeConfig;
 use crate::memory_plan::MemoryPlan;
-use crate::qwen3_vl::{KvCache, Qwen3VlConfig};
+use crate::qwen3_vl::{ImageProcessorConfig, KvCache, Qwen3VlConfig};
 
 /// The text reasoner's shapes, for [`plan`].
 #[derive(Debug, Clone, Copy)]
@@ -34,6 +34,37 @@ pub struct ReasonerShapes<'a> {
     pub views: i64,
     /// The vision tower's patches for one view.
     pub patches_per_view: i64,
+}
+
+impl<'a> ReasonerShapes<'a> {
+    /// The shapes of a reasoner whose processor is `image`, prompted with
+    /// the views of `layout`: the most patches any view makes (a view the
+    /// processor refuses counts as the whole prompt's budget,
+    /// `max_prompt_tokens · merge²`).
+    pub fn for_layout(
+        model: &'a Qwen3VlConfig,
+        reasoner: &'a TextReasonerConfig,
+        image: &ImageProcessorConfig,
+        layout: Layout,
+    ) -> Self {
+        let bound = reasoner.max_prompt_tokens as i64 * image.merge_size * image.merge_size;
+        let views = layout.views();
+        let patches_per_view = views
+            .iter()
+            .map(|v| {
+                image
+                    .patches(i64::from(v.size.0), i64::from(v.size.1))
+                    .unwrap_or(bound)
+            })
+            .max()
+            .unwrap_or(0);
+        ReasonerShapes {
+            model,
+            reasoner,
+            views: views.len() as i64,
+            patches_per_view,
+        }
+    }
 }
 
 /// The observation side's shapes, for [`plan`].
@@ -140,7 +171,6 @@ pub fn plan(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::qwen3_vl::ImageProcessorConfig;
 
     #[test]
     fn the_real_configuration_counts_its_caches_sessions_and_dreamed_frames() {
@@ -148,13 +178,14 @@ mod tests {
         let (te, vae) = (TextEncoderConfig::umt5_xxl(), VaeConfig::wan22());
         let q = Qwen3VlConfig::qwen3_vl_4b();
         let reasoner = TextReasonerConfig::default();
-        let patches = ImageProcessorConfig::qwen3_vl()
-            .patches(224, 224)
-            .expect("a view");
+        let image = ImageProcessorConfig::qwen3_vl();
+        let patches = image.patches(224, 224).expect("a view");
         assert_eq!(
             patches, 256,
             "a 224×224 view becomes 256×256: 16×16 patches"
         );
+        let libero = ReasonerShapes::for_layout(&q, &reasoner, &image, Layout::Libero);
+        assert_eq!((libero.views, libero.patches_per_view), (2, patches));
         let shapes = |layout| PipelineShapes {
             layout,
             text_encoder: &te,
@@ -163,12 +194,7 @@ mod tests {
         let with = plan(
             &config,
             shapes(Layout::Libero),
-            Some(ReasonerShapes {
-                model: &q,
-                reasoner: &reasoner,
-                views: 2,
-                patches_per_view: patches,
-            }),
+            Some(libero),
             1,
             Kind::BFloat16,
         );

@@ -382,25 +382,13 @@ impl FastWamPolicy {
     pub fn memory_plan(&self) -> MemoryPlan {
         let kind = self.core.kind();
         let weights = self.parameters * kind.elt_size_in_bytes() as u64;
-        let views = self.pipeline.layout.views();
         let reasoner = self.reasoner.as_ref().map(|r| {
-            let image = r.model().processor().image_config();
-            let bound = r.config().max_prompt_tokens as i64 * image.merge_size * image.merge_size;
-            let patches_per_view = views
-                .iter()
-                .map(|v| {
-                    image
-                        .patches(i64::from(v.size.0), i64::from(v.size.1))
-                        .unwrap_or(bound)
-                })
-                .max()
-                .unwrap_or(0);
-            ReasonerShapes {
-                model: r.model().config(),
-                reasoner: r.config(),
-                views: views.len() as i64,
-                patches_per_view,
-            }
+            ReasonerShapes::for_layout(
+                r.model().config(),
+                r.config(),
+                r.model().processor().image_config(),
+                self.pipeline.layout,
+            )
         });
         super::memory::plan(
             self.config(),
@@ -416,8 +404,7 @@ impl FastWamPolicy {
     /// session; so no live session's prompts are evicted by the others'.
     pub fn hold_sessions(&self, sessions: usize) {
         if let Ok(mut c) = self.prompts.lock() {
-            let n = sessions.saturating_mul(2).max(1);
-            c.resize(NonZeroUsize::new(n).unwrap_or(NonZeroUsize::MIN));
+            c.resize(NonZeroUsize::new(sessions.saturating_mul(2)).unwrap_or(NonZeroUsize::MIN));
         }
     }
 
