@@ -10,7 +10,8 @@ use std::process::Command;
 
 use common::{workspace_bin, Server};
 
-/// A run small enough for CI: 3 demonstrations, a few steps of each stage.
+/// A run small enough for CI: 3 demonstrations, a few steps of each stage,
+/// one DAgger round of two rollouts.
 const SMALL: &str = r#"
 seed = 3
 threads = 1
@@ -45,6 +46,21 @@ weight_decay = 0.01
 grad_clip = 1.0
 eval_every = 2
 transition_window = 8
+[dagger]
+rounds = 1
+episodes = 2
+rollout_batch = 2
+stride = 4
+modes = ["adaptive", "always_visual"]
+demo_fraction = 0.5
+steps = 2
+batch_size = 4
+lr = 1e-4
+min_lr = 1e-5
+warmup = 1
+weight_decay = 0.01
+grad_clip = 1.0
+eval_every = 2
 "#;
 
 #[test]
@@ -78,15 +94,27 @@ fn a_trained_checkpoint_is_served_and_evaluated_in_closed_loop() {
         "loss.csv",
         "loss.png",
         "loss-stage2.png",
+        "loss-dagger.png",
         "checkpoints/stage1/model.safetensors",
     ] {
         assert!(model.join(f).exists(), "{f} missing; log: {log}");
     }
+    // The DAgger round rolled the policy out on both worlds, to the end of
+    // each episode (240 steps, 4 per chunk, unless solved), and labelled
+    // every chunk boundary.
+    let round = &report["dagger"][0];
+    assert_eq!(round["episodes"], 2, "{report}");
+    let chunks = round["chunks"].as_u64().unwrap();
+    assert!((2..=120).contains(&chunks), "{round}");
+    assert_eq!(round["samples"], chunks);
+    assert!(log.contains("DAgger round 1/1: the policy solved"), "{log}");
     // Train rows every step (eval_every / 10 rounds up to 1), validation
-    // rows at the evaluation steps: 6 + 2 for stage 1, 4 + 2 for stage 2.
+    // rows at the evaluation steps: 6 + 2 for stage 1, 4 + 2 for stage 2,
+    // 2 + 1 for the DAgger round and 4 + 2 for stage 2 again.
     let csv = std::fs::read_to_string(model.join("loss.csv")).unwrap();
     let rows: Vec<&str> = csv.lines().skip(1).collect();
-    assert_eq!(rows.len(), 14, "{csv}");
+    assert_eq!(rows.len(), 23, "{csv}");
+    assert_eq!(rows.iter().filter(|r| r.starts_with("3,")).count(), 3);
     assert_eq!(
         rows.iter()
             .filter(|r| r.starts_with("1,") && r.contains(",val,"))
@@ -111,6 +139,22 @@ fn a_trained_checkpoint_is_served_and_evaluated_in_closed_loop() {
         .unwrap();
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("data.stride"));
+    // A DAgger stride longer than the model's chunk is refused before any
+    // work: no output directory is made.
+    std::fs::write(&cfg, SMALL.replace("stride = 4", "stride = 17")).unwrap();
+    let never = dir.path().join("never");
+    let bad = Command::new(workspace_bin("adawam-train"))
+        .args([
+            "--config",
+            cfg.to_str().unwrap(),
+            "--out",
+            never.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("dagger.stride"));
+    assert!(!never.exists());
 
     // Serve it and evaluate every variant, one episode per split.
     let server = Server::start(&["--model-dir", model.to_str().unwrap()]);

@@ -26,8 +26,10 @@ struct Args {
         default_value = "adaptive,no_text_reasoning,no_visual_reasoning,always_visual,action_only"
     )]
     variants: Vec<String>,
-    /// Actions executed from each chunk (the training stride).
-    #[arg(long, default_value_t = 8)]
+    /// Actions executed from each chunk: the stride the model was trained
+    /// to be executed at (4 for the embedded default: `dagger.stride` in
+    /// training/tiny.toml).
+    #[arg(long, default_value_t = 4)]
     stride: usize,
     /// Camera resolution (the model's).
     #[arg(long, default_value_t = 64)]

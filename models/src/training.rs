@@ -335,6 +335,30 @@ impl AdaWam {
         kept
     }
 
+    /// Replaces every parameter with the tensor of the same name in the
+    /// model directory `dir`'s `model.safetensors` (strictly: every name,
+    /// every shape), to resume training from a checkpoint.
+    pub fn load_weights_from(
+        &self,
+        dir: impl AsRef<std::path::Path>,
+    ) -> Result<(), crate::ModelError> {
+        let path = dir.as_ref().join("model.safetensors");
+        let bytes = std::fs::read(&path).map_err(|e| crate::ModelError::io(&path, e))?;
+        crate::weights::load_into(&self.vs, &bytes)
+    }
+
+    /// Freezes the parameters whose names start with `prefix` and makes
+    /// every other one trainable; returns how many were frozen.
+    pub fn freeze_prefix(&self, prefix: &str) -> usize {
+        let mut frozen = 0;
+        for (name, t) in self.vs.variables() {
+            let freeze = name.starts_with(prefix);
+            frozen += usize::from(freeze);
+            let _ = t.set_requires_grad(!freeze);
+        }
+        frozen
+    }
+
     /// Makes every parameter trainable again.
     pub fn unfreeze(&self) {
         for t in self.vs.variables().values() {

@@ -22,6 +22,42 @@ pub struct TrainConfig {
     pub stage1: Stage1Config,
     /// Stage 2: the text reasoner.
     pub stage2: Stage2Config,
+    /// DAgger rounds after stage 2 (none when absent).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dagger: Option<DaggerConfig>,
+}
+
+/// DAgger (Ross et al., 2011) after stage 2: each round rolls the current
+/// policy out in closed loop on fresh worlds, has the scripted expert
+/// label every chunk boundary it visited with the chunk it would execute
+/// from there, adds those samples to the aggregate, and fine-tunes the
+/// backbone on demonstrations and aggregate together. Stage 2 then runs
+/// again, on the fine-tuned backbone.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DaggerConfig {
+    /// Rounds of rollout, labelling and fine-tuning.
+    pub rounds: usize,
+    /// Rollout episodes per round (seen split, world seeds from
+    /// [`crate::dagger::DAGGER_SEED`], new ones every round).
+    pub episodes: usize,
+    /// Worlds rolled out at once (one batched step for all of them).
+    pub rollout_batch: usize,
+    /// Actions the policy executes per chunk from the first round on: in
+    /// the rollouts, and as the spacing of the history, the foresight and
+    /// the labels of every sample the DAgger rounds and the second stage 2
+    /// train on. The trained model is served at this stride.
+    pub stride: usize,
+    /// Session modes of the rollouts, cycled over the episodes
+    /// (`adaptive`, `always_visual`, ...: the API's names).
+    pub modes: Vec<String>,
+    /// Probability that a fine-tuning step draws its batch from the
+    /// demonstrations (with the router's BCE) instead of the aggregate
+    /// (whose samples carry no router labels, so the BCE is off).
+    pub demo_fraction: f64,
+    /// The optimizer schedule of each round's fine-tuning.
+    #[serde(flatten)]
+    pub schedule: Schedule,
 }
 
 /// The demonstrations.
@@ -193,8 +229,49 @@ impl TrainConfig {
         }
         self.stage1.schedule.check("stage1")?;
         self.stage2.schedule.check("stage2")?;
+        if let Some(g) = &self.dagger {
+            if g.rounds == 0 {
+                return bad(
+                    "dagger.rounds",
+                    "must be at least 1 (or leave [dagger] out)",
+                );
+            }
+            if g.episodes == 0 {
+                return bad("dagger.episodes", "must be at least 1");
+            }
+            if g.rollout_batch == 0 {
+                return bad("dagger.rollout_batch", "must be at least 1");
+            }
+            if g.stride == 0 {
+                return bad("dagger.stride", "must be at least 1");
+            }
+            if g.modes.is_empty() {
+                return bad("dagger.modes", "name at least one session mode");
+            }
+            for m in &g.modes {
+                if let Err(e) = m.parse::<adawam_models::ReasoningMode>() {
+                    return bad("dagger.modes", &e.to_string());
+                }
+            }
+            if !(0.0..=1.0).contains(&g.demo_fraction) {
+                return bad("dagger.demo_fraction", "must be a probability in [0, 1]");
+            }
+            if g.demo_fraction == 1.0 {
+                return bad(
+                    "dagger.demo_fraction",
+                    "1 would never train on the aggregate; leave [dagger] out instead",
+                );
+            }
+            g.schedule.check("dagger")?;
+        }
         Ok(())
     }
+}
+
+/// The committed `training/tiny.toml`, parsed: for unit tests.
+#[cfg(test)]
+pub(crate) fn tiny() -> TrainConfig {
+    TrainConfig::from_toml(include_str!("../tiny.toml")).expect("training/tiny.toml parses")
 }
 
 #[cfg(test)]
@@ -217,6 +294,47 @@ mod tests {
         let unknown = TINY.replace("[stage2]", "[stage2]\nlearning_rate = 1");
         let e = TrainConfig::from_toml(&unknown).unwrap_err().to_string();
         assert!(e.contains("learning_rate"), "{e}");
+    }
+
+    #[test]
+    fn a_bad_dagger_section_is_refused_naming_the_field() {
+        let c = TrainConfig::from_toml(TINY).unwrap();
+        let Some(g) = &c.dagger else {
+            panic!("tiny.toml runs DAgger rounds");
+        };
+        assert!(g.rounds >= 1);
+        for (from, to, field) in [
+            ("modes = [", "modes = [\"sometimes\", ", "dagger.modes"),
+            (
+                "demo_fraction = ",
+                "demo_fraction = 1",
+                "dagger.demo_fraction",
+            ),
+            ("rounds = ", "rounds = 0", "dagger.rounds"),
+            (
+                "rollout_batch = ",
+                "rollout_batch = 0",
+                "dagger.rollout_batch",
+            ),
+            ("stride = ", "stride = 0", "dagger.stride"),
+        ] {
+            let at = TINY.find("[dagger]").unwrap();
+            let (head, tail) = TINY.split_at(at);
+            let line_start = tail.find(from).unwrap();
+            let line_end = line_start + tail[line_start..].find('\n').unwrap();
+            let replaced = if from.ends_with('[') {
+                tail.replacen(from, to, 1)
+            } else {
+                format!("{}{}{}", &tail[..line_start], to, &tail[line_end..])
+            };
+            let e = TrainConfig::from_toml(&format!("{head}{replaced}"))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(field), "{field}: {e}");
+        }
+        let unknown = TINY.replace("[dagger]", "[dagger]\nbeta = 0.5");
+        let e = TrainConfig::from_toml(&unknown).unwrap_err().to_string();
+        assert!(e.contains("beta"), "{e}");
     }
 
     #[test]

@@ -91,6 +91,15 @@ impl LossLog {
     }
 
     /// The points so far.
+    pub fn last_step(&self, stage: u8) -> Option<usize> {
+        self.rows
+            .iter()
+            .filter(|r| r.stage == stage)
+            .map(|r| r.step)
+            .max()
+    }
+
+    /// Every point, in order.
     pub fn rows(&self) -> &[Row] {
         &self.rows
     }
@@ -139,7 +148,8 @@ impl LossLog {
         }
     }
 
-    /// Draws `loss.png` (stage 1) and `loss-stage2.png` into `dir`.
+    /// Draws `loss.png` (stage 1), `loss-stage2.png` and, after DAgger
+    /// rounds, `loss-dagger.png` into `dir`.
     pub fn plot(&self, dir: &Path) -> Result<(), TrainError> {
         let s1: [(&str, Field); 5] = [
             ("VideoDiT FM", |r| r.video_fm),
@@ -153,17 +163,20 @@ impl LossLog {
             series.push(self.series(1, "train", &format!("{name} (train)"), f));
             series.push(self.series(1, "val", &format!("{name} (val)"), f));
         }
-        line_chart(
-            &dir.join("loss.png"),
-            &LineChart {
-                title: "Stage 1: L_FM + λ Σ L_BCE (+ reconstruction)".into(),
-                x_label: "optimizer step".into(),
-                y_label: "loss".into(),
-                log_y: true,
-                series,
-                legend: Corner::UpperRight,
-            },
-        )?;
+        // A run resumed after stage 1 logs no stage-1 point.
+        if self.rows.iter().any(|r| r.stage == 1) {
+            line_chart(
+                &dir.join("loss.png"),
+                &LineChart {
+                    title: "Stage 1: L_FM + λ Σ L_BCE (+ reconstruction)".into(),
+                    x_label: "optimizer step".into(),
+                    y_label: "loss".into(),
+                    log_y: true,
+                    series,
+                    legend: Corner::UpperRight,
+                },
+            )?;
+        }
         line_chart(
             &dir.join("loss-stage2.png"),
             &LineChart {
@@ -178,6 +191,34 @@ impl LossLog {
                 legend: Corner::UpperRight,
             },
         )?;
+        if self.rows.iter().any(|r| r.stage == 3) {
+            let mut series = Vec::new();
+            for (name, f) in [
+                ("VideoDiT FM", (|r| r.video_fm) as Field),
+                ("ActionDiT FM", |r| r.action_fm),
+            ] {
+                series.push(self.series(
+                    3,
+                    "train",
+                    &format!("{name} (train: demos and aggregate)"),
+                    f,
+                ));
+                series.push(self.series(3, "val", &format!("{name} (val: demos)"), f));
+            }
+            line_chart(
+                &dir.join("loss-dagger.png"),
+                &LineChart {
+                    title:
+                        "DAgger rounds: fine-tuning on demonstrations and expert-labelled rollouts"
+                            .into(),
+                    x_label: "optimizer step (all rounds)".into(),
+                    y_label: "loss".into(),
+                    log_y: true,
+                    series,
+                    legend: Corner::UpperRight,
+                },
+            )?;
+        }
         Ok(())
     }
 }

@@ -48,15 +48,48 @@ pub struct Episode {
     pub states: Vec<Vec<f32>>,
     /// The expert's action at each frame but the last.
     pub actions: Vec<[f32; 7]>,
-    /// The annotation pipeline's labels of each frame.
+    /// The annotation pipeline's labels of each frame (for a DAgger
+    /// sample, the expert's subtask; see [`crate::dagger`]).
     pub labels: Vec<FrameLabel>,
+    /// Where each time step's pixels are in `frames`, when not every step
+    /// is stored (a DAgger sample stores only the frames a sample reads);
+    /// `None`: frame t is `frames[t]`.
+    pub frame_of: Option<Vec<usize>>,
+    /// The time steps that are samples: every step of a demonstration, the
+    /// one chunk boundary of a DAgger sample.
+    pub positions: std::ops::Range<usize>,
 }
 
 impl Episode {
-    /// Frames that have an action (the sample positions).
+    /// Frames that have an action.
     pub fn steps(&self) -> usize {
         self.actions.len()
     }
+
+    /// The pixels of time step `t` (the last frame past the end).
+    pub fn frame(&self, t: usize) -> &[u8] {
+        let i = match &self.frame_of {
+            Some(map) => map[t.min(map.len() - 1)],
+            None => t,
+        };
+        &self.frames[i.min(self.frames.len() - 1)]
+    }
+}
+
+/// Both cameras of `scene` at the model's resolution, HWC RGB each, in the
+/// model's camera order: one frame as [`Episode::frames`] stores it.
+pub fn render_frame(scene: &adawam_world::scene::Scene, model: &ModelConfig) -> Vec<u8> {
+    let size = model.observation.image_height;
+    let mut px = Vec::new();
+    for cam in &model.observation.cameras {
+        let view = if cam == "wrist" {
+            View::wrist(scene)
+        } else {
+            View::front()
+        };
+        px.extend(render(scene, view, size));
+    }
+    px
 }
 
 /// Runs the expert on world `seed` of `split`, annotates and renders it.
@@ -77,22 +110,7 @@ pub fn episode(seed: u64, split: Split, data: &DataConfig, model: &ModelConfig) 
             ..Settings::default()
         },
     );
-    let frames = d
-        .scenes
-        .iter()
-        .map(|s| {
-            let mut px = Vec::new();
-            for cam in &model.observation.cameras {
-                let view = if cam == "wrist" {
-                    View::wrist(s)
-                } else {
-                    View::front()
-                };
-                px.extend(render(s, view, size));
-            }
-            px
-        })
-        .collect();
+    let frames = d.scenes.iter().map(|s| render_frame(s, model)).collect();
     Episode {
         task: world.instruction(),
         subtask_texts: (0..=world.subtasks.len())
@@ -102,6 +120,8 @@ pub fn episode(seed: u64, split: Split, data: &DataConfig, model: &ModelConfig) 
         states: d.states,
         actions: demo.frames.iter().map(|f| f.action).collect(),
         labels,
+        frame_of: None,
+        positions: 0..demo.frames.len(),
     }
 }
 
@@ -237,7 +257,7 @@ impl<'a> Sampler<'a> {
         let mut stage1 = Vec::new();
         let mut stage2 = Vec::new();
         for (e, ep) in eps.iter().enumerate() {
-            for t in 0..ep.steps() {
+            for t in ep.positions.clone() {
                 stage1.push((e, t));
                 let lo = (t + 1).saturating_sub(stage2_window.max(1));
                 if ep.labels[lo..=t].iter().any(|l| l.text) {
@@ -316,12 +336,7 @@ impl<'a> Sampler<'a> {
 
     /// Pixels of frame `t` of `ep` as CHW floats in [-1, 1], appended to `out`.
     fn push_frame(&self, ep: &Episode, t: usize, out: &mut Vec<f32>) {
-        pixels(
-            &ep.frames[t.min(ep.frames.len() - 1)],
-            self.cams,
-            self.size,
-            out,
-        );
+        pixels(ep.frame(t), self.cams, self.size, out);
     }
 
     fn images(&self, v: Vec<f32>, lead: &[i64]) -> Tensor {
@@ -525,9 +540,7 @@ mod tests {
     use adawam_models::tokenizer::{word_level_json, DEFAULT_WORDS};
 
     fn data() -> DataConfig {
-        crate::TrainConfig::from_toml(include_str!("../tiny.toml"))
-            .unwrap()
-            .data
+        crate::config::tiny().data
     }
 
     #[test]

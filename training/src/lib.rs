@@ -21,6 +21,7 @@
 
 pub mod config;
 pub mod curves;
+pub mod dagger;
 pub mod data;
 
 use std::io::Write as _;
@@ -30,9 +31,10 @@ use std::time::Instant;
 use adawam_models::presets;
 use adawam_models::tokenizer::{word_level_json, DEFAULT_WORDS};
 use adawam_models::training::Stage1Weights;
-use adawam_models::AdaWam;
+use adawam_models::{AdaWam, ReasoningMode};
 use adawam_world::task::Split;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use rand::{Rng as _, SeedableRng as _};
 use serde::{Deserialize, Serialize};
 use tch::nn::OptimizerConfig as _;
 
@@ -76,10 +78,14 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
 }
 
 /// How a run reports progress.
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Default)]
 pub struct TrainOptions {
     /// Draw progress bars on stderr (only where stderr is a terminal).
     pub progress: bool,
+    /// Skip stage 1: load its weights from this model directory (a run's
+    /// `checkpoints/stage1/`, or any model of the same configuration), then
+    /// run stage 2 and the DAgger rounds.
+    pub resume_stage1: Option<PathBuf>,
 }
 
 /// Validation results of stage 1.
@@ -127,10 +133,41 @@ pub struct Report {
     pub stage1_seconds: f64,
     /// Seconds of stage 2.
     pub stage2_seconds: f64,
-    /// Validation at the end of stage 1.
+    /// Seconds of the DAgger rounds (rollouts and fine-tuning; 0 without).
+    #[serde(default)]
+    pub dagger_seconds: f64,
+    /// Validation at the end of stage 1 (after DAgger's fine-tuning, when it ran).
     pub stage1: Stage1Validation,
     /// Validation at the end of stage 2.
     pub stage2: Stage2Validation,
+    /// Each DAgger round's rollouts.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub dagger: Vec<DaggerRound>,
+}
+
+/// One DAgger round's rollouts, as `training.json` records them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DaggerRound {
+    /// 1-based.
+    pub round: usize,
+    /// Episodes rolled out.
+    pub episodes: usize,
+    /// Episodes the policy completed before this round's fine-tuning.
+    pub solved: usize,
+    /// Subtasks completed, summed.
+    pub subtasks_done: usize,
+    /// Subtasks of the episodes, summed.
+    pub subtasks: usize,
+    /// Chunks (one labelled sample each).
+    pub chunks: usize,
+    /// Fraction of chunks whose `<TR>` fired.
+    pub text_rate: f64,
+    /// Fraction of chunks whose `<VR>` fired.
+    pub visual_rate: f64,
+    /// Samples added to the aggregate.
+    pub samples: usize,
+    /// Seconds the rollouts and labelling took.
+    pub rollout_seconds: f64,
 }
 
 /// The run's text log, written as it goes.
@@ -182,8 +219,210 @@ fn descend(opt: &mut tch::nn::Optimizer, loss: &tch::Tensor, lr: f64, clip: f64)
     opt.step();
 }
 
+/// What the training phases share: the log, the curves, the output directory.
+struct Ctx<'a> {
+    log: &'a mut Log,
+    curves: &'a mut LossLog,
+    out: &'a Path,
+    opts: &'a TrainOptions,
+}
+
+/// A phase that trains the backbone on the stage-1 loss.
+#[derive(Debug, Clone, Copy)]
+enum Phase {
+    /// Stage 1 (curve rows of stage 1).
+    Stage1,
+    /// A DAgger round's fine-tuning (curve rows of stage 3, steps counted
+    /// on from `step0`, the steps of the earlier rounds).
+    Dagger { step0: usize },
+}
+
+/// A stage-1 batch and the loss weights to train it with.
+type WeightedBatch = (adawam_models::training::Stage1Batch, Stage1Weights);
+
+/// The validation a backbone phase runs: sampler, positions, weights, seed.
+type Validation<'v, 's> = (
+    &'v mut Sampler<'s>,
+    &'v [(usize, usize)],
+    &'v Stage1Weights,
+    u64,
+);
+
+/// `sch.steps` optimizer steps of the stage-1 loss on the batches `next`
+/// draws, with the schedule's validation; returns the last validation.
+fn backbone_steps(
+    ctx: &mut Ctx<'_>,
+    model: &AdaWam,
+    sch: &config::Schedule,
+    phase: Phase,
+    next: &mut dyn FnMut(usize) -> Result<WeightedBatch, TrainError>,
+    val: Validation<'_, '_>,
+) -> Result<Stage1Validation, TrainError> {
+    let (val_s, picks, vw, seed) = val;
+    let (stage, step0, name) = match phase {
+        Phase::Stage1 => (1u8, 0, "stage 1"),
+        Phase::Dagger { step0 } => (3u8, step0, "DAgger"),
+    };
+    let mut last = Stage1Validation::default();
+    let mut opt = adamw(model, sch)?;
+    let pb = bar(sch.steps, name, ctx.opts);
+    let every = (sch.eval_every / 10).max(1);
+    let mut acc = Row::default();
+    let mut n = 0usize;
+    for step in 0..sch.steps {
+        let lr = sch.lr_at(step);
+        let (batch, w) = next(step)?;
+        let l = model.stage1_loss(&batch, &w);
+        descend(&mut opt, &l.total, lr, sch.grad_clip);
+        acc.add(&Row {
+            loss: f64::try_from(l.total.detach())?,
+            video_fm: l.video_fm,
+            action_fm: l.action_fm,
+            router_text: l.router_text,
+            router_visual: l.router_visual,
+            reconstruction: l.reconstruction,
+            ..Row::default()
+        });
+        n += 1;
+        pb.inc(1);
+        if (step + 1) % every == 0 || step + 1 == sch.steps {
+            let row = acc.mean(n, stage, step0 + step + 1, "train", lr);
+            pb.set_message(format!("loss {:.4}", row.loss));
+            ctx.curves.push(row);
+            acc = Row::default();
+            n = 0;
+        }
+        if (step + 1) % sch.eval_every == 0 || step + 1 == sch.steps {
+            last = validate1(model, val_s, picks, vw, sch.batch_size, seed)?;
+            let v = &last;
+            ctx.curves.push(Row {
+                stage,
+                step: step0 + step + 1,
+                split: "val".into(),
+                lr,
+                loss: v.video_fm
+                    + v.action_fm
+                    + vw.bce * (v.router_text + v.router_visual)
+                    + vw.reconstruction * v.reconstruction,
+                video_fm: v.video_fm,
+                action_fm: v.action_fm,
+                router_text: v.router_text,
+                router_visual: v.router_visual,
+                reconstruction: v.reconstruction,
+                text_accuracy: v.text_accuracy,
+                visual_accuracy: v.visual_accuracy,
+                ..Row::default()
+            });
+            ctx.log.line(
+                &pb,
+                &format!(
+                    "{name} step {}/{}: val video_fm {:.4} action_fm {:.4} bce tr {:.3} vr {:.3} recon {:.4} | <TR> acc {:.3} <VR> acc {:.3} | lr {:.2e}",
+                    step + 1,
+                    sch.steps,
+                    v.video_fm,
+                    v.action_fm,
+                    v.router_text,
+                    v.router_visual,
+                    v.reconstruction,
+                    v.text_accuracy,
+                    v.visual_accuracy,
+                    lr
+                ),
+            )?;
+            ctx.curves.write(ctx.out)?;
+        }
+    }
+    pb.finish_and_clear();
+    Ok(last)
+}
+
+/// Stage 2: the text reasoner alone (backbone and router frozen), on
+/// transition segments; every parameter trainable again afterwards.
+fn stage2(
+    ctx: &mut Ctx<'_>,
+    model: &AdaWam,
+    sch: &config::Schedule,
+    train_s: &mut Sampler<'_>,
+    val_s: &mut Sampler<'_>,
+    picks: &[(usize, usize)],
+) -> Result<Stage2Validation, TrainError> {
+    let kept = model.freeze_all_but("text_reasoner.");
+    ctx.log.line(
+        &ProgressBar::hidden(),
+        &format!("stage 2: backbone and router frozen, {kept} text-reasoner tensors train"),
+    )?;
+    let mut last = Stage2Validation::default();
+    let mut opt = adamw(model, sch)?;
+    let pb = bar(sch.steps, "stage 2", ctx.opts);
+    let every = (sch.eval_every / 10).max(1);
+    let (mut sum, mut n) = (0.0, 0usize);
+    // A second stage 2 (after DAgger) continues the curve's step count.
+    let step0 = ctx.curves.last_step(2).unwrap_or(0);
+    for step in 0..sch.steps {
+        let lr = sch.lr_at(step);
+        let batch = train_s.stage2_batch(sch.batch_size)?;
+        let l = model.stage2_loss(&batch);
+        descend(&mut opt, &l, lr, sch.grad_clip);
+        sum += f64::try_from(l.detach())?;
+        n += 1;
+        pb.inc(1);
+        if (step + 1) % every == 0 || step + 1 == sch.steps {
+            let nll = sum / n as f64;
+            pb.set_message(format!("nll {nll:.4}"));
+            ctx.curves.push(Row {
+                stage: 2,
+                step: step0 + step + 1,
+                split: "train".into(),
+                lr,
+                loss: nll,
+                nll,
+                ..Row::default()
+            });
+            (sum, n) = (0.0, 0);
+        }
+        if (step + 1) % sch.eval_every == 0 || step + 1 == sch.steps {
+            last = validate2(model, val_s, picks, sch.batch_size)?;
+            ctx.curves.push(Row {
+                stage: 2,
+                step: step0 + step + 1,
+                split: "val".into(),
+                lr,
+                loss: last.nll,
+                nll: last.nll,
+                subtask_accuracy: last.subtask_accuracy,
+                ..Row::default()
+            });
+            ctx.log.line(
+                &pb,
+                &format!(
+                    "stage 2 step {}/{}: val nll {:.4}, subtask exact match {:.3} | lr {:.2e}",
+                    step + 1,
+                    sch.steps,
+                    last.nll,
+                    last.subtask_accuracy,
+                    lr
+                ),
+            )?;
+            ctx.curves.write(ctx.out)?;
+        }
+    }
+    pb.finish_and_clear();
+    model.unfreeze();
+    Ok(last)
+}
+
 /// Trains a model from `cfg` into the model directory `out`.
 pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Report, TrainError> {
+    let model_cfg = presets::tiny();
+    // Fields checked against the model, before any work.
+    if let Some(g) = &cfg.dagger {
+        if g.stride > model_cfg.action.chunk_len {
+            return Err(TrainError::Config(format!(
+                "dagger.stride: {} is longer than the model's chunk ({} actions)",
+                g.stride, model_cfg.action.chunk_len
+            )));
+        }
+    }
     std::fs::create_dir_all(out).map_err(io(out))?;
     if cfg.threads > 0 {
         tch::set_num_threads(cfg.threads as i32);
@@ -198,7 +437,6 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     std::fs::write(&cfg_path, cfg.to_toml()).map_err(io(&cfg_path))?;
     let quiet = ProgressBar::hidden();
 
-    let model_cfg = presets::tiny();
     let tok = word_level_json(DEFAULT_WORDS);
     let mut model = AdaWam::seeded(model_cfg.clone(), tok.as_bytes(), cfg.seed as i64)?;
     log.line(
@@ -264,6 +502,12 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     )?;
 
     let mut curves = LossLog::default();
+    let mut ctx = Ctx {
+        log: &mut log,
+        curves: &mut curves,
+        out,
+        opts,
+    };
 
     // Stage 1: everything but the text reasoner.
     let s1 = &cfg.stage1;
@@ -276,83 +520,41 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     // (The text reasoner gets no gradient from these losses; AdamW skips it.)
     let t1 = Instant::now();
     let val1 = val_s.fixed_stage1(160);
-    let mut stage1_val = Stage1Validation::default();
-    {
-        let sch = &s1.schedule;
-        let mut opt = adamw(&model, sch)?;
-        let pb = bar(sch.steps, "stage 1", opts);
-        let every = (sch.eval_every / 10).max(1);
-        let mut acc = Row::default();
-        let mut n = 0usize;
-        for step in 0..sch.steps {
-            let lr = sch.lr_at(step);
-            let batch = train_s.stage1_batch(sch.batch_size)?;
-            let l = model.stage1_loss(&batch, &w);
-            descend(&mut opt, &l.total, lr, sch.grad_clip);
-            acc.add(&Row {
-                loss: f64::try_from(l.total.detach())?,
-                video_fm: l.video_fm,
-                action_fm: l.action_fm,
-                router_text: l.router_text,
-                router_visual: l.router_visual,
-                reconstruction: l.reconstruction,
-                ..Row::default()
-            });
-            n += 1;
-            pb.inc(1);
-            if (step + 1) % every == 0 || step + 1 == sch.steps {
-                let row = acc.mean(n, 1, step + 1, "train", lr);
-                pb.set_message(format!("loss {:.4}", row.loss));
-                curves.push(row);
-                acc = Row::default();
-                n = 0;
-            }
-            if (step + 1) % sch.eval_every == 0 || step + 1 == sch.steps {
-                stage1_val = validate1(&model, &mut val_s, &val1, &w, sch.batch_size, cfg.seed)?;
-                let v = &stage1_val;
-                curves.push(Row {
-                    stage: 1,
-                    step: step + 1,
-                    split: "val".into(),
-                    lr,
-                    loss: v.video_fm
-                        + v.action_fm
-                        + w.bce * (v.router_text + v.router_visual)
-                        + w.reconstruction * v.reconstruction,
-                    video_fm: v.video_fm,
-                    action_fm: v.action_fm,
-                    router_text: v.router_text,
-                    router_visual: v.router_visual,
-                    reconstruction: v.reconstruction,
-                    text_accuracy: v.text_accuracy,
-                    visual_accuracy: v.visual_accuracy,
-                    ..Row::default()
-                });
-                log.line(
-                    &pb,
-                    &format!(
-                        "stage 1 step {}/{}: val video_fm {:.4} action_fm {:.4} bce tr {:.3} vr {:.3} recon {:.4} | <TR> acc {:.3} <VR> acc {:.3} | lr {:.2e}",
-                        step + 1,
-                        sch.steps,
-                        v.video_fm,
-                        v.action_fm,
-                        v.router_text,
-                        v.router_visual,
-                        v.reconstruction,
-                        v.text_accuracy,
-                        v.visual_accuracy,
-                        lr
-                    ),
-                )?;
-                curves.write(out)?;
-            }
-        }
-        pb.finish_and_clear();
+    let mut stage1_val;
+    if let Some(dir) = &opts.resume_stage1 {
+        model.load_weights_from(dir)?;
+        stage1_val = validate1(
+            &model,
+            &mut val_s,
+            &val1,
+            &w,
+            s1.schedule.batch_size,
+            cfg.seed,
+        )?;
+        ctx.log.line(
+            &quiet,
+            &format!(
+                "stage 1 resumed from {}: val action_fm {:.4} video_fm {:.4}",
+                dir.display(),
+                stage1_val.action_fm,
+                stage1_val.video_fm
+            ),
+        )?;
+    } else {
+        let mut next = |_: usize| Ok((train_s.stage1_batch(s1.schedule.batch_size)?, w));
+        stage1_val = backbone_steps(
+            &mut ctx,
+            &model,
+            &s1.schedule,
+            Phase::Stage1,
+            &mut next,
+            (&mut val_s, &val1, &w, cfg.seed),
+        )?;
     }
     let stage1_seconds = t1.elapsed().as_secs_f64();
     let ck = out.join("checkpoints").join("stage1");
     model.save_dir(&ck)?;
-    log.line(
+    ctx.log.line(
         &quiet,
         &format!(
             "stage 1 done in {stage1_seconds:.0}s; checkpoint {}",
@@ -361,74 +563,160 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     )?;
 
     // Stage 2: the text reasoner alone, on transition segments.
-    let kept = model.freeze_all_but("text_reasoner.");
-    log.line(
-        &quiet,
-        &format!("stage 2: backbone and router frozen, {kept} text-reasoner tensors train"),
-    )?;
     let t2 = Instant::now();
     let val2 = val_s.fixed_stage2(160);
-    let mut stage2_val = Stage2Validation::default();
-    {
-        let sch = &cfg.stage2.schedule;
-        let mut opt = adamw(&model, sch)?;
-        let pb = bar(sch.steps, "stage 2", opts);
-        let every = (sch.eval_every / 10).max(1);
-        let (mut sum, mut n) = (0.0, 0usize);
-        for step in 0..sch.steps {
-            let lr = sch.lr_at(step);
-            let batch = train_s.stage2_batch(sch.batch_size)?;
-            let l = model.stage2_loss(&batch);
-            descend(&mut opt, &l, lr, sch.grad_clip);
-            sum += f64::try_from(l.detach())?;
-            n += 1;
-            pb.inc(1);
-            if (step + 1) % every == 0 || step + 1 == sch.steps {
-                let nll = sum / n as f64;
-                pb.set_message(format!("nll {nll:.4}"));
-                curves.push(Row {
-                    stage: 2,
-                    step: step + 1,
-                    split: "train".into(),
-                    lr,
-                    loss: nll,
-                    nll,
-                    ..Row::default()
-                });
-                (sum, n) = (0.0, 0);
-            }
-            if (step + 1) % sch.eval_every == 0 || step + 1 == sch.steps {
-                stage2_val = validate2(&model, &mut val_s, &val2, sch.batch_size)?;
-                curves.push(Row {
-                    stage: 2,
-                    step: step + 1,
-                    split: "val".into(),
-                    lr,
-                    loss: stage2_val.nll,
-                    nll: stage2_val.nll,
-                    subtask_accuracy: stage2_val.subtask_accuracy,
-                    ..Row::default()
-                });
-                log.line(
-                    &pb,
-                    &format!(
-                        "stage 2 step {}/{}: val nll {:.4}, subtask exact match {:.3} | lr {:.2e}",
-                        step + 1,
-                        sch.steps,
-                        stage2_val.nll,
-                        stage2_val.subtask_accuracy,
-                        lr
-                    ),
-                )?;
-                curves.write(out)?;
-            }
+    let mut stage2_val = stage2(
+        &mut ctx,
+        &model,
+        &cfg.stage2.schedule,
+        &mut train_s,
+        &mut val_s,
+        &val2,
+    )?;
+
+    // DAgger: roll out, label with the expert, fine-tune the backbone; then
+    // stage 2 again on the fine-tuned backbone.
+    let mut dagger_rounds = Vec::new();
+    let mut dagger_seconds = 0.0;
+    if let Some(g) = &cfg.dagger {
+        let td = Instant::now();
+        let modes: Vec<ReasoningMode> = g
+            .modes
+            .iter()
+            .map(|m| m.parse())
+            .collect::<Result<_, _>>()
+            .map_err(|e: String| TrainError::Config(format!("dagger.modes: {e}")))?;
+        // From here on the policy executes `dagger.stride` actions per chunk:
+        // the rollouts, the aggregate's samples, the demonstration batches,
+        // the validation and the second stage 2 all use that stride.
+        let exec = config::DataConfig {
+            stride: g.stride,
+            ..cfg.data.clone()
+        };
+        train_s = Sampler::new(
+            &train_eps,
+            &exec,
+            window,
+            &norm,
+            model.tokenizer(),
+            &model_cfg,
+            cfg.seed ^ 0x5717,
+        )?;
+        val_s = Sampler::new(
+            &val_eps,
+            &exec,
+            window,
+            &norm,
+            model.tokenizer(),
+            &model_cfg,
+            cfg.seed ^ 0x7a11,
+        )?;
+        if g.stride != cfg.data.stride {
+            ctx.log.line(
+                &quiet,
+                &format!(
+                    "DAgger: from here on the policy executes {} actions per chunk (stage 1: {}); history, foresight and labels follow",
+                    g.stride, cfg.data.stride
+                ),
+            )?;
         }
-        pb.finish_and_clear();
+        let mut aggregate: Vec<data::Episode> = Vec::new();
+        let mut step0 = 0usize;
+        for round in 0..g.rounds {
+            let tr = Instant::now();
+            let first = dagger::DAGGER_SEED + (round * g.episodes) as u64;
+            let r = tch::no_grad(|| {
+                dagger::rollout(
+                    &model,
+                    first..first + g.episodes as u64,
+                    &modes,
+                    g.rollout_batch,
+                    &exec,
+                )
+            })?;
+            let rollout_seconds = tr.elapsed().as_secs_f64();
+            let summary = DaggerRound {
+                round: round + 1,
+                episodes: r.episodes,
+                solved: r.solved,
+                subtasks_done: r.subtasks_done,
+                subtasks: r.subtasks,
+                chunks: r.chunks,
+                text_rate: r.text_fired as f64 / r.chunks.max(1) as f64,
+                visual_rate: r.visual_fired as f64 / r.chunks.max(1) as f64,
+                samples: r.samples.len(),
+                rollout_seconds,
+            };
+            aggregate.extend(r.samples);
+            ctx.log.line(
+                &quiet,
+                &format!(
+                    "DAgger round {}/{}: the policy solved {}/{} rollouts (worlds {}..{}, subtasks {}/{}), <TR> {:.2} <VR> {:.2} of {} chunks, {:.0}s; aggregate {} samples",
+                    round + 1,
+                    g.rounds,
+                    summary.solved,
+                    summary.episodes,
+                    first,
+                    first + g.episodes as u64,
+                    summary.subtasks_done,
+                    summary.subtasks,
+                    summary.text_rate,
+                    summary.visual_rate,
+                    summary.chunks,
+                    rollout_seconds,
+                    aggregate.len()
+                ),
+            )?;
+            dagger_rounds.push(summary);
+            let mut agg_s = Sampler::new(
+                &aggregate,
+                &exec,
+                window,
+                &norm,
+                model.tokenizer(),
+                &model_cfg,
+                cfg.seed ^ (0xda66 + round as u64),
+            )?;
+            let no_bce = Stage1Weights { bce: 0.0, ..w };
+            let mut pick =
+                rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed ^ (0xd1ce + round as u64));
+            let bs = g.schedule.batch_size;
+            let mut next = |_: usize| {
+                if pick.random_bool(g.demo_fraction) {
+                    Ok((train_s.stage1_batch(bs)?, w))
+                } else {
+                    Ok((agg_s.stage1_batch(bs)?, no_bce))
+                }
+            };
+            let reasoner = model.freeze_prefix("text_reasoner.");
+            ctx.log.line(
+                &quiet,
+                &format!("DAgger round {}: fine-tuning all but the text reasoner ({reasoner} tensors frozen)", round + 1),
+            )?;
+            stage1_val = backbone_steps(
+                &mut ctx,
+                &model,
+                &g.schedule,
+                Phase::Dagger { step0 },
+                &mut next,
+                (&mut val_s, &val1, &w, cfg.seed),
+            )?;
+            model.unfreeze();
+            step0 += g.schedule.steps;
+        }
+        dagger_seconds = td.elapsed().as_secs_f64();
+        stage2_val = stage2(
+            &mut ctx,
+            &model,
+            &cfg.stage2.schedule,
+            &mut train_s,
+            &mut val_s,
+            &val2,
+        )?;
     }
-    model.unfreeze();
-    let stage2_seconds = t2.elapsed().as_secs_f64();
+    let stage2_seconds = t2.elapsed().as_secs_f64() - dagger_seconds;
     let (stage1_samples, stage2_samples) = (train_s.stage1_len(), train_s.stage2_len());
-    drop((train_s, val_s));
+    drop((train_s, val_s, ctx));
     let reference = model.fit_input_reference(&data::frame_images(&val_eps, &model_cfg))?;
     log.line(
         &quiet,
@@ -448,8 +736,10 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
         data_seconds,
         stage1_seconds,
         stage2_seconds,
+        dagger_seconds,
         stage1: stage1_val,
         stage2: stage2_val,
+        dagger: dagger_rounds,
     };
     let p = out.join("training.json");
     std::fs::write(
@@ -460,9 +750,10 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     log.line(
         &quiet,
         &format!(
-            "done: stage 1 {:.0}s, stage 2 {:.0}s; model directory {}",
+            "done: stage 1 {:.0}s, stage 2 {:.0}s, DAgger {:.0}s; model directory {}",
             stage1_seconds,
             stage2_seconds,
+            dagger_seconds,
             out.display()
         ),
     )?;

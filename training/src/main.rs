@@ -24,6 +24,10 @@ struct Args {
     /// rewrite its config.json.
     #[arg(long)]
     fit_input_reference: bool,
+    /// Skip stage 1 and load its weights from this model directory (a
+    /// run's `checkpoints/stage1/`); stage 2 and the DAgger rounds run.
+    #[arg(long, value_name = "DIR")]
+    resume_stage1: Option<PathBuf>,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -46,6 +50,7 @@ fn main() -> anyhow::Result<()> {
         &args.out,
         &adawam_training::TrainOptions {
             progress: !args.no_progress,
+            resume_stage1: args.resume_stage1.clone(),
         },
     )
     .with_context(|| format!("training into {}", args.out.display()))?;

@@ -1,0 +1,356 @@
+//! DAgger (Ross, Gordon and Bagnell, 2011): roll the current policy out in
+//! closed loop, have the scripted expert label the states it visited, and
+//! train on them.
+//!
+//! Demonstrations only show the expert's own states: a policy a few
+//! hundredths off its target, or closed on nothing, is somewhere the
+//! demonstrations never were, and nothing there tells it how to recover.
+//! Here the policy itself drives the world, exactly as a client of the
+//! server would (both cameras at the model's resolution, `stride` actions
+//! executed per chunk, the latent history kept by the episode state), and
+//! at every chunk boundary the expert, on a copy of the world, writes the
+//! chunk it would execute from there: the correction, or the retry after a
+//! missed grasp.
+//!
+//! Each labelled boundary becomes one sample, stored as a short
+//! [`Episode`] that holds only what a sample reads:
+//!
+//! * the frames the policy saw at the previous chunk boundaries (its
+//!   latent history, masked where the rollout had none);
+//! * the frame at the boundary and its proprio state;
+//! * the expert's next `chunk_len` actions from there, and the frames its
+//!   continuation reaches every `stride` steps (the VideoDiT's target);
+//! * the subtask the expert is working on. The router's labels come from
+//!   the annotation of demonstrations only, so DAgger batches train with
+//!   the router's BCE off.
+
+use adawam_annotation::FrameLabel;
+use adawam_models::{
+    AdaWam, ImageU8, ModelConfig, Observation, ReasoningMode, StagedModel, StepRequest,
+};
+use adawam_world::expert::{Expert, Noise};
+use adawam_world::task::Split;
+use adawam_world::World;
+
+use crate::config::DataConfig;
+use crate::data::{render_frame, Episode};
+use crate::TrainError;
+
+/// First world seed of the DAgger rollouts (seen split). Training
+/// demonstrations use `0..demos`, validation 1 000 000…, the evaluation
+/// 2 000 000…: the rollouts never touch an evaluated world.
+pub const DAGGER_SEED: u64 = 3_000_000;
+
+/// What one round of rollouts did and collected.
+#[derive(Debug, Default)]
+pub struct Rollouts {
+    /// One sample per chunk boundary the policy reached.
+    pub samples: Vec<Episode>,
+    /// Episodes rolled out.
+    pub episodes: usize,
+    /// Episodes the policy completed (every subtask, in order).
+    pub solved: usize,
+    /// Subtasks the policy completed, summed over the episodes.
+    pub subtasks_done: usize,
+    /// Subtasks of the episodes, summed.
+    pub subtasks: usize,
+    /// Chunks requested.
+    pub chunks: usize,
+    /// Chunks whose `<TR>` fired.
+    pub text_fired: usize,
+    /// Chunks whose `<VR>` fired.
+    pub visual_fired: usize,
+}
+
+impl Rollouts {
+    /// The policy's closed-loop success rate over these rollouts.
+    pub fn success_rate(&self) -> f64 {
+        self.solved as f64 / self.episodes.max(1) as f64
+    }
+}
+
+/// The failure of one rollout, naming its world.
+fn failed(seed: u64, why: impl std::fmt::Display) -> TrainError {
+    TrainError::Data(format!(
+        "DAgger rollout of world {seed} (seen split): {why}"
+    ))
+}
+
+/// The observation a client would send for `world`, from its rendered frame.
+fn observation(world: &World, px: &[u8], model: &ModelConfig) -> Observation {
+    let size = model.observation.image_height;
+    let n = size * size * 3;
+    let images = model
+        .observation
+        .cameras
+        .iter()
+        .enumerate()
+        .map(|(c, cam)| {
+            (
+                cam.clone(),
+                ImageU8 {
+                    height: size,
+                    width: size,
+                    channels: 3,
+                    data: px[c * n..(c + 1) * n].to_vec(),
+                },
+            )
+        })
+        .collect();
+    Observation {
+        images,
+        state: world.scene.state(),
+    }
+}
+
+/// The expert's label of the state of `world` at chunk boundary `k` of its
+/// rollout, whose earlier boundaries' frames are `past` (oldest first) and
+/// whose frame now is `now`: one sample (see the module docs).
+fn label(
+    world: &World,
+    k: usize,
+    past: &[Vec<u8>],
+    now: Vec<u8>,
+    noise: Noise,
+    data: &DataConfig,
+    model: &ModelConfig,
+) -> Result<Episode, TrainError> {
+    let s = data.stride;
+    let horizon = model.action.chunk_len;
+    let history = model.video_dit.history_frames;
+    let future = model.video_dit.future_frames;
+    // The sample's position: room for the history it has.
+    let back = k.min(history - 1);
+    let p = back * s;
+    let len = p + horizon.max(future * s) + 1;
+    let mut frames: Vec<Vec<u8>> = Vec::with_capacity(back + 1 + future);
+    let mut frame_of = vec![back; len];
+    for j in (1..=back).rev() {
+        frame_of[p - j * s] = frames.len();
+        frames.push(past[past.len() - j].clone());
+    }
+    frame_of[p] = frames.len();
+    frames.push(now);
+    // The expert's continuation, on a copy of the world; its noise differs
+    // per world and boundary.
+    let mut w = world.clone();
+    let mut expert = Expert::new(
+        world.seed ^ (k as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15),
+        noise,
+    );
+    let state = world.scene.state();
+    let mut actions = vec![[0.0f32; 7]; p];
+    let subtask = |w: &World| FrameLabel {
+        t: 0,
+        subtask: w.done,
+        subtask_text: w.subtask_text(w.done),
+        text: false,
+        visual: false,
+    };
+    let mut labels = vec![subtask(world); p + 1];
+    for h in 1..len - p {
+        let a = expert.act(&w);
+        if a.iter().any(|v| !v.is_finite()) {
+            return Err(failed(
+                world.seed,
+                format!("the expert's action at boundary {k} is not finite: {a:?}"),
+            ));
+        }
+        if h <= horizon {
+            actions.push(a);
+        }
+        w.step(&a);
+        labels.push(subtask(&w));
+        if h % s == 0 && h / s <= future {
+            frame_of[p + h] = frames.len();
+            frames.push(render_frame(&w.scene, model));
+        }
+    }
+    for (t, l) in labels.iter_mut().enumerate() {
+        l.t = t;
+    }
+    Ok(Episode {
+        task: world.instruction(),
+        subtask_texts: (0..=world.subtasks.len())
+            .map(|i| world.subtask_text(i))
+            .collect(),
+        frames,
+        states: vec![state; len],
+        actions,
+        labels,
+        frame_of: Some(frame_of),
+        positions: p..p + 1,
+    })
+}
+
+/// Rolls `model` out on the seen-split worlds `seeds`, `batch` at a time,
+/// episode i in `modes[i % modes.len()]`, executing `data.stride` actions of
+/// each chunk, and labels every chunk boundary with the expert (its noise
+/// from `data`).
+pub fn rollout(
+    model: &AdaWam,
+    seeds: std::ops::Range<u64>,
+    modes: &[ReasoningMode],
+    batch: usize,
+    data: &DataConfig,
+) -> Result<Rollouts, TrainError> {
+    let cfg = model.config().clone();
+    let noise = Noise {
+        aim: data.noise_aim,
+        jitter: data.noise_jitter,
+    };
+    let mut out = Rollouts::default();
+    let all: Vec<u64> = seeds.collect();
+    for (g, group) in all.chunks(batch.max(1)).enumerate() {
+        let mut worlds: Vec<World> = group.iter().map(|&s| World::new(s, Split::Seen)).collect();
+        let mut episodes = Vec::with_capacity(group.len());
+        let mut mode = Vec::with_capacity(group.len());
+        for (i, w) in worlds.iter().enumerate() {
+            episodes.push(
+                model
+                    .new_episode(&w.instruction(), w.seed)
+                    .map_err(|e| failed(w.seed, e))?,
+            );
+            mode.push(modes[(g * batch + i) % modes.len()]);
+        }
+        let mut past: Vec<Vec<Vec<u8>>> = vec![Vec::new(); group.len()];
+        let mut k = 0usize;
+        loop {
+            let active: Vec<usize> = (0..worlds.len())
+                .filter(|&i| !worlds[i].finished())
+                .collect();
+            if active.is_empty() {
+                break;
+            }
+            let mut frames = Vec::with_capacity(active.len());
+            let mut prepared = Vec::with_capacity(active.len());
+            for &i in &active {
+                let px = render_frame(&worlds[i].scene, &cfg);
+                let obs = observation(&worlds[i], &px, &cfg);
+                prepared.push(model.prepare(&obs).map_err(|e| failed(worlds[i].seed, e))?);
+                frames.push(px);
+            }
+            let requests: Vec<StepRequest<'_>> = active
+                .iter()
+                .zip(&prepared)
+                .map(|(&i, o)| StepRequest {
+                    episode: &episodes[i],
+                    observation: o,
+                    mode: mode[i],
+                    return_dreams: false,
+                })
+                .collect();
+            let outs = model.step(&requests).map_err(|e| {
+                let seeds: Vec<u64> = active.iter().map(|&i| worlds[i].seed).collect();
+                TrainError::Data(format!(
+                    "DAgger rollout step {k} of worlds {seeds:?} (seen split): {e}"
+                ))
+            })?;
+            drop(requests);
+            for ((&i, px), o) in active.iter().zip(frames).zip(outs) {
+                let w = &mut worlds[i];
+                out.samples
+                    .push(label(w, k, &past[i], px.clone(), noise, data, &cfg)?);
+                out.chunks += 1;
+                out.text_fired += usize::from(o.chunk.router.text);
+                out.visual_fired += usize::from(o.chunk.router.visual);
+                let a = o.chunk.action_dim;
+                for row in o.chunk.actions.chunks(a).take(data.stride) {
+                    if w.finished() {
+                        break;
+                    }
+                    if row.iter().any(|v| !v.is_finite()) {
+                        return Err(failed(w.seed, format!("the policy's action {row:?}")));
+                    }
+                    w.step(row);
+                }
+                past[i].push(px);
+                episodes[i] = o.episode;
+            }
+            k += 1;
+        }
+        for w in &worlds {
+            out.episodes += 1;
+            out.solved += usize::from(w.success());
+            out.subtasks_done += w.done;
+            out.subtasks += w.subtasks.len();
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use adawam_models::presets;
+
+    fn data() -> DataConfig {
+        crate::config::tiny().data
+    }
+
+    #[test]
+    fn a_label_holds_the_policys_history_and_the_experts_continuation() {
+        let cfg = presets::tiny();
+        let d = data();
+        let mut w = World::new(3, Split::Seen);
+        let f0 = render_frame(&w.scene, &cfg);
+        // Drift away from the expert's path: eight steps of "go +x".
+        for _ in 0..d.stride {
+            w.step(&[0.04, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]);
+        }
+        let f1 = render_frame(&w.scene, &cfg);
+        let ep = label(
+            &w,
+            1,
+            std::slice::from_ref(&f0),
+            f1.clone(),
+            Noise::default(),
+            &d,
+            &cfg,
+        )
+        .unwrap();
+        let p = ep.positions.start;
+        assert_eq!((p, ep.positions.len()), (d.stride, 1));
+        assert_eq!(ep.frame(p), f1.as_slice());
+        assert_eq!(ep.frame(0), f0.as_slice());
+        assert_eq!(ep.states[p], w.scene.state());
+        // The chunk is the expert's from this state: it heads back toward
+        // the target, so its first motion opposes the drift where the
+        // target lies behind.
+        let mut expert = Expert::new(
+            w.seed ^ 2u64.wrapping_mul(0x9e37_79b9_7f4a_7c15),
+            Noise::default(),
+        );
+        assert_eq!(ep.actions[p], expert.act(&w));
+        assert_eq!(ep.actions.len(), p + cfg.action.chunk_len);
+        // The continuation's frames at +stride and +2·stride are rendered
+        // from the expert's own rollout.
+        let mut c = w.clone();
+        let mut ex = Expert::new(
+            w.seed ^ 2u64.wrapping_mul(0x9e37_79b9_7f4a_7c15),
+            Noise::default(),
+        );
+        for _ in 0..d.stride {
+            let a = ex.act(&c);
+            c.step(&a);
+        }
+        assert_eq!(
+            ep.frame(p + d.stride),
+            render_frame(&c.scene, &cfg).as_slice()
+        );
+        assert_ne!(ep.frame(p + d.stride), f1.as_slice());
+        assert_eq!(ep.labels[p].subtask_text, w.subtask_text(w.done));
+        assert!(ep.labels.iter().all(|l| !l.text && !l.visual));
+    }
+
+    #[test]
+    fn the_first_boundary_has_no_history() {
+        let cfg = presets::tiny();
+        let d = data();
+        let w = World::new(4, Split::Seen);
+        let f0 = render_frame(&w.scene, &cfg);
+        let ep = label(&w, 0, &[], f0.clone(), Noise::default(), &d, &cfg).unwrap();
+        assert_eq!(ep.positions, 0..1);
+        assert_eq!(ep.frame(0), f0.as_slice());
+    }
+}
