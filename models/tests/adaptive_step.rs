@@ -300,8 +300,11 @@ fn text_reasoning_updates_the_subtask_and_its_embedding() {
 
 #[test]
 fn each_mode_behaves_as_named() {
-    // Thresholds at 0 make the router fire both bits, so every mode's override shows.
-    for (thr, router_fires) in [(0.0, true), (1.0, false)] {
+    // Thresholds at 0 make the router fire both bits, so every mode's
+    // override shows; at 1 the router fires only a bit whose probability
+    // saturates to exactly 1.0 in f32 (the trained default's `<TR>` on a
+    // fresh episode does), so there the bits follow the probabilities.
+    for thr in [0.0f32, 1.0] {
         let m = model_with_thresholds(thr, thr);
         for mode in ReasoningMode::NAMED {
             let mut ep = m.new_episode(TASKS[1], 9).unwrap();
@@ -314,22 +317,26 @@ fn each_mode_behaves_as_named() {
             for step in 0..2 {
                 let out = run(&m, &[ep], &[observation(&m, step)], &[mode], false).remove(0);
                 let r = out.chunk.router;
+                let (router_t, router_v) = (r.text_prob >= thr, r.visual_prob >= thr);
+                if thr == 0.0 {
+                    assert!(router_t && router_v, "{mode}: threshold 0 fires both");
+                }
                 let (want_t, want_v) = match mode {
-                    ReasoningMode::Adaptive => (router_fires, router_fires),
-                    ReasoningMode::AlwaysVisual => (router_fires, true),
+                    ReasoningMode::Adaptive => (router_t, router_v),
+                    ReasoningMode::AlwaysVisual => (router_t, true),
                     ReasoningMode::ActionOnly => (false, false),
-                    ReasoningMode::NoTextReasoning => (false, router_fires),
-                    ReasoningMode::NoVisualReasoning => (router_fires, false),
+                    ReasoningMode::NoTextReasoning => (false, router_v),
+                    ReasoningMode::NoVisualReasoning => (router_t, false),
                     ReasoningMode::Forced { .. } => unreachable!(),
                 };
                 assert_eq!((r.text, r.visual), (want_t, want_v), "{mode} thr {thr}");
-                if !want_t {
+                fired_t += usize::from(r.text);
+                if fired_t == 0 {
                     assert_eq!(
                         out.chunk.subtask, TASKS[1],
-                        "{mode}: without <TR> the subtask stays the task"
+                        "{mode}: until <TR> fires the subtask stays the task"
                     );
                 }
-                fired_t += usize::from(r.text);
                 fired_v += usize::from(r.visual);
                 ep = out.episode;
             }
