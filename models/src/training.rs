@@ -326,13 +326,7 @@ impl AdaWam {
     /// Makes only the parameters whose names start with `prefix` trainable
     /// (stage 2: `"text_reasoner."`). Returns how many tensors stay trainable.
     pub fn freeze_all_but(&self, prefix: &str) -> usize {
-        let mut kept = 0;
-        for (name, t) in self.vs.variables() {
-            let train = name.starts_with(prefix);
-            kept += usize::from(train);
-            let _ = t.set_requires_grad(train);
-        }
-        kept
+        self.vs.variables().len() - self.freeze_where(|name| !name.starts_with(prefix))
     }
 
     /// Replaces every parameter with the tensor of the same name in the
@@ -350,13 +344,19 @@ impl AdaWam {
     /// Freezes the parameters whose names start with `prefix` and makes
     /// every other one trainable; returns how many were frozen.
     pub fn freeze_prefix(&self, prefix: &str) -> usize {
-        let mut frozen = 0;
+        self.freeze_where(|name| name.starts_with(prefix))
+    }
+
+    /// Freezes the parameters whose names satisfy `frozen` and makes every
+    /// other one trainable; returns how many were frozen.
+    fn freeze_where(&self, frozen: impl Fn(&str) -> bool) -> usize {
+        let mut n = 0;
         for (name, t) in self.vs.variables() {
-            let freeze = name.starts_with(prefix);
-            frozen += usize::from(freeze);
+            let freeze = frozen(&name);
+            n += usize::from(freeze);
             let _ = t.set_requires_grad(!freeze);
         }
-        frozen
+        n
     }
 
     /// Makes every parameter trainable again.

@@ -178,6 +178,19 @@ pub struct Stage2Config {
     pub transition_window: usize,
 }
 
+impl DaggerConfig {
+    /// `modes`, parsed (an unknown name is an error naming the field).
+    pub fn session_modes(&self) -> Result<Vec<adawam_models::ReasoningMode>, TrainError> {
+        self.modes
+            .iter()
+            .map(|m| {
+                m.parse()
+                    .map_err(|e: String| TrainError::Config(format!("dagger.modes: {e}")))
+            })
+            .collect()
+    }
+}
+
 impl TrainConfig {
     /// Parses and checks TOML text.
     pub fn from_toml(text: &str) -> Result<Self, TrainError> {
@@ -248,11 +261,7 @@ impl TrainConfig {
             if g.modes.is_empty() {
                 return bad("dagger.modes", "name at least one session mode");
             }
-            for m in &g.modes {
-                if let Err(e) = m.parse::<adawam_models::ReasoningMode>() {
-                    return bad("dagger.modes", &e.to_string());
-                }
-            }
+            g.session_modes()?;
             if !(0.0..=1.0).contains(&g.demo_fraction) {
                 return bad("dagger.demo_fraction", "must be a probability in [0, 1]");
             }

@@ -148,6 +148,28 @@ impl LossLog {
         }
     }
 
+    /// Whether any point of `stage` was logged.
+    fn has(&self, stage: u8) -> bool {
+        self.rows.iter().any(|r| r.stage == stage)
+    }
+
+    /// A train and a validation series of `stage` for each field, named
+    /// `"{name} ({train})"` and `"{name} ({val})"`.
+    fn train_and_val(
+        &self,
+        stage: u8,
+        fields: &[(&str, Field)],
+        train: &str,
+        val: &str,
+    ) -> Vec<Series> {
+        let mut series = Vec::new();
+        for &(name, f) in fields {
+            series.push(self.series(stage, "train", &format!("{name} ({train})"), f));
+            series.push(self.series(stage, "val", &format!("{name} ({val})"), f));
+        }
+        series
+    }
+
     /// Draws `loss.png` (stage 1), `loss-stage2.png` and, after DAgger
     /// rounds, `loss-dagger.png` into `dir`.
     pub fn plot(&self, dir: &Path) -> Result<(), TrainError> {
@@ -158,13 +180,9 @@ impl LossLog {
             ("router BCE <VR>", |r| r.router_visual),
             ("reconstruction", |r| r.reconstruction),
         ];
-        let mut series = Vec::new();
-        for (name, f) in s1 {
-            series.push(self.series(1, "train", &format!("{name} (train)"), f));
-            series.push(self.series(1, "val", &format!("{name} (val)"), f));
-        }
         // A run resumed after stage 1 logs no stage-1 point.
-        if self.rows.iter().any(|r| r.stage == 1) {
+        if self.has(1) {
+            let series = self.train_and_val(1, &s1, "train", "val");
             line_chart(
                 &dir.join("loss.png"),
                 &LineChart {
@@ -191,20 +209,12 @@ impl LossLog {
                 legend: Corner::UpperRight,
             },
         )?;
-        if self.rows.iter().any(|r| r.stage == 3) {
-            let mut series = Vec::new();
-            for (name, f) in [
-                ("VideoDiT FM", (|r| r.video_fm) as Field),
+        if self.has(3) {
+            let fm: [(&str, Field); 2] = [
+                ("VideoDiT FM", |r| r.video_fm),
                 ("ActionDiT FM", |r| r.action_fm),
-            ] {
-                series.push(self.series(
-                    3,
-                    "train",
-                    &format!("{name} (train: demos and aggregate)"),
-                    f,
-                ));
-                series.push(self.series(3, "val", &format!("{name} (val: demos)"), f));
-            }
+            ];
+            let series = self.train_and_val(3, &fm, "train: demos and aggregate", "val: demos");
             line_chart(
                 &dir.join("loss-dagger.png"),
                 &LineChart {

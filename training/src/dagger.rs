@@ -25,15 +25,13 @@
 //!   the router's BCE off.
 
 use adawam_annotation::FrameLabel;
-use adawam_models::{
-    AdaWam, ImageU8, ModelConfig, Observation, ReasoningMode, StagedModel, StepRequest,
-};
+use adawam_models::{AdaWam, ModelConfig, ReasoningMode, StagedModel, StepRequest};
 use adawam_world::expert::{Expert, Noise};
 use adawam_world::task::Split;
 use adawam_world::World;
 
 use crate::config::DataConfig;
-use crate::data::{render_frame, Episode};
+use crate::data::{observation, render_frame, Episode};
 use crate::TrainError;
 
 /// First world seed of the DAgger rollouts (seen split). Training
@@ -62,13 +60,6 @@ pub struct Rollouts {
     pub visual_fired: usize,
 }
 
-impl Rollouts {
-    /// The policy's closed-loop success rate over these rollouts.
-    pub fn success_rate(&self) -> f64 {
-        self.solved as f64 / self.episodes.max(1) as f64
-    }
-}
-
 /// The failure of one rollout, naming its world.
 fn failed(seed: u64, why: impl std::fmt::Display) -> TrainError {
     TrainError::Data(format!(
@@ -76,31 +67,10 @@ fn failed(seed: u64, why: impl std::fmt::Display) -> TrainError {
     ))
 }
 
-/// The observation a client would send for `world`, from its rendered frame.
-fn observation(world: &World, px: &[u8], model: &ModelConfig) -> Observation {
-    let size = model.observation.image_height;
-    let n = size * size * 3;
-    let images = model
-        .observation
-        .cameras
-        .iter()
-        .enumerate()
-        .map(|(c, cam)| {
-            (
-                cam.clone(),
-                ImageU8 {
-                    height: size,
-                    width: size,
-                    channels: 3,
-                    data: px[c * n..(c + 1) * n].to_vec(),
-                },
-            )
-        })
-        .collect();
-    Observation {
-        images,
-        state: world.scene.state(),
-    }
+/// The seed of the expert that labels chunk boundary `k` of the rollout of
+/// world `seed`: its noise differs per world and boundary.
+fn expert_seed(seed: u64, k: usize) -> u64 {
+    seed ^ (k as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15)
 }
 
 /// The expert's label of the state of `world` at chunk boundary `k` of its
@@ -131,23 +101,19 @@ fn label(
     }
     frame_of[p] = frames.len();
     frames.push(now);
-    // The expert's continuation, on a copy of the world; its noise differs
-    // per world and boundary.
+    // The expert's continuation, on a copy of the world.
     let mut w = world.clone();
-    let mut expert = Expert::new(
-        world.seed ^ (k as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15),
-        noise,
-    );
+    let mut expert = Expert::new(expert_seed(world.seed, k), noise);
     let state = world.scene.state();
     let mut actions = vec![[0.0f32; 7]; p];
-    let subtask = |w: &World| FrameLabel {
-        t: 0,
+    let subtask = |t: usize, w: &World| FrameLabel {
+        t,
         subtask: w.done,
         subtask_text: w.subtask_text(w.done),
         text: false,
         visual: false,
     };
-    let mut labels = vec![subtask(world); p + 1];
+    let mut labels: Vec<FrameLabel> = (0..=p).map(|t| subtask(t, world)).collect();
     for h in 1..len - p {
         let a = expert.act(&w);
         if a.iter().any(|v| !v.is_finite()) {
@@ -160,14 +126,11 @@ fn label(
             actions.push(a);
         }
         w.step(&a);
-        labels.push(subtask(&w));
+        labels.push(subtask(p + h, &w));
         if h % s == 0 && h / s <= future {
             frame_of[p + h] = frames.len();
             frames.push(render_frame(&w.scene, model));
         }
-    }
-    for (t, l) in labels.iter_mut().enumerate() {
-        l.t = t;
     }
     Ok(Episode {
         task: world.instruction(),
@@ -226,7 +189,7 @@ pub fn rollout(
             let mut prepared = Vec::with_capacity(active.len());
             for &i in &active {
                 let px = render_frame(&worlds[i].scene, &cfg);
-                let obs = observation(&worlds[i], &px, &cfg);
+                let obs = observation(&px, worlds[i].scene.state(), &cfg);
                 prepared.push(model.prepare(&obs).map_err(|e| failed(worlds[i].seed, e))?);
                 frames.push(px);
             }
@@ -317,19 +280,13 @@ mod tests {
         // The chunk is the expert's from this state: it heads back toward
         // the target, so its first motion opposes the drift where the
         // target lies behind.
-        let mut expert = Expert::new(
-            w.seed ^ 2u64.wrapping_mul(0x9e37_79b9_7f4a_7c15),
-            Noise::default(),
-        );
+        let mut expert = Expert::new(expert_seed(w.seed, 1), Noise::default());
         assert_eq!(ep.actions[p], expert.act(&w));
         assert_eq!(ep.actions.len(), p + cfg.action.chunk_len);
         // The continuation's frames at +stride and +2·stride are rendered
         // from the expert's own rollout.
         let mut c = w.clone();
-        let mut ex = Expert::new(
-            w.seed ^ 2u64.wrapping_mul(0x9e37_79b9_7f4a_7c15),
-            Noise::default(),
-        );
+        let mut ex = Expert::new(expert_seed(w.seed, 1), Noise::default());
         for _ in 0..d.stride {
             let a = ex.act(&c);
             c.step(&a);

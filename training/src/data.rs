@@ -20,7 +20,7 @@ use adawam_annotation::{annotate, Demonstration, FrameLabel, RenderVerifier, Set
 use adawam_models::config::Normalization;
 use adawam_models::tokenizer::TextTokenizer;
 use adawam_models::training::{Stage1Batch, Stage2Batch, TokenBatch};
-use adawam_models::ModelConfig;
+use adawam_models::{ImageU8, ModelConfig, Observation};
 use adawam_world::expert::{demonstrate, Noise};
 use adawam_world::render::{render, View};
 use adawam_world::task::Split;
@@ -90,6 +90,31 @@ pub fn render_frame(scene: &adawam_world::scene::Scene, model: &ModelConfig) -> 
         px.extend(render(scene, view, size));
     }
     px
+}
+
+/// The observation a client sends for one frame: the cameras of `px` (as
+/// [`render_frame`] lays them out) and the proprio `state`.
+pub fn observation(px: &[u8], state: Vec<f32>, model: &ModelConfig) -> Observation {
+    let size = model.observation.image_height;
+    let n = size * size * 3;
+    let images = model
+        .observation
+        .cameras
+        .iter()
+        .enumerate()
+        .map(|(c, cam)| {
+            (
+                cam.clone(),
+                ImageU8 {
+                    height: size,
+                    width: size,
+                    channels: 3,
+                    data: px[c * n..(c + 1) * n].to_vec(),
+                },
+            )
+        })
+        .collect();
+    Observation { images, state }
 }
 
 /// Runs the expert on world `seed` of `split`, annotates and renders it.

@@ -31,7 +31,7 @@ use std::time::Instant;
 use adawam_models::presets;
 use adawam_models::tokenizer::{word_level_json, DEFAULT_WORDS};
 use adawam_models::training::Stage1Weights;
-use adawam_models::{AdaWam, ReasoningMode};
+use adawam_models::AdaWam;
 use adawam_world::task::Split;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use rand::{Rng as _, SeedableRng as _};
@@ -411,6 +411,38 @@ fn stage2(
     Ok(last)
 }
 
+/// What every sampler of a run shares: the transition window, the
+/// normalization, the tokenizer and the model configuration.
+struct Samplers<'t> {
+    window: usize,
+    norm: &'t adawam_models::config::Normalization,
+    tokenizer: &'t adawam_models::tokenizer::TextTokenizer,
+    model: &'t adawam_models::ModelConfig,
+}
+
+impl<'t> Samplers<'t> {
+    /// A sampler over `eps` with `data`'s sampling settings, drawing with `seed`.
+    fn over<'a>(
+        &self,
+        eps: &'a [data::Episode],
+        data: &config::DataConfig,
+        seed: u64,
+    ) -> Result<Sampler<'a>, TrainError>
+    where
+        't: 'a,
+    {
+        Sampler::new(
+            eps,
+            data,
+            self.window,
+            self.norm,
+            self.tokenizer,
+            self.model,
+            seed,
+        )
+    }
+}
+
 /// Trains a model from `cfg` into the model directory `out`.
 pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Report, TrainError> {
     let model_cfg = presets::tiny();
@@ -470,24 +502,14 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     let norm = data::normalization(&train_eps);
     model.set_normalization(norm.clone());
     let window = cfg.stage2.transition_window;
-    let mut train_s = Sampler::new(
-        &train_eps,
-        &cfg.data,
+    let samplers = Samplers {
         window,
-        &norm,
-        model.tokenizer(),
-        &model_cfg,
-        cfg.seed,
-    )?;
-    let mut val_s = Sampler::new(
-        &val_eps,
-        &cfg.data,
-        window,
-        &norm,
-        model.tokenizer(),
-        &model_cfg,
-        cfg.seed ^ 0x7a11,
-    )?;
+        norm: &norm,
+        tokenizer: model.tokenizer(),
+        model: &model_cfg,
+    };
+    let mut train_s = samplers.over(&train_eps, &cfg.data, cfg.seed)?;
+    let mut val_s = samplers.over(&val_eps, &cfg.data, cfg.seed ^ 0x7a11)?;
     let data_seconds = t0.elapsed().as_secs_f64();
     log.line(
         &quiet,
@@ -580,12 +602,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     let mut dagger_seconds = 0.0;
     if let Some(g) = &cfg.dagger {
         let td = Instant::now();
-        let modes: Vec<ReasoningMode> = g
-            .modes
-            .iter()
-            .map(|m| m.parse())
-            .collect::<Result<_, _>>()
-            .map_err(|e: String| TrainError::Config(format!("dagger.modes: {e}")))?;
+        let modes = g.session_modes()?;
         // From here on the policy executes `dagger.stride` actions per chunk:
         // the rollouts, the aggregate's samples, the demonstration batches,
         // the validation and the second stage 2 all use that stride.
@@ -593,24 +610,8 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
             stride: g.stride,
             ..cfg.data.clone()
         };
-        train_s = Sampler::new(
-            &train_eps,
-            &exec,
-            window,
-            &norm,
-            model.tokenizer(),
-            &model_cfg,
-            cfg.seed ^ 0x5717,
-        )?;
-        val_s = Sampler::new(
-            &val_eps,
-            &exec,
-            window,
-            &norm,
-            model.tokenizer(),
-            &model_cfg,
-            cfg.seed ^ 0x7a11,
-        )?;
+        train_s = samplers.over(&train_eps, &exec, cfg.seed ^ 0x5717)?;
+        val_s = samplers.over(&val_eps, &exec, cfg.seed ^ 0x7a11)?;
         if g.stride != cfg.data.stride {
             ctx.log.line(
                 &quiet,
@@ -668,15 +669,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
                 ),
             )?;
             dagger_rounds.push(summary);
-            let mut agg_s = Sampler::new(
-                &aggregate,
-                &exec,
-                window,
-                &norm,
-                model.tokenizer(),
-                &model_cfg,
-                cfg.seed ^ (0xda66 + round as u64),
-            )?;
+            let mut agg_s = samplers.over(&aggregate, &exec, cfg.seed ^ (0xda66 + round as u64))?;
             let no_bce = Stage1Weights { bce: 0.0, ..w };
             let mut pick =
                 rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed ^ (0xd1ce + round as u64));
@@ -883,31 +876,12 @@ mod tests {
 
     /// The novelty of each observation through the served step.
     fn novelty(model: &AdaWam, images: &[Vec<u8>], state: &[f32]) -> Vec<f32> {
-        use adawam_models::{ImageU8, Observation, ReasoningMode, StagedModel, StepRequest};
-        let spec = &model.config().observation;
-        let size = spec.image_height;
+        use adawam_models::{ReasoningMode, StagedModel, StepRequest};
         let ep = model.new_episode("pick up the red cube", 1).unwrap();
         images
             .iter()
             .map(|px| {
-                let obs = Observation {
-                    images: spec
-                        .cameras
-                        .iter()
-                        .enumerate()
-                        .map(|(c, name)| {
-                            let n = size * size * 3;
-                            let img = ImageU8 {
-                                height: size,
-                                width: size,
-                                channels: 3,
-                                data: px[c * n..(c + 1) * n].to_vec(),
-                            };
-                            (name.clone(), img)
-                        })
-                        .collect(),
-                    state: state.to_vec(),
-                };
+                let obs = data::observation(px, state.to_vec(), model.config());
                 let prepared = model.prepare(&obs).unwrap();
                 let out = model
                     .step(&[StepRequest {
