@@ -277,24 +277,21 @@ mod tests {
         assert_eq!(ep.frame(p), f1.as_slice());
         assert_eq!(ep.frame(0), f0.as_slice());
         assert_eq!(ep.states[p], w.scene.state());
-        // The chunk is the expert's from this state: it heads back toward
-        // the target, so its first motion opposes the drift where the
-        // target lies behind.
-        let mut expert = Expert::new(expert_seed(w.seed, 1), Noise::default());
-        assert_eq!(ep.actions[p], expert.act(&w));
-        assert_eq!(ep.actions.len(), p + cfg.action.chunk_len);
-        // The continuation's frames at +stride and +2·stride are rendered
-        // from the expert's own rollout.
+        // The chunk and the continuation's frames at +stride and +2·stride
+        // are the expert's own from this state, with this boundary's seed.
         let mut c = w.clone();
         let mut ex = Expert::new(expert_seed(w.seed, 1), Noise::default());
-        for _ in 0..d.stride {
+        let mut want = Vec::new();
+        for h in 1..=cfg.action.chunk_len {
             let a = ex.act(&c);
+            want.push(a);
             c.step(&a);
+            if h % d.stride == 0 {
+                assert_eq!(ep.frame(p + h), render_frame(&c.scene, &cfg).as_slice());
+            }
         }
-        assert_eq!(
-            ep.frame(p + d.stride),
-            render_frame(&c.scene, &cfg).as_slice()
-        );
+        assert_eq!(ep.actions[p..], want[..]);
+        assert!(ep.labels.iter().enumerate().all(|(t, l)| l.t == t));
         assert_ne!(ep.frame(p + d.stride), f1.as_slice());
         assert_eq!(ep.labels[p].subtask_text, w.subtask_text(w.done));
         assert!(ep.labels.iter().all(|l| !l.text && !l.visual));
