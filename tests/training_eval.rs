@@ -126,6 +126,9 @@ fn a_trained_checkpoint_is_served_and_evaluated_in_closed_loop() {
     let config: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(model.join("config.json")).unwrap()).unwrap();
     assert_ne!(config["normalization"]["action_std"][0], 1.0);
+    // The model states the stride it was trained to be executed at: the
+    // DAgger rounds' (4), not stage 1's (8).
+    assert_eq!(config["action"]["execute_len"], 4, "{config}");
     // A bad config is refused with the field's name.
     std::fs::write(&cfg, SMALL.replace("stride = 8", "stride = 0")).unwrap();
     let bad = Command::new(workspace_bin("adawam-train"))

@@ -55,6 +55,9 @@ pub const EVAL_SEED: u64 = 2_000_000;
 pub struct Plan {
     /// Session modes.
     pub variants: Vec<String>,
+    /// Splits each variant runs on (both when absent).
+    #[serde(default = "both_splits")]
+    pub splits: Vec<Split>,
     /// Episodes per split (world seeds `EVAL_SEED..EVAL_SEED + episodes`).
     pub episodes: usize,
     /// Actions executed from each chunk.
@@ -105,6 +108,10 @@ pub struct EpisodeResult {
     /// grasp needs 0.03.
     #[serde(default)]
     pub first_target_closest: f64,
+}
+
+fn both_splits() -> Vec<Split> {
+    vec![Split::Seen, Split::Unseen]
 }
 
 fn split_name(s: Split) -> &'static str {
@@ -216,7 +223,7 @@ pub async fn run(
 ) -> anyhow::Result<Vec<EpisodeResult>> {
     let mut jobs = Vec::new();
     for v in &plan.variants {
-        for split in [Split::Seen, Split::Unseen] {
+        for &split in &plan.splits {
             for i in 0..plan.episodes as u64 {
                 jobs.push((v.clone(), split, EVAL_SEED + i));
             }
@@ -426,16 +433,20 @@ pub fn write(dir: &Path, plan: &Plan, results: &[EpisodeResult]) -> anyhow::Resu
             title: format!("Closed-loop success ({} episodes per split)", plan.episodes),
             y_label: "success rate (%)".into(),
             categories: cats.clone(),
-            series: vec![
-                (
-                    "seen combinations".into(),
-                    by("seen", |s| 100.0 * s.success_rate),
-                ),
-                (
-                    "unseen combination".into(),
-                    by("unseen", |s| 100.0 * s.success_rate),
-                ),
-            ],
+            series: plan
+                .splits
+                .iter()
+                .map(|&split| {
+                    let name = match split {
+                        Split::Seen => "seen combinations",
+                        Split::Unseen => "unseen combination",
+                    };
+                    (
+                        name.to_string(),
+                        by(split_name(split), |s| 100.0 * s.success_rate),
+                    )
+                })
+                .collect(),
         },
     )?;
     bar_chart(

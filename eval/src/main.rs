@@ -3,6 +3,7 @@
 
 use std::path::PathBuf;
 
+use adawam_world::task::Split;
 use anyhow::Context as _;
 use clap::Parser;
 
@@ -26,6 +27,9 @@ struct Args {
         default_value = "adaptive,no_text_reasoning,no_visual_reasoning,always_visual,action_only"
     )]
     variants: Vec<String>,
+    /// Comma-separated splits each variant runs on: seen, unseen.
+    #[arg(long, value_delimiter = ',', default_value = "seen,unseen")]
+    splits: Vec<String>,
     /// Actions executed from each chunk: the stride the model was trained
     /// to be executed at (4 for the embedded default: `dagger.stride` in
     /// training/tiny.toml).
@@ -82,8 +86,19 @@ async fn main() -> anyhow::Result<()> {
     }
     let client = adawam_client::Client::http_with(&a.url, opts)
         .with_context(|| format!("connecting to {}", a.url))?;
+    let splits = a
+        .splits
+        .iter()
+        .map(|s| match s.as_str() {
+            "seen" => Ok(Split::Seen),
+            "unseen" => Ok(Split::Unseen),
+            other => anyhow::bail!("--splits: unknown split {other:?} (seen, unseen)"),
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    anyhow::ensure!(!splits.is_empty(), "--splits: name at least one split");
     let plan = adawam_eval::Plan {
         variants: a.variants,
+        splits,
         episodes: a.episodes,
         stride: a.stride,
         image_size: a.image_size,

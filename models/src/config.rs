@@ -82,6 +82,12 @@ pub struct ActionSpec {
     pub action_dim: usize,
     /// Actions per chunk (H).
     pub chunk_len: usize,
+    /// How many actions of each chunk a client should execute before it
+    /// asks for the next: the execution stride the model was trained for
+    /// (its latent history and dreams are spaced by it). Absent: not
+    /// stated (older model directories, converted checkpoints).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub execute_len: Option<usize>,
 }
 
 /// Mean and standard deviation per dimension; the model sees
@@ -200,6 +206,12 @@ pub struct TextReasonerConfig {
     pub mlp_dim: usize,
     /// Most tokens generated for one subtask (EOS included).
     pub max_new_tokens: usize,
+    /// Pointer-generator output (See, Liu and Manning, 2017): a gate mixes
+    /// the tied-embedding head with a copy attention over the instruction's
+    /// tokens, and a word of the instruction can only be written by copying
+    /// it (docs/model-format.md). Absent in older model directories: false.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub copy: bool,
 }
 
 /// Euler flow-sampler settings.
@@ -367,6 +379,14 @@ impl ModelConfig {
         }
         positive("action.action_dim", self.action.action_dim)?;
         positive("action.chunk_len", self.action.chunk_len)?;
+        if let Some(n) = self.action.execute_len {
+            if n == 0 || n > self.action.chunk_len {
+                return Err(ConfigError::invalid(
+                    "action.execute_len",
+                    format!("must be 1 to action.chunk_len ({})", self.action.chunk_len),
+                ));
+            }
+        }
 
         let n = &self.normalization;
         stats(
@@ -635,6 +655,14 @@ mod tests {
             ),
             ("format_version", Box::new(|c| c.format_version = 99)),
             ("action.chunk_len", Box::new(|c| c.action.chunk_len = 0)),
+            (
+                "action.execute_len",
+                Box::new(|c| c.action.execute_len = Some(c.action.chunk_len + 1)),
+            ),
+            (
+                "action.execute_len",
+                Box::new(|c| c.action.execute_len = Some(0)),
+            ),
             (
                 "router.input_reference.latent_std",
                 Box::new(|c| {

@@ -32,6 +32,7 @@ pub fn tiny() -> ModelConfig {
         action: ActionSpec {
             action_dim: 7,
             chunk_len: 16,
+            execute_len: None,
         },
         normalization: Normalization {
             state_mean,
@@ -68,6 +69,7 @@ pub fn tiny() -> ModelConfig {
             heads: 4,
             mlp_dim: 256,
             max_new_tokens: 12,
+            copy: true,
         },
         video_dit: VideoDitConfig {
             dim: 128,
@@ -123,6 +125,7 @@ pub fn real_scale_libero() -> ModelConfig {
         action: ActionSpec {
             action_dim: 7,
             chunk_len: 32,
+            execute_len: None,
         },
         normalization: Normalization {
             state_mean,
@@ -159,6 +162,7 @@ pub fn real_scale_libero() -> ModelConfig {
             heads: 32,
             mlp_dim: 9728,
             max_new_tokens: 24,
+            copy: false,
         },
         video_dit: VideoDitConfig {
             dim: 3072,

@@ -14,6 +14,28 @@
 //! at EOS or after `max_new_tokens`. The output head is tied to the token
 //! embedding.
 //!
+//! With `text_reasoner.copy` the output is a pointer-generator (See, Liu
+//! and Manning, 2017): a copy attention from the normed hidden state h over
+//! the normed final hidden states of the task's tokens (the copy sources:
+//! valid, never-generated ids and EOS excluded) and a gate g = σ(w·h + b)
+//! mix two distributions,
+//!
+//! ```text
+//! p(w) = g · softmax(logits, instruction words and banned ids masked)(w)
+//!      + (1 − g) · Σ_{i : task_i = w} softmax_i(score_i)
+//! ```
+//!
+//! so a word of the instruction (an object's name) can only be written by
+//! copying it from the instruction, wherever it stands there: a pair of
+//! objects never seen together is named as well as a seen one. The copy
+//! scores carry a learned copy-next bonus β (`copy_next`) on every task
+//! position right after one that holds the token just fed, so a colour
+//! copied from one object is followed by that object's shape:
+//!
+//! ```text
+//! score_i = W_q h · k_i / √d + β · [task_{i−1} = fed token]
+//! ```
+//!
 //! [`TextReasoner::generate`] decodes one batch start to end. [`Decode`] is
 //! the same greedy decode with iteration-level batching: rows join between
 //! tokens ([`TextReasoner::join`]), each with its own KV cache and position,
@@ -54,6 +76,56 @@ pub struct TextReasoner {
     bos: i64,
     eos: i64,
     banned: Tensor,
+    /// The pointer-generator's copy half (`text_reasoner.copy`).
+    copy: Option<CopyHead>,
+    /// Where the task's tokens start in the prefix (N + T).
+    task_start: i64,
+    /// The task's padded length L.
+    task_len: i64,
+}
+
+/// The copy half of the pointer-generator output: the query projection of
+/// the copy attention (`copy_query`), the gate between generating and
+/// copying (`copy_gate`), and the weight of the copy-next bonus
+/// (`copy_next`, a scalar).
+#[derive(Debug)]
+struct CopyHead {
+    query: nn::Linear,
+    gate: nn::Linear,
+    next: Tensor,
+}
+
+/// What a copy may take, per row: the task tokens' normed final hidden
+/// states, their ids, and which of them may be copied.
+#[derive(Debug)]
+struct CopySource {
+    /// `[B, L, d]`.
+    keys: Tensor,
+    /// `[B, L]` (int64).
+    ids: Tensor,
+    /// `[B, L]` (bool): a valid task token that is neither banned nor EOS.
+    valid: Tensor,
+}
+
+impl CopySource {
+    fn row(&self, i: i64) -> CopySource {
+        CopySource {
+            keys: self.keys.narrow(0, i, 1),
+            ids: self.ids.narrow(0, i, 1),
+            valid: self.valid.narrow(0, i, 1),
+        }
+    }
+
+    fn cat(rows: &[&CopySource]) -> CopySource {
+        let part = |f: fn(&CopySource) -> &Tensor| {
+            Tensor::cat(&rows.iter().map(|r| f(r)).collect::<Vec<_>>(), 0)
+        };
+        CopySource {
+            keys: part(|r| &r.keys),
+            ids: part(|r| &r.ids),
+            valid: part(|r| &r.valid),
+        }
+    }
 }
 
 /// Token ids the decoder may emit: the tokenizer's ids except PAD and BOS.
@@ -70,7 +142,8 @@ pub struct TokenIds {
 }
 
 impl TextReasoner {
-    /// Builds it under `vs` (`visual_proj`, `embed`, `pos`, `blocks.{i}`, `norm`).
+    /// Builds it under `vs` (`visual_proj`, `embed`, `pos`, `blocks.{i}`,
+    /// `norm`, and with `text_reasoner.copy` `copy_query` and `copy_gate`).
     pub fn new(vs: nn::Path<'_>, cfg: &ModelConfig, ids: TokenIds) -> Self {
         let tr = &cfg.text_reasoner;
         let d = tr.dim as i64;
@@ -82,6 +155,11 @@ impl TextReasoner {
         let banned = Tensor::arange(vocab, (Kind::Int64, vs.device())).ge(ids.used_vocab);
         let _ = banned.get(ids.pad).fill_(1);
         let _ = banned.get(ids.bos).fill_(1);
+        let copy = tr.copy.then(|| CopyHead {
+            query: nn::linear(&vs / "copy_query", d, d, Default::default()),
+            gate: nn::linear(&vs / "copy_gate", d, 1, Default::default()),
+            next: vs.var("copy_next", &[1], nn::Init::Const(1.0)),
+        });
         TextReasoner {
             visual_proj: nn::linear(
                 &vs / "visual_proj",
@@ -102,16 +180,103 @@ impl TextReasoner {
             bos: ids.bos,
             eos: ids.eos,
             banned,
+            copy,
+            task_start: (cfg.tokens_per_frame() + cfg.video_dit.history_frames) as i64,
+            task_len: cfg.text_encoder.max_len as i64,
         }
     }
 
-    fn logits(&self, h: &Tensor) -> Tensor {
-        self.norm.forward(h).matmul(&self.embed.ws.transpose(0, 1))
+    /// Which task positions may be copied `[B, L]`: valid, neither banned
+    /// nor EOS.
+    fn copyable(&self, input: &ReasonerInput<'_>) -> Tensor {
+        let ids = input.task_ids;
+        let banned = self
+            .banned
+            .index_select(0, &ids.reshape([-1]))
+            .view_as(ids)
+            .logical_or(&ids.eq(self.eos));
+        input.task_mask.logical_and(&banned.logical_not())
     }
 
-    /// Logits with the never-generated ids masked out.
-    fn generation_logits(&self, h: &Tensor) -> Tensor {
-        self.logits(h).masked_fill(&self.banned, f64::NEG_INFINITY)
+    /// The copy sources of a prefix whose final hidden states are `h`
+    /// `[B, ≥ P, d]`; none without the copy head.
+    fn copy_source(&self, h: &Tensor, input: &ReasonerInput<'_>) -> Option<CopySource> {
+        self.copy.as_ref()?;
+        Some(CopySource {
+            keys: self
+                .norm
+                .forward(&h.narrow(1, self.task_start, self.task_len)),
+            valid: self.copyable(input),
+            ids: input.task_ids.shallow_clone(),
+        })
+    }
+
+    /// Where the fed tokens `fed` `[B, S]` could have been copied from,
+    /// shifted one place on: `[B, S, L]`, 1 at each task position right
+    /// after a copyable position that holds the fed id.
+    fn after_fed(fed: &Tensor, src: &CopySource) -> Tensor {
+        let hits = fed
+            .unsqueeze(-1)
+            .eq_tensor(&src.ids.unsqueeze(1))
+            .logical_and(&src.valid.unsqueeze(1))
+            .to_kind(Kind::Float); // [B, S, L]
+        let l = hits.size()[2];
+        Tensor::cat(
+            &[
+                Tensor::zeros_like(&hits.narrow(2, 0, 1)),
+                hits.narrow(2, 0, l - 1),
+            ],
+            2,
+        )
+    }
+
+    /// Scores of the next token after the hidden states `h` `[B, S, d]`,
+    /// whose log-softmax is its distribution. Without the copy head: the
+    /// tied head's logits, with the never-generated ids at −∞ when
+    /// `generating`. With it, given the copy sources and the token fed at
+    /// each of the `S` positions: the pointer-generator's
+    /// log-probabilities (module docs), which never give a banned id mass.
+    fn next_scores(
+        &self,
+        h: &Tensor,
+        copy: Option<(&CopySource, &Tensor)>,
+        generating: bool,
+    ) -> Tensor {
+        let hn = self.norm.forward(h);
+        let logits = hn.matmul(&self.embed.ws.transpose(0, 1));
+        let (Some(head), Some((src, fed))) = (&self.copy, copy) else {
+            return if generating {
+                logits.masked_fill(&self.banned, f64::NEG_INFINITY)
+            } else {
+                logits
+            };
+        };
+        let (b, s, d) = (hn.size()[0], hn.size()[1], hn.size()[2]);
+        let v = logits.size()[2];
+        let l = src.ids.size()[1];
+        let device = hn.device();
+        let in_task = Tensor::zeros([b, v], (Kind::Int64, device))
+            .scatter_add(1, &src.ids, &src.valid.to_kind(Kind::Int64))
+            .gt(0)
+            .unsqueeze(1);
+        let generated = logits
+            .masked_fill(&self.banned, f64::NEG_INFINITY)
+            .masked_fill(&in_task, f64::NEG_INFINITY)
+            .softmax(-1, Kind::Float);
+        let attention = (head.query.forward(&hn).matmul(&src.keys.transpose(1, 2))
+            / (d as f64).sqrt()
+            + &head.next * Self::after_fed(fed, src))
+        .masked_fill(&src.valid.logical_not().unsqueeze(1), f64::NEG_INFINITY)
+        .softmax(-1, Kind::Float)
+        .nan_to_num(0.0, None, None); // a task with nothing to copy
+        let copied = Tensor::zeros([b, s, v], (Kind::Float, device)).scatter_add(
+            2,
+            &src.ids.unsqueeze(1).expand([b, s, l], false),
+            &attention,
+        );
+        let g = head.gate.forward(&hn).sigmoid();
+        let mixed: Tensor = &g * generated + g.neg().g_add_scalar(1.0) * copied;
+        mixed.clamp_min(1e-30).log()
     }
 
     fn prefix(&self, input: &ReasonerInput<'_>) -> (Tensor, Tensor) {
@@ -141,9 +306,10 @@ impl TextReasoner {
         (x, valid)
     }
 
-    /// Teacher-forced logits for training: `targets` `[B, S]` are the subtask
-    /// ids fed after BOS. Returns logits `[B, S + 1, vocab]` predicting
-    /// `targets[0..S]` and then EOS.
+    /// Teacher-forced scores for training: `targets` `[B, S]` are the subtask
+    /// ids fed after BOS. Returns `[B, S + 1, vocab]` scores whose
+    /// log-softmax predicts `targets[0..S]` and then EOS (logits, or with
+    /// the copy head log-probabilities).
     pub fn forward_teacher(&self, input: &ReasonerInput<'_>, targets: &Tensor) -> Tensor {
         let (x, valid) = self.prefix(input);
         let s = targets.size()[1];
@@ -158,7 +324,19 @@ impl TextReasoner {
         for blk in &self.blocks {
             h = blk.forward(&h, None, Some(&mask)).0;
         }
-        self.logits(&h.narrow(1, self.prefix_len - 1, s + 1))
+        let copy = self.copy_source(&h, input);
+        let fed = Tensor::cat(
+            &[
+                Tensor::full([b, 1], self.bos, (Kind::Int64, device)),
+                targets.shallow_clone(),
+            ],
+            1,
+        );
+        self.next_scores(
+            &h.narrow(1, self.prefix_len - 1, s + 1),
+            copy.as_ref().map(|c| (c, &fed)),
+            false,
+        )
     }
 
     /// Greedy batched decode. Returns each sample's ids, without BOS/EOS:
@@ -180,6 +358,8 @@ struct DecodeRow {
     cache: Vec<KeyValue>,
     /// Validity of each cached key `[1, P + fed - 1]`.
     valid: Tensor,
+    /// This row's copy sources (with the copy head).
+    copy: Option<CopySource>,
     /// The next token to take (already chosen).
     next: i64,
     /// Tokens taken so far.
@@ -249,8 +429,14 @@ impl TextReasoner {
             h = out;
             cache.push(kv);
         }
+        let copy = self.copy_source(&h, input);
+        let bos = Tensor::full([b, 1], self.bos, (Kind::Int64, device));
         let next = self
-            .generation_logits(&h.narrow(1, self.prefix_len - 1, 1))
+            .next_scores(
+                &h.narrow(1, self.prefix_len - 1, 1),
+                copy.as_ref().map(|c| (c, &bos)),
+                true,
+            )
             .argmax(-1, false);
         let next = Vec::<i64>::try_from(next.reshape([-1]).to_device(Device::Cpu))?;
         for (i, &next) in next.iter().enumerate() {
@@ -264,6 +450,7 @@ impl TextReasoner {
                     })
                     .collect(),
                 valid: valid.narrow(0, i, 1),
+                copy: copy.as_ref().map(|c| c.row(i)),
                 next,
                 fed: 0,
                 out: Vec::new(),
@@ -334,6 +521,8 @@ impl TextReasoner {
             1,
         );
         let km = crate::nn::key_mask(&valid);
+        let copy: Option<Vec<&CopySource>> = rows.iter().map(|r| r.copy.as_ref()).collect();
+        let copy = copy.map(|c| CopySource::cat(&c));
         let mut h = self.embed.forward(&tokens) + self.pos.index_select(0, &positions).unsqueeze(1);
         let mut own = Vec::with_capacity(self.blocks.len());
         for (l, blk) in self.blocks.iter().enumerate() {
@@ -357,7 +546,9 @@ impl TextReasoner {
             h = o;
             own.push(new);
         }
-        let next = self.generation_logits(&h).argmax(-1, false);
+        let next = self
+            .next_scores(&h, copy.as_ref().map(|c| (c, &tokens)), true)
+            .argmax(-1, false);
         let next = Vec::<i64>::try_from(next.reshape([-1]).to_device(Device::Cpu))?;
         for (j, &i) in going.iter().enumerate() {
             let j = j as i64;
@@ -383,4 +574,200 @@ fn causal_mask(valid: &Tensor, len: i64, device: Device) -> Tensor {
         .unsqueeze(0)
         .unsqueeze(0)
         .logical_and(&crate::nn::key_mask(valid))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::ModelConfig;
+
+    const IDS: TokenIds = TokenIds {
+        pad: 0,
+        bos: 1,
+        eos: 2,
+        used_vocab: 40,
+    };
+
+    /// A tiny reasoner (the preset's shapes, with or without the copy
+    /// head) at its seeded initialization, and a batch of 3 rows whose
+    /// tasks have 5, 7 and 3 tokens after BOS.
+    fn reasoner(copy: bool) -> (nn::VarStore, TextReasoner, ModelConfig) {
+        tch::manual_seed(11);
+        let mut cfg = crate::presets::tiny();
+        cfg.text_reasoner.copy = copy;
+        let vs = nn::VarStore::new(Device::Cpu);
+        let r = TextReasoner::new(vs.root(), &cfg, IDS);
+        (vs, r, cfg)
+    }
+
+    struct Batch {
+        latents: Tensor,
+        history: Tensor,
+        history_mask: Tensor,
+        task_ids: Tensor,
+        task_mask: Tensor,
+    }
+
+    impl Batch {
+        fn new(cfg: &ModelConfig, rows: &[&[i64]]) -> Batch {
+            let b = rows.len() as i64;
+            let n = cfg.tokens_per_frame() as i64;
+            let t = cfg.video_dit.history_frames as i64;
+            let c = cfg.visual_encoder.latent_channels as i64;
+            let l = cfg.text_encoder.max_len;
+            let mut ids = Vec::new();
+            let mut mask = Vec::new();
+            for r in rows {
+                ids.push(IDS.bos);
+                ids.extend_from_slice(r);
+                ids.resize(ids.len() + l - 1 - r.len(), IDS.pad);
+                mask.push(true);
+                mask.extend(std::iter::repeat_n(true, r.len()));
+                mask.resize(mask.len() + l - 1 - r.len(), false);
+            }
+            Batch {
+                latents: Tensor::randn([b, n, c], (Kind::Float, Device::Cpu)),
+                history: Tensor::randn([b, t, c], (Kind::Float, Device::Cpu)),
+                history_mask: Tensor::ones([b, t], (Kind::Bool, Device::Cpu)),
+                task_ids: Tensor::from_slice(&ids).view([b, l as i64]),
+                task_mask: Tensor::from_slice(&mask).view([b, l as i64]),
+            }
+        }
+
+        fn input(&self) -> ReasonerInput<'_> {
+            ReasonerInput {
+                latents: &self.latents,
+                history: &self.history,
+                history_mask: &self.history_mask,
+                task_ids: &self.task_ids,
+                task_mask: &self.task_mask,
+            }
+        }
+
+        fn row(&self, i: i64) -> Batch {
+            let r = |t: &Tensor| t.narrow(0, i, 1);
+            Batch {
+                latents: r(&self.latents),
+                history: r(&self.history),
+                history_mask: r(&self.history_mask),
+                task_ids: r(&self.task_ids),
+                task_mask: r(&self.task_mask),
+            }
+        }
+    }
+
+    const TASKS: [&[i64]; 3] = [
+        &[5, 6, 7, 5, 9],
+        &[12, 13, 14, 15, 16, 17, 2],
+        &[20, 21, 22],
+    ];
+
+    /// The distinct ids each row's copy may take: its task's, minus EOS.
+    fn copyable(row: usize) -> Vec<i64> {
+        let mut ids: Vec<i64> = TASKS[row]
+            .iter()
+            .copied()
+            .filter(|&i| i != IDS.eos)
+            .collect();
+        ids.sort_unstable();
+        ids.dedup();
+        ids
+    }
+
+    fn probabilities(r: &TextReasoner, batch: &Batch) -> Vec<Vec<Vec<f32>>> {
+        let targets = Tensor::from_slice(&[3i64, 4, 5, 3, 4, 5, 3, 4, 5]).view([3, 3]);
+        let p =
+            tch::no_grad(|| r.forward_teacher(&batch.input(), &targets)).softmax(-1, Kind::Float);
+        Vec::<Vec<Vec<f32>>>::try_from(p).unwrap()
+    }
+
+    #[test]
+    fn the_pointer_generator_copies_only_task_words_and_generates_only_the_rest() {
+        let (vs, r, cfg) = reasoner(true);
+        let batch = Batch::new(&cfg, &TASKS);
+        let bias = vs.variables()["copy_gate.bias"].shallow_clone();
+        // As initialized: a proper distribution, nothing on a banned id,
+        // some mass on both kinds of word.
+        for (row, steps) in probabilities(&r, &batch).iter().enumerate() {
+            for p in steps {
+                let total: f32 = p.iter().sum();
+                assert!((total - 1.0).abs() < 1e-4, "row {row}: {total}");
+                for (id, &q) in p.iter().enumerate() {
+                    let id = id as i64;
+                    if id == IDS.pad || id == IDS.bos || id >= IDS.used_vocab {
+                        assert!(q < 1e-20, "row {row}: banned id {id} has {q}");
+                    }
+                }
+                let on_task: f32 = copyable(row).iter().map(|&i| p[i as usize]).sum();
+                assert!(on_task > 0.01 && on_task < 0.99, "row {row}: {on_task}");
+            }
+        }
+        // Gate shut (pure copy): the mass is exactly on the task's words,
+        // EOS excluded.
+        tch::no_grad(|| bias.shallow_clone().fill_(-40.0));
+        for (row, steps) in probabilities(&r, &batch).iter().enumerate() {
+            for p in steps {
+                let on_task: f32 = copyable(row).iter().map(|&i| p[i as usize]).sum();
+                assert!((on_task - 1.0).abs() < 1e-4, "row {row}: {on_task}");
+            }
+        }
+        // Gate open (pure generation): no mass on any word of the task.
+        tch::no_grad(|| bias.shallow_clone().fill_(40.0));
+        for (row, steps) in probabilities(&r, &batch).iter().enumerate() {
+            for p in steps {
+                let on_task: f32 = copyable(row).iter().map(|&i| p[i as usize]).sum();
+                assert!(on_task < 1e-6, "row {row}: {on_task}");
+                assert!(p[IDS.eos as usize] > 0.0, "row {row}: EOS is generated");
+            }
+        }
+    }
+
+    #[test]
+    fn the_copy_next_bonus_continues_the_instruction() {
+        let (vs, r, cfg) = reasoner(true);
+        let batch = Batch::new(&cfg, &TASKS).row(1);
+        let vars = vs.variables();
+        tch::no_grad(|| {
+            let _ = vars["copy_gate.bias"].shallow_clone().fill_(-40.0);
+            let _ = vars["copy_next"].shallow_clone().fill_(50.0);
+        });
+        // Fed 12, 13, 14 (the task's first three words): after each, the
+        // copy takes the word after it in the task.
+        let targets = Tensor::from_slice(&[12i64, 13, 14]).view([1, 3]);
+        let p =
+            tch::no_grad(|| r.forward_teacher(&batch.input(), &targets)).softmax(-1, Kind::Float);
+        let p = Vec::<Vec<Vec<f32>>>::try_from(p).unwrap();
+        for (j, want) in [(1, 13usize), (2, 14), (3, 15)] {
+            assert!(
+                p[0][j][want] > 0.999,
+                "after the {j}th word: {}",
+                p[0][j][want]
+            );
+        }
+    }
+
+    #[test]
+    fn a_row_decodes_alike_alone_batched_and_teacher_forced() {
+        for copy in [false, true] {
+            let (_vs, r, cfg) = reasoner(copy);
+            let batch = Batch::new(&cfg, &TASKS);
+            let together = tch::no_grad(|| r.generate(&batch.input())).unwrap();
+            for (i, out) in together.iter().enumerate() {
+                let alone = tch::no_grad(|| r.generate(&batch.row(i as i64).input())).unwrap();
+                assert_eq!(&alone[0], out, "copy {copy}, row {i}");
+                assert!(!out.is_empty(), "copy {copy}, row {i}: an empty decode");
+                // Teacher-forced on its own decode, the argmax at every
+                // position is the token the cached decode chose.
+                let s = out.len() as i64;
+                let targets = Tensor::from_slice(out).view([1, s]);
+                let row = batch.row(i as i64);
+                let scores = tch::no_grad(|| r.forward_teacher(&row.input(), &targets));
+                let scores = scores
+                    .narrow(1, 0, s)
+                    .masked_fill(&r.banned, f64::NEG_INFINITY);
+                let best = Vec::<i64>::try_from(scores.argmax(-1, false).reshape([-1])).unwrap();
+                assert_eq!(&best, out, "copy {copy}, row {i}");
+            }
+        }
+    }
 }

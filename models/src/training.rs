@@ -329,16 +329,19 @@ impl AdaWam {
         self.vs.variables().len() - self.freeze_where(|name| !name.starts_with(prefix))
     }
 
-    /// Replaces every parameter with the tensor of the same name in the
-    /// model directory `dir`'s `model.safetensors` (strictly: every name,
-    /// every shape), to resume training from a checkpoint.
-    pub fn load_weights_from(
+    /// Replaces every parameter outside the text reasoner with the tensor
+    /// of the same name in the model directory `dir`'s `model.safetensors`
+    /// (strictly: every such name, every shape), to resume training after
+    /// stage 1. The text reasoner keeps its initialization, which is what
+    /// stage 1 leaves it (it gets no gradient there), and `dir`'s reasoner
+    /// tensors, of whatever architecture, are ignored.
+    pub fn load_stage1_from(
         &self,
         dir: impl AsRef<std::path::Path>,
     ) -> Result<(), crate::ModelError> {
         let path = dir.as_ref().join("model.safetensors");
         let bytes = std::fs::read(&path).map_err(|e| crate::ModelError::io(&path, e))?;
-        crate::weights::load_into(&self.vs, &bytes)
+        crate::weights::load_into_except(&self.vs, &bytes, |n| n.starts_with("text_reasoner."))
     }
 
     /// Freezes the parameters whose names start with `prefix` and makes
@@ -370,6 +373,13 @@ impl AdaWam {
     /// data) in the config that [`AdaWam::save_dir`] writes.
     pub fn set_normalization(&mut self, n: crate::config::Normalization) {
         self.config.normalization = n;
+    }
+
+    /// Sets `action.execute_len`, the actions of each chunk a client should
+    /// execute (the stride the model is trained for), in the config that
+    /// [`AdaWam::save_dir`] writes.
+    pub fn set_execute_len(&mut self, n: usize) {
+        self.config.action.execute_len = Some(n);
     }
 
     /// Fits `router.input_reference` (the input-novelty signal of every

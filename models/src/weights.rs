@@ -23,10 +23,28 @@ pub fn parameter_shapes(vs: &VarStore) -> Vec<(String, Vec<i64>)> {
 
 /// Copies the tensors of a safetensors buffer into `vs`, strictly.
 pub fn load_into(vs: &VarStore, bytes: &[u8]) -> Result<(), ModelError> {
+    load_into_except(vs, bytes, |_| false)
+}
+
+/// [`load_into`] for every parameter and file tensor whose name is not
+/// `skipped`, as strictly; the skipped parameters keep their values and
+/// the skipped file tensors are ignored.
+pub fn load_into_except(
+    vs: &VarStore,
+    bytes: &[u8],
+    skipped: impl Fn(&str) -> bool,
+) -> Result<(), ModelError> {
     let st = SafeTensors::deserialize(bytes).map_err(|e| WeightError::Format(e.to_string()))?;
-    let vars: BTreeMap<String, Tensor> = vs.variables().into_iter().collect();
-    let mut file: BTreeMap<String, safetensors::tensor::TensorView<'_>> =
-        st.tensors().into_iter().collect();
+    let vars: BTreeMap<String, Tensor> = vs
+        .variables()
+        .into_iter()
+        .filter(|(n, _)| !skipped(n))
+        .collect();
+    let mut file: BTreeMap<String, safetensors::tensor::TensorView<'_>> = st
+        .tensors()
+        .into_iter()
+        .filter(|(n, _)| !skipped(n))
+        .collect();
     for (name, var) in &vars {
         let expected = var.size();
         let view = file.remove(name).ok_or_else(|| WeightError::Missing {

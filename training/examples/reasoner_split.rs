@@ -5,7 +5,8 @@
 //!
 //!     cargo run --release -p adawam-training --example reasoner_split -- [EPISODES] [MODEL_DIR]
 //!
-//! Defaults: 40 episodes per split, the embedded default model.
+//! Defaults: 40 episodes per split, the embedded default model. After the
+//! table, each split's most frequent wrong decodes.
 
 use adawam_models::{AdaWam, RuntimeOptions};
 use adawam_training::data::{episodes, Sampler};
@@ -31,6 +32,7 @@ fn main() -> anyhow::Result<()> {
     let cfg = model.config().clone();
     println!("| split | transition frames | exact match | naming an object not in the task |");
     println!("|---|---|---|---|");
+    let mut confusions = Vec::new();
     for split in [Split::Seen, Split::Unseen] {
         let eps = episodes(2_000_000..2_000_000 + n, split, &train.data, &cfg);
         let mut s = Sampler::new(
@@ -44,12 +46,16 @@ fn main() -> anyhow::Result<()> {
         )?;
         let picks = s.fixed_stage2(usize::MAX);
         let (mut right, mut foreign) = (0usize, 0usize);
+        let mut wrong: std::collections::BTreeMap<(String, String), usize> = Default::default();
         for chunk in picks.chunks(64) {
             let b = s.stage2_of(chunk)?;
             let got = model.stage2_decode(&b)?;
             let want = s.subtask_texts(chunk);
             for (k, (g, w)) in got.iter().zip(&want).enumerate() {
                 right += usize::from(g == w);
+                if g != w {
+                    *wrong.entry((w.clone(), g.clone())).or_default() += 1;
+                }
                 let task = &eps[chunk[k].0].task;
                 let named: Vec<&str> = OBJECTS.iter().copied().filter(|o| g.contains(o)).collect();
                 foreign += usize::from(named.iter().any(|o| !task.contains(o)));
@@ -63,6 +69,15 @@ fn main() -> anyhow::Result<()> {
             right as f64 / t,
             foreign as f64 / t
         );
+        let mut wrong: Vec<_> = wrong.into_iter().collect();
+        wrong.sort_by(|a, b| b.1.cmp(&a.1));
+        confusions.push((split, wrong));
+    }
+    for (split, wrong) in confusions {
+        println!("\n{split:?}: the most frequent wrong decodes (annotated → decoded: frames)");
+        for ((w, g), n) in wrong.iter().take(6) {
+            println!("- \"{w}\" → \"{g}\": {n}");
+        }
     }
     Ok(())
 }

@@ -83,8 +83,9 @@ pub struct TrainOptions {
     /// Draw progress bars on stderr (only where stderr is a terminal).
     pub progress: bool,
     /// Skip stage 1: load its weights from this model directory (a run's
-    /// `checkpoints/stage1/`, or any model of the same configuration), then
-    /// run stage 2 and the DAgger rounds.
+    /// `checkpoints/stage1/`, or any model of the same backbone: every
+    /// tensor but the text reasoner's, which keeps its initialization, as
+    /// after stage 1), then run stage 2 and the DAgger rounds.
     pub resume_stage1: Option<PathBuf>,
 }
 
@@ -454,6 +455,11 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
                 g.stride, model_cfg.action.chunk_len
             )));
         }
+    } else if cfg.data.stride > model_cfg.action.chunk_len {
+        return Err(TrainError::Config(format!(
+            "data.stride: {} is longer than the model's chunk ({} actions)",
+            cfg.data.stride, model_cfg.action.chunk_len
+        )));
     }
     std::fs::create_dir_all(out).map_err(io(out))?;
     if cfg.threads > 0 {
@@ -501,6 +507,9 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     gen.finish_and_clear();
     let norm = data::normalization(&train_eps);
     model.set_normalization(norm.clone());
+    // The stride the trained policy is executed at: the DAgger rounds' (the
+    // last it is trained at), or without them the data's.
+    model.set_execute_len(cfg.dagger.as_ref().map_or(cfg.data.stride, |g| g.stride));
     let window = cfg.stage2.transition_window;
     let samplers = Samplers {
         window,
@@ -544,7 +553,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     let val1 = val_s.fixed_stage1(160);
     let mut stage1_val;
     if let Some(dir) = &opts.resume_stage1 {
-        model.load_weights_from(dir)?;
+        model.load_stage1_from(dir)?;
         stage1_val = validate1(
             &model,
             &mut val_s,

@@ -25,7 +25,9 @@ struct Args {
     #[arg(long)]
     fit_input_reference: bool,
     /// Skip stage 1 and load its weights from this model directory (a
-    /// run's `checkpoints/stage1/`); stage 2 and the DAgger rounds run.
+    /// run's `checkpoints/stage1/`, or any model of the same backbone:
+    /// every tensor but the text reasoner's, which keeps its
+    /// initialization); stage 2 and the DAgger rounds run.
     #[arg(long, value_name = "DIR")]
     resume_stage1: Option<PathBuf>,
 }

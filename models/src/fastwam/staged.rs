@@ -565,6 +565,7 @@ impl StagedModel for FastWamPolicy {
             action: ActionSpec {
                 action_dim: cfg.action_dit.action_dim as usize,
                 chunk_len: cfg.action_horizon as usize,
+                execute_len: None,
             },
             capabilities: Capabilities {
                 router: self.router().is_some(),

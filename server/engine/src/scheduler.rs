@@ -1432,6 +1432,7 @@ mod tests {
                 action: ActionSpec {
                     action_dim: 1,
                     chunk_len: 1,
+                    execute_len: None,
                 },
                 capabilities: Capabilities {
                     router: true,
