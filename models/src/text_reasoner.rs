@@ -704,7 +704,7 @@ mod tests {
         }
         // Gate shut (pure copy): the mass is exactly on the task's words,
         // EOS excluded.
-        tch::no_grad(|| bias.shallow_clone().fill_(-40.0));
+        let _ = tch::no_grad(|| bias.shallow_clone().fill_(-40.0));
         for (row, steps) in probabilities(&r, &batch).iter().enumerate() {
             for p in steps {
                 let on_task: f32 = copyable(row).iter().map(|&i| p[i as usize]).sum();
@@ -712,7 +712,7 @@ mod tests {
             }
         }
         // Gate open (pure generation): no mass on any word of the task.
-        tch::no_grad(|| bias.shallow_clone().fill_(40.0));
+        let _ = tch::no_grad(|| bias.shallow_clone().fill_(40.0));
         for (row, steps) in probabilities(&r, &batch).iter().enumerate() {
             for p in steps {
                 let on_task: f32 = copyable(row).iter().map(|&i| p[i as usize]).sum();

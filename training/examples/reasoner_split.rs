@@ -70,7 +70,7 @@ fn main() -> anyhow::Result<()> {
             foreign as f64 / t
         );
         let mut wrong: Vec<_> = wrong.into_iter().collect();
-        wrong.sort_by(|a, b| b.1.cmp(&a.1));
+        wrong.sort_by_key(|w| std::cmp::Reverse(w.1));
         confusions.push((split, wrong));
     }
     for (split, wrong) in confusions {
