@@ -114,6 +114,11 @@ fn both_splits() -> Vec<Split> {
     vec![Split::Seen, Split::Unseen]
 }
 
+/// The split named `name` (`seen`, `unseen`: the names the records use).
+pub fn parse_split(name: &str) -> Option<Split> {
+    both_splits().into_iter().find(|&s| split_name(s) == name)
+}
+
 fn split_name(s: Split) -> &'static str {
     match s {
         Split::Seen => "seen",

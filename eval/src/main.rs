@@ -3,7 +3,6 @@
 
 use std::path::PathBuf;
 
-use adawam_world::task::Split;
 use anyhow::Context as _;
 use clap::Parser;
 
@@ -89,13 +88,11 @@ async fn main() -> anyhow::Result<()> {
     let splits = a
         .splits
         .iter()
-        .map(|s| match s.as_str() {
-            "seen" => Ok(Split::Seen),
-            "unseen" => Ok(Split::Unseen),
-            other => anyhow::bail!("--splits: unknown split {other:?} (seen, unseen)"),
+        .map(|s| {
+            adawam_eval::parse_split(s)
+                .with_context(|| format!("--splits: unknown split {s:?} (seen, unseen)"))
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
-    anyhow::ensure!(!splits.is_empty(), "--splits: name at least one split");
     let plan = adawam_eval::Plan {
         variants: a.variants,
         splits,

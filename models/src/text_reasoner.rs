@@ -96,7 +96,8 @@ struct CopyHead {
 }
 
 /// What a copy may take, per row: the task tokens' normed final hidden
-/// states, their ids, and which of them may be copied.
+/// states, their ids, which of them may be copied, and the ids that can
+/// therefore only be copied. Made once per prefill, read at every token.
 #[derive(Debug)]
 struct CopySource {
     /// `[B, L, d]`.
@@ -105,6 +106,9 @@ struct CopySource {
     ids: Tensor,
     /// `[B, L]` (bool): a valid task token that is neither banned nor EOS.
     valid: Tensor,
+    /// `[B, 1, vocab]` (bool): the ids of the copyable task tokens, which
+    /// the generating half never writes.
+    in_task: Tensor,
 }
 
 impl CopySource {
@@ -113,6 +117,7 @@ impl CopySource {
             keys: self.keys.narrow(0, i, 1),
             ids: self.ids.narrow(0, i, 1),
             valid: self.valid.narrow(0, i, 1),
+            in_task: self.in_task.narrow(0, i, 1),
         }
     }
 
@@ -124,6 +129,7 @@ impl CopySource {
             keys: part(|r| &r.keys),
             ids: part(|r| &r.ids),
             valid: part(|r| &r.valid),
+            in_task: part(|r| &r.in_task),
         }
     }
 }
@@ -143,7 +149,8 @@ pub struct TokenIds {
 
 impl TextReasoner {
     /// Builds it under `vs` (`visual_proj`, `embed`, `pos`, `blocks.{i}`,
-    /// `norm`, and with `text_reasoner.copy` `copy_query` and `copy_gate`).
+    /// `norm`, and with `text_reasoner.copy` `copy_query`, `copy_gate` and
+    /// `copy_next`).
     pub fn new(vs: nn::Path<'_>, cfg: &ModelConfig, ids: TokenIds) -> Self {
         let tr = &cfg.text_reasoner;
         let d = tr.dim as i64;
@@ -202,12 +209,22 @@ impl TextReasoner {
     /// `[B, ≥ P, d]`; none without the copy head.
     fn copy_source(&self, h: &Tensor, input: &ReasonerInput<'_>) -> Option<CopySource> {
         self.copy.as_ref()?;
+        let ids = input.task_ids;
+        let valid = self.copyable(input);
+        let in_task = Tensor::zeros(
+            [ids.size()[0], self.banned.size()[0]],
+            (Kind::Int64, ids.device()),
+        )
+        .scatter_add(1, ids, &valid.to_kind(Kind::Int64))
+        .gt(0)
+        .unsqueeze(1);
         Some(CopySource {
             keys: self
                 .norm
                 .forward(&h.narrow(1, self.task_start, self.task_len)),
-            valid: self.copyable(input),
-            ids: input.task_ids.shallow_clone(),
+            ids: ids.shallow_clone(),
+            valid,
+            in_task,
         })
     }
 
@@ -255,13 +272,9 @@ impl TextReasoner {
         let v = logits.size()[2];
         let l = src.ids.size()[1];
         let device = hn.device();
-        let in_task = Tensor::zeros([b, v], (Kind::Int64, device))
-            .scatter_add(1, &src.ids, &src.valid.to_kind(Kind::Int64))
-            .gt(0)
-            .unsqueeze(1);
         let generated = logits
             .masked_fill(&self.banned, f64::NEG_INFINITY)
-            .masked_fill(&in_task, f64::NEG_INFINITY)
+            .masked_fill(&src.in_task, f64::NEG_INFINITY)
             .softmax(-1, Kind::Float);
         let attention = (head.query.forward(&hn).matmul(&src.keys.transpose(1, 2))
             / (d as f64).sqrt()
@@ -324,17 +337,15 @@ impl TextReasoner {
         for blk in &self.blocks {
             h = blk.forward(&h, None, Some(&mask)).0;
         }
-        let copy = self.copy_source(&h, input);
-        let fed = Tensor::cat(
-            &[
-                Tensor::full([b, 1], self.bos, (Kind::Int64, device)),
-                targets.shallow_clone(),
-            ],
-            1,
-        );
+        // With the copy head: its sources, and the token fed at each
+        // predicting position (BOS, then the targets).
+        let copy = self.copy_source(&h, input).map(|c| {
+            let bos = Tensor::full([b, 1], self.bos, (Kind::Int64, device));
+            (c, Tensor::cat(&[&bos, targets], 1))
+        });
         self.next_scores(
             &h.narrow(1, self.prefix_len - 1, s + 1),
-            copy.as_ref().map(|c| (c, &fed)),
+            copy.as_ref().map(|(c, fed)| (c, fed)),
             false,
         )
     }
@@ -430,11 +441,13 @@ impl TextReasoner {
             cache.push(kv);
         }
         let copy = self.copy_source(&h, input);
-        let bos = Tensor::full([b, 1], self.bos, (Kind::Int64, device));
+        let bos = copy
+            .as_ref()
+            .map(|_| Tensor::full([b, 1], self.bos, (Kind::Int64, device)));
         let next = self
             .next_scores(
                 &h.narrow(1, self.prefix_len - 1, 1),
-                copy.as_ref().map(|c| (c, &bos)),
+                copy.as_ref().zip(bos.as_ref()),
                 true,
             )
             .argmax(-1, false);
@@ -588,15 +601,37 @@ mod tests {
         used_vocab: 40,
     };
 
+    /// `[n]` deterministic values spread over [-1, 1] (libtorch's global
+    /// generator is shared by the tests running in parallel, so nothing
+    /// here draws from it).
+    fn wave(n: i64, phase: f64) -> Tensor {
+        (Tensor::arange(n, (Kind::Float, Device::Cpu)) * 0.754_877_7 + phase).sin()
+    }
+
     /// A tiny reasoner (the preset's shapes, with or without the copy
-    /// head) at its seeded initialization, and a batch of 3 rows whose
-    /// tasks have 5, 7 and 3 tokens after BOS.
+    /// head) with deterministic weights: matrices of variance 1/fan_in,
+    /// LayerNorm scales near 1, nothing zero.
     fn reasoner(copy: bool) -> (nn::VarStore, TextReasoner, ModelConfig) {
-        tch::manual_seed(11);
         let mut cfg = crate::presets::tiny();
         cfg.text_reasoner.copy = copy;
         let vs = nn::VarStore::new(Device::Cpu);
         let r = TextReasoner::new(vs.root(), &cfg, IDS);
+        let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        tch::no_grad(|| {
+            for (i, (name, var)) in vars.iter().enumerate() {
+                let size = var.size();
+                let w = wave(var.numel() as i64, 1.3 * i as f64).view(size.as_slice());
+                let value = if name.contains("norm") && name.ends_with("weight") {
+                    w * 0.1 + 1.0
+                } else if size.len() == 2 {
+                    w * (2.0 / size[1] as f64).sqrt()
+                } else {
+                    w * 0.1
+                };
+                let _ = var.shallow_clone().copy_(&value);
+            }
+        });
         (vs, r, cfg)
     }
 
@@ -626,8 +661,8 @@ mod tests {
                 mask.resize(mask.len() + l - 1 - r.len(), false);
             }
             Batch {
-                latents: Tensor::randn([b, n, c], (Kind::Float, Device::Cpu)),
-                history: Tensor::randn([b, t, c], (Kind::Float, Device::Cpu)),
+                latents: wave(b * n * c, 0.4).view([b, n, c]) * 1.7,
+                history: wave(b * t * c, 2.9).view([b, t, c]) * 1.7,
                 history_mask: Tensor::ones([b, t], (Kind::Bool, Device::Cpu)),
                 task_ids: Tensor::from_slice(&ids).view([b, l as i64]),
                 task_mask: Tensor::from_slice(&mask).view([b, l as i64]),
@@ -656,6 +691,7 @@ mod tests {
         }
     }
 
+    /// Three rows' tasks (after BOS): 5, 7 and 3 tokens.
     const TASKS: [&[i64]; 3] = [
         &[5, 6, 7, 5, 9],
         &[12, 13, 14, 15, 16, 17, 2],

@@ -447,18 +447,17 @@ impl<'t> Samplers<'t> {
 /// Trains a model from `cfg` into the model directory `out`.
 pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Report, TrainError> {
     let model_cfg = presets::tiny();
-    // Fields checked against the model, before any work.
-    if let Some(g) = &cfg.dagger {
-        if g.stride > model_cfg.action.chunk_len {
-            return Err(TrainError::Config(format!(
-                "dagger.stride: {} is longer than the model's chunk ({} actions)",
-                g.stride, model_cfg.action.chunk_len
-            )));
-        }
-    } else if cfg.data.stride > model_cfg.action.chunk_len {
+    // The stride the trained policy is executed at: the DAgger rounds' (the
+    // last it is trained at), or without them the data's; checked against
+    // the model before any work.
+    let (stride_field, execute_len) = match &cfg.dagger {
+        Some(g) => ("dagger.stride", g.stride),
+        None => ("data.stride", cfg.data.stride),
+    };
+    if execute_len > model_cfg.action.chunk_len {
         return Err(TrainError::Config(format!(
-            "data.stride: {} is longer than the model's chunk ({} actions)",
-            cfg.data.stride, model_cfg.action.chunk_len
+            "{stride_field}: {execute_len} is longer than the model's chunk ({} actions)",
+            model_cfg.action.chunk_len
         )));
     }
     std::fs::create_dir_all(out).map_err(io(out))?;
@@ -507,9 +506,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     gen.finish_and_clear();
     let norm = data::normalization(&train_eps);
     model.set_normalization(norm.clone());
-    // The stride the trained policy is executed at: the DAgger rounds' (the
-    // last it is trained at), or without them the data's.
-    model.set_execute_len(cfg.dagger.as_ref().map_or(cfg.data.stride, |g| g.stride));
+    model.set_execute_len(execute_len);
     let window = cfg.stage2.transition_window;
     let samplers = Samplers {
         window,
