@@ -629,7 +629,7 @@ mod tests {
                 } else {
                     w * 0.1
                 };
-                let _ = var.shallow_clone().copy_(&value);
+                var.shallow_clone().copy_(&value);
             }
         });
         (vs, r, cfg)
