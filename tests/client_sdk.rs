@@ -41,6 +41,19 @@ async fn grpc_and_http_sessions_agree_and_errors_are_typed() {
     let s = Server::start(&[]);
     let grpc = Client::grpc(s.grpc.clone()).await.unwrap();
     let http = Client::http(s.http.clone());
+    // Both transports describe the embedded default alike, with the
+    // execution stride it was trained for.
+    let (ma, mb) = (
+        grpc.model_info().await.unwrap(),
+        http.model_info().await.unwrap(),
+    );
+    assert_eq!(ma, mb);
+    assert_eq!(
+        (ma.action_dim, ma.chunk_len, ma.execute_len, ma.state_dim),
+        (7, 16, Some(4), 8)
+    );
+    assert_eq!(ma.cameras.len(), 2, "{ma:?}");
+    assert!(ma.parameters > 0 && !ma.name.is_empty(), "{ma:?}");
     for mode in ["adaptive", "forced:tr=1,vr=1", "action_only"] {
         let a = grpc.create_session(config(mode)).await.unwrap();
         let b = http.create_session(config(mode)).await.unwrap();

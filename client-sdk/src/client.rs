@@ -67,6 +67,32 @@ pub struct PrefixFollow {
     pub overlap_rms_error: f32,
 }
 
+/// What a server serves ([`Client::model_info`]).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct ModelInfo {
+    /// The model's name.
+    pub name: String,
+    /// The server's version.
+    pub version: String,
+    /// Camera names, in the order the model reads them.
+    pub cameras: Vec<String>,
+    /// Image rows the model sees.
+    pub image_height: usize,
+    /// Image columns the model sees.
+    pub image_width: usize,
+    /// Proprio values per observation.
+    pub state_dim: usize,
+    /// Values per action (A).
+    pub action_dim: usize,
+    /// Actions per chunk (H).
+    pub chunk_len: usize,
+    /// Actions of each chunk to execute before asking for the next: the
+    /// stride the model was trained for, when the model states it.
+    pub execute_len: Option<usize>,
+    /// Parameters.
+    pub parameters: u64,
+}
+
 /// The router's decision for a chunk.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Router {
@@ -490,12 +516,28 @@ impl Client {
         session: Option<&str>,
         body: serde_json::Value,
     ) -> Result<serde_json::Value, ClientError> {
+        self.call(reqwest::Method::POST, path, session, Some(body))
+            .await
+    }
+
+    /// One HTTP request with a JSON body (if any); the JSON reply, or the
+    /// server's error.
+    async fn call(
+        &self,
+        method: reqwest::Method,
+        path: &str,
+        session: Option<&str>,
+        body: Option<serde_json::Value>,
+    ) -> Result<serde_json::Value, ClientError> {
         let Transport::Http { http, base } = &self.transport else {
             return Err(ClientError::Protocol("not an HTTP client".into()));
         };
         let url = format!("{base}{path}");
         let resp = with_retry(self.retry, || async {
-            let mut req = http.post(&url).json(&body);
+            let mut req = http.request(method.clone(), &url);
+            if let Some(b) = &body {
+                req = req.json(b);
+            }
             if let Some(id) = session {
                 req = req.header(SESSION_HEADER, id);
             }
@@ -550,6 +592,66 @@ impl Client {
             client: self.clone(),
             id: id.into(),
             next_step: Arc::new(Mutex::new(Some(next_step))),
+        }
+    }
+
+    /// What the server serves: the model's name, observation and action
+    /// specs, and the execution stride it was trained for.
+    pub async fn model_info(&self) -> Result<ModelInfo, ClientError> {
+        match &self.transport {
+            Transport::Grpc(c) => {
+                let m = c
+                    .clone()
+                    .get_model_info(pb::GetModelInfoRequest {})
+                    .await?
+                    .into_inner();
+                let (o, a) = (
+                    m.observation.unwrap_or_default(),
+                    m.action.unwrap_or_default(),
+                );
+                Ok(ModelInfo {
+                    name: m.name,
+                    version: m.version,
+                    cameras: o.cameras,
+                    image_height: o.image_height as usize,
+                    image_width: o.image_width as usize,
+                    state_dim: o.state_dim as usize,
+                    action_dim: a.action_dim as usize,
+                    chunk_len: a.chunk_len as usize,
+                    execute_len: a.execute_len.map(|n| n as usize),
+                    parameters: m.parameters,
+                })
+            }
+            Transport::Http { .. } => {
+                let v = self
+                    .call(reqwest::Method::GET, "/v1/model", None, None)
+                    .await?;
+                let field = |k: &str| {
+                    v[k].as_u64().ok_or_else(|| {
+                        ClientError::Protocol(format!("no {k} in the model info {v}"))
+                    })
+                };
+                let text = |k: &str| v[k].as_str().unwrap_or_default().to_string();
+                Ok(ModelInfo {
+                    name: text("name"),
+                    version: text("version"),
+                    cameras: v["cameras"]
+                        .as_array()
+                        .map(|c| {
+                            c.iter()
+                                .filter_map(|x| x.as_str().map(String::from))
+                                .collect()
+                        })
+                        .unwrap_or_default(),
+                    image_height: field("image_height")? as usize,
+                    image_width: field("image_width")? as usize,
+                    state_dim: field("state_dim")? as usize,
+                    action_dim: field("action_dim")? as usize,
+                    chunk_len: field("chunk_len")? as usize,
+                    execute_len: v["execute_len"].as_u64().map(|n| n as usize),
+                    parameters: v["parameters"].as_u64().unwrap_or_default(),
+                })
+            }
         }
     }
 

@@ -38,8 +38,8 @@ pub mod realtime;
 
 pub use broker::{ActionChunkBroker, BrokeredSession, Merge};
 pub use client::{
-    ActionChunk, Client, ConnectOptions, Image, Observation, Prefix, PrefixFollow, Retry, Router,
-    Session, SessionConfig,
+    ActionChunk, Client, ConnectOptions, Image, ModelInfo, Observation, Prefix, PrefixFollow,
+    Retry, Router, Session, SessionConfig,
 };
 pub use error::ClientError;
 pub use realtime::{RealtimeChunker, RealtimeConfig, RealtimeExecutor, RealtimeStats};

@@ -18,8 +18,10 @@ async fn main() -> anyhow::Result<()> {
     let mode = args.get(2).map_or("adaptive", String::as_str);
     let first: u64 = args.get(3).map_or(Ok(2_000_000), |s| s.parse())?;
     let count: u64 = args.get(4).map_or(Ok(2), |s| s.parse())?;
-    let stride = 8;
     let client = Client::http(url);
+    // The stride the served model was trained to be executed at.
+    let info = client.model_info().await?;
+    let stride = info.execute_len.unwrap_or(info.chunk_len);
     for seed in first..first + count {
         let mut world = World::new(seed, Split::Seen);
         let task = world.instruction();
@@ -65,7 +67,17 @@ async fn main() -> anyhow::Result<()> {
                 chunk.subtask
             );
             for j in 0..stride.min(chunk.horizon) {
-                world.step(chunk.action(j));
+                let ev = world.step(chunk.action(j));
+                if ev != adawam_world::scene::Event::None {
+                    let p = world.scene.gripper.pos;
+                    println!(
+                        "    {ev:?} at ({:.3}, {:.3}, {:.3}), target distance {:.3}",
+                        p[0],
+                        p[1],
+                        p[2],
+                        world.target_distance().unwrap_or(f32::NAN)
+                    );
+                }
                 if world.finished() {
                     break;
                 }

@@ -29,11 +29,11 @@ struct Args {
     /// Comma-separated splits each variant runs on: seen, unseen.
     #[arg(long, value_delimiter = ',', default_value = "seen,unseen")]
     splits: Vec<String>,
-    /// Actions executed from each chunk: the stride the model was trained
-    /// to be executed at (4 for the embedded default: `dagger.stride` in
-    /// training/tiny.toml).
-    #[arg(long, default_value_t = 4)]
-    stride: usize,
+    /// Actions executed from each chunk. Default: the stride the served
+    /// model was trained for (its `action.execute_len`, 4 for the embedded
+    /// default), or the whole chunk when the model does not state one.
+    #[arg(long)]
+    stride: Option<usize>,
     /// Camera resolution (the model's).
     #[arg(long, default_value_t = 64)]
     image_size: usize,
@@ -70,7 +70,7 @@ struct Args {
 async fn main() -> anyhow::Result<()> {
     let a = Args::parse();
     anyhow::ensure!(a.episodes > 0, "--episodes must be at least 1");
-    anyhow::ensure!(a.stride > 0, "--stride must be at least 1");
+    anyhow::ensure!(a.stride != Some(0), "--stride must be at least 1");
     let tolerances = {
         let d = adawam_world::scene::Tolerances::default();
         adawam_world::scene::Tolerances {
@@ -85,6 +85,25 @@ async fn main() -> anyhow::Result<()> {
     }
     let client = adawam_client::Client::http_with(&a.url, opts)
         .with_context(|| format!("connecting to {}", a.url))?;
+    let stride = match a.stride {
+        Some(n) => n,
+        None => {
+            let m = client
+                .model_info()
+                .await
+                .with_context(|| format!("reading the model info of {}", a.url))?;
+            let n = m.execute_len.unwrap_or(m.chunk_len);
+            eprintln!(
+                "executing {n} actions per chunk ({})",
+                if m.execute_len.is_some() {
+                    "the model's execute_len"
+                } else {
+                    "the model states no execute_len: the whole chunk"
+                }
+            );
+            n
+        }
+    };
     let splits = a
         .splits
         .iter()
@@ -97,7 +116,7 @@ async fn main() -> anyhow::Result<()> {
         variants: a.variants,
         splits,
         episodes: a.episodes,
-        stride: a.stride,
+        stride,
         image_size: a.image_size,
         concurrency: a.concurrency,
         tolerances,

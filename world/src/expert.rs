@@ -3,7 +3,11 @@
 //!
 //! Pick: rise to the travel height, fly over the object, descend to just
 //! above its top, close, lift. Place: fly over the receptacle, descend until
-//! the object nearly touches its floor, open, rise. Each subtask aims at a
+//! the object nearly touches its floor, open, rise. The expert labels any
+//! state, not only its own: after a missed grasp it opens and retries; when
+//! the gripper holds the wrong object it lets it go; when a placement's
+//! object is not in the gripper (dropped short of the receptacle) it picks
+//! it up again and carries on placing. Each subtask aims at a
 //! target offset by Gaussian noise (`aim`, well inside the tolerances) and
 //! each action carries Gaussian noise (`jitter`), so demonstrations vary
 //! while the expert stays closed-loop and succeeds.
@@ -77,9 +81,16 @@ impl Expert {
                 if s.gripper.closed { 1.0 } else { -1.0 },
             ];
         };
+        // The object the subtask is about, and whether the gripper must
+        // (re)pick it: always for a pick, and for a placement whose object
+        // is not in the gripper (it was dropped, or never held).
+        let (obj, picking) = match sub {
+            Subtask::Pick(o) => (o, true),
+            Subtask::Place(o, _) => (o, s.gripper.holding != Some(o)),
+        };
         let target = match sub {
-            Subtask::Pick(o) => [s.objects[o].pos[0], s.objects[o].pos[1]],
-            Subtask::Place(_, r) => s.receptacles[r].pos,
+            Subtask::Place(_, r) if !picking => s.receptacles[r].pos,
+            _ => [s.objects[obj].pos[0], s.objects[obj].pos[1]],
         };
         // A fresh aim offset per subtask.
         if self.aim_for.map(|(i, _)| i) != Some(world.done) {
@@ -89,45 +100,46 @@ impl Expert {
         let off = self.aim_for.map_or([0.0, 0.0], |(_, o)| o);
         let aim = [target[0] + off[0], target[1] + off[1]];
         let xy_err = ((aim[0] - g[0]).powi(2) + (aim[1] - g[1]).powi(2)).sqrt();
-        let holding = s.gripper.holding.is_some();
         let mut grip = if s.gripper.closed { 1.0 } else { -1.0 };
-        let goal_z = match sub {
-            Subtask::Pick(o) => {
-                let top = s.objects[o].pos[2] + s.objects[o].half;
-                if holding {
-                    // Grasped: lift.
-                    TRAVEL_Z
-                } else if s.gripper.closed {
-                    // A missed grasp: open and retry from above.
+        let goal_z = if picking {
+            let top = s.objects[obj].pos[2] + s.objects[obj].half;
+            match s.gripper.holding {
+                // Grasped: lift.
+                Some(i) if i == obj => TRAVEL_Z,
+                // Holding the wrong object: let it go, then pick.
+                Some(_) => {
                     grip = -1.0;
                     TRAVEL_Z
-                } else if xy_err > 0.01 {
+                }
+                // A missed grasp: open and retry from above.
+                None if s.gripper.closed => {
+                    grip = -1.0;
+                    TRAVEL_Z
+                }
+                None if xy_err > 0.01 => {
                     if g[2] < TRAVEL_Z - 0.02 && xy_err > 0.05 {
                         g[2] + MAX_STEP // rise before travelling
                     } else {
                         TRAVEL_Z
                     }
-                } else if g[2] > top + 0.012 {
-                    top + 0.008
-                } else {
+                }
+                None if g[2] > top + 0.012 => top + 0.008,
+                None => {
                     grip = 1.0;
                     g[2]
                 }
             }
-            Subtask::Place(o, _) => {
-                let floor = 2.0 * s.objects[o].half + 0.015;
-                if !holding {
-                    // The object was dropped (never by this script when
-                    // aligned); rise, and the episode runs out of time.
-                    TRAVEL_Z
-                } else if xy_err > 0.01 {
-                    TRAVEL_Z
-                } else if g[2] > floor + 0.005 {
-                    floor
-                } else {
-                    grip = -1.0;
-                    g[2]
-                }
+        } else {
+            // Placing the held object: fly over the receptacle, descend
+            // until the object nearly touches its floor, open.
+            let floor = 2.0 * s.objects[obj].half + 0.015;
+            if xy_err > 0.01 {
+                TRAVEL_Z
+            } else if g[2] > floor + 0.005 {
+                floor
+            } else {
+                grip = -1.0;
+                g[2]
             }
         };
         let travel = |d: f32| d.clamp(-MAX_STEP, MAX_STEP);
@@ -251,6 +263,66 @@ mod tests {
             "the expert solved {ok} of {}",
             2 * n
         );
+    }
+
+    /// Runs `expert` on `world` until it finishes; whether it succeeded.
+    fn finish(world: &mut World, expert: &mut Expert) -> bool {
+        while !world.finished() {
+            let a = expert.act(world);
+            world.step(&a);
+        }
+        world.success()
+    }
+
+    #[test]
+    fn the_expert_picks_a_dropped_object_up_again_and_places_it() {
+        let quiet = Noise {
+            aim: 0.0,
+            jitter: 0.0,
+        };
+        let mut recovered = 0;
+        for seed in 0..10 {
+            let mut w = World::new(seed, Split::Seen);
+            let mut ex = Expert::new(seed, quiet);
+            // The expert's pick, then a release far from any receptacle
+            // (a policy opening early): the object drops on the table.
+            while w.done == 0 && !w.finished() {
+                let a = ex.act(&w);
+                w.step(&a);
+            }
+            assert_eq!(w.subtasks[1], Subtask::Place(0, 0), "seed {seed}");
+            let ev = w.step(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]);
+            if ev != Event::Dropped(0) {
+                // Released right over the receptacle: nothing to recover.
+                continue;
+            }
+            assert_eq!(w.done, 1, "a drop completes nothing");
+            assert!(finish(&mut w, &mut ex), "seed {seed}: no recovery");
+            recovered += 1;
+        }
+        assert!(recovered >= 8, "only {recovered} of 10 drops were tried");
+    }
+
+    #[test]
+    fn the_expert_lets_a_wrong_object_go_and_picks_the_right_one() {
+        let quiet = Noise {
+            aim: 0.0,
+            jitter: 0.0,
+        };
+        let mut w = World::new(3, Split::Seen);
+        // The gripper holds object 1 (not the one the first pick asks for).
+        let wrong = w.scene.objects.len() - 1;
+        assert_eq!(w.subtasks[0], Subtask::Pick(0));
+        let o = w.scene.objects[wrong].pos;
+        w.scene.gripper.pos = [o[0], o[1], o[2] + w.scene.objects[wrong].half];
+        assert_eq!(
+            w.step(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]),
+            Event::Grasped(wrong)
+        );
+        let mut ex = Expert::new(3, quiet);
+        let a = ex.act(&w);
+        assert!(a[6] < 0.0, "the expert keeps the wrong object: {a:?}");
+        assert!(finish(&mut w, &mut ex));
     }
 
     #[test]

@@ -385,6 +385,7 @@ fn model_info_to_pb(core: &adawam_engine::core::PolicyCore) -> pb::ModelInfo {
         action: Some(pb::ActionSpec {
             action_dim: c.action.action_dim as u32,
             chunk_len: c.action.chunk_len as u32,
+            execute_len: c.action.execute_len.map(|n| n as u32),
         }),
         config_json: c.config.to_string(),
         parameters: c.parameters,

@@ -301,6 +301,11 @@ pub struct ModelBody {
     state_dim: usize,
     action_dim: usize,
     chunk_len: usize,
+    /// Actions of each chunk a client should execute before it asks for
+    /// the next (the stride the model was trained for), when the model
+    /// states it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    execute_len: Option<usize>,
     parameters: u64,
     device: String,
     dtype: String,
@@ -764,6 +769,7 @@ async fn model(State(st): State<HttpState>, headers: HeaderMap) -> Reply {
             state_dim: c.observation.state_dim,
             action_dim: c.action.action_dim,
             chunk_len: c.action.chunk_len,
+            execute_len: c.action.execute_len,
             parameters: c.parameters,
             device: c.device.clone(),
             dtype: c.dtype.clone(),
