@@ -87,6 +87,12 @@ pub struct TrainOptions {
     /// tensor but the text reasoner's, which keeps its initialization, as
     /// after stage 1), then run stage 2 and the DAgger rounds.
     pub resume_stage1: Option<PathBuf>,
+    /// Run only these DAgger rounds of the config's (1-based, inclusive:
+    /// `7..=10`); `None` runs all of them. A round's rollout worlds depend
+    /// on its number alone, so a run resumed (`resume_stage1`) from one
+    /// that ran rounds 1 to 6, told to run 7 to 10, rolls out on the worlds
+    /// of those rounds; its aggregate starts empty.
+    pub dagger_rounds: Option<std::ops::RangeInclusive<usize>>,
 }
 
 /// Validation results of stage 1.
@@ -444,6 +450,31 @@ impl<'t> Samplers<'t> {
     }
 }
 
+/// The DAgger rounds a run executes (0-based), checked against the config
+/// before any work.
+fn dagger_rounds(
+    cfg: &TrainConfig,
+    opts: &TrainOptions,
+) -> Result<std::ops::Range<usize>, TrainError> {
+    let total = cfg.dagger.as_ref().map_or(0, |g| g.rounds);
+    match &opts.dagger_rounds {
+        None => Ok(0..total),
+        Some(r) if cfg.dagger.is_none() => Err(TrainError::Config(format!(
+            "--dagger-rounds {}-{}: the config has no [dagger] section",
+            r.start(),
+            r.end()
+        ))),
+        Some(r) if *r.start() == 0 || r.start() > r.end() || *r.end() > total => {
+            Err(TrainError::Config(format!(
+                "--dagger-rounds {}-{}: not a range of rounds within 1-{total} (dagger.rounds)",
+                r.start(),
+                r.end()
+            )))
+        }
+        Some(r) => Ok(*r.start() - 1..*r.end()),
+    }
+}
+
 /// Trains a model from `cfg` into the model directory `out`.
 pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Report, TrainError> {
     let model_cfg = presets::tiny();
@@ -460,6 +491,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
             model_cfg.action.chunk_len
         )));
     }
+    let rounds = dagger_rounds(cfg, opts)?;
     std::fs::create_dir_all(out).map_err(io(out))?;
     if cfg.threads > 0 {
         tch::set_num_threads(cfg.threads as i32);
@@ -628,8 +660,8 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
             )?;
         }
         let mut aggregate: Vec<data::Episode> = Vec::new();
-        let mut step0 = 0usize;
-        for round in 0..g.rounds {
+        let mut step0 = rounds.start * g.schedule.steps;
+        for round in rounds {
             let tr = Instant::now();
             let first = dagger::DAGGER_SEED + (round * g.episodes) as u64;
             let r = tch::no_grad(|| {
@@ -878,6 +910,52 @@ mod tests {
         assert_eq!(report.demos, committed.data.demos);
         let model = AdaWam::load_embedded(&Default::default()).unwrap();
         assert_eq!(report.parameters, model.parameter_count());
+    }
+
+    #[test]
+    fn a_range_of_dagger_rounds_outside_the_config_is_refused_before_any_work() {
+        let cfg = TrainConfig::from_toml(include_str!("../tiny.toml")).unwrap();
+        let n = cfg.dagger.as_ref().unwrap().rounds;
+        let run = |r: Option<std::ops::RangeInclusive<usize>>| {
+            dagger_rounds(
+                &cfg,
+                &TrainOptions {
+                    dagger_rounds: r,
+                    ..Default::default()
+                },
+            )
+        };
+        assert_eq!(run(None).unwrap(), 0..n);
+        assert_eq!(run(Some(2..=n)).unwrap(), 1..n);
+        for bad in [0..=1, std::ops::RangeInclusive::new(3, 2), 1..=n + 1] {
+            let e = run(Some(bad.clone())).unwrap_err().to_string();
+            assert!(
+                e.contains("--dagger-rounds") && e.contains("dagger.rounds"),
+                "{bad:?}: {e}"
+            );
+        }
+        let none = TrainConfig {
+            dagger: None,
+            ..cfg.clone()
+        };
+        let e = dagger_rounds(
+            &none,
+            &TrainOptions {
+                dagger_rounds: Some(1..=1),
+                ..Default::default()
+            },
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("no [dagger] section"), "{e}");
+        // Refused before the output directory is made.
+        let out = std::env::temp_dir().join(format!("adawam-rounds-{}", std::process::id()));
+        let opts = TrainOptions {
+            dagger_rounds: Some(0..=1),
+            ..Default::default()
+        };
+        assert!(train(&cfg, &out, &opts).is_err());
+        assert!(!out.exists());
     }
 
     /// The novelty of each observation through the served step.

@@ -30,6 +30,23 @@ struct Args {
     /// initialization); stage 2 and the DAgger rounds run.
     #[arg(long, value_name = "DIR")]
     resume_stage1: Option<PathBuf>,
+    /// Run only DAgger rounds FIRST to LAST of the config's (1-based,
+    /// inclusive), e.g. `7-10` after `--resume-stage1` on a run that did
+    /// `1-6`: each round rolls out on its own worlds; the aggregate starts
+    /// empty (docs/training.md).
+    #[arg(long, value_name = "FIRST-LAST", value_parser = rounds)]
+    dagger_rounds: Option<std::ops::RangeInclusive<usize>>,
+}
+
+/// Parses `FIRST-LAST` (or one round, `N`).
+fn rounds(s: &str) -> Result<std::ops::RangeInclusive<usize>, String> {
+    let (a, b) = s.split_once('-').unwrap_or((s, s));
+    let n = |v: &str| {
+        v.trim()
+            .parse::<usize>()
+            .map_err(|e| format!("{v:?} is not a round number: {e}"))
+    };
+    Ok(n(a)?..=n(b)?)
 }
 
 fn main() -> anyhow::Result<()> {
@@ -53,6 +70,7 @@ fn main() -> anyhow::Result<()> {
         &adawam_training::TrainOptions {
             progress: !args.no_progress,
             resume_stage1: args.resume_stage1.clone(),
+            dagger_rounds: args.dagger_rounds.clone(),
         },
     )
     .with_context(|| format!("training into {}", args.out.display()))?;
