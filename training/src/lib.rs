@@ -916,19 +916,19 @@ mod tests {
     fn a_range_of_dagger_rounds_outside_the_config_is_refused_before_any_work() {
         let cfg = TrainConfig::from_toml(include_str!("../tiny.toml")).unwrap();
         let n = cfg.dagger.as_ref().unwrap().rounds;
-        let run = |r: Option<std::ops::RangeInclusive<usize>>| {
+        let run = |cfg: &TrainConfig, r: Option<std::ops::RangeInclusive<usize>>| {
             dagger_rounds(
-                &cfg,
+                cfg,
                 &TrainOptions {
                     dagger_rounds: r,
                     ..Default::default()
                 },
             )
         };
-        assert_eq!(run(None).unwrap(), 0..n);
-        assert_eq!(run(Some(2..=n)).unwrap(), 1..n);
+        assert_eq!(run(&cfg, None).unwrap(), 0..n);
+        assert_eq!(run(&cfg, Some(2..=n)).unwrap(), 1..n);
         for bad in [0..=1, std::ops::RangeInclusive::new(3, 2), 1..=n + 1] {
-            let e = run(Some(bad.clone())).unwrap_err().to_string();
+            let e = run(&cfg, Some(bad.clone())).unwrap_err().to_string();
             assert!(
                 e.contains("--dagger-rounds") && e.contains("dagger.rounds"),
                 "{bad:?}: {e}"
@@ -938,15 +938,7 @@ mod tests {
             dagger: None,
             ..cfg.clone()
         };
-        let e = dagger_rounds(
-            &none,
-            &TrainOptions {
-                dagger_rounds: Some(1..=1),
-                ..Default::default()
-            },
-        )
-        .unwrap_err()
-        .to_string();
+        let e = run(&none, Some(1..=1)).unwrap_err().to_string();
         assert!(e.contains("no [dagger] section"), "{e}");
         // Refused before the output directory is made.
         let out = std::env::temp_dir().join(format!("adawam-rounds-{}", std::process::id()));

@@ -34,12 +34,12 @@ struct Args {
     /// inclusive), e.g. `7-10` after `--resume-stage1` on a run that did
     /// `1-6`: each round rolls out on its own worlds; the aggregate starts
     /// empty (docs/training.md).
-    #[arg(long, value_name = "FIRST-LAST", value_parser = rounds)]
+    #[arg(long, value_name = "FIRST-LAST", value_parser = round_range)]
     dagger_rounds: Option<std::ops::RangeInclusive<usize>>,
 }
 
 /// Parses `FIRST-LAST` (or one round, `N`).
-fn rounds(s: &str) -> Result<std::ops::RangeInclusive<usize>, String> {
+fn round_range(s: &str) -> Result<std::ops::RangeInclusive<usize>, String> {
     let (a, b) = s.split_once('-').unwrap_or((s, s));
     let n = |v: &str| {
         v.trim()
