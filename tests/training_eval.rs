@@ -53,6 +53,7 @@ rollout_batch = 2
 stride = 4
 modes = ["adaptive", "always_visual"]
 demo_fraction = 0.5
+aggregate_text_bce = true
 steps = 2
 batch_size = 4
 lr = 1e-4

@@ -65,8 +65,10 @@ pub struct Stage1Batch {
 /// Weights of the stage-1 terms.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Stage1Weights {
-    /// λ of the router's BCE terms.
-    pub bce: f64,
+    /// λ of the router's `<TR>` BCE term.
+    pub bce_text: f64,
+    /// λ of the router's `<VR>` BCE term.
+    pub bce_visual: f64,
     /// Weight of the image reconstruction (encoder and decoder).
     pub reconstruction: f64,
     /// Weight of the penalty that keeps latents at unit mean square, the
@@ -238,7 +240,8 @@ impl AdaWam {
 
         let total = &l_video
             + &l_action
-            + (&l_text + &l_visual) * w.bce
+            + &l_text * w.bce_text
+            + &l_visual * w.bce_visual
             + &recon * w.reconstruction
             + &scale * w.latent_scale;
         Stage1Loss {
@@ -490,7 +493,8 @@ mod tests {
         let m = model();
         let batch = stage1(&m);
         let w = Stage1Weights {
-            bce: 0.5,
+            bce_text: 0.5,
+            bce_visual: 0.5,
             reconstruction: 1.0,
             latent_scale: 0.1,
             action_draws: 2,
@@ -540,7 +544,8 @@ mod tests {
         // A few stage-1 steps first, so every parameter has a gradient and
         // AdamW state from stage 1, as in the real two-stage run.
         let w = Stage1Weights {
-            bce: 0.5,
+            bce_text: 0.5,
+            bce_visual: 0.5,
             reconstruction: 1.0,
             latent_scale: 0.1,
             action_draws: 2,

@@ -52,9 +52,18 @@ pub struct DaggerConfig {
     /// (`adaptive`, `always_visual`, ...: the API's names).
     pub modes: Vec<String>,
     /// Probability that a fine-tuning step draws its batch from the
-    /// demonstrations (with the router's BCE) instead of the aggregate
-    /// (whose samples carry no router labels, so the BCE is off).
+    /// demonstrations (with the router's BCE) instead of the aggregate.
     pub demo_fraction: f64,
+    /// Whether batches of the aggregate train the router's `<TR>` BCE. Its
+    /// labels there come from the world, not the annotation: the subtask
+    /// shown as in force is the expert's (`<TR>` = 0) or the stale one before
+    /// it (`<TR>` = 1, with `data.p_stale_subtask`), so states the policy
+    /// reaches and demonstrations never show (an object dropped short of
+    /// its receptacle) teach the router that the subtask still holds. The
+    /// `<VR>` BCE is always off there (no fine-manipulation labels). Off
+    /// when absent.
+    #[serde(default)]
+    pub aggregate_text_bce: bool,
     /// The optimizer schedule of each round's fine-tuning.
     #[serde(flatten)]
     pub schedule: Schedule,

@@ -20,9 +20,12 @@
 //! * the frame at the boundary and its proprio state;
 //! * the expert's next `chunk_len` actions from there, and the frames its
 //!   continuation reaches every `stride` steps (the VideoDiT's target);
-//! * the subtask the expert is working on. The router's labels come from
-//!   the annotation of demonstrations only, so DAgger batches train with
-//!   the router's BCE off.
+//! * the subtask the expert is working on. The sample has no annotated
+//!   transition, so the subtask a batch shows the router as in force is
+//!   this one (`<TR>` = 0) or, at random, the stale one before it (`<TR>` =
+//!   1): exact labels of the world, which the fine-tuning uses with
+//!   `dagger.aggregate_text_bce`. It has no fine-manipulation labels, so
+//!   `<VR>`'s BCE is off on the aggregate.
 
 use adawam_annotation::FrameLabel;
 use adawam_models::{AdaWam, ModelConfig, ReasoningMode, StagedModel, StepRequest};
@@ -295,6 +298,48 @@ mod tests {
         assert_ne!(ep.frame(p + d.stride), f1.as_slice());
         assert_eq!(ep.labels[p].subtask_text, w.subtask_text(w.done));
         assert!(ep.labels.iter().all(|l| !l.text && !l.visual));
+    }
+
+    #[test]
+    fn an_aggregate_samples_text_label_says_whether_the_subtask_in_force_is_the_worlds() {
+        use adawam_models::tokenizer::{word_level_json, TextTokenizer, DEFAULT_WORDS};
+        let cfg = presets::tiny();
+        let d = data();
+        // Past the first subtask, so the stale one is a subtask, not the task.
+        let mut w = World::new(6, Split::Seen);
+        let mut ex = Expert::new(1, Noise::default());
+        let f0 = render_frame(&w.scene, &cfg);
+        for _ in 0..400 {
+            if w.done >= 1 {
+                break;
+            }
+            let a = ex.act(&w);
+            w.step(&a);
+        }
+        assert_eq!(w.done, 1, "the expert finishes the first subtask");
+        let f1 = render_frame(&w.scene, &cfg);
+        let ep = label(&w, 1, &[f0], f1, Noise::default(), &d, &cfg).unwrap();
+        let p = ep.positions.start;
+        let eps = [ep];
+        let tok =
+            TextTokenizer::from_json(word_level_json(DEFAULT_WORDS).as_bytes(), &cfg).unwrap();
+        let norm = crate::data::normalization(&eps);
+        let mut s = crate::data::Sampler::new(&eps, &d, 8, &norm, &tok, &cfg, 3).unwrap();
+        let b = s.stage1_of(&[(0, p); 64]).unwrap();
+        let ids = |t: &str| tok.padded(&tok.encode("t", t).unwrap()).0;
+        let (now, stale) = (ids(&w.subtask_text(1)), ids(&w.subtask_text(0)));
+        let shown = Vec::<i64>::try_from(b.subtask_in_force.ids.reshape([-1])).unwrap();
+        let tr = Vec::<f32>::try_from(b.text_label).unwrap();
+        let vr = Vec::<f32>::try_from(b.visual_label).unwrap();
+        let mut seen = [0usize; 2];
+        for (i, row) in shown.chunks(now.len()).enumerate() {
+            let want = if tr[i] > 0.5 { &stale } else { &now };
+            assert_eq!(row, want.as_slice(), "row {i}: <TR> {}", tr[i]);
+            seen[usize::from(tr[i] > 0.5)] += 1;
+        }
+        // Both cases occur (p_stale_subtask of 64 draws), and no <VR> label.
+        assert!(seen[0] > 0 && seen[1] > 0, "{seen:?}");
+        assert!(vr.iter().all(|&v| v == 0.0));
     }
 
     #[test]

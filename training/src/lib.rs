@@ -309,7 +309,8 @@ fn backbone_steps(
                 lr,
                 loss: v.video_fm
                     + v.action_fm
-                    + vw.bce * (v.router_text + v.router_visual)
+                    + vw.bce_text * v.router_text
+                    + vw.bce_visual * v.router_visual
                     + vw.reconstruction * v.reconstruction,
                 video_fm: v.video_fm,
                 action_fm: v.action_fm,
@@ -572,7 +573,8 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     // Stage 1: everything but the text reasoner.
     let s1 = &cfg.stage1;
     let w = Stage1Weights {
-        bce: s1.bce_weight,
+        bce_text: s1.bce_weight,
+        bce_visual: s1.bce_weight,
         reconstruction: s1.reconstruction_weight,
         latent_scale: s1.latent_scale_weight,
         action_draws: s1.action_draws,
@@ -708,7 +710,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
             )?;
             dagger_rounds.push(summary);
             let mut agg_s = samplers.over(&aggregate, &exec, cfg.seed ^ (0xda66 + round as u64))?;
-            let no_bce = Stage1Weights { bce: 0.0, ..w };
+            let agg_w = aggregate_weights(&w, g);
             let mut pick =
                 rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed ^ (0xd1ce + round as u64));
             let bs = g.schedule.batch_size;
@@ -716,7 +718,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
                 if pick.random_bool(g.demo_fraction) {
                     Ok((train_s.stage1_batch(bs)?, w))
                 } else {
-                    Ok((agg_s.stage1_batch(bs)?, no_bce))
+                    Ok((agg_s.stage1_batch(bs)?, agg_w))
                 }
             };
             let reasoner = model.freeze_prefix("text_reasoner.");
@@ -819,6 +821,25 @@ pub fn fit_input_reference(
     Ok(reference)
 }
 
+/// The loss weights of a DAgger batch drawn from the aggregate: stage 1's,
+/// with the router's `<VR>` BCE off (the expert's continuation carries no
+/// fine-manipulation label) and its `<TR>` BCE on only with
+/// `dagger.aggregate_text_bce`. A `<TR>` label there is exact: the sample's
+/// subtask is the world's own, so the subtask shown as in force is either
+/// that one (`<TR>` = 0, at a drop or a miss as anywhere) or the stale one
+/// before it (`<TR>` = 1), drawn as for demonstrations.
+fn aggregate_weights(w: &Stage1Weights, g: &config::DaggerConfig) -> Stage1Weights {
+    Stage1Weights {
+        bce_text: if g.aggregate_text_bce {
+            w.bce_text
+        } else {
+            0.0
+        },
+        bce_visual: 0.0,
+        ..*w
+    }
+}
+
 /// Stage-1 validation on fixed positions, with fixed noise.
 fn validate1(
     model: &AdaWam,
@@ -910,6 +931,26 @@ mod tests {
         assert_eq!(report.demos, committed.data.demos);
         let model = AdaWam::load_embedded(&Default::default()).unwrap();
         assert_eq!(report.parameters, model.parameter_count());
+    }
+
+    #[test]
+    fn the_aggregate_trains_the_text_bce_only_when_asked_and_never_the_visual() {
+        let cfg = TrainConfig::from_toml(include_str!("../tiny.toml")).unwrap();
+        let mut g = cfg.dagger.clone().unwrap();
+        let w = Stage1Weights {
+            bce_text: 0.5,
+            bce_visual: 0.5,
+            reconstruction: 1.0,
+            latent_scale: 0.1,
+            action_draws: 4,
+        };
+        for on in [false, true] {
+            g.aggregate_text_bce = on;
+            let a = aggregate_weights(&w, &g);
+            assert_eq!(a.bce_text, if on { 0.5 } else { 0.0 });
+            assert_eq!(a.bce_visual, 0.0);
+            assert_eq!((a.reconstruction, a.action_draws), (1.0, 4));
+        }
     }
 
     #[test]
