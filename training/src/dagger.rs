@@ -20,12 +20,9 @@
 //! * the frame at the boundary and its proprio state;
 //! * the expert's next `chunk_len` actions from there, and the frames its
 //!   continuation reaches every `stride` steps (the VideoDiT's target);
-//! * the subtask the expert is working on. The sample has no annotated
-//!   transition, so the subtask a batch shows the router as in force is
-//!   this one (`<TR>` = 0) or, at random, the stale one before it (`<TR>` =
-//!   1): exact labels of the world, which the fine-tuning uses with
-//!   `dagger.aggregate_text_bce`. It has no fine-manipulation labels, so
-//!   `<VR>`'s BCE is off on the aggregate.
+//! * the subtask the expert is working on, which makes the sample's `<TR>`
+//!   labels the world's own (`DaggerConfig::aggregate_text_bce`); it has
+//!   no fine-manipulation labels, so `<VR>`'s BCE is off on the aggregate.
 
 use adawam_annotation::FrameLabel;
 use adawam_models::{AdaWam, ModelConfig, ReasoningMode, StagedModel, StepRequest};
@@ -302,7 +299,6 @@ mod tests {
 
     #[test]
     fn an_aggregate_samples_text_label_says_whether_the_subtask_in_force_is_the_worlds() {
-        use adawam_models::tokenizer::{word_level_json, TextTokenizer, DEFAULT_WORDS};
         let cfg = presets::tiny();
         let d = data();
         // Past the first subtask, so the stale one is a subtask, not the task.
@@ -321,8 +317,7 @@ mod tests {
         let ep = label(&w, 1, &[f0], f1, Noise::default(), &d, &cfg).unwrap();
         let p = ep.positions.start;
         let eps = [ep];
-        let tok =
-            TextTokenizer::from_json(word_level_json(DEFAULT_WORDS).as_bytes(), &cfg).unwrap();
+        let tok = crate::data::test_tokenizer(&cfg);
         let norm = crate::data::normalization(&eps);
         let mut s = crate::data::Sampler::new(&eps, &d, 8, &norm, &tok, &cfg, 3).unwrap();
         let b = s.stage1_of(&[(0, p); 64]).unwrap();

@@ -558,11 +558,18 @@ fn spread(v: &[(usize, usize)], n: usize) -> Vec<(usize, usize)> {
     (0..n).map(|i| v[i * v.len() / n]).collect()
 }
 
+/// The word-level tokenizer of the default vocabulary: for unit tests.
+#[cfg(test)]
+pub(crate) fn test_tokenizer(cfg: &ModelConfig) -> TextTokenizer {
+    use adawam_models::tokenizer::{word_level_json, DEFAULT_WORDS};
+    TextTokenizer::from_json(word_level_json(DEFAULT_WORDS).as_bytes(), cfg)
+        .expect("the default vocabulary builds a tokenizer")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use adawam_models::presets;
-    use adawam_models::tokenizer::{word_level_json, DEFAULT_WORDS};
 
     fn data() -> DataConfig {
         crate::config::tiny().data
@@ -576,8 +583,7 @@ mod tests {
         assert!(norm.action_std.iter().all(|s| *s > 0.0));
         // The unused rotation dimensions are constant: std 1, not 0.
         assert_eq!(norm.action_std[3], 1.0);
-        let tok =
-            TextTokenizer::from_json(word_level_json(DEFAULT_WORDS).as_bytes(), &cfg).unwrap();
+        let tok = test_tokenizer(&cfg);
         let mut s = Sampler::new(&eps, &data(), 8, &norm, &tok, &cfg, 1).unwrap();
         let b = s.stage1_of(&[(0, 0), (0, 9)]).unwrap();
         assert_eq!(b.images.size(), [2, 2, 3, 64, 64]);

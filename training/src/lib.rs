@@ -822,12 +822,8 @@ pub fn fit_input_reference(
 }
 
 /// The loss weights of a DAgger batch drawn from the aggregate: stage 1's,
-/// with the router's `<VR>` BCE off (the expert's continuation carries no
-/// fine-manipulation label) and its `<TR>` BCE on only with
-/// `dagger.aggregate_text_bce`. A `<TR>` label there is exact: the sample's
-/// subtask is the world's own, so the subtask shown as in force is either
-/// that one (`<TR>` = 0, at a drop or a miss as anywhere) or the stale one
-/// before it (`<TR>` = 1), drawn as for demonstrations.
+/// with the router's `<VR>` BCE off and its `<TR>` BCE on only with
+/// [`config::DaggerConfig::aggregate_text_bce`] (which says why).
 fn aggregate_weights(w: &Stage1Weights, g: &config::DaggerConfig) -> Stage1Weights {
     Stage1Weights {
         bce_text: if g.aggregate_text_bce {
