@@ -46,6 +46,7 @@ weight_decay = 0.01
 grad_clip = 1.0
 eval_every = 2
 transition_window = 8
+rename_objects = 0.5
 [dagger]
 rounds = 1
 episodes = 2

@@ -5,16 +5,32 @@
 //!
 //!     cargo run --release -p adawam-training --example reasoner_split -- [EPISODES] [MODEL_DIR]
 //!
-//! Defaults: 40 episodes per split, the embedded default model. After the
-//! table, each split's most frequent wrong decodes.
+//! Defaults: 40 episodes per split, the embedded default model. The history
+//! is the one a client builds that executes the model's
+//! `action.execute_len` actions per chunk (4 for the default; without it
+//! the config's `data.stride`); `STRIDE=8` in the environment overrides it
+//! (sessions 14 to 18 measured at 8). The last column counts decodes that
+//! name an object (a colour word, then a shape word) the task does not
+//! name, a mixed name such as "the red ball" included (before session 19
+//! it counted only the world's four object names). After the table, each
+//! split's most frequent wrong decodes.
 
 use adawam_models::{AdaWam, RuntimeOptions};
 use adawam_training::data::{episodes, Sampler};
+use adawam_training::rename::{COLOURS, SHAPES};
 use adawam_training::TrainConfig;
 use adawam_world::task::Split;
 use anyhow::Context as _;
 
-const OBJECTS: [&str; 4] = ["red cube", "blue cylinder", "green ball", "yellow cube"];
+/// The object names in `text`: each colour word of the vocabulary followed
+/// by a shape word ("red cube", and also a mixed "red ball").
+fn names(text: &str) -> Vec<String> {
+    let w: Vec<&str> = text.split(' ').collect();
+    w.windows(2)
+        .filter(|p| COLOURS.contains(&p[0]) && SHAPES.contains(&p[1]))
+        .map(|p| p.join(" "))
+        .collect()
+}
 
 fn main() -> anyhow::Result<()> {
     let n: u64 = std::env::args()
@@ -28,8 +44,13 @@ fn main() -> anyhow::Result<()> {
         Some(dir) => AdaWam::load_dir(&dir, &opts)?,
         None => AdaWam::load_embedded(&opts)?,
     };
-    let train = TrainConfig::from_toml(include_str!("../tiny.toml"))?;
+    let mut train = TrainConfig::from_toml(include_str!("../tiny.toml"))?;
     let cfg = model.config().clone();
+    train.data.stride = match std::env::var("STRIDE") {
+        Ok(s) => s.parse().context("STRIDE must be a number")?,
+        Err(_) => cfg.action.execute_len.unwrap_or(train.data.stride),
+    };
+    println!("history stride {}", train.data.stride);
     println!("| split | transition frames | exact match | naming an object not in the task |");
     println!("|---|---|---|---|");
     let mut confusions = Vec::new();
@@ -57,8 +78,7 @@ fn main() -> anyhow::Result<()> {
                     *wrong.entry((w.clone(), g.clone())).or_default() += 1;
                 }
                 let task = &eps[chunk[k].0].task;
-                let named: Vec<&str> = OBJECTS.iter().copied().filter(|o| g.contains(o)).collect();
-                foreign += usize::from(named.iter().any(|o| !task.contains(o)));
+                foreign += usize::from(names(g).iter().any(|o| !task.contains(o.as_str())));
             }
         }
         let t = picks.len().max(1) as f64;

@@ -185,6 +185,14 @@ pub struct Stage2Config {
     pub schedule: Schedule,
     /// Frames after an annotated transition that count as its segment.
     pub transition_window: usize,
+    /// Probability that a training sample's objects are renamed, in its
+    /// task and its target alike, with colour and shape words drawn from
+    /// the vocabulary (never the unseen pair's names): the target can then
+    /// only be written by copying the names from the instruction
+    /// ([`crate::rename`] says why). Validation is never renamed. 0 when
+    /// absent.
+    #[serde(default)]
+    pub rename_objects: f64,
 }
 
 impl DaggerConfig {
@@ -241,6 +249,7 @@ impl TrainConfig {
             ("data.p_stale_subtask", d.p_stale_subtask),
             ("data.p_task_as_subtask", d.p_task_as_subtask),
             ("data.p_foresight", d.p_foresight),
+            ("stage2.rename_objects", self.stage2.rename_objects),
         ] {
             if !(0.0..=1.0).contains(&p) {
                 return bad(f, "must be a probability in [0, 1]");
@@ -309,6 +318,9 @@ mod tests {
         let bad = TINY.replace("p_foresight = 0.5", "p_foresight = 1.5");
         let e = TrainConfig::from_toml(&bad).unwrap_err().to_string();
         assert!(e.contains("data.p_foresight"), "{e}");
+        let bad = TINY.replace("rename_objects = 0.5", "rename_objects = -0.1");
+        let e = TrainConfig::from_toml(&bad).unwrap_err().to_string();
+        assert!(e.contains("stage2.rename_objects"), "{e}");
         let unknown = TINY.replace("[stage2]", "[stage2]\nlearning_rate = 1");
         let e = TrainConfig::from_toml(&unknown).unwrap_err().to_string();
         assert!(e.contains("learning_rate"), "{e}");

@@ -249,6 +249,7 @@ pub struct Sampler<'a> {
     stage1: Vec<(usize, usize)>,
     stage2: Vec<(usize, usize)>,
     tokens: HashMap<String, (Vec<i64>, Vec<bool>)>,
+    rename_objects: f64,
     rng: ChaCha8Rng,
 }
 
@@ -309,8 +310,17 @@ impl<'a> Sampler<'a> {
             stage1,
             stage2,
             tokens: HashMap::new(),
+            rename_objects: 0.0,
             rng: ChaCha8Rng::seed_from_u64(seed),
         })
+    }
+
+    /// Renames the objects of each stage-2 sample with probability `p`
+    /// (`stage2.rename_objects`, [`crate::rename`]); a new sampler renames
+    /// none, as validation must not.
+    pub fn with_renamed_objects(mut self, p: f64) -> Self {
+        self.rename_objects = p;
+        self
     }
 
     /// Restarts the sampler's random draws from `seed` (validation uses
@@ -506,10 +516,17 @@ impl<'a> Sampler<'a> {
         for &(e, t) in picks {
             let ep = &eps[e];
             self.history(ep, t, &mut past, &mut hmask, &mut now);
-            tasks.push(ep.task.clone());
+            let target = &ep.labels[t].subtask_text;
+            let (task, target) =
+                if self.rename_objects > 0.0 && self.rng.random_bool(self.rename_objects) {
+                    crate::rename::rename_objects(&ep.task, target, &mut self.rng)
+                } else {
+                    (ep.task.clone(), target.clone())
+                };
+            tasks.push(task);
             targets.push(
                 self.tokenizer
-                    .encode("subtask", &ep.labels[t].subtask_text)
+                    .encode("subtask", &target)
                     .map_err(|e| TrainError::Data(e.to_string()))?,
             );
         }
@@ -612,5 +629,65 @@ mod tests {
             let want = tok.encode("t", t).unwrap();
             assert_eq!(b2.target_len[i] as usize, want.len());
         }
+    }
+
+    #[test]
+    fn renamed_stage2_samples_name_in_the_target_only_what_the_task_names() {
+        let cfg = presets::tiny();
+        let eps = episodes(0..3, Split::Seen, &data(), &cfg);
+        let norm = normalization(&eps);
+        let tok = test_tokenizer(&cfg);
+        let words = |ids: &[i64]| -> Vec<String> {
+            tok.decode(ids).split(' ').map(str::to_string).collect()
+        };
+        let colours = |w: &[String]| -> Vec<String> {
+            w.iter()
+                .filter(|x| crate::rename::COLOURS.contains(&x.as_str()))
+                .cloned()
+                .collect()
+        };
+        let plain = Sampler::new(&eps, &data(), 8, &norm, &tok, &cfg, 1).unwrap();
+        let mut s = plain.with_renamed_objects(1.0);
+        let picks = s.fixed_stage2(24);
+        let b = s.stage2_of(&picks).unwrap();
+        let task_ids = Vec::<i64>::try_from(b.task.ids.reshape([-1])).unwrap();
+        let target_ids = Vec::<i64>::try_from(b.target_ids.reshape([-1])).unwrap();
+        let (l, n) = (
+            b.task.ids.size()[1] as usize,
+            b.target_ids.size()[1] as usize,
+        );
+        let mut renamed = 0;
+        for (i, (&(e, t), want)) in picks.iter().zip(s.subtask_texts(&picks)).enumerate() {
+            let task = words(&task_ids[i * l..(i + 1) * l]);
+            let target = words(&target_ids[i * n..i * n + b.target_len[i] as usize]);
+            // Same sentence shapes as the annotated texts.
+            assert_eq!(
+                task.len(),
+                tok.decode(&tok.encode("t", &eps[e].task).unwrap())
+                    .split(' ')
+                    .count()
+            );
+            assert_eq!(
+                target.len(),
+                want.split(' ').count(),
+                "{t}: {target:?} for {want}"
+            );
+            // Every colour of the target stands in the task, followed there
+            // by the shape the target gives it.
+            for (j, c) in target.iter().enumerate() {
+                if colours(std::slice::from_ref(c)).is_empty() {
+                    continue;
+                }
+                let k = task
+                    .iter()
+                    .position(|x| x == c)
+                    .expect("the colour is in the task");
+                assert_eq!(task[k + 1], target[j + 1], "{task:?} -> {target:?}");
+            }
+            renamed += usize::from(
+                colours(&task) != colours(&words(&tok.encode("t", &eps[e].task).unwrap())),
+            );
+        }
+        assert!(renamed > 12, "{renamed} of {} renamed", picks.len());
     }
 }

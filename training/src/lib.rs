@@ -10,6 +10,7 @@
 //! | expert demonstrations of the world, rendered | `adawam-world`, [`data::episode`] |
 //! | subtask boundaries, `<TR>` / `<VR>` labels (§3.1) | `adawam-annotation`, [`data::episode`] |
 //! | samples at chunk boundaries, batches | [`data::Sampler`] |
+//! | stage 2's object renaming (`stage2.rename_objects`) | [`rename`] |
 //! | the losses (§3.3) | `adawam_models::training` |
 //! | stage 1 then stage 2, AdamW, schedules | [`train`], [`config`] |
 //! | loss curves (CSV, PNG), the log, checkpoints | [`curves`], [`train`] |
@@ -23,6 +24,7 @@ pub mod config;
 pub mod curves;
 pub mod dagger;
 pub mod data;
+pub mod rename;
 
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
@@ -93,6 +95,14 @@ pub struct TrainOptions {
     /// that ran rounds 1 to 6, told to run 7 to 10, rolls out on the worlds
     /// of those rounds; its aggregate starts empty.
     pub dagger_rounds: Option<std::ops::RangeInclusive<usize>>,
+    /// Train the text reasoner alone on the backbone of `resume_stage1`:
+    /// no DAgger round and, with a `[dagger]` section, only the stage 2
+    /// that follows the rounds (at `dagger.stride`), with the reasoner
+    /// from its seed (in a full run that stage 2 continues the reasoner of
+    /// the stage 2 before the rounds, trained on the backbone the rounds
+    /// then changed). For a reasoner change on a finished model without
+    /// rerunning its rounds.
+    pub reasoner_only: bool,
 }
 
 /// Validation results of stage 1.
@@ -458,6 +468,22 @@ fn dagger_rounds(
     opts: &TrainOptions,
 ) -> Result<std::ops::Range<usize>, TrainError> {
     let total = cfg.dagger.as_ref().map_or(0, |g| g.rounds);
+    if opts.reasoner_only {
+        if opts.resume_stage1.is_none() {
+            return Err(TrainError::Config(
+                "--reasoner-only needs --resume-stage1 DIR, the backbone the reasoner is trained on"
+                    .into(),
+            ));
+        }
+        if let Some(r) = &opts.dagger_rounds {
+            return Err(TrainError::Config(format!(
+                "--dagger-rounds {}-{}: --reasoner-only runs no DAgger round",
+                r.start(),
+                r.end()
+            )));
+        }
+        return Ok(0..0);
+    }
     match &opts.dagger_rounds {
         None => Ok(0..total),
         Some(r) if cfg.dagger.is_none() => Err(TrainError::Config(format!(
@@ -547,7 +573,10 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
         tokenizer: model.tokenizer(),
         model: &model_cfg,
     };
-    let mut train_s = samplers.over(&train_eps, &cfg.data, cfg.seed)?;
+    let rename = cfg.stage2.rename_objects;
+    let mut train_s = samplers
+        .over(&train_eps, &cfg.data, cfg.seed)?
+        .with_renamed_objects(rename);
     let mut val_s = samplers.over(&val_eps, &cfg.data, cfg.seed ^ 0x7a11)?;
     let data_seconds = t0.elapsed().as_secs_f64();
     log.line(
@@ -624,17 +653,22 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
         ),
     )?;
 
-    // Stage 2: the text reasoner alone, on transition segments.
+    // Stage 2: the text reasoner alone, on transition segments (with
+    // --reasoner-only and DAgger rounds, only the one after them).
     let t2 = Instant::now();
     let val2 = val_s.fixed_stage2(160);
-    let mut stage2_val = stage2(
-        &mut ctx,
-        &model,
-        &cfg.stage2.schedule,
-        &mut train_s,
-        &mut val_s,
-        &val2,
-    )?;
+    let mut stage2_val = if opts.reasoner_only && cfg.dagger.is_some() {
+        Stage2Validation::default()
+    } else {
+        stage2(
+            &mut ctx,
+            &model,
+            &cfg.stage2.schedule,
+            &mut train_s,
+            &mut val_s,
+            &val2,
+        )?
+    };
 
     // DAgger: roll out, label with the expert, fine-tune the backbone; then
     // stage 2 again on the fine-tuned backbone.
@@ -650,7 +684,9 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
             stride: g.stride,
             ..cfg.data.clone()
         };
-        train_s = samplers.over(&train_eps, &exec, cfg.seed ^ 0x5717)?;
+        train_s = samplers
+            .over(&train_eps, &exec, cfg.seed ^ 0x5717)?
+            .with_renamed_objects(rename);
         val_s = samplers.over(&val_eps, &exec, cfg.seed ^ 0x7a11)?;
         if g.stride != cfg.data.stride {
             ctx.log.line(
@@ -984,6 +1020,37 @@ mod tests {
             ..Default::default()
         };
         assert!(train(&cfg, &out, &opts).is_err());
+        assert!(!out.exists());
+    }
+
+    #[test]
+    fn reasoner_only_runs_no_round_and_is_refused_without_a_backbone_or_with_rounds() {
+        let cfg = TrainConfig::from_toml(include_str!("../tiny.toml")).unwrap();
+        let with =
+            |resume: Option<&str>, rounds: Option<std::ops::RangeInclusive<usize>>| TrainOptions {
+                resume_stage1: resume.map(PathBuf::from),
+                dagger_rounds: rounds,
+                reasoner_only: true,
+                ..Default::default()
+            };
+        assert_eq!(dagger_rounds(&cfg, &with(Some("m"), None)).unwrap(), 0..0);
+        let e = dagger_rounds(&cfg, &with(None, None))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("--reasoner-only") && e.contains("--resume-stage1"),
+            "{e}"
+        );
+        let e = dagger_rounds(&cfg, &with(Some("m"), Some(1..=2)))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("--dagger-rounds 1-2") && e.contains("--reasoner-only"),
+            "{e}"
+        );
+        // Refused before the output directory is made.
+        let out = std::env::temp_dir().join(format!("adawam-reasoner-only-{}", std::process::id()));
+        assert!(train(&cfg, &out, &with(None, None)).is_err());
         assert!(!out.exists());
     }
 

@@ -36,6 +36,11 @@ struct Args {
     /// empty (docs/training.md).
     #[arg(long, value_name = "FIRST-LAST", value_parser = round_range)]
     dagger_rounds: Option<std::ops::RangeInclusive<usize>>,
+    /// With `--resume-stage1 DIR`: train the text reasoner alone on DIR's
+    /// backbone (the stage 2 that follows the DAgger rounds, at
+    /// `dagger.stride`; no round runs).
+    #[arg(long, requires = "resume_stage1")]
+    reasoner_only: bool,
 }
 
 /// Parses `FIRST-LAST` (or one round, `N`).
@@ -71,6 +76,7 @@ fn main() -> anyhow::Result<()> {
             progress: !args.no_progress,
             resume_stage1: args.resume_stage1.clone(),
             dagger_rounds: args.dagger_rounds.clone(),
+            reasoner_only: args.reasoner_only,
         },
     )
     .with_context(|| format!("training into {}", args.out.display()))?;
