@@ -63,6 +63,16 @@ warmup = 1
 weight_decay = 0.01
 grad_clip = 1.0
 eval_every = 2
+[refit_visual]
+visual_window = 1
+steps = 2
+batch_size = 4
+lr = 1e-3
+min_lr = 1e-4
+warmup = 1
+weight_decay = 0.0
+grad_clip = 1.0
+eval_every = 2
 "#;
 
 #[test]
@@ -101,6 +111,7 @@ fn a_trained_checkpoint_is_served_and_evaluated_in_closed_loop() {
     ] {
         assert!(model.join(f).exists(), "{f} missing; log: {log}");
     }
+    partial_runs_change_only_their_tensors(&cfg, &model, dir.path());
     // The DAgger round rolled the policy out on both worlds, to the end of
     // each episode (240 steps, 4 per chunk, unless solved), and labelled
     // every chunk boundary.
@@ -224,4 +235,67 @@ fn a_trained_checkpoint_is_served_and_evaluated_in_closed_loop() {
     for f in ["results.md", "success.png", "time.png", "fire-rates.png"] {
         assert!(results.join(f).exists(), "{f}");
     }
+}
+
+/// `--refit-visual` on the trained `model` changes the `<VR>` row of
+/// `router.out` and nothing else; `--reasoner-only` changes only the text
+/// reasoner's tensors.
+fn partial_runs_change_only_their_tensors(
+    cfg: &std::path::Path,
+    model: &std::path::Path,
+    dir: &std::path::Path,
+) {
+    use adawam_models::AdaWam;
+    let vars = |d: &std::path::Path| {
+        AdaWam::load_dir(d, &Default::default())
+            .unwrap()
+            .var_store()
+            .variables()
+    };
+    let base = vars(model);
+    let changed = |flag: &str| {
+        let to = dir.join(flag.trim_start_matches('-'));
+        let out = Command::new(workspace_bin("adawam-train"))
+            .args([
+                "--config",
+                cfg.to_str().unwrap(),
+                flag,
+                "--resume-stage1",
+                model.to_str().unwrap(),
+                "--out",
+                to.to_str().unwrap(),
+                "--no-progress",
+            ])
+            .output()
+            .unwrap();
+        let log = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{flag} failed: {log}");
+        let v = vars(&to);
+        let mut names: Vec<String> = base
+            .iter()
+            .filter(|(n, t)| !t.equal(&v[n.as_str()]))
+            .map(|(n, _)| n.clone())
+            .collect();
+        names.sort();
+        (names, v)
+    };
+    let (names, v) = changed("--refit-visual");
+    assert_eq!(names, ["router.out.bias", "router.out.weight"]);
+    for t in ["router.out.bias", "router.out.weight"] {
+        // Row 0 is <TR>: bit for bit; row 1, <VR>, moved.
+        assert!(
+            base[t].get(0).equal(&v[t].get(0)),
+            "{t}: the <TR> row moved"
+        );
+        assert!(
+            !base[t].get(1).equal(&v[t].get(1)),
+            "{t}: the <VR> row did not move"
+        );
+    }
+    let (names, _) = changed("--reasoner-only");
+    assert!(!names.is_empty(), "--reasoner-only trained nothing");
+    assert!(
+        names.iter().all(|n| n.starts_with("text_reasoner.")),
+        "--reasoner-only changed {names:?}"
+    );
 }

@@ -347,6 +347,15 @@ impl AdaWam {
         crate::weights::load_into_except(&self.vs, &bytes, |n| n.starts_with("text_reasoner."))
     }
 
+    /// Loads every parameter from the model directory `dir`'s
+    /// `model.safetensors` (strictly: every name, every shape), the text
+    /// reasoner's included: to fine-tune part of a finished model.
+    pub fn load_all_from(&self, dir: impl AsRef<std::path::Path>) -> Result<(), crate::ModelError> {
+        let path = dir.as_ref().join("model.safetensors");
+        let bytes = std::fs::read(&path).map_err(|e| crate::ModelError::io(&path, e))?;
+        crate::weights::load_into_except(&self.vs, &bytes, |_| false)
+    }
+
     /// Freezes the parameters whose names start with `prefix` and makes
     /// every other one trainable; returns how many were frozen.
     pub fn freeze_prefix(&self, prefix: &str) -> usize {

@@ -25,6 +25,23 @@ pub struct TrainConfig {
     /// DAgger rounds after stage 2 (none when absent).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub dagger: Option<DaggerConfig>,
+    /// `adawam-train --refit-visual`: the router's `<VR>` logit refitted
+    /// alone on a finished model. Only that run reads it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub refit_visual: Option<RefitVisualConfig>,
+}
+
+/// The `<VR>` refit of a finished model (`adawam-train --refit-visual`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RefitVisualConfig {
+    /// The `<VR>` label window it fits (as `data.visual_window`, which
+    /// the earlier stages keep).
+    pub visual_window: usize,
+    /// Optimizer schedule; weight decay must be 0, so that the `<TR>` row
+    /// of `router.out` stays bit for bit.
+    #[serde(flatten)]
+    pub schedule: Schedule,
 }
 
 /// DAgger (Ross et al., 2011) after stage 2: each round rolls the current
@@ -93,6 +110,13 @@ pub struct DataConfig {
     pub p_task_as_subtask: f64,
     /// Probability that a row's ActionDiT sees the foresight.
     pub p_foresight: f64,
+    /// Frames from a chunk boundary t whose annotated fine-manipulation
+    /// labels make its `<VR>` label: 1 if any of frames t..t+window is
+    /// fine. When absent, the stride (the chunk's executed actions): at the
+    /// served stride of 4 that labels 47% of demonstration chunks, at 1
+    /// (the boundary frame alone) 28% (docs/training.md).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub visual_window: Option<usize>,
 }
 
 /// An AdamW schedule: linear warm-up, then cosine decay to `min_lr`.
@@ -255,11 +279,26 @@ impl TrainConfig {
                 return bad(f, "must be a probability in [0, 1]");
             }
         }
+        if d.visual_window == Some(0) {
+            return bad("data.visual_window", "must be at least 1 frame");
+        }
         if !(d.noise_aim >= 0.0 && d.noise_jitter >= 0.0) {
             return bad("data.noise_aim", "noise must be non-negative");
         }
         self.stage1.schedule.check("stage1")?;
         self.stage2.schedule.check("stage2")?;
+        if let Some(r) = &self.refit_visual {
+            r.schedule.check("refit_visual")?;
+            if r.visual_window == 0 {
+                return bad("refit_visual.visual_window", "must be at least 1 frame");
+            }
+            if r.schedule.weight_decay != 0.0 {
+                return bad(
+                    "refit_visual.weight_decay",
+                    "must be 0: decay would move the <TR> row the refit must keep",
+                );
+            }
+        }
         if let Some(g) = &self.dagger {
             if g.rounds == 0 {
                 return bad(
@@ -318,6 +357,24 @@ mod tests {
         let bad = TINY.replace("p_foresight = 0.5", "p_foresight = 1.5");
         let e = TrainConfig::from_toml(&bad).unwrap_err().to_string();
         assert!(e.contains("data.p_foresight"), "{e}");
+        let bad = TINY.replace("p_foresight = 0.5", "p_foresight = 0.5\nvisual_window = 0");
+        let e = TrainConfig::from_toml(&bad).unwrap_err().to_string();
+        assert!(e.contains("data.visual_window"), "{e}");
+        let bad = TINY.replace(
+            "visual_window = 1\nsteps = 1500",
+            "visual_window = 1\nsteps = 0",
+        );
+        let e = TrainConfig::from_toml(&bad).unwrap_err().to_string();
+        assert!(e.contains("refit_visual.steps"), "{e}");
+        let bad = TINY.replace(
+            "visual_window = 1\nsteps = 1500",
+            "visual_window = 0\nsteps = 1500",
+        );
+        let e = TrainConfig::from_toml(&bad).unwrap_err().to_string();
+        assert!(e.contains("refit_visual.visual_window"), "{e}");
+        let bad = TINY.replace("weight_decay = 0.0", "weight_decay = 0.01");
+        let e = TrainConfig::from_toml(&bad).unwrap_err().to_string();
+        assert!(e.contains("refit_visual.weight_decay"), "{e}");
         let bad = TINY.replace("rename_objects = 0.5", "rename_objects = -0.1");
         let e = TrainConfig::from_toml(&bad).unwrap_err().to_string();
         assert!(e.contains("stage2.rename_objects"), "{e}");

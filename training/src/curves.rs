@@ -195,20 +195,23 @@ impl LossLog {
                 },
             )?;
         }
-        line_chart(
-            &dir.join("loss-stage2.png"),
-            &LineChart {
-                title: "Stage 2: text reasoner NLL (backbone frozen)".into(),
-                x_label: "optimizer step".into(),
-                y_label: "NLL".into(),
-                log_y: true,
-                series: vec![
-                    self.series(2, "train", "NLL (train)", |r| r.nll),
-                    self.series(2, "val", "NLL (val)", |r| r.nll),
-                ],
-                legend: Corner::UpperRight,
-            },
-        )?;
+        // A --refit-visual run logs no stage-2 point.
+        if self.has(2) {
+            line_chart(
+                &dir.join("loss-stage2.png"),
+                &LineChart {
+                    title: "Stage 2: text reasoner NLL (backbone frozen)".into(),
+                    x_label: "optimizer step".into(),
+                    y_label: "NLL".into(),
+                    log_y: true,
+                    series: vec![
+                        self.series(2, "train", "NLL (train)", |r| r.nll),
+                        self.series(2, "val", "NLL (val)", |r| r.nll),
+                    ],
+                    legend: Corner::UpperRight,
+                },
+            )?;
+        }
         if self.has(3) {
             let fm: [(&str, Field); 2] = [
                 ("VideoDiT FM", |r| r.video_fm),

@@ -463,7 +463,7 @@ impl<'a> Sampler<'a> {
                 current
             });
             tasks.push(ep.task.clone());
-            let hi = (t + s).min(ep.labels.len());
+            let hi = (t + self.data.visual_window.unwrap_or(s)).min(ep.labels.len());
             vr.push(if ep.labels[t..hi].iter().any(|l| l.visual) {
                 1.0f32
             } else {
@@ -629,6 +629,38 @@ mod tests {
             let want = tok.encode("t", t).unwrap();
             assert_eq!(b2.target_len[i] as usize, want.len());
         }
+    }
+
+    #[test]
+    fn the_visual_label_reads_the_window_of_frames_from_the_boundary() {
+        let cfg = presets::tiny();
+        let eps = episodes(0..2, Split::Seen, &data(), &cfg);
+        let norm = normalization(&eps);
+        let tok = test_tokenizer(&cfg);
+        let picks: Vec<(usize, usize)> = (0..2)
+            .flat_map(|e| (0..eps[e].steps()).map(move |t| (e, t)))
+            .collect();
+        let label = |window: Option<usize>| {
+            let d = DataConfig {
+                visual_window: window,
+                ..data()
+            };
+            let mut s = Sampler::new(&eps, &d, 8, &norm, &tok, &cfg, 1).unwrap();
+            Vec::<f32>::try_from(s.stage1_of(&picks).unwrap().visual_label).unwrap()
+        };
+        let fine = |e: usize, t: usize, w: usize| {
+            let l = &eps[e].labels;
+            l[t..(t + w).min(l.len())].iter().any(|x| x.visual)
+        };
+        let (default, one, four) = (label(None), label(Some(1)), label(Some(4)));
+        for (i, &(e, t)) in picks.iter().enumerate() {
+            assert_eq!(default[i] == 1.0, fine(e, t, data().stride), "{e} {t}");
+            assert_eq!(one[i] == 1.0, eps[e].labels[t].visual, "{e} {t}");
+            assert_eq!(four[i] == 1.0, fine(e, t, 4), "{e} {t}");
+        }
+        // A shorter window labels fewer chunks, and some.
+        let n = |v: &[f32]| v.iter().filter(|x| **x == 1.0).count();
+        assert!(0 < n(&one) && n(&one) < n(&four) && n(&four) < n(&default));
     }
 
     #[test]

@@ -103,6 +103,14 @@ pub struct TrainOptions {
     /// then changed). For a reasoner change on a finished model without
     /// rerunning its rounds.
     pub reasoner_only: bool,
+    /// Refit the router's `<VR>` logit alone on the backbone of
+    /// `resume_stage1`: only the `<VR>` row of the router's output layer
+    /// (`router.out`) trains, on the `<VR>` BCE of demonstration batches at
+    /// `dagger.stride` with the labels of `refit_visual.visual_window`, for
+    /// its schedule (no weight decay), so every other tensor
+    /// (the text reasoner's included: all are loaded from the directory)
+    /// and the `<TR>` logit stay bit for bit. No stage 2, no round.
+    pub refit_visual: bool,
 }
 
 /// Validation results of stage 1.
@@ -153,6 +161,9 @@ pub struct Report {
     /// Seconds of the DAgger rounds (rollouts and fine-tuning; 0 without).
     #[serde(default)]
     pub dagger_seconds: f64,
+    /// Seconds of the `--refit-visual` steps (0 without).
+    #[serde(default)]
+    pub refit_seconds: f64,
     /// Validation at the end of stage 1 (after DAgger's fine-tuning, when it ran).
     pub stage1: Stage1Validation,
     /// Validation at the end of stage 2.
@@ -252,6 +263,8 @@ enum Phase {
     /// A DAgger round's fine-tuning (curve rows of stage 3, steps counted
     /// on from `step0`, the steps of the earlier rounds).
     Dagger { step0: usize },
+    /// `--refit-visual` (curve rows of stage 4).
+    RefitVisual,
 }
 
 /// A stage-1 batch and the loss weights to train it with.
@@ -279,6 +292,7 @@ fn backbone_steps(
     let (stage, step0, name) = match phase {
         Phase::Stage1 => (1u8, 0, "stage 1"),
         Phase::Dagger { step0 } => (3u8, step0, "DAgger"),
+        Phase::RefitVisual => (4u8, 0, "<VR> refit"),
     };
     let mut last = Stage1Validation::default();
     let mut opt = adamw(model, sch)?;
@@ -468,6 +482,22 @@ fn dagger_rounds(
     opts: &TrainOptions,
 ) -> Result<std::ops::Range<usize>, TrainError> {
     let total = cfg.dagger.as_ref().map_or(0, |g| g.rounds);
+    if opts.refit_visual {
+        let refuse = |why: &str| Err(TrainError::Config(format!("--refit-visual: {why}")));
+        if opts.resume_stage1.is_none() {
+            return refuse("needs --resume-stage1 DIR, the model whose router it refits");
+        }
+        if opts.reasoner_only || opts.dagger_rounds.is_some() {
+            return refuse("runs neither --reasoner-only nor --dagger-rounds");
+        }
+        if cfg.dagger.is_none() {
+            return refuse("needs the config's [dagger] section (its stride)");
+        }
+        if cfg.refit_visual.is_none() {
+            return refuse("needs the config's [refit_visual] section (its schedule)");
+        }
+        return Ok(0..0);
+    }
     if opts.reasoner_only {
         if opts.resume_stage1.is_none() {
             return Err(TrainError::Config(
@@ -613,7 +643,11 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     let val1 = val_s.fixed_stage1(160);
     let mut stage1_val;
     if let Some(dir) = &opts.resume_stage1 {
-        model.load_stage1_from(dir)?;
+        if opts.refit_visual {
+            model.load_all_from(dir)?;
+        } else {
+            model.load_stage1_from(dir)?;
+        }
         stage1_val = validate1(
             &model,
             &mut val_s,
@@ -657,7 +691,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     // --reasoner-only and DAgger rounds, only the one after them).
     let t2 = Instant::now();
     let val2 = val_s.fixed_stage2(160);
-    let mut stage2_val = if opts.reasoner_only && cfg.dagger.is_some() {
+    let mut stage2_val = if (opts.reasoner_only && cfg.dagger.is_some()) || opts.refit_visual {
         Stage2Validation::default()
     } else {
         stage2(
@@ -674,6 +708,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     // stage 2 again on the fine-tuned backbone.
     let mut dagger_rounds = Vec::new();
     let mut dagger_seconds = 0.0;
+    let mut refit_seconds = 0.0;
     if let Some(g) = &cfg.dagger {
         let td = Instant::now();
         let modes = g.session_modes()?;
@@ -774,16 +809,37 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
             step0 += g.schedule.steps;
         }
         dagger_seconds = td.elapsed().as_secs_f64();
-        stage2_val = stage2(
-            &mut ctx,
-            &model,
-            &cfg.stage2.schedule,
-            &mut train_s,
-            &mut val_s,
-            &val2,
-        )?;
+        if let (true, Some(r)) = (opts.refit_visual, &cfg.refit_visual) {
+            let labels = config::DataConfig {
+                visual_window: Some(r.visual_window),
+                ..exec.clone()
+            };
+            let mut refit_s = samplers.over(&train_eps, &labels, cfg.seed ^ 0x7e57)?;
+            let mut refit_val = samplers.over(&val_eps, &labels, cfg.seed ^ 0x7a11)?;
+            let tr = Instant::now();
+            stage1_val = refit_visual(
+                &mut ctx,
+                &model,
+                &r.schedule,
+                &w,
+                &mut refit_s,
+                &mut refit_val,
+                &val1,
+                cfg.seed,
+            )?;
+            refit_seconds = tr.elapsed().as_secs_f64();
+        } else {
+            stage2_val = stage2(
+                &mut ctx,
+                &model,
+                &cfg.stage2.schedule,
+                &mut train_s,
+                &mut val_s,
+                &val2,
+            )?;
+        }
     }
-    let stage2_seconds = t2.elapsed().as_secs_f64() - dagger_seconds;
+    let stage2_seconds = t2.elapsed().as_secs_f64() - dagger_seconds - refit_seconds;
     let (stage1_samples, stage2_samples) = (train_s.stage1_len(), train_s.stage2_len());
     drop((train_s, val_s, ctx));
     let reference = model.fit_input_reference(&data::frame_images(&val_eps, &model_cfg))?;
@@ -806,6 +862,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
         stage1_seconds,
         stage2_seconds,
         dagger_seconds,
+        refit_seconds,
         stage1: stage1_val,
         stage2: stage2_val,
         dagger: dagger_rounds,
@@ -819,14 +876,56 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     log.line(
         &quiet,
         &format!(
-            "done: stage 1 {:.0}s, stage 2 {:.0}s, DAgger {:.0}s; model directory {}",
+            "done: stage 1 {:.0}s, stage 2 {:.0}s, DAgger {:.0}s, <VR> refit {:.0}s; model directory {}",
             stage1_seconds,
             stage2_seconds,
             dagger_seconds,
+            refit_seconds,
             out.display()
         ),
     )?;
     Ok(report)
+}
+
+/// `--refit-visual`: trains the `<VR>` row of `router.out` alone
+/// ([`TrainOptions::refit_visual`]) on demonstration batches, with only the
+/// `<VR>` BCE, for the `[refit_visual]` schedule `sch` (no weight decay,
+/// checked with the config); validates on the stage-1 positions.
+#[allow(clippy::too_many_arguments)]
+fn refit_visual(
+    ctx: &mut Ctx<'_>,
+    model: &AdaWam,
+    sch: &config::Schedule,
+    w: &Stage1Weights,
+    train_s: &mut Sampler<'_>,
+    val_s: &mut Sampler<'_>,
+    val1: &[(usize, usize)],
+    seed: u64,
+) -> Result<Stage1Validation, TrainError> {
+    let kept = model.freeze_all_but("router.out.");
+    ctx.log.line(
+        &ProgressBar::hidden(),
+        &format!("refitting the router's <VR> logit: {kept} tensors of router.out train (the <TR> row gets no gradient), the rest frozen"),
+    )?;
+    let vw = Stage1Weights {
+        bce_text: 0.0,
+        bce_visual: w.bce_visual,
+        reconstruction: 0.0,
+        latent_scale: 0.0,
+        action_draws: 1,
+    };
+    let bs = sch.batch_size;
+    let mut next = |_: usize| Ok((train_s.stage1_batch(bs)?, vw));
+    let v = backbone_steps(
+        ctx,
+        model,
+        sch,
+        Phase::RefitVisual,
+        &mut next,
+        (val_s, val1, w, seed),
+    )?;
+    model.unfreeze();
+    Ok(v)
 }
 
 /// Fits the input-novelty reference of the trained model directory `dir`
@@ -1021,6 +1120,44 @@ mod tests {
         };
         assert!(train(&cfg, &out, &opts).is_err());
         assert!(!out.exists());
+    }
+
+    #[test]
+    fn refit_visual_runs_no_round_and_is_refused_without_a_model_rounds_or_dagger() {
+        let cfg = TrainConfig::from_toml(include_str!("../tiny.toml")).unwrap();
+        let with = |resume: bool, rounds: bool, reasoner_only: bool| TrainOptions {
+            resume_stage1: resume.then(|| PathBuf::from("m")),
+            dagger_rounds: rounds.then_some(1..=1),
+            reasoner_only,
+            refit_visual: true,
+            ..Default::default()
+        };
+        assert_eq!(
+            dagger_rounds(&cfg, &with(true, false, false)).unwrap(),
+            0..0
+        );
+        for (opts, why) in [
+            (with(false, false, false), "--resume-stage1"),
+            (with(true, true, false), "--dagger-rounds"),
+            (with(true, false, true), "--reasoner-only"),
+        ] {
+            let e = dagger_rounds(&cfg, &opts).unwrap_err().to_string();
+            assert!(e.contains("--refit-visual") && e.contains(why), "{e}");
+        }
+        let no_dagger = TrainConfig {
+            dagger: None,
+            ..cfg.clone()
+        };
+        let no_refit = TrainConfig {
+            refit_visual: None,
+            ..cfg.clone()
+        };
+        for (c, section) in [(no_dagger, "[dagger]"), (no_refit, "[refit_visual]")] {
+            let e = dagger_rounds(&c, &with(true, false, false))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(section), "{e}");
+        }
     }
 
     #[test]

@@ -41,6 +41,12 @@ struct Args {
     /// `dagger.stride`; no round runs).
     #[arg(long, requires = "resume_stage1")]
     reasoner_only: bool,
+    /// With `--resume-stage1 DIR`: refit only the router's `<VR>` logit
+    /// (the `<VR>` row of `router.out`) to the config's `<VR>` labels
+    /// (`data.visual_window`) on demonstrations; every other tensor is
+    /// DIR's.
+    #[arg(long, requires = "resume_stage1", conflicts_with_all = ["reasoner_only", "dagger_rounds"])]
+    refit_visual: bool,
 }
 
 /// Parses `FIRST-LAST` (or one round, `N`).
@@ -77,6 +83,7 @@ fn main() -> anyhow::Result<()> {
             resume_stage1: args.resume_stage1.clone(),
             dagger_rounds: args.dagger_rounds.clone(),
             reasoner_only: args.reasoner_only,
+            refit_visual: args.refit_visual,
         },
     )
     .with_context(|| format!("training into {}", args.out.display()))?;
