@@ -342,18 +342,26 @@ impl AdaWam {
         &self,
         dir: impl AsRef<std::path::Path>,
     ) -> Result<(), crate::ModelError> {
-        let path = dir.as_ref().join("model.safetensors");
-        let bytes = std::fs::read(&path).map_err(|e| crate::ModelError::io(&path, e))?;
-        crate::weights::load_into_except(&self.vs, &bytes, |n| n.starts_with("text_reasoner."))
+        self.load_from_except(dir, |n| n.starts_with("text_reasoner."))
     }
 
     /// Loads every parameter from the model directory `dir`'s
     /// `model.safetensors` (strictly: every name, every shape), the text
     /// reasoner's included: to fine-tune part of a finished model.
     pub fn load_all_from(&self, dir: impl AsRef<std::path::Path>) -> Result<(), crate::ModelError> {
+        self.load_from_except(dir, |_| false)
+    }
+
+    /// Loads `dir`'s `model.safetensors` strictly into every parameter
+    /// whose name is not `skipped`.
+    fn load_from_except(
+        &self,
+        dir: impl AsRef<std::path::Path>,
+        skipped: impl Fn(&str) -> bool,
+    ) -> Result<(), crate::ModelError> {
         let path = dir.as_ref().join("model.safetensors");
         let bytes = std::fs::read(&path).map_err(|e| crate::ModelError::io(&path, e))?;
-        crate::weights::load_into_except(&self.vs, &bytes, |_| false)
+        crate::weights::load_into_except(&self.vs, &bytes, skipped)
     }
 
     /// Freezes the parameters whose names start with `prefix` and makes

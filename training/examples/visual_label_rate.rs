@@ -9,7 +9,7 @@
 //!
 //! Default: 100 episodes (world seeds 0.., the first training demos).
 
-use adawam_training::data::episodes;
+use adawam_training::data::{episodes, visual_label};
 use adawam_training::TrainConfig;
 use adawam_world::task::Split;
 use anyhow::Context as _;
@@ -47,9 +47,8 @@ fn main() -> anyhow::Result<()> {
     for window in [1usize, 2, 4, 8] {
         let (mut pos, mut total) = (0usize, 0usize);
         for e in &eps {
-            let l = &e.labels;
-            for t in (0..l.len()).step_by(stride) {
-                pos += usize::from(l[t..(t + window).min(l.len())].iter().any(|x| x.visual));
+            for t in (0..e.labels.len()).step_by(stride) {
+                pos += usize::from(visual_label(&e.labels, t, window));
                 total += 1;
             }
         }

@@ -234,6 +234,15 @@ pub fn normalization(eps: &[Episode]) -> Normalization {
     }
 }
 
+/// The `<VR>` label of the chunk boundary at frame `t`: whether any of the
+/// `window` frames from `t` on (`data.visual_window`, or the stride) is
+/// annotated as fine manipulation.
+pub fn visual_label(labels: &[FrameLabel], t: usize, window: usize) -> bool {
+    labels[t..(t + window).min(labels.len())]
+        .iter()
+        .any(|l| l.visual)
+}
+
 /// Turns episodes into batches for one model configuration.
 pub struct Sampler<'a> {
     eps: &'a [Episode],
@@ -463,8 +472,8 @@ impl<'a> Sampler<'a> {
                 current
             });
             tasks.push(ep.task.clone());
-            let hi = (t + self.data.visual_window.unwrap_or(s)).min(ep.labels.len());
-            vr.push(if ep.labels[t..hi].iter().any(|l| l.visual) {
+            let window = self.data.visual_window.unwrap_or(s);
+            vr.push(if visual_label(&ep.labels, t, window) {
                 1.0f32
             } else {
                 0.0

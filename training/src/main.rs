@@ -42,9 +42,9 @@ struct Args {
     #[arg(long, requires = "resume_stage1")]
     reasoner_only: bool,
     /// With `--resume-stage1 DIR`: refit only the router's `<VR>` logit
-    /// (the `<VR>` row of `router.out`) to the config's `<VR>` labels
-    /// (`data.visual_window`) on demonstrations; every other tensor is
-    /// DIR's.
+    /// (the `<VR>` row of `router.out`) to the labels of the config's
+    /// `refit_visual.visual_window` on demonstrations, for its
+    /// `[refit_visual]` schedule; every other tensor is DIR's.
     #[arg(long, requires = "resume_stage1", conflicts_with_all = ["reasoner_only", "dagger_rounds"])]
     refit_visual: bool,
 }

@@ -46,13 +46,20 @@ fn held_out() -> Vec<[Name; 2]> {
         .collect()
 }
 
+/// A word split into its stem and its trailing punctuation ("basket," →
+/// "basket", ",").
+fn stem_and_tail(word: &str) -> (&str, &str) {
+    let stem = word.trim_end_matches(|c: char| c.is_ascii_punctuation());
+    (stem, &word[stem.len()..])
+}
+
 /// Where the task objects stand in `text`: `(word index, item)` of each
 /// colour word that is followed by its item's shape word (trailing
 /// punctuation allowed).
 fn occurrences(words: &[&str], items: &[Name]) -> Vec<(usize, usize)> {
     let mut out = Vec::new();
     for i in 0..words.len().saturating_sub(1) {
-        let shape = words[i + 1].trim_end_matches(|c: char| c.is_ascii_punctuation());
+        let (shape, _) = stem_and_tail(words[i + 1]);
         if let Some(k) = items.iter().position(|&(c, s)| c == words[i] && s == shape) {
             out.push((i, k));
         }
@@ -63,14 +70,11 @@ fn occurrences(words: &[&str], items: &[Name]) -> Vec<(usize, usize)> {
 /// Rewrites `text` with item `k`'s name replaced by `new[k]` wherever the
 /// item is named.
 fn apply(text: &str, items: &[Name], new: &[Option<Name>]) -> String {
-    let mut words: Vec<String> = text.split(' ').map(str::to_string).collect();
     let view: Vec<&str> = text.split(' ').collect();
+    let mut words: Vec<String> = view.iter().map(|w| w.to_string()).collect();
     for (i, k) in occurrences(&view, items) {
         if let Some((c, s)) = new[k] {
-            let shape = view[i + 1];
-            let tail = &shape[shape
-                .trim_end_matches(|c: char| c.is_ascii_punctuation())
-                .len()..];
+            let (_, tail) = stem_and_tail(view[i + 1]);
             words[i] = c.to_string();
             words[i + 1] = format!("{s}{tail}");
         }
@@ -126,10 +130,7 @@ mod tests {
         let w: Vec<&str> = text.split(' ').collect();
         (0..w.len().saturating_sub(1))
             .filter(|&i| COLOURS.contains(&w[i]))
-            .map(|i| {
-                let s = w[i + 1].trim_end_matches(|c: char| c.is_ascii_punctuation());
-                (w[i].to_string(), s.to_string())
-            })
+            .map(|i| (w[i].to_string(), stem_and_tail(w[i + 1]).0.to_string()))
             .collect()
     }
 
