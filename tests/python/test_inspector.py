@@ -41,11 +41,13 @@ def server():
 @pytest.fixture(scope="module")
 def evaluator(server, tmp_path_factory):
     """The world evaluator, as alice, for as long as the module's tests run
-    (it is stopped at the end)."""
+    (it is stopped at the end). Its episode count is far more than the
+    module needs: a good policy ends an episode in a few seconds, and alice
+    must still have live sessions when the last test looks."""
     out = tmp_path_factory.mktemp("eval")
     proc = subprocess.Popen(
         [str(adawam_bin().with_name("adawam-eval")), "--url", server.http, "--api-key", KEY_A,
-         "--episodes", "20", "--variants", "adaptive", "--concurrency", "2", "--out", str(out)],
+         "--episodes", "2000", "--variants", "adaptive", "--concurrency", "2", "--out", str(out)],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     yield proc
     proc.kill()
@@ -109,7 +111,11 @@ def test_a_live_session_shows_its_timeline_subtasks_actions_and_dreams(server, e
     # Follow a session until its timeline has grown while the page watched
     # (an episode that ends first is replaced by the next one listed).
     for _ in range(10):
-        sid = rows(page)[0][0]
+        page.wait_for_selector("#sessions tbody tr", timeout=30000)
+        listed = rows(page)
+        if not listed:  # the only row went between the wait and the read
+            continue
+        sid = listed[0][0]
         page.click(f"#sessions tr[data-session-id='{sid}']")
         try:
             page.wait_for_function("() => Number(document.querySelector('#timeline').dataset.points) >= 1",
@@ -152,7 +158,12 @@ def test_another_keys_sessions_are_not_visible(server, evaluator, bobs_session, 
     assert [tenant for _, tenant in rows(page)] == ["bob"]
     page.context.close()
     # The API answers another key's session exactly as a missing one.
-    status, alices = get(server, "/ui/api/sessions", KEY_A)
+    deadline = time.monotonic() + 30
+    while True:  # between two of alice's episodes the list can be empty
+        status, alices = get(server, "/ui/api/sessions", KEY_A)
+        if status != 200 or alices or time.monotonic() > deadline:
+            break
+        time.sleep(0.2)
     assert status == 200 and alices, alices
     theirs = alices[0]["session_id"]
     assert bobs_session not in [s["session_id"] for s in alices]
