@@ -57,6 +57,21 @@ def test_openpi_client_with_its_api_key_over_wss(secure, certificate, monkeypatc
         assert e.value.response.status_code == 401
 
 
+def test_openpi_handshakes_over_wss_are_all_answered(secure, certificate, monkeypatch):
+    # websockets' sync client reads the socket on one thread while it writes
+    # its upgrade request on another, which CPython's SSLSocket does not make
+    # safe. While the server sent TLS 1.3 session tickets right after the
+    # handshake, 9 of 4300 such connections lost their request and timed out
+    # after 10 s; with no tickets (server/api/src/tls.rs) none of 6000 did.
+    # 400 in a row would have caught it with probability ~0.57.
+    monkeypatch.setenv("SSL_CERT_FILE", str(certificate[0]))
+    for _ in range(400):
+        with pytest.raises(websockets.exceptions.InvalidStatus) as e:
+            websocket_client_policy.WebsocketClientPolicy(
+                host=f"wss://{secure.host}", port=secure.openpi_port, api_key="openpi-key-nobody-has-000000")
+        assert e.value.response.status_code == 401
+
+
 def test_python_sdk_with_an_api_key_over_https(secure, certificate):
     cert = str(certificate[0])
     with adawam_client.Client(secure.http, api_key=KEY_A, ca_cert=cert) as a:

@@ -112,6 +112,15 @@ impl TlsIdentity {
             .with_no_client_auth()
             .with_single_cert(self.chain.clone(), self.key.clone_key())?;
         cfg.alpn_protocols = alpn.iter().map(|p| p.to_vec()).collect();
+        // No TLS 1.3 session tickets. rustls sends them right after the
+        // handshake, while a Python websockets client (openpi-client) has
+        // one thread reading the socket and another writing its upgrade
+        // request: CPython's SSLSocket does not make that safe, and 9 of
+        // 4300 such connections lost their request and timed out after 10 s
+        // (none of 6000 without tickets; docs/security.md, TLS). Robots hold
+        // long-lived connections, so the resumption tickets offer saves
+        // little.
+        cfg.send_tls13_tickets = 0;
         Ok(Arc::new(cfg))
     }
 
@@ -137,5 +146,27 @@ impl TlsIdentity {
                 &self.key_pem,
             ))
             .timeout(HANDSHAKE_TIMEOUT)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn no_port_sends_tls13_session_tickets() {
+        let c = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let (cert, key) = (dir.path().join("cert.pem"), dir.path().join("key.pem"));
+        std::fs::write(&cert, c.cert.pem()).unwrap();
+        std::fs::write(&key, c.signing_key.serialize_pem()).unwrap();
+        let id = TlsIdentity::load(&cert, &key).unwrap();
+        let http: [&[u8]; 2] = [b"h2", b"http/1.1"];
+        let websocket: [&[u8]; 1] = [b"http/1.1"];
+        for alpn in [&http[..], &websocket[..]] {
+            let cfg = id.server_config(alpn).unwrap();
+            assert_eq!(cfg.send_tls13_tickets, 0);
+            assert_eq!(cfg.alpn_protocols.len(), alpn.len());
+        }
     }
 }
