@@ -43,6 +43,13 @@ def secure(certificate):
     s.stop()
 
 
+def assert_refused(secure, key):
+    """openpi-client's handshake with `key` (None: no key) over wss:// is answered 401."""
+    with pytest.raises(websockets.exceptions.InvalidStatus) as e:
+        websocket_client_policy.WebsocketClientPolicy(host=f"wss://{secure.host}", port=secure.openpi_port, api_key=key)
+    assert e.value.response.status_code == 401
+
+
 def test_openpi_client_with_its_api_key_over_wss(secure, certificate, monkeypatch):
     # websockets builds its TLS context with ssl.create_default_context(),
     # which trusts SSL_CERT_FILE: how a user trusts a private CA.
@@ -52,24 +59,16 @@ def test_openpi_client_with_its_api_key_over_wss(secure, certificate, monkeypatc
     out = policy.infer(libero_obs(np.random.default_rng(0)))
     assert out["actions"].shape == (16, 7)
     for key in (None, "openpi-key-nobody-has-000000"):
-        with pytest.raises(websockets.exceptions.InvalidStatus) as e:
-            websocket_client_policy.WebsocketClientPolicy(host=uri, port=secure.openpi_port, api_key=key)
-        assert e.value.response.status_code == 401
+        assert_refused(secure, key)
 
 
 def test_openpi_handshakes_over_wss_are_all_answered(secure, certificate, monkeypatch):
-    # websockets' sync client reads the socket on one thread while it writes
-    # its upgrade request on another, which CPython's SSLSocket does not make
-    # safe. While the server sent TLS 1.3 session tickets right after the
-    # handshake, 9 of 4300 such connections lost their request and timed out
-    # after 10 s; with no tickets (server/api/src/tls.rs) none of 6000 did.
+    # While the server sent TLS 1.3 session tickets, about 1 in 480 of these
+    # handshakes stalled for 10 s (server/api/src/tls.rs, docs/security.md);
     # 400 in a row would have caught it with probability ~0.57.
     monkeypatch.setenv("SSL_CERT_FILE", str(certificate[0]))
     for _ in range(400):
-        with pytest.raises(websockets.exceptions.InvalidStatus) as e:
-            websocket_client_policy.WebsocketClientPolicy(
-                host=f"wss://{secure.host}", port=secure.openpi_port, api_key="openpi-key-nobody-has-000000")
-        assert e.value.response.status_code == 401
+        assert_refused(secure, "openpi-key-nobody-has-000000")
 
 
 def test_python_sdk_with_an_api_key_over_https(secure, certificate):
