@@ -73,6 +73,21 @@ warmup = 1
 weight_decay = 0.0
 grad_clip = 1.0
 eval_every = 2
+[action_prefix]
+max_delay = 3
+p_given = 0.5
+rollout_delays = [2]
+rounds = 1
+episodes = 1
+demo_fraction = 0.5
+steps = 2
+batch_size = 4
+lr = 1e-3
+min_lr = 1e-4
+warmup = 1
+weight_decay = 0.01
+grad_clip = 1.0
+eval_every = 2
 "#;
 
 #[test]
@@ -239,7 +254,8 @@ fn a_trained_checkpoint_is_served_and_evaluated_in_closed_loop() {
 
 /// `--refit-visual` on the trained `model` changes the `<VR>` row of
 /// `router.out` and nothing else; `--reasoner-only` changes only the text
-/// reasoner's tensors.
+/// reasoner's tensors; `--action-prefix` only the ActionDiT's, and records
+/// the delay it trained in the model's config.
 fn partial_runs_change_only_their_tensors(
     cfg: &std::path::Path,
     model: &std::path::Path,
@@ -298,4 +314,15 @@ fn partial_runs_change_only_their_tensors(
         names.iter().all(|n| n.starts_with("text_reasoner.")),
         "--reasoner-only changed {names:?}"
     );
+    let (names, _) = changed("--action-prefix");
+    assert!(!names.is_empty(), "--action-prefix trained nothing");
+    assert!(
+        names.iter().all(|n| n.starts_with("action_dit.")),
+        "--action-prefix changed {names:?}"
+    );
+    let config: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("action-prefix").join("config.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(config["action_dit"]["max_prefix_delay"], 3);
 }

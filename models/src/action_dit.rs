@@ -21,7 +21,7 @@ use crate::flow::FlowSampler;
 use crate::nn::{
     key_mask, layer_norm, table, DitBlock, DitHead, KeyValue, TimestepEmbedder, TransformerBlock,
 };
-use crate::realtime_chunking::Guidance;
+use crate::realtime_chunking::PrefixSteering;
 use crate::text_encoder::TextEmbedding;
 
 /// Token-type rows of the `types` table.
@@ -182,12 +182,18 @@ impl ActionDit {
         ActionContext { kv, mask, global }
     }
 
-    /// Velocity of the (normalized) action tokens `x` `[B, H, A]` at flow time `tau` `[B]`.
+    /// Velocity of the (normalized) action tokens `x` `[B, H, A]` at flow
+    /// time `tau`: `[B]`, or `[B, H]` for a flow time per token (given
+    /// tokens at 1, [`GivenPrefix`](crate::realtime_chunking::GivenPrefix)).
     pub fn velocity(&self, ctx: &ActionContext, x: &Tensor, tau: &Tensor) -> Tensor {
         let mut h = self.action_in.forward(x) + self.action_pos.unsqueeze(0);
         let mut cond = self.t_embed.forward(tau).to_kind(h.kind());
         if let Some(g) = &ctx.global {
-            cond += g;
+            cond += if tau.dim() == 2 {
+                g.unsqueeze(1)
+            } else {
+                g.shallow_clone()
+            };
         }
         for (blk, kv) in self.blocks.iter().zip(&ctx.kv) {
             let m = blk.modulation(&cond);
@@ -197,21 +203,28 @@ impl ActionDit {
     }
 
     /// Samples a normalized chunk `[B, H, A]` from `noise` of that shape;
-    /// with `guidance`, each flow step is guided towards the rows' prefixes
-    /// (real-time chunking).
+    /// with `prefix`, towards the rows' prefixes (real-time chunking): each
+    /// flow step guided, or the prefixes' first `d` tokens given and held.
     pub fn sample(
         &self,
         ctx: &ActionContext,
         noise: Tensor,
         sampler: &FlowSampler,
-        guidance: Option<&Guidance>,
+        prefix: Option<&PrefixSteering>,
     ) -> Tensor {
         let b = noise.size()[0];
         let device = noise.device();
+        let noise = match prefix {
+            Some(PrefixSteering::Given(g)) => g.apply(&noise),
+            _ => noise,
+        };
         sampler.sample(noise, |x, tau| {
             let t = Tensor::full([b], tau, (Kind::Float, device));
-            match guidance {
-                Some(g) => g.velocity(x, tau, |x| self.velocity(ctx, x, &t)),
+            match prefix {
+                Some(PrefixSteering::Guided(g)) => {
+                    g.velocity(x, tau, |x| self.velocity(ctx, x, &t))
+                }
+                Some(PrefixSteering::Given(g)) => g.hold(&self.velocity(ctx, x, &g.times(&t))),
                 None => self.velocity(ctx, x, &t),
             }
         })

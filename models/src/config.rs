@@ -281,6 +281,14 @@ pub struct ActionDitConfig {
     /// directly, not only through cross-attention. Optional, off when absent.
     #[serde(default, skip_serializing_if = "is_false")]
     pub global_condition: bool,
+    /// The largest inference delay `d` (in actions) the ActionDiT was
+    /// trained to condition on (training-time action conditioning for
+    /// real-time chunking, [`crate::realtime_chunking`]): its first `d`
+    /// action tokens may be given, clean, at flow time 1, and the rest are
+    /// sampled given them. 0 (absent): not trained for it, and a prefix is
+    /// followed by inference-time guidance only. Adds no tensors.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub max_prefix_delay: usize,
 }
 
 impl ModelConfig {
@@ -505,6 +513,15 @@ impl ModelConfig {
         positive("action_dit.mlp_dim", a.mlp_dim)?;
         even("action_dit.timestep_dim", a.timestep_dim)?;
         flow("action_dit.flow", &a.flow)?;
+        if a.max_prefix_delay >= self.action.chunk_len {
+            return Err(ConfigError::invalid(
+                "action_dit.max_prefix_delay",
+                format!(
+                    "is {}; it must be shorter than action.chunk_len ({})",
+                    a.max_prefix_delay, self.action.chunk_len
+                ),
+            ));
+        }
         Ok(())
     }
 }
@@ -648,6 +665,10 @@ mod tests {
             (
                 "action_dit.flow.shift",
                 Box::new(|c| c.action_dit.flow.shift = f64::NAN),
+            ),
+            (
+                "action_dit.max_prefix_delay",
+                Box::new(|c| c.action_dit.max_prefix_delay = c.action.chunk_len),
             ),
             (
                 "observation.cameras[1]",

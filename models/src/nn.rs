@@ -191,6 +191,16 @@ pub struct Modulation {
     gate_mlp: Tensor,
 }
 
+/// adaLN parameters `[B, L, ·]` from the projection of a per-row `[B, ·]`
+/// (broadcast over the tokens) or a per-token `[B, L, ·]` conditioning.
+fn per_token(m: Tensor) -> Tensor {
+    if m.dim() == 2 {
+        m.unsqueeze(1)
+    } else {
+        m
+    }
+}
+
 fn modulate(x: &Tensor, shift: &Tensor, scale: &Tensor) -> Tensor {
     x * (scale + 1.0) + shift
 }
@@ -222,9 +232,10 @@ impl DitBlock {
         }
     }
 
-    /// adaLN parameters from the conditioning vector `cond` `[B, dim]`.
+    /// adaLN parameters from the conditioning `cond`: one vector per row
+    /// `[B, dim]`, or one per token `[B, L, dim]` (a per-token flow time).
     pub fn modulation(&self, cond: &Tensor) -> Modulation {
-        let m = self.ada.forward(&cond.silu()).unsqueeze(1);
+        let m = per_token(self.ada.forward(&cond.silu()));
         let d = m.size().last().copied().unwrap_or(0) / 6;
         let part = |i: i64| m.narrow(-1, i * d, d);
         Modulation {
@@ -285,9 +296,9 @@ impl DitHead {
         }
     }
 
-    /// `x` `[B, L, dim]`, `cond` `[B, dim]` → `[B, L, out_dim]`.
+    /// `x` `[B, L, dim]`, `cond` `[B, dim]` or `[B, L, dim]` → `[B, L, out_dim]`.
     pub fn forward(&self, x: &Tensor, cond: &Tensor) -> Tensor {
-        let m = self.ada.forward(&cond.silu()).unsqueeze(1);
+        let m = per_token(self.ada.forward(&cond.silu()));
         let d = m.size().last().copied().unwrap_or(0) / 2;
         let h = modulate(
             &self.norm.forward(x),
@@ -317,14 +328,15 @@ impl TimestepEmbedder {
         }
     }
 
-    /// `tau` `[B]` (float) → `[B, dim]`.
+    /// `tau` `[B]` (float) → `[B, dim]`; any shape `[..]` → `[.., dim]`
+    /// (`[B, H]`: a flow time per token).
     pub fn forward(&self, tau: &Tensor) -> Tensor {
         let half = self.freq_dim / 2;
         let device = tau.device();
         let freqs =
             (Tensor::arange(half, (Kind::Float, device)) * (-(10_000f64.ln()) / half as f64)).exp();
-        let args = (tau.to_kind(Kind::Float) * 1000.0).unsqueeze(1) * freqs.unsqueeze(0);
-        let emb = Tensor::cat(&[args.cos(), args.sin()], 1).to_kind(self.fc1.ws.kind());
+        let args = (tau.to_kind(Kind::Float) * 1000.0).unsqueeze(-1) * freqs;
+        let emb = Tensor::cat(&[args.cos(), args.sin()], -1).to_kind(self.fc1.ws.kind());
         self.fc2.forward(&self.fc1.forward(&emb).silu())
     }
 }

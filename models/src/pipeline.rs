@@ -28,7 +28,7 @@ use crate::flow::{seeded_noise, FlowSampler, NoiseStream};
 use crate::model::{AdaWam, Module};
 use crate::observation::{prepare, ImageU8, Observation, PreparedObservation};
 use crate::postprocess;
-use crate::realtime_chunking::{ActionPrefix, Guidance, PrefixFollow};
+use crate::realtime_chunking::{ActionPrefix, GivenPrefix, Guidance, PrefixFollow, PrefixSteering};
 use crate::router;
 use crate::runtime::{guarded, stopwatch};
 use crate::staged::{
@@ -523,10 +523,21 @@ impl AdaWam {
         let mut follows: Vec<Option<PrefixFollow>> = vec![None; b];
         let mut t_action = vec![Duration::ZERO; b];
         // One sampling call per kind of row: with or without foresight,
-        // and with or without a real-time chunking prefix (guided rows are
-        // sampled apart, so the others' chunks are unchanged).
-        let kind_of = |i: usize| (rows[i].1.is_some(), rows[i].0.prefix.is_some());
-        let kinds = [(false, false), (true, false), (false, true), (true, true)];
+        // and without a real-time chunking prefix, with one given (a delay
+        // the ActionDiT was trained to condition on) or with one guided
+        // (sampled apart, so the others' chunks are unchanged).
+        let max_given = cfg.action_dit.max_prefix_delay;
+        let kind_of = |i: usize| {
+            let steer = match &rows[i].0.prefix {
+                None => Steer::None,
+                Some(p) if max_given > 0 && p.delay <= max_given => Steer::Given,
+                Some(_) => Steer::Guided,
+            };
+            (rows[i].1.is_some(), steer)
+        };
+        let kinds = [false, true]
+            .into_iter()
+            .flat_map(|f| [Steer::None, Steer::Given, Steer::Guided].map(|s| (f, s)));
         for k in kinds {
             let group: Vec<usize> = (0..b).filter(|&i| kind_of(i) == k).collect();
             if group.is_empty() {
@@ -582,11 +593,27 @@ impl AdaWam {
                 })
                 .collect();
             let prefixes: Vec<&ActionPrefix> = targets.iter().flatten().collect();
-            let guidance = (!prefixes.is_empty())
-                .then(|| Guidance::new(&prefixes, h as usize, a as usize, self.kind, self.device));
+            let (hu, au) = (h as usize, a as usize);
+            let steering = match k.1 {
+                Steer::None => None,
+                Steer::Given => Some(PrefixSteering::Given(GivenPrefix::new(
+                    &prefixes,
+                    hu,
+                    au,
+                    self.kind,
+                    self.device,
+                ))),
+                Steer::Guided => Some(PrefixSteering::Guided(Guidance::new(
+                    &prefixes,
+                    hu,
+                    au,
+                    self.kind,
+                    self.device,
+                ))),
+            };
             let out = self
                 .action_dit
-                .sample(&ctx, noise, &self.action_sampler, guidance.as_ref());
+                .sample(&ctx, noise, &self.action_sampler, steering.as_ref());
             let out = Vec::<f32>::try_from(
                 out.to_kind(Kind::Float)
                     .to_device(Device::Cpu)
@@ -634,6 +661,17 @@ impl AdaWam {
         }
         Ok(outputs)
     }
+}
+
+/// How one group of rows of a sampling call follows its prefixes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Steer {
+    /// No prefix.
+    None,
+    /// Training-time action conditioning.
+    Given,
+    /// Inference-time guidance.
+    Guided,
 }
 
 impl Episode for EpisodeState {

@@ -98,6 +98,7 @@ pub fn tiny() -> ModelConfig {
             keypoints: 8,
             subtask_keypoints: 4,
             global_condition: true,
+            max_prefix_delay: 0,
         },
     }
 }
@@ -191,6 +192,7 @@ pub fn real_scale_libero() -> ModelConfig {
             keypoints: 0,
             subtask_keypoints: 0,
             global_condition: false,
+            max_prefix_delay: 0,
         },
     }
 }

@@ -27,6 +27,17 @@
 //! Each family's sampler calls [`Guidance::velocity`] in place of its plain
 //! velocity for the rows that sent a prefix; rows without one are sampled
 //! apart, unguided, so their chunks are unchanged.
+//!
+//! **Training-time action conditioning** (Black, Ren, Equi and Levine,
+//! 2025, "Training-Time Action Conditioning for Efficient Real-Time
+//! Chunking"), for an ActionDiT trained for it
+//! (`action_dit.max_prefix_delay` ≥ d): the first `d` action tokens are
+//! *given* ([`GivenPrefix`]): set to the prefix, clean, at flow time 1 (a
+//! per-token flow time), and held there while the other tokens are sampled
+//! given them. The first `d` actions are then the prefix exactly, the rest
+//! continue from where it leaves the robot, and no backward pass is run.
+//! The rest of the overlap is not guided. In training, the given tokens
+//! are the sample's own first `d` actions and are left out of the loss.
 
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
@@ -119,6 +130,27 @@ pub fn guidance_weight(tau: f64) -> f64 {
     ((1.0 - tau) / (tau * r2)).min(MAX_GUIDANCE_WEIGHT)
 }
 
+/// Each row's prefix (up to `horizon` rows), zero past it, `[B, H, A]`.
+fn prefix_target(
+    prefixes: &[&ActionPrefix],
+    horizon: usize,
+    action_dim: usize,
+    kind: Kind,
+    device: Device,
+) -> Tensor {
+    let b = prefixes.len();
+    let mut target = vec![0f32; b * horizon * action_dim];
+    for (j, p) in prefixes.iter().enumerate() {
+        let n = (p.rows.min(horizon) * action_dim).min(p.actions.len());
+        let start = j * horizon * action_dim;
+        target[start..start + n].copy_from_slice(&p.actions[..n]);
+    }
+    Tensor::from_slice(&target)
+        .view([b as i64, horizon as i64, action_dim as i64])
+        .to_kind(kind)
+        .to_device(device)
+}
+
 /// The guidance of one sampling call: the target chunk and the mask of
 /// each row, in the model's normalized action space.
 #[derive(Debug)]
@@ -139,22 +171,16 @@ impl Guidance {
         kind: Kind,
         device: Device,
     ) -> Guidance {
-        let b = prefixes.len();
-        let mut target = vec![0f32; b * horizon * action_dim];
-        let mut weights = Vec::with_capacity(b * horizon);
-        for (j, p) in prefixes.iter().enumerate() {
-            let rows = p.rows.min(horizon);
-            let n = (rows * action_dim).min(p.actions.len());
-            let start = j * horizon * action_dim;
-            target[start..start + n].copy_from_slice(&p.actions[..n]);
-            weights.extend(soft_mask(horizon, p.delay.min(rows), rows));
-        }
-        let (b, h, a) = (b as i64, horizon as i64, action_dim as i64);
+        let weights: Vec<f32> = prefixes
+            .iter()
+            .flat_map(|p| {
+                let rows = p.rows.min(horizon);
+                soft_mask(horizon, p.delay.min(rows), rows)
+            })
+            .collect();
+        let (b, h) = (prefixes.len() as i64, horizon as i64);
         Guidance {
-            target: Tensor::from_slice(&target)
-                .view([b, h, a])
-                .to_kind(kind)
-                .to_device(device),
+            target: prefix_target(prefixes, horizon, action_dim, kind, device),
             weights: Tensor::from_slice(&weights)
                 .view([b, h, 1])
                 .to_kind(kind)
@@ -189,9 +215,115 @@ impl Guidance {
     }
 }
 
+/// Training-time action conditioning (see the module docs): which leading
+/// action tokens of each row are given, and their values, in the model's
+/// normalized action space.
+#[derive(Debug)]
+pub struct GivenPrefix {
+    /// The given values, zero past them, `[B, H, A]`.
+    target: Tensor,
+    /// 1 on the given tokens, 0 elsewhere, `[B, H, 1]`.
+    given: Tensor,
+}
+
+impl GivenPrefix {
+    /// The first `delay` actions of each prefix given (each already
+    /// [`normalized`](ActionPrefix::normalized) to the model's space).
+    pub fn new(
+        prefixes: &[&ActionPrefix],
+        horizon: usize,
+        action_dim: usize,
+        kind: Kind,
+        device: Device,
+    ) -> GivenPrefix {
+        let lens: Vec<i64> = prefixes
+            .iter()
+            .map(|p| p.delay.min(p.rows).min(horizon) as i64)
+            .collect();
+        let target = prefix_target(prefixes, horizon, action_dim, kind, device);
+        GivenPrefix::from_lengths(target, &Tensor::from_slice(&lens).to_device(device))
+    }
+
+    /// Row `i`'s first `lens[i]` tokens of `target` (`[B, H, A]`) given;
+    /// `lens` is `[B]` (int64). Training builds it from the sample's own
+    /// actions.
+    pub fn from_lengths(target: Tensor, lens: &Tensor) -> GivenPrefix {
+        let h = target.size()[1];
+        let idx = Tensor::arange(h, (Kind::Int64, target.device())).unsqueeze(0);
+        let given = idx
+            .lt_tensor(&lens.to_kind(Kind::Int64).unsqueeze(1))
+            .to_kind(target.kind())
+            .unsqueeze(-1);
+        GivenPrefix {
+            target: target * &given,
+            given,
+        }
+    }
+
+    /// `x` (`[B, H, A]`) with the given tokens set to their values.
+    pub fn apply(&self, x: &Tensor) -> Tensor {
+        x * (1.0 - &self.given) + &self.target
+    }
+
+    /// The per-token flow time `[B, H]`: 1 on the given tokens, `tau`
+    /// (`[B]`) elsewhere.
+    pub fn times(&self, tau: &Tensor) -> Tensor {
+        let g = self.given.squeeze_dim(-1).to_kind(Kind::Float);
+        tau.to_kind(Kind::Float).unsqueeze(1) * (1.0 - &g) + &g
+    }
+
+    /// `v` (`[B, H, A]`) with the given tokens' velocity zeroed, so that a
+    /// flow step leaves them where they are.
+    pub fn hold(&self, v: &Tensor) -> Tensor {
+        v * (1.0 - &self.given)
+    }
+
+    /// The share of each row's elements that are sampled (not given), for a
+    /// loss over them: `[B, H, 1]` of 0/1 weights.
+    pub fn sampled(&self) -> Tensor {
+        1.0 - &self.given
+    }
+}
+
+/// How a family's sampler honours the prefixes of one sampling call.
+#[derive(Debug)]
+pub enum PrefixSteering {
+    /// Inference-time guidance (every family).
+    Guided(Guidance),
+    /// Training-time action conditioning (an ActionDiT trained for it).
+    Given(GivenPrefix),
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_given_prefix_sets_holds_and_times_only_its_rows() {
+        let p = ActionPrefix {
+            actions: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
+            rows: 3,
+            delay: 2,
+        };
+        let none = ActionPrefix {
+            actions: vec![7.0, 8.0],
+            rows: 1,
+            delay: 0,
+        };
+        let g = GivenPrefix::new(&[&p, &none], 4, 2, Kind::Float, Device::Cpu);
+        let x = Tensor::full([2, 4, 2], -1.0, (Kind::Float, Device::Cpu));
+        let applied = Vec::<f32>::try_from(g.apply(&x).reshape([-1])).unwrap();
+        // Row 0: its first d = 2 actions given (not the third overlap row).
+        assert_eq!(&applied[..8], &[1.0, 2.0, 3.0, 4.0, -1.0, -1.0, -1.0, -1.0]);
+        // Row 1: d = 0, nothing given.
+        assert_eq!(&applied[8..], &[-1.0; 8]);
+        let t = Vec::<f32>::try_from(g.times(&Tensor::from_slice(&[0.25f32, 0.5])).reshape([-1]))
+            .unwrap();
+        assert_eq!(t, vec![1.0, 1.0, 0.25, 0.25, 0.5, 0.5, 0.5, 0.5]);
+        let held = Vec::<f32>::try_from(g.hold(&x.ones_like()).reshape([-1])).unwrap();
+        assert_eq!(&held[..8], &[0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0]);
+        assert_eq!(&held[8..], &[1.0; 8]);
+    }
 
     #[test]
     fn the_soft_mask_is_one_over_the_delay_decays_over_the_overlap_and_is_zero_after() {

@@ -17,6 +17,7 @@ use tch::{Kind, Reduction, Tensor};
 
 use crate::action_dit::ActionConditioning;
 use crate::model::AdaWam;
+use crate::realtime_chunking::GivenPrefix;
 use crate::router;
 use crate::text_encoder::TextEmbedding;
 use crate::text_reasoner::ReasonerInput;
@@ -60,6 +61,10 @@ pub struct Stage1Batch {
     /// Rows whose ActionDiT sees the foresight (the ground-truth future
     /// latents), `[B]` (bool). The others train the action-only path.
     pub with_foresight: Tensor,
+    /// How many leading actions of each row are given to the ActionDiT
+    /// (training-time action conditioning: clean, at flow time 1, left out
+    /// of the loss), `[B]` (int64); 0: none.
+    pub given: Tensor,
 }
 
 /// Weights of the stage-1 terms.
@@ -230,11 +235,25 @@ impl AdaWam {
                 foresight: foresight.as_ref(),
             });
             let actions = pick(&batch.actions);
+            let given = pick(&batch.given.to_device(dev));
+            let any_given = given.gt(0).any().int64_value(&[]) != 0;
             let share = rows.len() as f64 / (b as f64 * draws as f64);
             for _ in 0..draws {
                 let (tau_a, x_a, a_target) = flow_pair(&actions);
-                let pred = self.action_dit.velocity(&actx, &x_a, &tau_a);
-                l_action += mse(&pred, &a_target) * share;
+                if any_given {
+                    // The given tokens clean at τ = 1; the loss is the mean
+                    // over the sampled ones.
+                    let g = GivenPrefix::from_lengths(actions.shallow_clone(), &given);
+                    let pred = self
+                        .action_dit
+                        .velocity(&actx, &g.apply(&x_a), &g.times(&tau_a));
+                    let w = g.sampled();
+                    let n = w.sum(Kind::Float) * actions.size()[2] as f64;
+                    l_action += ((pred - a_target).square() * &w).sum(Kind::Float) / n * share;
+                } else {
+                    let pred = self.action_dit.velocity(&actx, &x_a, &tau_a);
+                    l_action += mse(&pred, &a_target) * share;
+                }
             }
         }
 
@@ -402,6 +421,12 @@ impl AdaWam {
         self.config.action.execute_len = Some(n);
     }
 
+    /// Sets `action_dit.max_prefix_delay`: the largest delay its ActionDiT
+    /// was trained to condition on (training-time action conditioning).
+    pub fn set_max_prefix_delay(&mut self, d: usize) {
+        self.config.action_dit.max_prefix_delay = d;
+    }
+
     /// Fits `router.input_reference` (the input-novelty signal of every
     /// reply) to reference frames `images` `[F, cams, 3, H, W]` in [-1, 1]
     /// (held-out frames of the training distribution), encoded 256 at a
@@ -502,6 +527,7 @@ mod tests {
             text_label: Tensor::from_slice(&[1.0f32, 0.0, 0.0, 1.0]),
             visual_label: Tensor::from_slice(&[0.0f32, 1.0, 0.0, 1.0]),
             with_foresight: Tensor::from_slice(&[true, false, true, false]),
+            given: Tensor::from_slice(&[0i64, 3, 0, 0]),
         }
     }
 

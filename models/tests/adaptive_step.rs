@@ -14,14 +14,26 @@ fn model() -> AdaWam {
     AdaWam::load_embedded(&RuntimeOptions::default()).unwrap()
 }
 
-/// The embedded model with both router thresholds set to `thr`.
-fn model_with_thresholds(text: f32, visual: f32) -> AdaWam {
+/// The embedded model with its config changed by `edit`.
+fn model_with(edit: impl FnOnce(&mut serde_json::Value)) -> AdaWam {
     let mut src = ModelSource::embedded();
     let mut cfg: serde_json::Value = serde_json::from_str(&src.config_json).unwrap();
-    cfg["router"]["text_threshold"] = serde_json::json!(text);
-    cfg["router"]["visual_threshold"] = serde_json::json!(visual);
+    edit(&mut cfg);
     src.config_json = cfg.to_string();
     AdaWam::load(&src, &RuntimeOptions::default()).unwrap()
+}
+
+/// The embedded model with both router thresholds set to `thr`.
+fn model_with_thresholds(text: f32, visual: f32) -> AdaWam {
+    model_with(|cfg| {
+        cfg["router"]["text_threshold"] = serde_json::json!(text);
+        cfg["router"]["visual_threshold"] = serde_json::json!(visual);
+    })
+}
+
+/// The embedded model with `action_dit.max_prefix_delay` set to `d`.
+fn model_with_prefix_delay(d: usize) -> AdaWam {
+    model_with(|cfg| cfg["action_dit"]["max_prefix_delay"] = serde_json::json!(d))
 }
 
 /// A deterministic observation that differs by `variant`.
@@ -838,9 +850,10 @@ fn rows_joining_a_decode_between_tokens_write_what_they_write_alone() {
 }
 
 #[test]
-fn real_time_chunking_follows_the_prefix_and_leaves_other_rows_unchanged() {
+fn real_time_chunking_guidance_follows_the_prefix_and_leaves_other_rows_unchanged() {
     use adawam_models::realtime_chunking::ActionPrefix;
-    let m = model();
+    // Not trained to condition on a prefix: every delay is guided.
+    let m = model_with_prefix_delay(0);
     let (h, a) = (m.config().action.chunk_len, m.config().action.action_dim);
     let modes = [ReasoningMode::ActionOnly, ReasoningMode::AlwaysVisual];
     let eps: Vec<_> = (0..2)
@@ -911,4 +924,60 @@ fn real_time_chunking_follows_the_prefix_and_leaves_other_rows_unchanged() {
         );
         assert!(g.actions.iter().all(|x| x.is_finite()));
     }
+}
+
+#[test]
+fn a_trained_prefix_is_given_exactly_a_longer_one_is_guided_and_delay_zero_is_plain() {
+    use adawam_models::realtime_chunking::ActionPrefix;
+    let (h, a) = {
+        let c = model().config().clone();
+        (c.action.chunk_len, c.action.action_dim)
+    };
+    let modes = [ReasoningMode::ActionOnly, ReasoningMode::AlwaysVisual];
+    let step = |m: &AdaWam, prefix: Option<&ActionPrefix>| {
+        let eps: Vec<_> = (0..2)
+            .map(|i| m.new_episode(TASKS[i], 90 + i as u64).unwrap())
+            .collect();
+        let obs = [observation(m, 3), observation(m, 4)];
+        let first = run(m, &eps, &obs, &modes, false);
+        let next: Vec<_> = first.iter().map(|o| o.episode.clone()).collect();
+        let obs: Vec<_> = [observation(m, 5), observation(m, 6)]
+            .into_iter()
+            .enumerate()
+            .map(|(i, o)| o.with_prefix(prefix.filter(|_| i == 0).cloned()))
+            .collect();
+        run(m, &next, &obs, &modes, false)
+    };
+    let prefix = |delay: usize| ActionPrefix {
+        actions: (0..(h / 2) * a)
+            .map(|e| ((e * 13 % 7) as f32 - 3.0) * 0.01)
+            .collect(),
+        rows: h / 2,
+        delay,
+    };
+    let trained = model_with_prefix_delay(4);
+    let plain = step(&trained, None);
+
+    // d = 3 <= 4: the first 3 actions are the prefix (to float rounding of
+    // the normalization's round trip), reported as followed exactly.
+    let p = prefix(3);
+    let given = step(&trained, Some(&p));
+    let g = &given[0].chunk;
+    assert!(max_abs_diff(&g.actions[..3 * a], &p.actions[..3 * a]) < 1e-5);
+    let follow = g.prefix_follow.expect("a prefixed row reports its follow");
+    assert_eq!(follow.delay_max_error, 0.0);
+    assert!(max_abs_diff(&g.actions[3 * a..], &plain[0].chunk.actions[3 * a..]) > 1e-4);
+    assert!(g.actions.iter().all(|x| x.is_finite()));
+    // The row without a prefix is sampled apart: unchanged.
+    assert!(given[1].chunk.prefix_follow.is_none());
+    assert!(max_abs_diff(&given[1].chunk.actions, &plain[1].chunk.actions) <= BATCH_TOLERANCE);
+
+    // d = 6 > 4: guided, so followed only approximately.
+    let guided = step(&trained, Some(&prefix(6)));
+    let follow = guided[0].chunk.prefix_follow.unwrap();
+    assert!(follow.delay_max_error > 1e-4, "{follow:?}");
+
+    // d = 0: nothing is given; the chunk is the plain one.
+    let zero = step(&trained, Some(&prefix(0)));
+    assert!(max_abs_diff(&zero[0].chunk.actions, &plain[0].chunk.actions) <= BATCH_TOLERANCE);
 }

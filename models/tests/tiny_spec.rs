@@ -3,9 +3,11 @@
 //! docs alone (it reads only the model directory's files), must give the
 //! router probabilities, the input novelty and the actions the Rust model
 //! gives, on the shipped default, within 1e-5: of an action-only chunk and
-//! of a `<VR>` chunk (the VideoDiT's dream, then the ActionDiT on it), from
-//! the same initial noise, which the test draws with the model's own seeded
-//! streams and passes on.
+//! of a `<VR>` chunk (the VideoDiT's dream, then the ActionDiT on it) and of
+//! an action-only chunk given a real-time chunking prefix (the default's
+//! config with `action_dit.max_prefix_delay` set, so that the prefix is
+//! given, not guided), from the same initial noise, which the test draws
+//! with the model's own seeded streams and passes on.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -14,13 +16,26 @@ mod support;
 use std::path::Path;
 
 use adawam_models::flow::{seeded_noise, NoiseStream};
+use adawam_models::realtime_chunking::ActionPrefix;
 use adawam_models::{AdaWam, Observation, ReasoningMode, RuntimeOptions, StagedModel, StepRequest};
 
 #[test]
 fn an_implementation_from_the_docs_alone_gives_the_same_router_novelty_and_actions() {
-    let model = AdaWam::load_embedded(&RuntimeOptions::default()).unwrap();
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("default");
+    // The default's files, with a config that gives prefixes of up to 8
+    // actions (no tensor depends on it).
+    let default = Path::new(env!("CARGO_MANIFEST_DIR")).join("default");
     let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("model");
+    std::fs::create_dir(&dir).unwrap();
+    for f in ["model.safetensors", "tokenizer.json"] {
+        std::fs::copy(default.join(f), dir.join(f)).unwrap();
+    }
+    let mut config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(default.join("config.json")).unwrap())
+            .unwrap();
+    config["action_dit"]["max_prefix_delay"] = serde_json::json!(8);
+    std::fs::write(dir.join("config.json"), config.to_string()).unwrap();
+    let model = AdaWam::load_dir(&dir, &RuntimeOptions::default()).unwrap();
     for (variant, task) in [
         (1, "pick up the red cube"),
         (5, "put the green ball in the basket"),
@@ -47,6 +62,16 @@ fn an_implementation_from_the_docs_alone_gives_the_same_router_novelty_and_actio
             NoiseStream::Video,
             c.video_dit.future_frames * c.tokens_per_frame() * c.visual_encoder.latent_channels,
         );
+        // The robot executes 3 actions of its previous chunk (any values
+        // in robot units) while this one is computed.
+        let a = chunk.action_dim;
+        let prefix = ActionPrefix {
+            actions: (0..5 * a)
+                .map(|e| ((e * 7 % 11) as f32 - 5.0) * 0.004)
+                .collect(),
+            rows: 5,
+            delay: 3,
+        };
         std::fs::write(
             &case,
             serde_json::json!({
@@ -55,6 +80,7 @@ fn an_implementation_from_the_docs_alone_gives_the_same_router_novelty_and_actio
                 "state": obs.state,
                 "action_noise": noise,
                 "video_noise": video_noise,
+                "prefix": {"actions": prefix.actions, "delay": prefix.delay},
             })
             .to_string(),
         )
@@ -67,24 +93,34 @@ fn an_implementation_from_the_docs_alone_gives_the_same_router_novelty_and_actio
             serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
         let episode = model.new_episode(task, 1).unwrap();
         let prepared = model.prepare(&obs).unwrap();
-        let step = |mode| {
+        let with_prefix = model
+            .prepare(&obs)
+            .unwrap()
+            .with_prefix(Some(prefix.clone()));
+        let step = |mode, observation| {
             model
                 .step(&[StepRequest {
                     episode: &episode,
-                    observation: &prepared,
+                    observation,
                     mode,
                     return_dreams: false,
                 }])
                 .unwrap()
         };
-        let got = step(ReasoningMode::ActionOnly);
-        let dreamed = step(ReasoningMode::Forced {
-            text: false,
-            visual: true,
-        });
+        let got = step(ReasoningMode::ActionOnly, &prepared);
+        let dreamed = step(
+            ReasoningMode::Forced {
+                text: false,
+                visual: true,
+            },
+            &prepared,
+        );
+        let given = step(ReasoningMode::ActionOnly, &with_prefix);
+        assert_eq!(given[0].chunk.prefix_follow.unwrap().delay_max_error, 0.0);
         for (key, chunk) in [
             ("actions", &got[0].chunk),
             ("actions_with_foresight", &dreamed[0].chunk),
+            ("actions_with_prefix", &given[0].chunk),
         ] {
             let theirs: Vec<f64> = want[key]
                 .as_array()

@@ -29,6 +29,50 @@ pub struct TrainConfig {
     /// alone on a finished model. Only that run reads it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub refit_visual: Option<RefitVisualConfig>,
+    /// `adawam-train --action-prefix`: training-time action conditioning
+    /// of a finished model's ActionDiT for real-time chunking. Only that
+    /// run reads it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action_prefix: Option<ActionPrefixConfig>,
+}
+
+/// Training-time action conditioning (Black et al., 2025, "Training-Time
+/// Action Conditioning for Efficient Real-Time Chunking") of a finished
+/// model (`adawam-train --action-prefix`): only the ActionDiT trains. Each
+/// round rolls the policy out (`[dagger]`'s stride, modes and batch, on
+/// worlds of its own), each group of worlds at one inference delay and
+/// executing chunks as a real-time chunking robot does
+/// ([`crate::dagger::rollout`]), and has the expert label every boundary
+/// after the actions the robot executed from its previous chunk while the
+/// next was computed; the ActionDiT then learns on those and on
+/// demonstrations, with a sample's first `d` actions given (clean, at flow
+/// time 1, out of the loss).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActionPrefixConfig {
+    /// The largest delay `d` trained, in actions: the model's
+    /// `action_dit.max_prefix_delay`.
+    pub max_delay: usize,
+    /// Probability that a demonstration sample has a prefix (its own first
+    /// `d` actions, `d` uniform in `1..=max_delay`); the others train the
+    /// plain sampler.
+    pub p_given: f64,
+    /// The inference delays of the rollouts, in control ticks: each group
+    /// of `dagger.rollout_batch` worlds runs at the next of the cycle, over
+    /// the rounds (0: synchronous; [`crate::dagger::rollout`]). Each at most
+    /// `max_delay`.
+    pub rollout_delays: Vec<usize>,
+    /// Rounds of rollout, labelling and fine-tuning.
+    pub rounds: usize,
+    /// Rollout episodes per round (seen split, world seeds from
+    /// [`crate::dagger::ACTION_PREFIX_SEED`], new ones every round).
+    pub episodes: usize,
+    /// Probability that a step draws its batch from the demonstrations
+    /// instead of the rollouts' aggregate.
+    pub demo_fraction: f64,
+    /// The optimizer schedule of each round's fine-tuning.
+    #[serde(flatten)]
+    pub schedule: Schedule,
 }
 
 /// The `<VR>` refit of a finished model (`adawam-train --refit-visual`).
@@ -299,6 +343,35 @@ impl TrainConfig {
                 );
             }
         }
+        if let Some(a) = &self.action_prefix {
+            a.schedule.check("action_prefix")?;
+            if a.max_delay == 0 {
+                return bad("action_prefix.max_delay", "must be at least 1 action");
+            }
+            if a.rounds == 0 {
+                return bad("action_prefix.rounds", "must be at least 1");
+            }
+            if a.rollout_delays.is_empty() {
+                return bad("action_prefix.rollout_delays", "name at least one delay");
+            }
+            if a.rollout_delays.iter().any(|&d| d > a.max_delay) {
+                return bad(
+                    "action_prefix.rollout_delays",
+                    "each delay must be at most action_prefix.max_delay",
+                );
+            }
+            if a.episodes == 0 {
+                return bad("action_prefix.episodes", "must be at least 1");
+            }
+            for (f, p) in [
+                ("action_prefix.p_given", a.p_given),
+                ("action_prefix.demo_fraction", a.demo_fraction),
+            ] {
+                if !(0.0..=1.0).contains(&p) {
+                    return bad(f, "must be a probability in [0, 1]");
+                }
+            }
+        }
         if let Some(g) = &self.dagger {
             if g.rounds == 0 {
                 return bad(
@@ -375,6 +448,30 @@ mod tests {
         let bad = TINY.replace("weight_decay = 0.0", "weight_decay = 0.01");
         let e = TrainConfig::from_toml(&bad).unwrap_err().to_string();
         assert!(e.contains("refit_visual.weight_decay"), "{e}");
+        for (from, to, field) in [
+            ("max_delay = 8", "max_delay = 0", "action_prefix.max_delay"),
+            ("p_given = 0.5", "p_given = 1.5", "action_prefix.p_given"),
+            (
+                "rollout_delays = [",
+                "rollout_delays = [9, ",
+                "action_prefix.rollout_delays",
+            ),
+            (
+                "rollout_delays = [2, 4, 6, 0, 3, 5, 1, 7, 8]",
+                "rollout_delays = []",
+                "action_prefix.rollout_delays",
+            ),
+            (
+                "max_delay = 8",
+                "max_delay = 8\ntrain_delay = 2",
+                "train_delay",
+            ),
+        ] {
+            let bad = TINY.replace(from, to);
+            assert_ne!(bad, TINY, "{from}");
+            let e = TrainConfig::from_toml(&bad).unwrap_err().to_string();
+            assert!(e.contains(field), "{field}: {e}");
+        }
         let bad = TINY.replace("rename_objects = 0.5", "rename_objects = -0.1");
         let e = TrainConfig::from_toml(&bad).unwrap_err().to_string();
         assert!(e.contains("stage2.rename_objects"), "{e}");

@@ -171,7 +171,8 @@ impl LossLog {
     }
 
     /// Draws `loss.png` (stage 1), `loss-stage2.png` and, after DAgger
-    /// rounds, `loss-dagger.png` into `dir`.
+    /// rounds, `loss-dagger.png` (after `--action-prefix` rounds,
+    /// `loss-action-prefix.png`) into `dir`.
     pub fn plot(&self, dir: &Path) -> Result<(), TrainError> {
         let s1: [(&str, Field); 5] = [
             ("VideoDiT FM", |r| r.video_fm),
@@ -224,6 +225,27 @@ impl LossLog {
                     title:
                         "DAgger rounds: fine-tuning on demonstrations and expert-labelled rollouts"
                             .into(),
+                    x_label: "optimizer step (all rounds)".into(),
+                    y_label: "loss".into(),
+                    log_y: true,
+                    series,
+                    legend: Corner::UpperRight,
+                },
+            )?;
+        }
+        if self.has(5) {
+            let fm: [(&str, Field); 1] = [("ActionDiT FM", |r| r.action_fm)];
+            let series = self.train_and_val(
+                5,
+                &fm,
+                "train: demos and rollouts, some with a prefix",
+                "val: demos, some with a prefix",
+            );
+            line_chart(
+                &dir.join("loss-action-prefix.png"),
+                &LineChart {
+                    title: "--action-prefix: the ActionDiT given the actions executed meanwhile"
+                        .into(),
                     x_label: "optimizer step (all rounds)".into(),
                     y_label: "loss".into(),
                     log_y: true,

@@ -25,6 +25,7 @@
 //!   no fine-manipulation labels, so `<VR>`'s BCE is off on the aggregate.
 
 use adawam_annotation::FrameLabel;
+use adawam_models::realtime_chunking::ActionPrefix;
 use adawam_models::{AdaWam, ModelConfig, ReasoningMode, StagedModel, StepRequest};
 use adawam_world::expert::{Expert, Noise};
 use adawam_world::task::Split;
@@ -38,6 +39,10 @@ use crate::TrainError;
 /// demonstrations use `0..demos`, validation 1 000 000…, the evaluation
 /// 2 000 000…: the rollouts never touch an evaluated world.
 pub const DAGGER_SEED: u64 = 3_000_000;
+
+/// First world seed of the `--action-prefix` rollouts (seen split), past
+/// every DAgger round's.
+pub const ACTION_PREFIX_SEED: u64 = 3_500_000;
 
 /// What one round of rollouts did and collected.
 #[derive(Debug, Default)]
@@ -75,7 +80,12 @@ fn expert_seed(seed: u64, k: usize) -> u64 {
 
 /// The expert's label of the state of `world` at chunk boundary `k` of its
 /// rollout, whose earlier boundaries' frames are `past` (oldest first) and
-/// whose frame now is `now`: one sample (see the module docs).
+/// whose frame now is `now`: one sample (see the module docs). With a
+/// `prefix` (real-time chunking, [`rollout`]'s `action_prefix`), the robot
+/// first executes those actions and the expert continues from where they
+/// leave it; the sample's chunk is the prefix, then the expert's actions,
+/// and its first `prefix.len()` actions are given, not learned.
+#[allow(clippy::too_many_arguments)]
 fn label(
     world: &World,
     k: usize,
@@ -84,6 +94,7 @@ fn label(
     noise: Noise,
     data: &DataConfig,
     model: &ModelConfig,
+    prefix: &[[f32; 7]],
 ) -> Result<Episode, TrainError> {
     let s = data.stride;
     let horizon = model.action.chunk_len;
@@ -115,7 +126,10 @@ fn label(
     };
     let mut labels: Vec<FrameLabel> = (0..=p).map(|t| subtask(t, world)).collect();
     for h in 1..len - p {
-        let a = expert.act(&w);
+        let a = match prefix.get(h - 1) {
+            Some(&a) => a,
+            None => expert.act(&w),
+        };
         if a.iter().any(|v| !v.is_finite()) {
             return Err(failed(
                 world.seed,
@@ -143,100 +157,204 @@ fn label(
         labels,
         frame_of: Some(frame_of),
         positions: p..p + 1,
+        given: prefix.len(),
     })
 }
 
+/// One world of a rollout group: its episode, what it executes and what
+/// it has seen.
+struct Robot {
+    world: World,
+    episode: adawam_models::EpisodeState,
+    mode: ReasoningMode,
+    /// The chunk it executes (row-major, robot units); empty before the first.
+    chunk: Vec<f32>,
+    /// The next action of `chunk` to execute.
+    next: usize,
+    /// The chunk being computed and the control ticks until it arrives.
+    inflight: Option<(Vec<f32>, usize)>,
+    /// The frames of its earlier chunk boundaries, oldest first.
+    past: Vec<Vec<u8>>,
+}
+
 /// Rolls `model` out on the seen-split worlds `seeds`, `batch` at a time,
-/// episode i in `modes[i % modes.len()]`, executing `data.stride` actions of
-/// each chunk, and labels every chunk boundary with the expert (its noise
-/// from `data`).
+/// episode i in `modes[i % modes.len()]`, and labels every chunk boundary
+/// with the expert (its noise from `data`). Group `g` of `batch` worlds
+/// runs at the inference delay `delays[g % delays.len()]` (in control
+/// ticks):
+///
+/// - `d = 0`: the robot waits for each chunk and executes its first
+///   `data.stride` actions (synchronous, as a DAgger round runs);
+/// - `d > 0`: asynchronous, as real-time chunking runs on a robot (the
+///   SDK's `RealtimeChunker`): after the first chunk (waited for), the next
+///   is asked for when `data.stride` actions of the current one are
+///   executed, with the rest of it as the prefix and `d` as the delay; the
+///   robot executes the next `d` of those while it is computed, then
+///   switches to the new chunk at its action `d`. The boundary's label is
+///   those `d` actions, then the expert's from where they leave the robot
+///   (their first `d` actions given to the ActionDiT, [`label`]).
 pub fn rollout(
     model: &AdaWam,
     seeds: std::ops::Range<u64>,
     modes: &[ReasoningMode],
     batch: usize,
     data: &DataConfig,
+    delays: &[usize],
 ) -> Result<Rollouts, TrainError> {
     let cfg = model.config().clone();
     let noise = Noise {
         aim: data.noise_aim,
         jitter: data.noise_jitter,
     };
+    let (horizon, a) = (cfg.action.chunk_len, cfg.action.action_dim);
     let mut out = Rollouts::default();
     let all: Vec<u64> = seeds.collect();
     for (g, group) in all.chunks(batch.max(1)).enumerate() {
-        let mut worlds: Vec<World> = group.iter().map(|&s| World::new(s, Split::Seen)).collect();
-        let mut episodes = Vec::with_capacity(group.len());
-        let mut mode = Vec::with_capacity(group.len());
-        for (i, w) in worlds.iter().enumerate() {
-            episodes.push(
-                model
-                    .new_episode(&w.instruction(), w.seed)
-                    .map_err(|e| failed(w.seed, e))?,
-            );
-            mode.push(modes[(g * batch + i) % modes.len()]);
+        let delay = delays.get(g % delays.len().max(1)).copied().unwrap_or(0);
+        let mut robots = Vec::with_capacity(group.len());
+        for (i, &seed) in group.iter().enumerate() {
+            let world = World::new(seed, Split::Seen);
+            robots.push(Robot {
+                episode: model
+                    .new_episode(&world.instruction(), seed)
+                    .map_err(|e| failed(seed, e))?,
+                world,
+                mode: modes[(g * batch + i) % modes.len()],
+                chunk: Vec::new(),
+                next: 0,
+                inflight: None,
+                past: Vec::new(),
+            });
         }
-        let mut past: Vec<Vec<Vec<u8>>> = vec![Vec::new(); group.len()];
         let mut k = 0usize;
         loop {
-            let active: Vec<usize> = (0..worlds.len())
-                .filter(|&i| !worlds[i].finished())
-                .collect();
-            if active.is_empty() {
-                break;
+            // A chunk that arrives this tick replaces the one executing; its
+            // first `delay` actions are in the past.
+            for r in robots.iter_mut() {
+                if let Some((chunk, 0)) = &r.inflight {
+                    r.chunk = chunk.clone();
+                    r.next = delay;
+                    r.inflight = None;
+                }
             }
-            let mut frames = Vec::with_capacity(active.len());
-            let mut prepared = Vec::with_capacity(active.len());
-            for &i in &active {
-                let px = render_frame(&worlds[i].scene, &cfg);
-                let obs = observation(&px, worlds[i].scene.state(), &cfg);
-                prepared.push(model.prepare(&obs).map_err(|e| failed(worlds[i].seed, e))?);
-                frames.push(px);
-            }
-            let requests: Vec<StepRequest<'_>> = active
-                .iter()
-                .zip(&prepared)
-                .map(|(&i, o)| StepRequest {
-                    episode: &episodes[i],
-                    observation: o,
-                    mode: mode[i],
-                    return_dreams: false,
+            let asking: Vec<usize> = (0..robots.len())
+                .filter(|&i| {
+                    let r = &robots[i];
+                    !r.world.finished()
+                        && r.inflight.is_none()
+                        && (r.chunk.is_empty() || r.next >= data.stride)
                 })
                 .collect();
-            let outs = model.step(&requests).map_err(|e| {
-                let seeds: Vec<u64> = active.iter().map(|&i| worlds[i].seed).collect();
-                TrainError::Data(format!(
-                    "DAgger rollout step {k} of worlds {seeds:?} (seen split): {e}"
-                ))
-            })?;
-            drop(requests);
-            for ((&i, px), o) in active.iter().zip(frames).zip(outs) {
-                let w = &mut worlds[i];
-                out.samples
-                    .push(label(w, k, &past[i], px.clone(), noise, data, &cfg)?);
-                out.chunks += 1;
-                out.text_fired += usize::from(o.chunk.router.text);
-                out.visual_fired += usize::from(o.chunk.router.visual);
-                let a = o.chunk.action_dim;
-                for row in o.chunk.actions.chunks(a).take(data.stride) {
-                    if w.finished() {
-                        break;
-                    }
-                    if row.iter().any(|v| !v.is_finite()) {
-                        return Err(failed(w.seed, format!("the policy's action {row:?}")));
-                    }
-                    w.step(row);
-                }
-                past[i].push(px);
-                episodes[i] = o.episode;
+            if robots.iter().all(|r| r.world.finished()) {
+                break;
             }
-            k += 1;
+            if !asking.is_empty() {
+                let mut frames = Vec::with_capacity(asking.len());
+                let mut prepared = Vec::with_capacity(asking.len());
+                let mut prefixes = Vec::with_capacity(asking.len());
+                for &i in &asking {
+                    let r = &robots[i];
+                    let px = render_frame(&r.world.scene, &cfg);
+                    let obs = observation(&px, r.world.scene.state(), &cfg);
+                    let obs = model.prepare(&obs).map_err(|e| failed(r.world.seed, e))?;
+                    // The actions the robot executes before the new chunk
+                    // arrives (none for the first, which it waits for).
+                    let prefix = (delay > 0 && !r.chunk.is_empty()).then(|| {
+                        let rest = &r.chunk[(r.next * a).min(r.chunk.len())..];
+                        ActionPrefix {
+                            actions: rest.to_vec(),
+                            rows: rest.len() / a,
+                            delay: delay.min(rest.len() / a),
+                        }
+                    });
+                    prefixes.push(prefix.clone());
+                    prepared.push(obs.with_prefix(prefix));
+                    frames.push(px);
+                }
+                let requests: Vec<StepRequest<'_>> = asking
+                    .iter()
+                    .zip(&prepared)
+                    .map(|(&i, o)| StepRequest {
+                        episode: &robots[i].episode,
+                        observation: o,
+                        mode: robots[i].mode,
+                        return_dreams: false,
+                    })
+                    .collect();
+                let outs = model.step(&requests).map_err(|e| {
+                    let seeds: Vec<u64> = asking.iter().map(|&i| robots[i].world.seed).collect();
+                    TrainError::Data(format!(
+                        "DAgger rollout step {k} of worlds {seeds:?} (seen split): {e}"
+                    ))
+                })?;
+                drop(requests);
+                for (((&i, px), o), prefix) in asking.iter().zip(frames).zip(outs).zip(prefixes) {
+                    let r = &mut robots[i];
+                    let executed: Vec<[f32; 7]> = prefix
+                        .map(|p| {
+                            p.actions
+                                .chunks_exact(a)
+                                .take(p.delay)
+                                .map(|row| {
+                                    std::array::from_fn(|j| row.get(j).copied().unwrap_or(0.0))
+                                })
+                                .collect()
+                        })
+                        .unwrap_or_default();
+                    let kb = r.past.len();
+                    out.samples.push(label(
+                        &r.world,
+                        kb,
+                        &r.past,
+                        px.clone(),
+                        noise,
+                        data,
+                        &cfg,
+                        &executed,
+                    )?);
+                    out.chunks += 1;
+                    out.text_fired += usize::from(o.chunk.router.text);
+                    out.visual_fired += usize::from(o.chunk.router.visual);
+                    if let Some(row) = o
+                        .chunk
+                        .actions
+                        .chunks(a)
+                        .find(|row| row.iter().any(|v| !v.is_finite()))
+                    {
+                        return Err(failed(r.world.seed, format!("the policy's action {row:?}")));
+                    }
+                    r.past.push(px);
+                    r.episode = o.episode;
+                    if r.chunk.is_empty() || delay == 0 {
+                        r.chunk = o.chunk.actions;
+                        r.next = 0;
+                    } else {
+                        r.inflight = Some((o.chunk.actions, delay));
+                    }
+                }
+                k += 1;
+            }
+            // One control tick: every robot executes its next action (or
+            // stalls when its chunk ran out before the next arrived).
+            for r in robots.iter_mut() {
+                if r.world.finished() {
+                    continue;
+                }
+                if r.next < horizon {
+                    let row = &r.chunk[r.next * a..(r.next + 1) * a];
+                    r.world.step(row);
+                    r.next += 1;
+                }
+                if let Some((_, n)) = &mut r.inflight {
+                    *n = n.saturating_sub(1);
+                }
+            }
         }
-        for w in &worlds {
+        for r in &robots {
             out.episodes += 1;
-            out.solved += usize::from(w.success());
-            out.subtasks_done += w.done;
-            out.subtasks += w.subtasks.len();
+            out.solved += usize::from(r.world.success());
+            out.subtasks_done += r.world.done;
+            out.subtasks += r.world.subtasks.len();
         }
     }
     Ok(out)
@@ -270,6 +388,7 @@ mod tests {
             Noise::default(),
             &d,
             &cfg,
+            &[],
         )
         .unwrap();
         let p = ep.positions.start;
@@ -314,7 +433,7 @@ mod tests {
         }
         assert_eq!(w.done, 1, "the expert finishes the first subtask");
         let f1 = render_frame(&w.scene, &cfg);
-        let ep = label(&w, 1, &[f0], f1, Noise::default(), &d, &cfg).unwrap();
+        let ep = label(&w, 1, &[f0], f1, Noise::default(), &d, &cfg, &[]).unwrap();
         let p = ep.positions.start;
         let eps = [ep];
         let tok = crate::data::test_tokenizer(&cfg);
@@ -338,12 +457,90 @@ mod tests {
     }
 
     #[test]
+    fn a_label_after_a_prefix_is_the_prefix_then_the_experts_continuation_from_there() {
+        let cfg = presets::tiny();
+        let d = data();
+        let w = World::new(5, Split::Seen);
+        let f0 = render_frame(&w.scene, &cfg);
+        let prefix = [
+            [0.03, -0.02, 0.0, 0.0, 0.0, 0.0, -1.0],
+            [0.03, -0.02, 0.01, 0.0, 0.0, 0.0, -1.0],
+        ];
+        let ep = label(&w, 0, &[], f0, Noise::default(), &d, &cfg, &prefix).unwrap();
+        assert_eq!(ep.given, 2);
+        assert_eq!(ep.actions[..2], prefix[..]);
+        // From where the prefix leaves the robot, the expert of this
+        // boundary's seed writes the rest.
+        let mut c = w.clone();
+        for a in &prefix {
+            c.step(a);
+        }
+        let mut ex = Expert::new(expert_seed(w.seed, 0), Noise::default());
+        let want: Vec<[f32; 7]> = (2..cfg.action.chunk_len)
+            .map(|_| {
+                let a = ex.act(&c);
+                c.step(&a);
+                a
+            })
+            .collect();
+        assert_eq!(ep.actions[2..], want[..]);
+        // Without a prefix, nothing is given and the expert starts at once.
+        let plain = label(
+            &w,
+            0,
+            &[],
+            ep.frame(0).to_vec(),
+            Noise::default(),
+            &d,
+            &cfg,
+            &[],
+        )
+        .unwrap();
+        assert_eq!(plain.given, 0);
+        assert_ne!(plain.actions[..2], prefix[..]);
+    }
+
+    #[test]
+    fn an_asynchronous_rollout_gives_every_boundary_after_the_first_its_delay() {
+        let mut cfg = presets::tiny();
+        cfg.action_dit.max_prefix_delay = 3;
+        let tok =
+            adawam_models::tokenizer::word_level_json(adawam_models::tokenizer::DEFAULT_WORDS);
+        let model = AdaWam::seeded(cfg, tok.as_bytes(), 3).unwrap();
+        let d = data();
+        let run = |delay: usize| {
+            tch::no_grad(|| {
+                rollout(
+                    &model,
+                    11..12,
+                    &[ReasoningMode::ActionOnly],
+                    1,
+                    &d,
+                    &[delay],
+                )
+                .unwrap()
+            })
+        };
+        let r = run(3);
+        assert_eq!(r.episodes, 1);
+        assert_eq!(r.samples.len(), r.chunks);
+        assert!(r.chunks > 2, "{} chunks", r.chunks);
+        assert_eq!(r.samples[0].given, 0, "the first chunk is waited for");
+        assert!(r.samples[1..].iter().all(|s| s.given == 3));
+        // Synchronous: nothing given, and a request every `stride` actions
+        // (the world runs to its step limit unsolved or stops when solved).
+        let s = run(0);
+        assert!(s.samples.iter().all(|s| s.given == 0));
+        assert!(s.chunks > 2);
+    }
+
+    #[test]
     fn the_first_boundary_has_no_history() {
         let cfg = presets::tiny();
         let d = data();
         let w = World::new(4, Split::Seen);
         let f0 = render_frame(&w.scene, &cfg);
-        let ep = label(&w, 0, &[], f0.clone(), Noise::default(), &d, &cfg).unwrap();
+        let ep = label(&w, 0, &[], f0.clone(), Noise::default(), &d, &cfg, &[]).unwrap();
         assert_eq!(ep.positions, 0..1);
         assert_eq!(ep.frame(0), f0.as_slice());
     }

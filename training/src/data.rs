@@ -58,6 +58,10 @@ pub struct Episode {
     /// The time steps that are samples: every step of a demonstration, the
     /// one chunk boundary of a DAgger sample.
     pub positions: std::ops::Range<usize>,
+    /// For a real-time chunking sample ([`crate::dagger`]), how many of the
+    /// chunk's first actions are the prefix the robot executed (given to the
+    /// ActionDiT, not learned); 0 for every other sample.
+    pub given: usize,
 }
 
 impl Episode {
@@ -147,6 +151,7 @@ pub fn episode(seed: u64, split: Split, data: &DataConfig, model: &ModelConfig) 
         labels,
         frame_of: None,
         positions: 0..demo.frames.len(),
+        given: 0,
     }
 }
 
@@ -259,6 +264,7 @@ pub struct Sampler<'a> {
     stage2: Vec<(usize, usize)>,
     tokens: HashMap<String, (Vec<i64>, Vec<bool>)>,
     rename_objects: f64,
+    action_prefix: Option<(usize, f64)>,
     rng: ChaCha8Rng,
 }
 
@@ -320,6 +326,7 @@ impl<'a> Sampler<'a> {
             stage2,
             tokens: HashMap::new(),
             rename_objects: 0.0,
+            action_prefix: None,
             rng: ChaCha8Rng::seed_from_u64(seed),
         })
     }
@@ -329,6 +336,16 @@ impl<'a> Sampler<'a> {
     /// none, as validation must not.
     pub fn with_renamed_objects(mut self, p: f64) -> Self {
         self.rename_objects = p;
+        self
+    }
+
+    /// Gives each stage-1 sample's first `d` actions to the ActionDiT
+    /// (training-time action conditioning) with probability `p`, `d`
+    /// uniform in `1..=max_delay`; a sample that carries its own prefix
+    /// ([`Episode::given`]) always gives it. A new sampler gives none but
+    /// those.
+    pub fn with_action_prefix(mut self, max_delay: usize, p: f64) -> Self {
+        self.action_prefix = (max_delay > 0).then_some((max_delay, p));
         self
     }
 
@@ -425,9 +442,15 @@ impl<'a> Sampler<'a> {
         let (mut state, mut actions) = (Vec::new(), Vec::new());
         let (mut tasks, mut in_force, mut subtasks) = (Vec::new(), Vec::new(), Vec::new());
         let (mut tr, mut vr, mut fs) = (Vec::new(), Vec::new(), Vec::new());
+        let mut given = Vec::with_capacity(b);
         let eps = self.eps;
         for &(e, t) in picks {
             let ep = &eps[e];
+            given.push(match self.action_prefix {
+                _ if ep.given > 0 => ep.given as i64,
+                Some((max, p)) if self.rng.random_bool(p) => self.rng.random_range(1..=max) as i64,
+                _ => 0,
+            });
             self.history(ep, t, &mut past, &mut hmask, &mut now);
             for k in 1..=self.future {
                 self.push_frame(ep, t + k * s, &mut future);
@@ -499,6 +522,7 @@ impl<'a> Sampler<'a> {
             text_label: Tensor::from_slice(&tr),
             visual_label: Tensor::from_slice(&vr),
             with_foresight: Tensor::from_slice(&fs).to_kind(Kind::Bool),
+            given: Tensor::from_slice(&given),
         })
     }
 

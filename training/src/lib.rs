@@ -111,6 +111,11 @@ pub struct TrainOptions {
     /// (the text reasoner's included: all are loaded from the directory)
     /// and the `<TR>` logit stay bit for bit. No stage 2, no round.
     pub refit_visual: bool,
+    /// Train the ActionDiT alone, on the model of `resume_stage1`, for
+    /// real-time chunking (training-time action conditioning, the config's
+    /// `[action_prefix]` rounds): every other tensor is loaded from the
+    /// directory and stays bit for bit. No stage 2, no DAgger round.
+    pub action_prefix: bool,
 }
 
 /// Validation results of stage 1.
@@ -164,6 +169,9 @@ pub struct Report {
     /// Seconds of the `--refit-visual` steps (0 without).
     #[serde(default)]
     pub refit_seconds: f64,
+    /// Seconds of the `--action-prefix` rounds (0 without).
+    #[serde(default)]
+    pub action_prefix_seconds: f64,
     /// Validation at the end of stage 1 (after DAgger's fine-tuning, when it ran).
     pub stage1: Stage1Validation,
     /// Validation at the end of stage 2.
@@ -171,6 +179,9 @@ pub struct Report {
     /// Each DAgger round's rollouts.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub dagger: Vec<DaggerRound>,
+    /// Each `--action-prefix` round's rollouts.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub action_prefix: Vec<DaggerRound>,
 }
 
 /// One DAgger round's rollouts, as `training.json` records them.
@@ -196,6 +207,46 @@ pub struct DaggerRound {
     pub samples: usize,
     /// Seconds the rollouts and labelling took.
     pub rollout_seconds: f64,
+}
+
+impl DaggerRound {
+    /// The summary of 0-based round `round`'s rollouts `r`, which took
+    /// `rollout_seconds`.
+    fn of(round: usize, r: &dagger::Rollouts, rollout_seconds: f64) -> DaggerRound {
+        DaggerRound {
+            round: round + 1,
+            episodes: r.episodes,
+            solved: r.solved,
+            subtasks_done: r.subtasks_done,
+            subtasks: r.subtasks,
+            chunks: r.chunks,
+            text_rate: r.text_fired as f64 / r.chunks.max(1) as f64,
+            visual_rate: r.visual_fired as f64 / r.chunks.max(1) as f64,
+            samples: r.samples.len(),
+            rollout_seconds,
+        }
+    }
+}
+
+/// Batches for a fine-tuning step: with probability `demo_fraction` from
+/// `demos` (weights `w_demo`), else from `aggregate` (`w_agg`), `bs` each,
+/// the choice drawn from `seed`.
+fn mixed_batches<'s, 'd: 's, 'g: 's>(
+    demos: &'s mut Sampler<'d>,
+    aggregate: &'s mut Sampler<'g>,
+    demo_fraction: f64,
+    bs: usize,
+    (w_demo, w_agg): (Stage1Weights, Stage1Weights),
+    seed: u64,
+) -> Box<dyn FnMut(usize) -> Result<WeightedBatch, TrainError> + 's> {
+    let mut pick = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    Box::new(move |_| {
+        if pick.random_bool(demo_fraction) {
+            Ok((demos.stage1_batch(bs)?, w_demo))
+        } else {
+            Ok((aggregate.stage1_batch(bs)?, w_agg))
+        }
+    })
 }
 
 /// The run's text log, written as it goes.
@@ -265,6 +316,9 @@ enum Phase {
     Dagger { step0: usize },
     /// `--refit-visual` (curve rows of stage 4).
     RefitVisual,
+    /// An `--action-prefix` round's fine-tuning (curve rows of stage 5,
+    /// steps counted on from `step0`).
+    ActionPrefix { step0: usize },
 }
 
 /// A stage-1 batch and the loss weights to train it with.
@@ -293,6 +347,7 @@ fn backbone_steps(
         Phase::Stage1 => (1u8, 0, "stage 1"),
         Phase::Dagger { step0 } => (3u8, step0, "DAgger"),
         Phase::RefitVisual => (4u8, 0, "<VR> refit"),
+        Phase::ActionPrefix { step0 } => (5u8, step0, "action prefix"),
     };
     let mut last = Stage1Validation::default();
     let mut opt = adamw(model, sch)?;
@@ -475,6 +530,31 @@ impl<'t> Samplers<'t> {
     }
 }
 
+/// A partial run on a finished model (`flag`) runs no DAgger round; it
+/// needs `--resume-stage1` (naming `resume_what`), none of the flags of
+/// `conflicts` (name, given) and each config section of `sections` (name,
+/// present, what it is read for).
+fn partial_run(
+    flag: &str,
+    opts: &TrainOptions,
+    resume_what: &str,
+    conflicts: &[(&str, bool)],
+    sections: &[(&str, bool, &str)],
+) -> Result<std::ops::Range<usize>, TrainError> {
+    let refuse = |why: String| Err(TrainError::Config(format!("{flag}: {why}")));
+    if opts.resume_stage1.is_none() {
+        return refuse(format!("needs --resume-stage1 DIR, {resume_what}"));
+    }
+    if conflicts.iter().any(|&(_, given)| given) {
+        let names: Vec<&str> = conflicts.iter().map(|&(n, _)| n).collect();
+        return refuse(format!("runs none of {}", names.join(", ")));
+    }
+    if let Some((name, _, why)) = sections.iter().find(|&&(_, present, _)| !present) {
+        return refuse(format!("needs the config's {name} section ({why})"));
+    }
+    Ok(0..0)
+}
+
 /// The DAgger rounds a run executes (0-based), checked against the config
 /// before any work.
 fn dagger_rounds(
@@ -482,21 +562,40 @@ fn dagger_rounds(
     opts: &TrainOptions,
 ) -> Result<std::ops::Range<usize>, TrainError> {
     let total = cfg.dagger.as_ref().map_or(0, |g| g.rounds);
+    if opts.action_prefix {
+        return partial_run(
+            "--action-prefix",
+            opts,
+            "the model whose ActionDiT it trains",
+            &[
+                ("--reasoner-only", opts.reasoner_only),
+                ("--dagger-rounds", opts.dagger_rounds.is_some()),
+                ("--refit-visual", opts.refit_visual),
+            ],
+            &[
+                (
+                    "[dagger]",
+                    cfg.dagger.is_some(),
+                    "its stride, modes and batch",
+                ),
+                ("[action_prefix]", cfg.action_prefix.is_some(), "its rounds"),
+            ],
+        );
+    }
     if opts.refit_visual {
-        let refuse = |why: &str| Err(TrainError::Config(format!("--refit-visual: {why}")));
-        if opts.resume_stage1.is_none() {
-            return refuse("needs --resume-stage1 DIR, the model whose router it refits");
-        }
-        if opts.reasoner_only || opts.dagger_rounds.is_some() {
-            return refuse("runs neither --reasoner-only nor --dagger-rounds");
-        }
-        if cfg.dagger.is_none() {
-            return refuse("needs the config's [dagger] section (its stride)");
-        }
-        if cfg.refit_visual.is_none() {
-            return refuse("needs the config's [refit_visual] section (its schedule)");
-        }
-        return Ok(0..0);
+        return partial_run(
+            "--refit-visual",
+            opts,
+            "the model whose router it refits",
+            &[
+                ("--reasoner-only", opts.reasoner_only),
+                ("--dagger-rounds", opts.dagger_rounds.is_some()),
+            ],
+            &[
+                ("[dagger]", cfg.dagger.is_some(), "its stride"),
+                ("[refit_visual]", cfg.refit_visual.is_some(), "its schedule"),
+            ],
+        );
     }
     if opts.reasoner_only {
         if opts.resume_stage1.is_none() {
@@ -549,6 +648,14 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
         )));
     }
     let rounds = dagger_rounds(cfg, opts)?;
+    if let (true, Some(a)) = (opts.action_prefix, &cfg.action_prefix) {
+        if execute_len + a.max_delay > model_cfg.action.chunk_len {
+            return Err(TrainError::Config(format!(
+                "action_prefix.max_delay: {} after {stride_field} = {execute_len} actions does not fit in the model's chunk ({} actions)",
+                a.max_delay, model_cfg.action.chunk_len
+            )));
+        }
+    }
     std::fs::create_dir_all(out).map_err(io(out))?;
     if cfg.threads > 0 {
         tch::set_num_threads(cfg.threads as i32);
@@ -596,6 +703,10 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     let norm = data::normalization(&train_eps);
     model.set_normalization(norm.clone());
     model.set_execute_len(execute_len);
+    // An --action-prefix run's rollouts already sample given prefixes.
+    if let (true, Some(a)) = (opts.action_prefix, &cfg.action_prefix) {
+        model.set_max_prefix_delay(a.max_delay);
+    }
     let window = cfg.stage2.transition_window;
     let samplers = Samplers {
         window,
@@ -643,7 +754,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     let val1 = val_s.fixed_stage1(160);
     let mut stage1_val;
     if let Some(dir) = &opts.resume_stage1 {
-        if opts.refit_visual {
+        if opts.refit_visual || opts.action_prefix {
             model.load_all_from(dir)?;
         } else {
             model.load_stage1_from(dir)?;
@@ -691,7 +802,10 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     // --reasoner-only and DAgger rounds, only the one after them).
     let t2 = Instant::now();
     let val2 = val_s.fixed_stage2(160);
-    let mut stage2_val = if (opts.reasoner_only && cfg.dagger.is_some()) || opts.refit_visual {
+    let mut stage2_val = if (opts.reasoner_only && cfg.dagger.is_some())
+        || opts.refit_visual
+        || opts.action_prefix
+    {
         Stage2Validation::default()
     } else {
         stage2(
@@ -709,6 +823,8 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     let mut dagger_rounds = Vec::new();
     let mut dagger_seconds = 0.0;
     let mut refit_seconds = 0.0;
+    let mut prefix_seconds = 0.0;
+    let mut prefix_rounds = Vec::new();
     if let Some(g) = &cfg.dagger {
         let td = Instant::now();
         let modes = g.session_modes()?;
@@ -744,21 +860,11 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
                     &modes,
                     g.rollout_batch,
                     &exec,
+                    &[0],
                 )
             })?;
             let rollout_seconds = tr.elapsed().as_secs_f64();
-            let summary = DaggerRound {
-                round: round + 1,
-                episodes: r.episodes,
-                solved: r.solved,
-                subtasks_done: r.subtasks_done,
-                subtasks: r.subtasks,
-                chunks: r.chunks,
-                text_rate: r.text_fired as f64 / r.chunks.max(1) as f64,
-                visual_rate: r.visual_fired as f64 / r.chunks.max(1) as f64,
-                samples: r.samples.len(),
-                rollout_seconds,
-            };
+            let summary = DaggerRound::of(round, &r, rollout_seconds);
             aggregate.extend(r.samples);
             ctx.log.line(
                 &quiet,
@@ -782,16 +888,14 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
             dagger_rounds.push(summary);
             let mut agg_s = samplers.over(&aggregate, &exec, cfg.seed ^ (0xda66 + round as u64))?;
             let agg_w = aggregate_weights(&w, g);
-            let mut pick =
-                rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed ^ (0xd1ce + round as u64));
-            let bs = g.schedule.batch_size;
-            let mut next = |_: usize| {
-                if pick.random_bool(g.demo_fraction) {
-                    Ok((train_s.stage1_batch(bs)?, w))
-                } else {
-                    Ok((agg_s.stage1_batch(bs)?, agg_w))
-                }
-            };
+            let mut next = mixed_batches(
+                &mut train_s,
+                &mut agg_s,
+                g.demo_fraction,
+                g.schedule.batch_size,
+                (w, agg_w),
+                cfg.seed ^ (0xd1ce + round as u64),
+            );
             let reasoner = model.freeze_prefix("text_reasoner.");
             ctx.log.line(
                 &quiet,
@@ -828,6 +932,27 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
                 cfg.seed,
             )?;
             refit_seconds = tr.elapsed().as_secs_f64();
+        } else if let (true, Some(a)) = (opts.action_prefix, &cfg.action_prefix) {
+            let tp = Instant::now();
+            let (v, r) = action_prefix_rounds(
+                &mut ctx,
+                &model,
+                a,
+                PrefixRun {
+                    dagger: g,
+                    modes: &modes,
+                    exec: &exec,
+                    samplers: &samplers,
+                    train_eps: &train_eps,
+                    val_eps: &val_eps,
+                    val1: &val1,
+                    weights: &w,
+                    seed: cfg.seed,
+                },
+            )?;
+            stage1_val = v;
+            prefix_rounds = r;
+            prefix_seconds = tp.elapsed().as_secs_f64();
         } else {
             stage2_val = stage2(
                 &mut ctx,
@@ -839,7 +964,8 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
             )?;
         }
     }
-    let stage2_seconds = t2.elapsed().as_secs_f64() - dagger_seconds - refit_seconds;
+    let stage2_seconds =
+        t2.elapsed().as_secs_f64() - dagger_seconds - refit_seconds - prefix_seconds;
     let (stage1_samples, stage2_samples) = (train_s.stage1_len(), train_s.stage2_len());
     drop((train_s, val_s, ctx));
     let reference = model.fit_input_reference(&data::frame_images(&val_eps, &model_cfg))?;
@@ -863,9 +989,11 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
         stage2_seconds,
         dagger_seconds,
         refit_seconds,
+        action_prefix_seconds: prefix_seconds,
         stage1: stage1_val,
         stage2: stage2_val,
         dagger: dagger_rounds,
+        action_prefix: prefix_rounds,
     };
     let p = out.join("training.json");
     std::fs::write(
@@ -876,11 +1004,12 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     log.line(
         &quiet,
         &format!(
-            "done: stage 1 {:.0}s, stage 2 {:.0}s, DAgger {:.0}s, <VR> refit {:.0}s; model directory {}",
+            "done: stage 1 {:.0}s, stage 2 {:.0}s, DAgger {:.0}s, <VR> refit {:.0}s, action prefix {:.0}s; model directory {}",
             stage1_seconds,
             stage2_seconds,
             dagger_seconds,
             refit_seconds,
+            prefix_seconds,
             out.display()
         ),
     )?;
@@ -926,6 +1055,124 @@ fn refit_visual(
     )?;
     model.unfreeze();
     Ok(v)
+}
+
+/// What an `--action-prefix` run's rounds read besides their config.
+struct PrefixRun<'r, 'a> {
+    dagger: &'r config::DaggerConfig,
+    modes: &'r [adawam_models::ReasoningMode],
+    exec: &'r config::DataConfig,
+    samplers: &'r Samplers<'a>,
+    train_eps: &'r [data::Episode],
+    val_eps: &'r [data::Episode],
+    val1: &'r [(usize, usize)],
+    weights: &'r Stage1Weights,
+    seed: u64,
+}
+
+/// `--action-prefix`: the `[action_prefix]` rounds (see
+/// [`config::ActionPrefixConfig`]), the ActionDiT alone training (the
+/// caller then sets the model's `action_dit.max_prefix_delay`). Returns the
+/// last validation (on demonstrations, some with a prefix) and each
+/// round's rollouts.
+fn action_prefix_rounds(
+    ctx: &mut Ctx<'_>,
+    model: &AdaWam,
+    a: &config::ActionPrefixConfig,
+    run: PrefixRun<'_, '_>,
+) -> Result<(Stage1Validation, Vec<DaggerRound>), TrainError> {
+    let quiet = ProgressBar::hidden();
+    let batch = run.dagger.rollout_batch.max(1);
+    let groups = a.episodes.div_ceil(batch);
+    let mut train_s = run
+        .samplers
+        .over(run.train_eps, run.exec, run.seed ^ 0xac71)?
+        .with_action_prefix(a.max_delay, a.p_given);
+    let mut val_s = run
+        .samplers
+        .over(run.val_eps, run.exec, run.seed ^ 0x7a11)?
+        .with_action_prefix(a.max_delay, a.p_given);
+    // Only the ActionDiT's flow matching trains (the rest is frozen).
+    let aw = Stage1Weights {
+        bce_text: 0.0,
+        bce_visual: 0.0,
+        reconstruction: 0.0,
+        latent_scale: 0.0,
+        action_draws: run.weights.action_draws,
+    };
+    let mut aggregate: Vec<data::Episode> = Vec::new();
+    let mut rounds = Vec::with_capacity(a.rounds);
+    let mut last = Stage1Validation::default();
+    for round in 0..a.rounds {
+        let tr = Instant::now();
+        let first = dagger::ACTION_PREFIX_SEED + (round * a.episodes) as u64;
+        // Each group of rollouts at the next delay of the cycle.
+        let delays: Vec<usize> = (0..groups)
+            .map(|g| a.rollout_delays[(round * groups + g) % a.rollout_delays.len()])
+            .collect();
+        let r = tch::no_grad(|| {
+            dagger::rollout(
+                model,
+                first..first + a.episodes as u64,
+                run.modes,
+                batch,
+                run.exec,
+                &delays,
+            )
+        })?;
+        let given = r.samples.iter().filter(|s| s.given > 0).count();
+        let summary = DaggerRound::of(round, &r, tr.elapsed().as_secs_f64());
+        aggregate.extend(r.samples);
+        ctx.log.line(
+            &quiet,
+            &format!(
+                "action prefix round {}/{}: the policy solved {}/{} rollouts (worlds {}..{}, delays {:?} by group of {batch}), {} chunks labelled ({} after a prefix), {:.0}s; aggregate {} samples",
+                round + 1,
+                a.rounds,
+                summary.solved,
+                summary.episodes,
+                first,
+                first + a.episodes as u64,
+                delays,
+                summary.chunks,
+                given,
+                summary.rollout_seconds,
+                aggregate.len()
+            ),
+        )?;
+        rounds.push(summary);
+        let mut agg_s =
+            run.samplers
+                .over(&aggregate, run.exec, run.seed ^ (0xac70 + round as u64))?;
+        let mut next = mixed_batches(
+            &mut train_s,
+            &mut agg_s,
+            a.demo_fraction,
+            a.schedule.batch_size,
+            (aw, aw),
+            run.seed ^ (0xac7e + round as u64),
+        );
+        let kept = model.freeze_all_but("action_dit.");
+        ctx.log.line(
+            &quiet,
+            &format!(
+                "action prefix round {}: {kept} ActionDiT tensors train, the rest frozen",
+                round + 1
+            ),
+        )?;
+        last = backbone_steps(
+            ctx,
+            model,
+            &a.schedule,
+            Phase::ActionPrefix {
+                step0: round * a.schedule.steps,
+            },
+            &mut next,
+            (&mut val_s, run.val1, &aw, run.seed),
+        )?;
+        model.unfreeze();
+    }
+    Ok((last, rounds))
 }
 
 /// Fits the input-novelty reference of the trained model directory `dir`
@@ -1052,7 +1299,11 @@ mod tests {
     fn the_embedded_default_was_trained_from_the_committed_config() {
         let shipped =
             TrainConfig::from_toml(include_str!("../../models/default/training.toml")).unwrap();
-        let committed = TrainConfig::from_toml(include_str!("../tiny.toml")).unwrap();
+        let mut committed = TrainConfig::from_toml(include_str!("../tiny.toml")).unwrap();
+        // `[action_prefix]` makes the real-time chunking variant on top of
+        // the default (`--action-prefix`), not the default itself.
+        assert!(shipped.action_prefix.is_none() && committed.action_prefix.is_some());
+        committed.action_prefix = None;
         assert_eq!(
             shipped, committed,
             "models/default was trained with another config; rerun scripts/train-default.sh"
@@ -1122,6 +1373,35 @@ mod tests {
         assert!(!out.exists());
     }
 
+    /// A partial run (`flag`, its options from `with(resume, rounds,
+    /// other)`, where `other` sets the flag named `other_flag`) runs no
+    /// round and is refused without `--resume-stage1`, with
+    /// `--dagger-rounds` or `other_flag`, and with any of `sections`
+    /// (`(section name, the config without it)`) missing.
+    fn assert_partial_run_refusals(
+        cfg: &TrainConfig,
+        flag: &str,
+        other_flag: &str,
+        with: impl Fn(bool, bool, bool) -> TrainOptions,
+        sections: &[(&str, TrainConfig)],
+    ) {
+        assert_eq!(dagger_rounds(cfg, &with(true, false, false)).unwrap(), 0..0);
+        for (opts, why) in [
+            (with(false, false, false), "--resume-stage1"),
+            (with(true, true, false), "--dagger-rounds"),
+            (with(true, false, true), other_flag),
+        ] {
+            let e = dagger_rounds(cfg, &opts).unwrap_err().to_string();
+            assert!(e.contains(flag) && e.contains(why), "{e}");
+        }
+        for (section, c) in sections {
+            let e = dagger_rounds(c, &with(true, false, false))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(section), "{e}");
+        }
+    }
+
     #[test]
     fn refit_visual_runs_no_round_and_is_refused_without_a_model_rounds_or_dagger() {
         let cfg = TrainConfig::from_toml(include_str!("../tiny.toml")).unwrap();
@@ -1132,32 +1412,65 @@ mod tests {
             refit_visual: true,
             ..Default::default()
         };
-        assert_eq!(
-            dagger_rounds(&cfg, &with(true, false, false)).unwrap(),
-            0..0
-        );
-        for (opts, why) in [
-            (with(false, false, false), "--resume-stage1"),
-            (with(true, true, false), "--dagger-rounds"),
-            (with(true, false, true), "--reasoner-only"),
-        ] {
-            let e = dagger_rounds(&cfg, &opts).unwrap_err().to_string();
-            assert!(e.contains("--refit-visual") && e.contains(why), "{e}");
-        }
-        let no_dagger = TrainConfig {
-            dagger: None,
-            ..cfg.clone()
+        let sections = [
+            (
+                "[dagger]",
+                TrainConfig {
+                    dagger: None,
+                    ..cfg.clone()
+                },
+            ),
+            (
+                "[refit_visual]",
+                TrainConfig {
+                    refit_visual: None,
+                    ..cfg.clone()
+                },
+            ),
+        ];
+        assert_partial_run_refusals(&cfg, "--refit-visual", "--reasoner-only", with, &sections);
+    }
+
+    #[test]
+    fn action_prefix_runs_no_round_and_is_refused_without_a_model_or_its_sections() {
+        let cfg = TrainConfig::from_toml(include_str!("../tiny.toml")).unwrap();
+        let with = |resume: bool, rounds: bool, refit: bool| TrainOptions {
+            resume_stage1: resume.then(|| PathBuf::from("m")),
+            dagger_rounds: rounds.then_some(1..=1),
+            refit_visual: refit,
+            action_prefix: true,
+            ..Default::default()
         };
-        let no_refit = TrainConfig {
-            refit_visual: None,
-            ..cfg.clone()
-        };
-        for (c, section) in [(no_dagger, "[dagger]"), (no_refit, "[refit_visual]")] {
-            let e = dagger_rounds(&c, &with(true, false, false))
-                .unwrap_err()
-                .to_string();
-            assert!(e.contains(section), "{e}");
+        let sections = [
+            (
+                "[dagger]",
+                TrainConfig {
+                    dagger: None,
+                    ..cfg.clone()
+                },
+            ),
+            (
+                "[action_prefix]",
+                TrainConfig {
+                    action_prefix: None,
+                    ..cfg.clone()
+                },
+            ),
+        ];
+        assert_partial_run_refusals(&cfg, "--action-prefix", "--refit-visual", with, &sections);
+        // A delay that does not fit after the stride in the chunk is
+        // refused before any work, naming the field.
+        let mut long = cfg.clone();
+        if let Some(a) = long.action_prefix.as_mut() {
+            a.max_delay = 13;
+            a.rollout_delays = vec![13];
         }
+        let dir = tempfile::tempdir().unwrap();
+        let e = train(&long, dir.path(), &with(true, false, false))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("action_prefix.max_delay"), "{e}");
+        assert!(std::fs::read_dir(dir.path()).unwrap().next().is_none());
     }
 
     #[test]

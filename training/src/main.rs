@@ -47,6 +47,12 @@ struct Args {
     /// `[refit_visual]` schedule; every other tensor is DIR's.
     #[arg(long, requires = "resume_stage1", conflicts_with_all = ["reasoner_only", "dagger_rounds"])]
     refit_visual: bool,
+    /// With `--resume-stage1 DIR`: train only the ActionDiT, on DIR's
+    /// model, to condition on the actions a robot executes while the next
+    /// chunk is computed (real-time chunking), for the config's
+    /// `[action_prefix]` rounds; every other tensor is DIR's.
+    #[arg(long, requires = "resume_stage1", conflicts_with_all = ["reasoner_only", "dagger_rounds", "refit_visual"])]
+    action_prefix: bool,
 }
 
 /// Parses `FIRST-LAST` (or one round, `N`).
@@ -84,6 +90,7 @@ fn main() -> anyhow::Result<()> {
             dagger_rounds: args.dagger_rounds.clone(),
             reasoner_only: args.reasoner_only,
             refit_visual: args.refit_visual,
+            action_prefix: args.action_prefix,
         },
     )
     .with_context(|| format!("training into {}", args.out.display()))?;

@@ -4,18 +4,21 @@ that the specification is complete: pixels -> visual encoder -> latent
 tokens and keypoint features, the task through the text encoder, the
 router's probabilities and the input novelty, then the ActionDiT (context,
 keypoints, global conditioning, adaLN blocks, the flow grid) from the
-given initial noise to de-normalized actions; and the <VR> chunk: the
+given initial noise to de-normalized actions; the <VR> chunk: the
 VideoDiT's prefill of the history window and its dream, then the ActionDiT
-with the foresight tokens. It reads no project code,
-only the model directory's files.
+with the foresight tokens; and, for a model trained for it, the action-only
+chunk with a given real-time chunking prefix (its first d actions clean at
+flow time 1). It reads no project code, only the model directory's files.
 
 Usage: python from_docs.py MODEL_DIR CASE_JSON OUT_JSON
   CASE_JSON: {"task": str, "images": {camera: [h*w*3 ints, HWC]},
               "state": [S floats], "action_noise": [H*A floats],
-              "video_noise": [K*N*C floats]}
+              "video_noise": [K*N*C floats],
+              "prefix": {"actions": [rows*A floats, robot units], "delay": d}}
   OUT_JSON:  {"text_prob", "visual_prob", "input_novelty", "actions": [H*A],
               "actions_with_foresight": [H*A] (the <VR> chunk: the dream, then
-              the ActionDiT on it)}
+              the ActionDiT on it), "actions_with_prefix": [H*A] (the
+              action-only chunk given the prefix's first d actions)}
 """
 import json
 import math
@@ -111,12 +114,15 @@ def main(model_dir, case_path, out_path):
     actions = action_chunk(cfg, w, z, features, task_tokens, task_valid, pooled_task, case, None)
     foresight = dream(cfg, w, z, task_tokens, task_valid, pooled_task, case)
     actions_vr = action_chunk(cfg, w, z, features, task_tokens, task_valid, pooled_task, case, foresight)
+    actions_pre = action_chunk(cfg, w, z, features, task_tokens, task_valid, pooled_task, case, None,
+                               case["prefix"])
     json.dump({
         "text_prob": probs[0].item(),
         "visual_prob": probs[1].item(),
         "input_novelty": novelty.item(),
         "actions": actions.flatten().tolist(),
         "actions_with_foresight": actions_vr.flatten().tolist(),
+        "actions_with_prefix": actions_pre.flatten().tolist(),
     }, open(out_path, "w"))
 
 
@@ -183,8 +189,9 @@ def timestep(w, tau, name, dim):
 
 
 def dit_block(w, x, name, heads, cond, ctx, ctx_valid):
+    # cond: [D] (one flow time) or [H, D] (one per token).
     m = linear(w, F.silu(cond), f"{name}.ada")
-    sh1, sc1, g1, sh2, sc2, g2 = m.chunk(6)
+    sh1, sc1, g1, sh2, sc2, g2 = m.chunk(6, dim=-1)
     h = plain_norm(x) * (1 + sc1) + sh1
     x = x + g1 * attention(w, h, h, f"{name}.attn", heads, torch.ones(x.shape[0], dtype=torch.bool))
     x = x + attention(w, layer_norm(w, x, f"{name}.norm_cross"), ctx, f"{name}.cross", heads, ctx_valid)
@@ -224,7 +231,7 @@ def keypoints(w, cfg, features, pooled_subtask):
     return torch.cat(toks, 0) + w["action_dit.keypoints.pos"], torch.cat(coords, 0)
 
 
-def action_chunk(cfg, w, z, features, sub_tokens, sub_valid, pooled_subtask, case, foresight):
+def action_chunk(cfg, w, z, features, sub_tokens, sub_valid, pooled_subtask, case, foresight, prefix=None):
     a = cfg["action_dit"]
     norm = cfg["normalization"]
     state = (torch.tensor(case["state"], dtype=torch.float64) - torch.tensor(norm["state_mean"], dtype=torch.float64)) \
@@ -253,19 +260,32 @@ def action_chunk(cfg, w, z, features, sub_tokens, sub_valid, pooled_subtask, cas
         glob = linear(w, gelu(linear(w, g_in, "action_dit.global.fc1")), "action_dit.global.fc2")
     H, A = cfg["action"]["chunk_len"], cfg["action"]["action_dim"]
     x = torch.tensor(case["action_noise"], dtype=torch.float64).view(H, A)
+    a_mean = torch.tensor(norm["action_mean"], dtype=torch.float64)
+    a_std = torch.tensor(norm["action_std"], dtype=torch.float64)
+    # A given prefix (d <= max_prefix_delay): its first d actions, normalized,
+    # replace the noise's first d rows and stay; those tokens' flow time is 1.
+    d = 0
+    if prefix is not None and 0 < prefix["delay"] <= a.get("max_prefix_delay", 0):
+        d = prefix["delay"]
+        given = torch.tensor(prefix["actions"], dtype=torch.float64).view(-1, A)[:d]
+        x = torch.cat([(given - a_mean) / a_std, x[d:]])
     steps, shift = a["flow"]["steps"], a["flow"]["shift"]
     sig = [1 - i / steps for i in range(steps + 1)]
     ts = [1 - shift * s / (1 + (shift - 1) * s) for s in sig]
     for i in range(steps):
         cond = timestep(w, ts[i], "action_dit.t_embed", a["timestep_dim"]) + glob
+        if d > 0:
+            clean = timestep(w, 1.0, "action_dit.t_embed", a["timestep_dim"]) + glob
+            cond = torch.stack([clean] * d + [cond] * (H - d))  # [H, D]
         h = linear(w, x, "action_dit.action_in") + w["action_dit.action_pos"]
         for b in range(a["layers"]):
             h = dit_block(w, h, f"action_dit.blocks.{b}", a["heads"], cond, ctx, ctx_valid)
         m = linear(w, F.silu(cond), "action_dit.head.ada")
-        shift_h, scale_h = m.chunk(2)
+        shift_h, scale_h = m.chunk(2, dim=-1)
         v = linear(w, plain_norm(h) * (1 + scale_h) + shift_h, "action_dit.head.out")
+        v[:d] = 0  # the given actions stay
         x = x + v * (ts[i + 1] - ts[i])
-    return x * torch.tensor(norm["action_std"], dtype=torch.float64) + torch.tensor(norm["action_mean"], dtype=torch.float64)
+    return x * a_std + a_mean
 
 
 if __name__ == "__main__":
