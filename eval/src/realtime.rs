@@ -25,7 +25,7 @@ use std::path::Path;
 use adawam_client::{ActionChunk, Client, RealtimeChunker, RealtimeConfig, SessionConfig};
 use adawam_plot::{line_chart, Corner, LineChart, Series};
 use adawam_world::expert::{Expert, Noise};
-use adawam_world::scene::Tolerances;
+use adawam_world::scene::{Event, Tolerances};
 use adawam_world::task::Split;
 use adawam_world::World;
 use anyhow::Context as _;
@@ -117,6 +117,18 @@ pub struct RealtimeEpisode {
     pub max_boundary_jump: f32,
     /// Mean over guided chunks of their `delay_max_error` (0 when none).
     pub prefix_delay_max_error: f32,
+    /// Subtasks done, in order.
+    #[serde(default)]
+    pub subtasks_done: usize,
+    /// Subtasks of the task.
+    #[serde(default)]
+    pub subtasks: usize,
+    /// Times the gripper closed on nothing (outside the grasp tolerance).
+    #[serde(default)]
+    pub missed_grasps: usize,
+    /// Times an object was released outside every receptacle.
+    #[serde(default)]
+    pub drops: usize,
 }
 
 /// One execution at one delay.
@@ -142,6 +154,15 @@ pub struct RealtimeSummary {
     pub stalls_mean: f64,
     /// Mean prefix-following error over the delay (rtc only).
     pub prefix_delay_max_error: f64,
+    /// Mean fraction of each episode's subtasks done.
+    #[serde(default)]
+    pub subtasks_done_fraction: f64,
+    /// Mean missed grasps per episode.
+    #[serde(default)]
+    pub missed_grasps_mean: f64,
+    /// Mean drops per episode.
+    #[serde(default)]
+    pub drops_mean: f64,
 }
 
 fn jump(a: &[f32], b: &[f32]) -> f32 {
@@ -168,6 +189,23 @@ pub fn expert_max_jump(seed: u64, tolerances: Tolerances) -> f32 {
         last = Some(a);
     }
     max
+}
+
+/// The world's failure events of one episode.
+#[derive(Default)]
+struct Events {
+    missed_grasps: usize,
+    drops: usize,
+}
+
+impl Events {
+    fn count(&mut self, e: Event) {
+        match e {
+            Event::MissedGrasp => self.missed_grasps += 1,
+            Event::Dropped(_) => self.drops += 1,
+            _ => {}
+        }
+    }
 }
 
 struct Boundaries {
@@ -217,6 +255,7 @@ pub async fn run_episode(
         max: 0.0,
     };
     let (mut ticks, mut chunks, mut stalls) = (0usize, 0usize, 0usize);
+    let mut events = Events::default();
     let mut follow: Vec<f32> = Vec::new();
     match execution {
         Execution::Sync => {
@@ -231,7 +270,7 @@ pub async fn run_episode(
                 for j in 0..plan.base.stride.min(chunk.horizon) {
                     let a = chunk.action(j);
                     b.executed(a);
-                    world.step(a);
+                    events.count(world.step(a));
                     ticks += 1;
                     if world.finished() {
                         break;
@@ -281,7 +320,7 @@ pub async fn run_episode(
                 match c.next_action() {
                     Some(a) => {
                         b.executed(&a);
-                        world.step(&a);
+                        events.count(world.step(&a));
                     }
                     None => stalls += 1,
                 }
@@ -308,6 +347,10 @@ pub async fn run_episode(
         } else {
             follow.iter().sum::<f32>() / follow.len() as f32
         },
+        subtasks_done: world.done,
+        subtasks: world.subtasks.len(),
+        missed_grasps: events.missed_grasps,
+        drops: events.drops,
     })
 }
 
@@ -380,6 +423,11 @@ pub fn summarize(results: &[RealtimeEpisode], plan: &RealtimePlan) -> Vec<Realti
                 ticks_mean: mean(&|r| r.ticks as f64),
                 stalls_mean: mean(&|r| r.stalls as f64),
                 prefix_delay_max_error: mean(&|r| f64::from(r.prefix_delay_max_error)),
+                subtasks_done_fraction: mean(&|r| {
+                    r.subtasks_done as f64 / r.subtasks.max(1) as f64
+                }),
+                missed_grasps_mean: mean(&|r| r.missed_grasps as f64),
+                drops_mean: mean(&|r| r.drops as f64),
             });
         }
     }
@@ -389,17 +437,20 @@ pub fn summarize(results: &[RealtimeEpisode], plan: &RealtimePlan) -> Vec<Realti
 /// The summaries as a markdown table, with the expert's reference.
 pub fn markdown(summaries: &[RealtimeSummary], expert_median: f64, expert_max: f64) -> String {
     let mut s = String::from(
-        "| execution | delay d | episodes | success | 95% CI | boundary max \\|Δa\\| (median / max) | ticks/episode | stalls/episode | prefix error over d |\n|---|---|---|---|---|---|---|---|---|\n",
+        "| execution | delay d | episodes | success | 95% CI | subtasks done | missed grasps/episode | drops/episode | boundary max \\|Δa\\| (median / max) | ticks/episode | stalls/episode | prefix error over d |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for m in summaries {
         s.push_str(&format!(
-            "| {} | {} | {} | {:.1}% | {:.1}–{:.1}% | {:.4} / {:.4} | {:.1} | {:.2} | {} |\n",
+            "| {} | {} | {} | {:.1}% | {:.1}–{:.1}% | {:.0}% | {:.2} | {:.2} | {:.4} / {:.4} | {:.1} | {:.2} | {} |\n",
             m.execution.name(),
             m.delay,
             m.episodes,
             100.0 * m.success_rate,
             100.0 * m.success_ci95.0,
             100.0 * m.success_ci95.1,
+            100.0 * m.subtasks_done_fraction,
+            m.missed_grasps_mean,
+            m.drops_mean,
             m.boundary_jump_median,
             m.boundary_jump_max,
             m.ticks_mean,
