@@ -81,10 +81,11 @@ fn expert_seed(seed: u64, k: usize) -> u64 {
 /// The expert's label of the state of `world` at chunk boundary `k` of its
 /// rollout, whose earlier boundaries' frames are `past` (oldest first) and
 /// whose frame now is `now`: one sample (see the module docs). With a
-/// `prefix` (real-time chunking, [`rollout`]'s `action_prefix`), the robot
-/// first executes those actions and the expert continues from where they
-/// leave it; the sample's chunk is the prefix, then the expert's actions,
-/// and its first `prefix.len()` actions are given, not learned.
+/// `prefix` (real-time chunking: the actions the robot executes while the
+/// next chunk is computed, [`rollout`]), the robot first executes those
+/// actions and the expert continues from where they leave it; the sample's
+/// chunk is the prefix, then the expert's actions, and its first
+/// `prefix.len()` actions are given, not learned.
 #[allow(clippy::too_many_arguments)]
 fn label(
     world: &World,
@@ -230,11 +231,15 @@ pub fn rollout(
         loop {
             // A chunk that arrives this tick replaces the one executing; its
             // first `delay` actions are in the past.
+            if robots.iter().all(|r| r.world.finished()) {
+                break;
+            }
             for r in robots.iter_mut() {
-                if let Some((chunk, 0)) = &r.inflight {
-                    r.chunk = chunk.clone();
-                    r.next = delay;
-                    r.inflight = None;
+                if matches!(r.inflight, Some((_, 0))) {
+                    if let Some((chunk, _)) = r.inflight.take() {
+                        r.chunk = chunk;
+                        r.next = delay;
+                    }
                 }
             }
             let asking: Vec<usize> = (0..robots.len())
@@ -245,13 +250,10 @@ pub fn rollout(
                         && (r.chunk.is_empty() || r.next >= data.stride)
                 })
                 .collect();
-            if robots.iter().all(|r| r.world.finished()) {
-                break;
-            }
             if !asking.is_empty() {
                 let mut frames = Vec::with_capacity(asking.len());
                 let mut prepared = Vec::with_capacity(asking.len());
-                let mut prefixes = Vec::with_capacity(asking.len());
+                let mut executed: Vec<Vec<[f32; 7]>> = Vec::with_capacity(asking.len());
                 for &i in &asking {
                     let r = &robots[i];
                     let px = render_frame(&r.world.scene, &cfg);
@@ -259,15 +261,23 @@ pub fn rollout(
                     let obs = model.prepare(&obs).map_err(|e| failed(r.world.seed, e))?;
                     // The actions the robot executes before the new chunk
                     // arrives (none for the first, which it waits for).
-                    let prefix = (delay > 0 && !r.chunk.is_empty()).then(|| {
-                        let rest = &r.chunk[(r.next * a).min(r.chunk.len())..];
-                        ActionPrefix {
-                            actions: rest.to_vec(),
-                            rows: rest.len() / a,
-                            delay: delay.min(rest.len() / a),
-                        }
+                    let rest = &r.chunk[(r.next * a).min(r.chunk.len())..];
+                    let d = if r.chunk.is_empty() {
+                        0
+                    } else {
+                        delay.min(rest.len() / a)
+                    };
+                    executed.push(
+                        rest.chunks_exact(a)
+                            .take(d)
+                            .map(|row| std::array::from_fn(|j| row.get(j).copied().unwrap_or(0.0)))
+                            .collect(),
+                    );
+                    let prefix = (d > 0).then(|| ActionPrefix {
+                        actions: rest.to_vec(),
+                        rows: rest.len() / a,
+                        delay: d,
                     });
-                    prefixes.push(prefix.clone());
                     prepared.push(obs.with_prefix(prefix));
                     frames.push(px);
                 }
@@ -288,19 +298,8 @@ pub fn rollout(
                     ))
                 })?;
                 drop(requests);
-                for (((&i, px), o), prefix) in asking.iter().zip(frames).zip(outs).zip(prefixes) {
+                for (((&i, px), o), executed) in asking.iter().zip(frames).zip(outs).zip(executed) {
                     let r = &mut robots[i];
-                    let executed: Vec<[f32; 7]> = prefix
-                        .map(|p| {
-                            p.actions
-                                .chunks_exact(a)
-                                .take(p.delay)
-                                .map(|row| {
-                                    std::array::from_fn(|j| row.get(j).copied().unwrap_or(0.0))
-                                })
-                                .collect()
-                        })
-                        .unwrap_or_default();
                     let kb = r.past.len();
                     out.samples.push(label(
                         &r.world,

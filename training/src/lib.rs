@@ -946,7 +946,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
                     train_eps: &train_eps,
                     val_eps: &val_eps,
                     val1: &val1,
-                    weights: &w,
+                    action_draws: w.action_draws,
                     seed: cfg.seed,
                 },
             )?;
@@ -1066,15 +1066,16 @@ struct PrefixRun<'r, 'a> {
     train_eps: &'r [data::Episode],
     val_eps: &'r [data::Episode],
     val1: &'r [(usize, usize)],
-    weights: &'r Stage1Weights,
+    /// Stage 1's flow-matching draws per sample.
+    action_draws: usize,
     seed: u64,
 }
 
 /// `--action-prefix`: the `[action_prefix]` rounds (see
-/// [`config::ActionPrefixConfig`]), the ActionDiT alone training (the
-/// caller then sets the model's `action_dit.max_prefix_delay`). Returns the
-/// last validation (on demonstrations, some with a prefix) and each
-/// round's rollouts.
+/// [`config::ActionPrefixConfig`]), the ActionDiT alone training, on a
+/// model whose `action_dit.max_prefix_delay` the caller already set (so
+/// that the rollouts give their prefixes). Returns the last validation (on
+/// demonstrations, some with a prefix) and each round's rollouts.
 fn action_prefix_rounds(
     ctx: &mut Ctx<'_>,
     model: &AdaWam,
@@ -1098,7 +1099,7 @@ fn action_prefix_rounds(
         bce_visual: 0.0,
         reconstruction: 0.0,
         latent_scale: 0.0,
-        action_draws: run.weights.action_draws,
+        action_draws: run.action_draws,
     };
     let mut aggregate: Vec<data::Episode> = Vec::new();
     let mut rounds = Vec::with_capacity(a.rounds);

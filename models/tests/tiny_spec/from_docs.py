@@ -269,13 +269,13 @@ def action_chunk(cfg, w, z, features, sub_tokens, sub_valid, pooled_subtask, cas
         d = prefix["delay"]
         given = torch.tensor(prefix["actions"], dtype=torch.float64).view(-1, A)[:d]
         x = torch.cat([(given - a_mean) / a_std, x[d:]])
+    clean = timestep(w, 1.0, "action_dit.t_embed", a["timestep_dim"]) + glob
     steps, shift = a["flow"]["steps"], a["flow"]["shift"]
     sig = [1 - i / steps for i in range(steps + 1)]
     ts = [1 - shift * s / (1 + (shift - 1) * s) for s in sig]
     for i in range(steps):
         cond = timestep(w, ts[i], "action_dit.t_embed", a["timestep_dim"]) + glob
         if d > 0:
-            clean = timestep(w, 1.0, "action_dit.t_embed", a["timestep_dim"]) + glob
             cond = torch.stack([clean] * d + [cond] * (H - d))  # [H, D]
         h = linear(w, x, "action_dit.action_in") + w["action_dit.action_pos"]
         for b in range(a["layers"]):
