@@ -67,9 +67,16 @@ pub struct Stage1Batch {
     pub given: Tensor,
 }
 
-/// Weights of the stage-1 terms.
+/// Weights of the stage-1 terms. A term whose weight is 0 is not computed
+/// at all (its value in [`Stage1Loss`] is NaN): a partial run that trains
+/// one module pays for that module's passes only.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Stage1Weights {
+    /// Weight of the VideoDiT's flow matching (1 in stage 1). At 0 the
+    /// history frames are not encoded and the VideoDiT does not run.
+    pub video_fm: f64,
+    /// Weight of the ActionDiT's flow matching (1 in stage 1).
+    pub action_fm: f64,
     /// λ of the router's `<TR>` BCE term.
     pub bce_text: f64,
     /// λ of the router's `<VR>` BCE term.
@@ -91,15 +98,16 @@ pub struct Stage1Weights {
 pub struct Stage1Loss {
     /// The weighted sum.
     pub total: Tensor,
-    /// VideoDiT flow matching.
+    /// VideoDiT flow matching (NaN when its weight is 0).
     pub video_fm: f64,
-    /// ActionDiT flow matching.
+    /// ActionDiT flow matching (NaN when its weight is 0).
     pub action_fm: f64,
-    /// Router BCE of `<TR>`.
+    /// Router BCE of `<TR>` (always computed: the router is cheap and its
+    /// logits are reported).
     pub router_text: f64,
-    /// Router BCE of `<VR>`.
+    /// Router BCE of `<VR>` (always computed).
     pub router_visual: f64,
-    /// Reconstruction MSE.
+    /// Reconstruction MSE (NaN when its weight is 0).
     pub reconstruction: f64,
     /// Router logits `[B, 2]` (detached), for accuracy.
     pub router_logits: Tensor,
@@ -159,31 +167,43 @@ impl AdaWam {
         )
     }
 
-    /// Stage-1 objective on one batch (see the module docs).
+    /// Stage-1 objective on one batch (see the module docs). Terms whose
+    /// weight in `w` is 0 are skipped (see [`Stage1Weights`]).
     pub fn stage1_loss(&self, batch: &Stage1Batch, w: &Stage1Weights) -> Stage1Loss {
         let b = batch.images.size()[0];
         let dev = batch.images.device();
         let past = batch.past_images.size()[1];
         let k = batch.future_images.size()[1];
-        // One encoder pass over every frame of the batch.
-        let all = Tensor::cat(
-            &[
-                batch.past_images.shallow_clone(),
-                batch.images.unsqueeze(1),
-                batch.future_images.shallow_clone(),
-            ],
-            1,
-        );
-        let (z_all, features_all) = self.encode_frames_full(&all); // [B, T-1+1+K, N, C]
-        let history = z_all.narrow(1, 0, past + 1); // [B, T, N, C]
-        let z = z_all.select(1, past); // [B, N, C]
-        let features = features_all.select(1, past); // [B, cams, c, h, w]
-        let future = z_all.narrow(1, past + 1, k).detach(); // targets: no gradient
+        let video = w.video_fm != 0.0;
+        // One encoder pass over every frame the computed terms read: the
+        // history only for the VideoDiT.
+        let mut frames = Vec::with_capacity(3);
+        if video {
+            frames.push(batch.past_images.shallow_clone());
+        }
+        frames.push(batch.images.unsqueeze(1));
+        frames.push(batch.future_images.shallow_clone());
+        let (z_all, features_all) = self.encode_frames_full(&Tensor::cat(&frames, 1));
+        let now = if video { past } else { 0 };
+        let z = z_all.select(1, now); // [B, N, C]
+        let features = features_all.select(1, now); // [B, cams, c, h, w]
+        let future = z_all.narrow(1, now + 1, k).detach(); // targets: no gradient
         let (n, c) = (z.size()[1], z.size()[2]);
+        let z1 = future.reshape([b, k * n, c]);
+        let skipped = || Tensor::full([], f64::NAN, (Kind::Float, dev));
+        let zero = || Tensor::zeros([], (Kind::Float, dev));
 
         // The decoder reconstructs the current frame; the latents keep unit scale.
-        let recon = mse(&self.visual_encoder.decode(&z), &batch.images);
-        let scale = (z.square().mean(Kind::Float) - 1.0).square();
+        let recon = if w.reconstruction != 0.0 {
+            mse(&self.visual_encoder.decode(&z), &batch.images)
+        } else {
+            skipped()
+        };
+        let scale = if w.latent_scale != 0.0 {
+            (z.square().mean(Kind::Float) - 1.0).square()
+        } else {
+            zero()
+        };
 
         let task = self.embed(&batch.task);
         let in_force = self.embed(&batch.subtask_in_force);
@@ -200,20 +220,70 @@ impl AdaWam {
         let l_visual = bce(router::VISUAL, &batch.visual_label);
 
         // VideoDiT flow matching on the K future latents.
-        let hist_masked = history * batch.history_mask.unsqueeze(-1).unsqueeze(-1);
-        let ctx = self
-            .video_dit
-            .prefill(&hist_masked, &batch.history_mask, &subtask);
-        let z1 = future.reshape([b, k * n, c]);
-        let (tau_v, x_v, v_target) = flow_pair(&z1);
-        let v_pred = self.video_dit.velocity(&ctx, &x_v, &tau_v);
-        let l_video = mse(&v_pred, &v_target);
+        let l_video = if video {
+            let history = z_all.narrow(1, 0, past + 1); // [B, T, N, C]
+            let hist_masked = history * batch.history_mask.unsqueeze(-1).unsqueeze(-1);
+            let ctx = self
+                .video_dit
+                .prefill(&hist_masked, &batch.history_mask, &subtask);
+            let (tau_v, x_v, v_target) = flow_pair(&z1);
+            let v_pred = self.video_dit.velocity(&ctx, &x_v, &tau_v);
+            mse(&v_pred, &v_target)
+        } else {
+            skipped()
+        };
 
         // ActionDiT flow matching, with and without foresight.
+        let l_action = if w.action_fm != 0.0 {
+            self.action_loss(batch, &z, &features, &z1, &subtask, w.action_draws)
+        } else {
+            skipped()
+        };
+
+        let weighted = |l: &Tensor, weight: f64| {
+            if weight != 0.0 {
+                l * weight
+            } else {
+                zero()
+            }
+        };
+        let total = weighted(&l_video, w.video_fm)
+            + weighted(&l_action, w.action_fm)
+            + &l_text * w.bce_text
+            + &l_visual * w.bce_visual
+            + weighted(&recon, w.reconstruction)
+            + &scale * w.latent_scale;
+        Stage1Loss {
+            video_fm: scalar(&l_video),
+            action_fm: scalar(&l_action),
+            router_text: scalar(&l_text),
+            router_visual: scalar(&l_visual),
+            reconstruction: scalar(&recon),
+            router_logits: logits.detach(),
+            total,
+        }
+    }
+
+    /// The ActionDiT's flow-matching loss of a stage-1 batch, on its current
+    /// latents `z` `[B, N, C]`, feature maps, ground-truth future latents
+    /// `z1` `[B, K·N, C]` (read by the rows with foresight) and subtask
+    /// embedding: the mean over `draws` draws of (τ, x_0), each row's given
+    /// prefix clean at τ = 1 and left out of the mean.
+    fn action_loss(
+        &self,
+        batch: &Stage1Batch,
+        z: &Tensor,
+        features: &Tensor,
+        z1: &Tensor,
+        subtask: &TextEmbedding,
+        draws: usize,
+    ) -> Tensor {
+        let b = z.size()[0];
+        let dev = z.device();
         let mut l_action = Tensor::zeros([], (Kind::Float, dev));
         let with: Vec<bool> = Vec::<bool>::try_from(batch.with_foresight.to_kind(Kind::Bool))
             .unwrap_or_else(|_| vec![false; b as usize]);
-        let draws = w.action_draws.max(1);
+        let draws = draws.max(1);
         for group in [true, false] {
             let rows: Vec<i64> = (0..b).filter(|&i| with[i as usize] == group).collect();
             if rows.is_empty() {
@@ -226,10 +296,10 @@ impl AdaWam {
                 mask: pick(&subtask.mask),
                 pooled: pick(&subtask.pooled),
             };
-            let foresight = group.then(|| pick(&z1));
+            let foresight = group.then(|| pick(z1));
             let actx = self.action_dit.prefill(&ActionConditioning {
-                latents: &pick(&z),
-                features: Some(&pick(&features)),
+                latents: &pick(z),
+                features: Some(&pick(features)),
                 state: &pick(&batch.state),
                 subtask: &sub,
                 foresight: foresight.as_ref(),
@@ -256,22 +326,7 @@ impl AdaWam {
                 }
             }
         }
-
-        let total = &l_video
-            + &l_action
-            + &l_text * w.bce_text
-            + &l_visual * w.bce_visual
-            + &recon * w.reconstruction
-            + &scale * w.latent_scale;
-        Stage1Loss {
-            video_fm: scalar(&l_video),
-            action_fm: scalar(&l_action),
-            router_text: scalar(&l_text),
-            router_visual: scalar(&l_visual),
-            reconstruction: scalar(&recon),
-            router_logits: logits.detach(),
-            total,
-        }
+        l_action
     }
 
     /// The reasoner's input for a batch, with the backbone run without
@@ -536,6 +591,8 @@ mod tests {
         let m = model();
         let batch = stage1(&m);
         let w = Stage1Weights {
+            video_fm: 1.0,
+            action_fm: 1.0,
             bce_text: 0.5,
             bce_visual: 0.5,
             reconstruction: 1.0,
@@ -564,6 +621,55 @@ mod tests {
     }
 
     #[test]
+    fn a_term_at_weight_zero_is_not_computed_and_only_the_video_dit_reads_the_history() {
+        let m = model();
+        let batch = stage1(&m);
+        let action_only = Stage1Weights {
+            video_fm: 0.0,
+            action_fm: 1.0,
+            bce_text: 0.0,
+            bce_visual: 0.0,
+            reconstruction: 0.0,
+            latent_scale: 0.0,
+            action_draws: 2,
+        };
+        let at = |w: &Stage1Weights, b: &Stage1Batch| {
+            tch::manual_seed(5);
+            tch::no_grad(|| m.stage1_loss(b, w))
+        };
+        let l = at(&action_only, &batch);
+        assert!(l.video_fm.is_nan() && l.reconstruction.is_nan());
+        assert!(l.action_fm.is_finite() && l.router_text.is_finite());
+        let total = f64::try_from(&l.total).unwrap();
+        assert!(
+            (total - l.action_fm).abs() < 1e-6,
+            "{total} vs {}",
+            l.action_fm
+        );
+        // The history frames are not read when the VideoDiT is off (NaN
+        // there leaves every computed term finite), and are when it is on.
+        let full = Stage1Weights {
+            video_fm: 1.0,
+            ..action_only
+        };
+        let mut batch = batch;
+        batch.past_images = batch.past_images.full_like(f64::NAN);
+        let l = at(&action_only, &batch);
+        assert!(l.action_fm.is_finite() && f64::try_from(&l.total).unwrap().is_finite());
+        assert!(at(&full, &batch).video_fm.is_nan());
+        // Only the router: neither DiT runs, and its BCE is the total.
+        let router_only = Stage1Weights {
+            action_fm: 0.0,
+            bce_visual: 1.0,
+            ..action_only
+        };
+        let r = at(&router_only, &batch);
+        assert!(r.action_fm.is_nan() && r.video_fm.is_nan());
+        let total = f64::try_from(&r.total).unwrap();
+        assert!((total - r.router_visual).abs() < 1e-6);
+    }
+
+    #[test]
     fn stage2_trains_only_the_reasoner_and_learns_a_subtask() {
         let m = model();
         let s1 = stage1(&m);
@@ -587,6 +693,8 @@ mod tests {
         // A few stage-1 steps first, so every parameter has a gradient and
         // AdamW state from stage 1, as in the real two-stage run.
         let w = Stage1Weights {
+            video_fm: 1.0,
+            action_fm: 1.0,
             bce_text: 0.5,
             bce_visual: 0.5,
             reconstruction: 1.0,

@@ -137,6 +137,58 @@ pub struct Stage1Validation {
     pub visual_accuracy: f64,
 }
 
+impl Stage1Validation {
+    /// The weighted sum of the terms `w` computes (the flow-matching terms
+    /// at their weights, the others at theirs; a term at weight 0 is left
+    /// out, as it was not computed).
+    fn weighted_total(&self, w: &Stage1Weights) -> f64 {
+        [
+            (w.video_fm, self.video_fm),
+            (w.action_fm, self.action_fm),
+            (w.bce_text, self.router_text),
+            (w.bce_visual, self.router_visual),
+            (w.reconstruction, self.reconstruction),
+        ]
+        .iter()
+        .filter(|(weight, _)| *weight != 0.0)
+        .map(|(weight, value)| weight * value)
+        .sum()
+    }
+
+    /// These values with each term `newer` computed (finite) taken from it:
+    /// a partial run computes only the terms of what it trains, and the
+    /// others, of frozen modules, keep their value from before it.
+    fn updated_by(&self, newer: &Stage1Validation) -> Stage1Validation {
+        let pick = |old: f64, new: f64| if new.is_finite() { new } else { old };
+        Stage1Validation {
+            video_fm: pick(self.video_fm, newer.video_fm),
+            action_fm: pick(self.action_fm, newer.action_fm),
+            router_text: pick(self.router_text, newer.router_text),
+            router_visual: pick(self.router_visual, newer.router_visual),
+            reconstruction: pick(self.reconstruction, newer.reconstruction),
+            text_accuracy: newer.text_accuracy,
+            visual_accuracy: newer.visual_accuracy,
+        }
+    }
+
+    /// The computed terms for the log, e.g. `action_fm 0.2410 bce tr 0.190
+    /// vr 0.467` (a term that was not computed, NaN, is left out).
+    fn terms(&self) -> String {
+        [
+            ("video_fm", self.video_fm, 4),
+            ("action_fm", self.action_fm, 4),
+            ("bce tr", self.router_text, 3),
+            ("vr", self.router_visual, 3),
+            ("recon", self.reconstruction, 4),
+        ]
+        .iter()
+        .filter(|(_, v, _)| v.is_finite())
+        .map(|(name, v, digits)| format!("{name} {v:.digits$}"))
+        .collect::<Vec<_>>()
+        .join(" ")
+    }
+}
+
 /// Validation results of stage 2.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Stage2Validation {
@@ -386,11 +438,7 @@ fn backbone_steps(
                 step: step0 + step + 1,
                 split: "val".into(),
                 lr,
-                loss: v.video_fm
-                    + v.action_fm
-                    + vw.bce_text * v.router_text
-                    + vw.bce_visual * v.router_visual
-                    + vw.reconstruction * v.reconstruction,
+                loss: v.weighted_total(vw),
                 video_fm: v.video_fm,
                 action_fm: v.action_fm,
                 router_text: v.router_text,
@@ -403,14 +451,10 @@ fn backbone_steps(
             ctx.log.line(
                 &pb,
                 &format!(
-                    "{name} step {}/{}: val video_fm {:.4} action_fm {:.4} bce tr {:.3} vr {:.3} recon {:.4} | <TR> acc {:.3} <VR> acc {:.3} | lr {:.2e}",
+                    "{name} step {}/{}: val {} | <TR> acc {:.3} <VR> acc {:.3} | lr {:.2e}",
                     step + 1,
                     sch.steps,
-                    v.video_fm,
-                    v.action_fm,
-                    v.router_text,
-                    v.router_visual,
-                    v.reconstruction,
+                    v.terms(),
                     v.text_accuracy,
                     v.visual_accuracy,
                     lr
@@ -743,6 +787,8 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     // Stage 1: everything but the text reasoner.
     let s1 = &cfg.stage1;
     let w = Stage1Weights {
+        video_fm: 1.0,
+        action_fm: 1.0,
         bce_text: s1.bce_weight,
         bce_visual: s1.bce_weight,
         reconstruction: s1.reconstruction_weight,
@@ -921,7 +967,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
             let mut refit_s = samplers.over(&train_eps, &labels, cfg.seed ^ 0x7e57)?;
             let mut refit_val = samplers.over(&val_eps, &labels, cfg.seed ^ 0x7a11)?;
             let tr = Instant::now();
-            stage1_val = refit_visual(
+            let v = refit_visual(
                 &mut ctx,
                 &model,
                 &r.schedule,
@@ -931,6 +977,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
                 &val1,
                 cfg.seed,
             )?;
+            stage1_val = stage1_val.updated_by(&v);
             refit_seconds = tr.elapsed().as_secs_f64();
         } else if let (true, Some(a)) = (opts.action_prefix, &cfg.action_prefix) {
             let tp = Instant::now();
@@ -950,7 +997,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
                     seed: cfg.seed,
                 },
             )?;
-            stage1_val = v;
+            stage1_val = stage1_val.updated_by(&v);
             prefix_rounds = r;
             prefix_seconds = tp.elapsed().as_secs_f64();
         } else {
@@ -1036,7 +1083,10 @@ fn refit_visual(
         &ProgressBar::hidden(),
         &format!("refitting the router's <VR> logit: {kept} tensors of router.out train (the <TR> row gets no gradient), the rest frozen"),
     )?;
+    // Only the router trains: neither DiT nor the decoder runs.
     let vw = Stage1Weights {
+        video_fm: 0.0,
+        action_fm: 0.0,
         bce_text: 0.0,
         bce_visual: w.bce_visual,
         reconstruction: 0.0,
@@ -1093,8 +1143,11 @@ fn action_prefix_rounds(
         .samplers
         .over(run.val_eps, run.exec, run.seed ^ 0x7a11)?
         .with_action_prefix(a.max_delay, a.p_given);
-    // Only the ActionDiT's flow matching trains (the rest is frozen).
+    // Only the ActionDiT's flow matching trains (the rest is frozen, and
+    // neither the VideoDiT nor the decoder runs).
     let aw = Stage1Weights {
+        video_fm: 0.0,
+        action_fm: 1.0,
         bce_text: 0.0,
         bce_visual: 0.0,
         reconstruction: 0.0,
@@ -1317,10 +1370,58 @@ mod tests {
     }
 
     #[test]
+    fn a_partial_run_reports_the_terms_it_computed_and_keeps_the_frozen_ones() {
+        let before = Stage1Validation {
+            video_fm: 0.4,
+            action_fm: 0.3,
+            router_text: 0.2,
+            router_visual: 0.25,
+            reconstruction: 0.01,
+            text_accuracy: 0.9,
+            visual_accuracy: 0.8,
+        };
+        let action_run = Stage1Validation {
+            video_fm: f64::NAN,
+            action_fm: 0.24,
+            reconstruction: f64::NAN,
+            ..before.clone()
+        };
+        let after = before.updated_by(&action_run);
+        assert_eq!(
+            after,
+            Stage1Validation {
+                action_fm: 0.24,
+                ..before.clone()
+            }
+        );
+        assert_eq!(action_run.terms(), "action_fm 0.2400 bce tr 0.200 vr 0.250");
+        let w = Stage1Weights {
+            video_fm: 0.0,
+            action_fm: 1.0,
+            bce_text: 0.0,
+            bce_visual: 0.0,
+            reconstruction: 0.0,
+            latent_scale: 0.0,
+            action_draws: 1,
+        };
+        assert_eq!(action_run.weighted_total(&w), 0.24);
+        let full = Stage1Weights {
+            video_fm: 1.0,
+            bce_text: 0.5,
+            bce_visual: 0.5,
+            reconstruction: 1.0,
+            ..w
+        };
+        assert!((before.weighted_total(&full) - (0.4 + 0.3 + 0.1 + 0.125 + 0.01)).abs() < 1e-12);
+    }
+
+    #[test]
     fn the_aggregate_trains_the_text_bce_only_when_asked_and_never_the_visual() {
         let cfg = TrainConfig::from_toml(include_str!("../tiny.toml")).unwrap();
         let mut g = cfg.dagger.clone().unwrap();
         let w = Stage1Weights {
+            video_fm: 1.0,
+            action_fm: 1.0,
             bce_text: 0.5,
             bce_visual: 0.5,
             reconstruction: 1.0,
