@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Makes the embedded default model, from its seed to models/default/
-# (training/tiny.toml, on the CPU, about 2 hours on 2 cores; docs/training.md):
+# (training/tiny.toml, on the CPU, about 4 hours on 2 cores; docs/training.md):
 #   1. demonstrations of adawam-world, the annotation pipeline, stage 1,
 #      stage 2, DAgger rounds 1-6 and stage 2 again;
 #   2. a run that resumes that backbone for DAgger rounds 7-10 (its
@@ -8,10 +8,12 @@
 #   3. --reasoner-only: the text reasoner trained alone, from its seed, on
 #      the final backbone (one stage 2, about a minute);
 #   4. --refit-visual: only the router's <VR> logit fitted again to the
-#      [refit_visual] labels (about three minutes).
+#      [refit_visual] labels (about three minutes);
+#   5. --action-prefix: only the ActionDiT trained for real-time chunking
+#      on asynchronous rollouts ([action_prefix], about 72 minutes).
 # The directory it writes is a model directory plus the runs' logs, loss
-# curves and reports (runs 1-3 as rounds1-6-*, rounds7-10-*, reasoner-*);
-# the server compiles its three model files in.
+# curves and reports (runs 1-4 as rounds1-6-*, rounds7-10-*, reasoner-*,
+# refit-*); the server compiles its three model files in.
 #
 #   bash scripts/train-default.sh [OUT_DIR]     # default: models/default
 set -euo pipefail
@@ -22,13 +24,15 @@ out="${1:-models/default}"
 first="$(mktemp -d)"
 second="$(mktemp -d)"
 third="$(mktemp -d)"
-trap 'rm -rf "$first" "$second" "$third"' EXIT
+fourth="$(mktemp -d)"
+trap 'rm -rf "$first" "$second" "$third" "$fourth"' EXIT
 cargo build --release --quiet -p adawam-training
 train() { ./target/release/adawam-train --config training/tiny.toml "$@"; }
 train --dagger-rounds 1-6 --out "$first"
 train --dagger-rounds 7-10 --resume-stage1 "$first" --out "$second"
 train --reasoner-only --resume-stage1 "$second" --out "$third"
-train --refit-visual --resume-stage1 "$third" --out "$out"
+train --refit-visual --resume-stage1 "$third" --out "$fourth"
+train --action-prefix --resume-stage1 "$fourth" --out "$out"
 # Only the first run has a stage 1: its curves are the first run's loss.png.
 cp "$first/loss.png" "$out/loss.png"
 for f in training-log.txt training.json loss.csv loss-stage2.png loss-dagger.png; do
@@ -37,5 +41,8 @@ for f in training-log.txt training.json loss.csv loss-stage2.png loss-dagger.png
 done
 for f in training-log.txt training.json loss.csv loss-stage2.png; do
   cp "$third/$f" "$out/reasoner-$f"
+done
+for f in training-log.txt training.json loss.csv; do
+  cp "$fourth/$f" "$out/refit-$f"
 done
 rm -f "$out/loss-stage2.png" "$out/loss-dagger.png"

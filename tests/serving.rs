@@ -1464,10 +1464,10 @@ async fn real_time_chunking_follows_the_prefix_on_every_api_and_bad_prefixes_are
     let (horizon, dim) = (16usize, 7usize);
     // Two sessions with the same seed see the same observations: one sends
     // a prefix with its second step, the other does not.
-    let guided = h.create(TASK, "action_only", 9).await;
+    let given = h.create(TASK, "action_only", 9).await;
     let plain = h.create(TASK, "action_only", 9).await;
     let mut first = Vec::new();
-    for id in [&guided, &plain] {
+    for id in [&given, &plain] {
         let (st, b) = h
             .post(&format!("/v1/sessions/{id}/act"), &act_body(40))
             .await;
@@ -1499,19 +1499,22 @@ async fn real_time_chunking_follows_the_prefix_on_every_api_and_bad_prefixes_are
     let mut body = act_body(40);
     body["prefix_actions"] = json!(rows);
     body["inference_delay"] = json!(3);
-    let (st, g) = h.post(&format!("/v1/sessions/{guided}/act"), &body).await;
+    let (st, g) = h.post(&format!("/v1/sessions/{given}/act"), &body).await;
     assert_eq!(st, 200, "{g}");
     let (st, u) = h
         .post(&format!("/v1/sessions/{plain}/act"), &act_body(40))
         .await;
     assert_eq!(st, 200, "{u}");
     let (ga, ua) = (actions(&g), actions(&u));
-    // The motion (dx, dy, dz) over the delay follows the prefix: its error
-    // is well below the unguided chunk's.
+    // The motion (dx, dy, dz) over the delay follows the prefix: the
+    // embedded default's ActionDiT is trained for delays up to 8
+    // (`action_dit.max_prefix_delay`), so the prefix is given and its
+    // first 3 actions are the chunk's, where the plain chunk's differ.
     let (gm, um) = (follow(&ga, 3), follow(&ua, 3));
-    assert!(gm < 0.75 * um, "guided {gm} vs plain {um}");
+    assert!(gm < 1e-4 && um > 0.05, "given {gm} vs plain {um}");
     let f = &g["prefix_follow"];
-    assert!(f["delay_max_error"].as_f64().unwrap() > 0.0, "{g}");
+    assert_eq!(f["delay_max_error"].as_f64().unwrap(), 0.0, "{g}");
+    // The rest of the chunk is sampled, not copied from the prefix.
     assert!(f["overlap_rms_error"].as_f64().unwrap() > 0.0, "{g}");
 
     // gRPC: a flat prefix.

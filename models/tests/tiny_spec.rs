@@ -5,8 +5,8 @@
 //! gives, on the shipped default, within 1e-5: of an action-only chunk and
 //! of a `<VR>` chunk (the VideoDiT's dream, then the ActionDiT on it) and of
 //! an action-only chunk given a real-time chunking prefix (the default's
-//! config with `action_dit.max_prefix_delay` set, so that the prefix is
-//! given, not guided), from the same initial noise, which the test draws
+//! `action_dit.max_prefix_delay` is 8, so the prefix is given, not
+//! guided), from the same initial noise, which the test draws
 //! with the model's own seeded streams and passes on.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
@@ -21,21 +21,12 @@ use adawam_models::{AdaWam, Observation, ReasoningMode, RuntimeOptions, StagedMo
 
 #[test]
 fn an_implementation_from_the_docs_alone_gives_the_same_router_novelty_and_actions() {
-    // The default's files, with a config that gives prefixes of up to 8
-    // actions (no tensor depends on it).
-    let default = Path::new(env!("CARGO_MANIFEST_DIR")).join("default");
+    // The shipped default, whose ActionDiT is given prefixes of up to 8
+    // actions (`--action-prefix`, docs/training.md).
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("default");
     let tmp = tempfile::tempdir().unwrap();
-    let dir = tmp.path().join("model");
-    std::fs::create_dir(&dir).unwrap();
-    for f in ["model.safetensors", "tokenizer.json"] {
-        std::fs::copy(default.join(f), dir.join(f)).unwrap();
-    }
-    let mut config: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(default.join("config.json")).unwrap())
-            .unwrap();
-    config["action_dit"]["max_prefix_delay"] = serde_json::json!(8);
-    std::fs::write(dir.join("config.json"), config.to_string()).unwrap();
     let model = AdaWam::load_dir(&dir, &RuntimeOptions::default()).unwrap();
+    assert_eq!(model.config().action_dit.max_prefix_delay, 8);
     for (variant, task) in [
         (1, "pick up the red cube"),
         (5, "put the green ball in the basket"),

@@ -339,13 +339,16 @@ def test_a_real_time_chunking_prefix_in_an_openpi_frame_is_followed(server):
     prefix = first["actions"][8:].copy()
     prefix[:, :3] += 0.05
     conn.send(msgpack_numpy.packb(dict(obs, prefix_actions=prefix, inference_delay=3)))
-    guided = msgpack_numpy.unpackb(conn.recv())
+    given = msgpack_numpy.unpackb(conn.recv())
     plain_conn.send(msgpack_numpy.packb(obs))
     plain = msgpack_numpy.unpackb(plain_conn.recv())
-    follow = guided["prefix_follow"]
-    assert follow["delay_max_error"] > 0 and follow["overlap_rms_error"] > 0
-    assert guided["actions"].shape == (16, 7) and np.isfinite(guided["actions"]).all()
+    # The embedded default's ActionDiT is trained for delays up to 8
+    # (action_dit.max_prefix_delay): the prefix is given, so the first 3
+    # actions are the prefix's and the rest is sampled after them.
+    follow = given["prefix_follow"]
+    assert follow["delay_max_error"] == 0 and follow["overlap_rms_error"] > 0
+    assert given["actions"].shape == (16, 7) and np.isfinite(given["actions"]).all()
     err = lambda a: np.abs(a[:3, :3] - prefix[:3, :3]).sum()
-    assert err(guided["actions"]) < err(plain["actions"]), (err(guided["actions"]), err(plain["actions"]))
+    assert err(given["actions"]) < 1e-4 < err(plain["actions"]), (err(given["actions"]), err(plain["actions"]))
     conn.close()
     plain_conn.close()

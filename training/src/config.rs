@@ -457,7 +457,7 @@ mod tests {
                 "action_prefix.rollout_delays",
             ),
             (
-                "rollout_delays = [2, 4, 6, 0, 3, 5, 1, 7, 8]",
+                "rollout_delays = [2, 4, 6, 0, 3, 5, 2, 4, 6, 1, 7, 8]",
                 "rollout_delays = []",
                 "action_prefix.rollout_delays",
             ),

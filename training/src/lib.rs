@@ -1353,11 +1353,9 @@ mod tests {
     fn the_embedded_default_was_trained_from_the_committed_config() {
         let shipped =
             TrainConfig::from_toml(include_str!("../../models/default/training.toml")).unwrap();
-        let mut committed = TrainConfig::from_toml(include_str!("../tiny.toml")).unwrap();
-        // `[action_prefix]` makes the real-time chunking variant on top of
-        // the default (`--action-prefix`), not the default itself.
-        assert!(shipped.action_prefix.is_none() && committed.action_prefix.is_some());
-        committed.action_prefix = None;
+        let committed = TrainConfig::from_toml(include_str!("../tiny.toml")).unwrap();
+        // The last run of scripts/train-default.sh is `--action-prefix`.
+        assert!(shipped.action_prefix.is_some());
         assert_eq!(
             shipped, committed,
             "models/default was trained with another config; rerun scripts/train-default.sh"
