@@ -138,9 +138,8 @@ pub struct Stage1Validation {
 }
 
 impl Stage1Validation {
-    /// The weighted sum of the terms `w` computes (the flow-matching terms
-    /// at their weights, the others at theirs; a term at weight 0 is left
-    /// out, as it was not computed).
+    /// The sum of the terms at their weights in `w`; a term at weight 0 is
+    /// left out, as it was not computed (NaN).
     fn weighted_total(&self, w: &Stage1Weights) -> f64 {
         [
             (w.video_fm, self.video_fm),
