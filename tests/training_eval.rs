@@ -75,6 +75,7 @@ grad_clip = 1.0
 eval_every = 2
 [action_prefix]
 max_delay = 3
+prefix_summary = true
 p_given = 0.5
 rollout_delays = [2]
 rounds = 1
@@ -254,8 +255,9 @@ fn a_trained_checkpoint_is_served_and_evaluated_in_closed_loop() {
 
 /// `--refit-visual` on the trained `model` changes the `<VR>` row of
 /// `router.out` and nothing else; `--reasoner-only` changes only the text
-/// reasoner's tensors; `--action-prefix` only the ActionDiT's, and records
-/// the delay it trained in the model's config.
+/// reasoner's tensors; `--action-prefix` only the ActionDiT's, gains the
+/// prefix summary's weight (from zero: trained), and records the delay it
+/// trained and the summary in the model's config.
 fn partial_runs_change_only_their_tensors(
     cfg: &std::path::Path,
     model: &std::path::Path,
@@ -314,8 +316,14 @@ fn partial_runs_change_only_their_tensors(
         names.iter().all(|n| n.starts_with("text_reasoner.")),
         "--reasoner-only changed {names:?}"
     );
-    let (names, _) = changed("--action-prefix");
+    let (names, v) = changed("--action-prefix");
     assert!(!names.is_empty(), "--action-prefix trained nothing");
+    let gained = &v[adawam_models::action_dit::PREFIX_SUMMARY_WEIGHT];
+    assert!(
+        !gained.equal(&gained.zeros_like()),
+        "the prefix summary's weight did not train"
+    );
+    assert_eq!(v.len(), base.len() + 1);
     assert!(
         names.iter().all(|n| n.starts_with("action_dit.")),
         "--action-prefix changed {names:?}"
@@ -325,4 +333,5 @@ fn partial_runs_change_only_their_tensors(
     )
     .unwrap();
     assert_eq!(config["action_dit"]["max_prefix_delay"], 3);
+    assert_eq!(config["action_dit"]["prefix_summary"], true);
 }

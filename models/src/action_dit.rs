@@ -21,8 +21,11 @@ use crate::flow::FlowSampler;
 use crate::nn::{
     key_mask, layer_norm, table, DitBlock, DitHead, KeyValue, TimestepEmbedder, TransformerBlock,
 };
-use crate::realtime_chunking::PrefixSteering;
+use crate::realtime_chunking::{summary_width, PrefixSteering};
 use crate::text_encoder::TextEmbedding;
+
+/// The name of the prefix summary's weight (`action_dit.prefix_summary`).
+pub const PREFIX_SUMMARY_WEIGHT: &str = "action_dit.global.prefix.weight";
 
 /// Token-type rows of the `types` table.
 const TYPE_LATENT: i64 = 0;
@@ -41,6 +44,11 @@ pub struct ActionDit {
     /// The state-and-keypoints MLP whose output joins the flow time in
     /// every block's adaLN conditioning (`action_dit.global_condition`).
     global: Option<(nn::Linear, nn::Linear)>,
+    /// The prefix summary's weight `[D, 2A + 1]`, added to the global MLP's
+    /// hidden layer (`action_dit.global.prefix.weight`, with
+    /// `action_dit.prefix_summary`); initialised to zero, so that a model
+    /// gaining it starts as the model it was.
+    prefix_in: Option<Tensor>,
     latent_pos: Tensor,
     foresight_pos: Tensor,
     types: Tensor,
@@ -78,6 +86,11 @@ pub struct ActionConditioning<'a> {
     pub subtask: &'a TextEmbedding,
     /// Foresight z̃_f `[B, K·N, C]`, for a batch whose `<VR>` fired.
     pub foresight: Option<&'a Tensor>,
+    /// The given prefix's summary `[B, 2A + 1]`
+    /// ([`GivenPrefix::summary`](crate::realtime_chunking::GivenPrefix::summary)),
+    /// read by a model with `action_dit.prefix_summary`; `None` is the
+    /// summary of no prefix (zeros).
+    pub prefix_summary: Option<&'a Tensor>,
 }
 
 impl ActionDit {
@@ -98,6 +111,13 @@ impl ActionDit {
                 (
                     nn::linear(&vs / "global" / "fc1", inputs, d, lc),
                     nn::linear(&vs / "global" / "fc2", d, d, lc),
+                )
+            }),
+            prefix_in: (a.global_condition && a.prefix_summary).then(|| {
+                (&vs / "global" / "prefix").var(
+                    "weight",
+                    &[d, summary_width(cfg.action.action_dim as i64)],
+                    nn::Init::Const(0.0),
                 )
             }),
             ctx_latent: nn::linear(&vs / "ctx_latent", c, d, lc),
@@ -154,7 +174,11 @@ impl ActionDit {
             if let Some(coords) = &keypoint_coords {
                 inputs.push(coords.reshape([b, -1]).to_kind(cond.state.kind()));
             }
-            fc2.forward(&fc1.forward(&Tensor::cat(&inputs, 1)).gelu("tanh"))
+            let mut hidden = fc1.forward(&Tensor::cat(&inputs, 1));
+            if let (Some(w), Some(s)) = (&self.prefix_in, cond.prefix_summary) {
+                hidden += s.to_kind(hidden.kind()).matmul(&w.tr());
+            }
+            fc2.forward(&hidden.gelu("tanh"))
         });
         let mut masks = vec![
             Tensor::ones([b, fixed], (Kind::Bool, device)),
@@ -358,6 +382,7 @@ fn spatial_moments(p: &Tensor) -> Tensor {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::realtime_chunking::GivenPrefix;
     use tch::Device;
 
     #[test]
@@ -378,5 +403,66 @@ mod tests {
         assert!(kp[4].abs() < 1e-5 && kp[5].abs() < 1e-5, "{kp:?}");
         assert!((kp[6] - (21.0f32 / 64.0).sqrt()).abs() < 1e-4, "{kp:?}");
         assert!((kp[7] - (5.0f32 / 16.0).sqrt()).abs() < 1e-4, "{kp:?}");
+    }
+
+    #[test]
+    fn the_prefix_summary_starts_at_zero_and_moves_only_a_chunk_given_a_prefix() {
+        let mut cfg = crate::presets::tiny();
+        cfg.action_dit.keypoints = 0;
+        cfg.action_dit.subtask_keypoints = 0;
+        cfg.action_dit.global_condition = true;
+        cfg.action_dit.prefix_summary = true;
+        let vs = nn::VarStore::new(Device::Cpu);
+        let dit = ActionDit::new(vs.root() / "action_dit", &cfg);
+        let vars = vs.variables();
+        let w = &vars[PREFIX_SUMMARY_WEIGHT];
+        let (h, a) = dit.chunk_shape();
+        assert_eq!(w.size(), [cfg.action_dit.dim as i64, 2 * a + 1]);
+        assert_eq!(w.abs().sum(Kind::Float).double_value(&[]), 0.0);
+        // Trained: N(0, 1/fan_in), so that the summary matters.
+        tch::no_grad(|| {
+            let mut w = w.shallow_clone();
+            w.copy_(
+                &(Tensor::randn(w.size(), (Kind::Float, Device::Cpu))
+                    / ((2 * a + 1) as f64).sqrt()),
+            );
+        });
+        let opts = (Kind::Float, Device::Cpu);
+        let (b, n, c) = (
+            2,
+            cfg.tokens_per_frame() as i64,
+            cfg.visual_encoder.latent_channels as i64,
+        );
+        let (l, dt) = (4, cfg.text_encoder.dim as i64);
+        let latents = Tensor::randn([b, n, c], opts);
+        let state = Tensor::randn([b, cfg.observation.state_dim as i64], opts);
+        let subtask = TextEmbedding {
+            tokens: Tensor::randn([b, l, dt], opts),
+            mask: Tensor::ones([b, l], (Kind::Bool, Device::Cpu)),
+            pooled: Tensor::randn([b, dt], opts),
+        };
+        let velocity = |summary: Option<&Tensor>| {
+            let ctx = dit.prefill(&ActionConditioning {
+                latents: &latents,
+                features: None,
+                state: &state,
+                subtask: &subtask,
+                foresight: None,
+                prefix_summary: summary,
+            });
+            let x = Tensor::ones([b, h, a], opts) * 0.3;
+            dit.velocity(&ctx, &x, &Tensor::full([b], 0.5, opts))
+        };
+        let plain = velocity(None);
+        let lens = Tensor::from_slice(&[0i64, 0]);
+        let nothing_given = GivenPrefix::from_lengths(Tensor::randn([b, h, a], opts), &lens);
+        assert!(plain.equal(&velocity(Some(&nothing_given.summary()))));
+        let lens = Tensor::from_slice(&[3i64, 5]);
+        let given = GivenPrefix::from_lengths(Tensor::randn([b, h, a], opts), &lens);
+        let moved = (velocity(Some(&given.summary())) - &plain)
+            .abs()
+            .max()
+            .double_value(&[]);
+        assert!(moved > 1e-3, "the summary moved the velocity by {moved}");
     }
 }

@@ -289,6 +289,14 @@ pub struct ActionDitConfig {
     /// followed by inference-time guidance only. Adds no tensors.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub max_prefix_delay: usize,
+    /// Also feed the global conditioning a summary of the given prefix
+    /// (`[Σ given actions ‖ last given action ‖ d / H]`, normalized; zeros
+    /// when nothing is given), so that every block knows where the prefix
+    /// leaves the robot without adding it up over the action tokens. Needs
+    /// `global_condition`; adds `action_dit.global.prefix.weight`. Optional,
+    /// off when absent.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub prefix_summary: bool,
 }
 
 impl ModelConfig {
@@ -522,6 +530,12 @@ impl ModelConfig {
                 ),
             ));
         }
+        if a.prefix_summary && !a.global_condition {
+            return Err(ConfigError::invalid(
+                "action_dit.prefix_summary",
+                "needs action_dit.global_condition, the MLP it feeds",
+            ));
+        }
         Ok(())
     }
 }
@@ -669,6 +683,13 @@ mod tests {
             (
                 "action_dit.max_prefix_delay",
                 Box::new(|c| c.action_dit.max_prefix_delay = c.action.chunk_len),
+            ),
+            (
+                "action_dit.prefix_summary",
+                Box::new(|c| {
+                    c.action_dit.prefix_summary = true;
+                    c.action_dit.global_condition = false;
+                }),
             ),
             (
                 "observation.cameras[1]",

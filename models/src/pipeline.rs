@@ -569,19 +569,6 @@ impl AdaWam {
                     0,
                 )
             });
-            let ctx = self.action_dit.prefill(&ActionConditioning {
-                latents: &latents,
-                features: features.as_ref(),
-                state: &state,
-                subtask: &subtask,
-                foresight: foresight.as_ref(),
-            });
-            let len = (h * a) as usize;
-            let noise = self.batch_noise(
-                group.iter().map(|&i| &rows[i].0.episode),
-                NoiseStream::Action,
-                &[h, a],
-            );
             // Each row's prefix in the model's space, once: the guidance's
             // target and what the chunk's follow is measured against.
             let targets: Vec<Option<ActionPrefix>> = group
@@ -611,6 +598,25 @@ impl AdaWam {
                     self.device,
                 ))),
             };
+            // A given prefix's summary, for an ActionDiT that reads one.
+            let summary = match &steering {
+                Some(PrefixSteering::Given(g)) => Some(g.summary()),
+                _ => None,
+            };
+            let ctx = self.action_dit.prefill(&ActionConditioning {
+                latents: &latents,
+                features: features.as_ref(),
+                state: &state,
+                subtask: &subtask,
+                foresight: foresight.as_ref(),
+                prefix_summary: summary.as_ref(),
+            });
+            let len = (h * a) as usize;
+            let noise = self.batch_noise(
+                group.iter().map(|&i| &rows[i].0.episode),
+                NoiseStream::Action,
+                &[h, a],
+            );
             let out = self
                 .action_dit
                 .sample(&ctx, noise, &self.action_sampler, steering.as_ref());

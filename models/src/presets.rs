@@ -99,6 +99,7 @@ pub fn tiny() -> ModelConfig {
             subtask_keypoints: 4,
             global_condition: true,
             max_prefix_delay: 0,
+            prefix_summary: false,
         },
     }
 }
@@ -193,6 +194,7 @@ pub fn real_scale_libero() -> ModelConfig {
             subtask_keypoints: 0,
             global_condition: false,
             max_prefix_delay: 0,
+            prefix_summary: false,
         },
     }
 }

@@ -38,6 +38,10 @@
 //! continue from where it leaves the robot, and no backward pass is run.
 //! The rest of the overlap is not guided. In training, the given tokens
 //! are the sample's own first `d` actions and are left out of the loss.
+//! An ActionDiT with `action_dit.prefix_summary` also reads
+//! [`GivenPrefix::summary`] (the given actions' sum, the last of them and
+//! `d / H`) in its global conditioning: the tokens carry the prefix's
+//! actions one by one, the summary says where they leave the robot.
 
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
@@ -283,6 +287,34 @@ impl GivenPrefix {
     pub fn sampled(&self) -> Tensor {
         1.0 - &self.given
     }
+
+    /// Each row's prefix summary `[B, 2A + 1]` (an ActionDiT with
+    /// `action_dit.prefix_summary` reads it in its global conditioning):
+    /// the sum of the given actions, the last given action and `d / H`,
+    /// all zero for a row with nothing given. The sum is where the prefix
+    /// leaves the robot (for delta actions, up to the affine
+    /// normalization, which `d / H` lets a linear layer undo); the last
+    /// action is the command in force, such as the gripper's.
+    pub fn summary(&self) -> Tensor {
+        let h = self.given.size()[1];
+        let sum = self.target.sum_dim_intlist(1, false, None);
+        // 1 on each row's last given token: given_i − given_{i+1}.
+        let next = Tensor::cat(
+            &[
+                self.given.narrow(1, 1, h - 1),
+                self.given.narrow(1, 0, 1).zeros_like(),
+            ],
+            1,
+        );
+        let last = (&self.target * (&self.given - next)).sum_dim_intlist(1, false, None);
+        let share = self.given.sum_dim_intlist(1, false, None) / h as f64;
+        Tensor::cat(&[sum, last, share], 1)
+    }
+}
+
+/// The width of [`GivenPrefix::summary`] for `action_dim` actions.
+pub fn summary_width(action_dim: i64) -> i64 {
+    2 * action_dim + 1
 }
 
 /// How a family's sampler honours the prefixes of one sampling call.
@@ -323,6 +355,11 @@ mod tests {
         let held = Vec::<f32>::try_from(g.hold(&x.ones_like()).reshape([-1])).unwrap();
         assert_eq!(&held[..8], &[0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0]);
         assert_eq!(&held[8..], &[1.0; 8]);
+        // The summary: Σ given ‖ last given ‖ d / H; zeros with nothing given.
+        assert_eq!(summary_width(2), 5);
+        let s = Vec::<f32>::try_from(g.summary().reshape([-1])).unwrap();
+        assert_eq!(&s[..5], &[4.0, 6.0, 3.0, 4.0, 0.5]);
+        assert_eq!(&s[5..], &[0.0; 5]);
     }
 
     #[test]

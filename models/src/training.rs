@@ -297,23 +297,25 @@ impl AdaWam {
                 pooled: pick(&subtask.pooled),
             };
             let foresight = group.then(|| pick(z1));
+            let actions = pick(&batch.actions);
+            let given = pick(&batch.given.to_device(dev));
+            let any_given = given.gt(0).any().int64_value(&[]) != 0;
+            let g = any_given.then(|| GivenPrefix::from_lengths(actions.shallow_clone(), &given));
+            let summary = g.as_ref().map(GivenPrefix::summary);
             let actx = self.action_dit.prefill(&ActionConditioning {
                 latents: &pick(z),
                 features: Some(&pick(features)),
                 state: &pick(&batch.state),
                 subtask: &sub,
                 foresight: foresight.as_ref(),
+                prefix_summary: summary.as_ref(),
             });
-            let actions = pick(&batch.actions);
-            let given = pick(&batch.given.to_device(dev));
-            let any_given = given.gt(0).any().int64_value(&[]) != 0;
             let share = rows.len() as f64 / (b as f64 * draws as f64);
             for _ in 0..draws {
                 let (tau_a, x_a, a_target) = flow_pair(&actions);
-                if any_given {
+                if let Some(g) = &g {
                     // The given tokens clean at τ = 1; the loss is the mean
                     // over the sampled ones.
-                    let g = GivenPrefix::from_lengths(actions.shallow_clone(), &given);
                     let pred = self
                         .action_dit
                         .velocity(&actx, &g.apply(&x_a), &g.times(&tau_a));
@@ -426,6 +428,28 @@ impl AdaWam {
         self.load_from_except(dir, |_| false)
     }
 
+    /// [`load_all_from`](Self::load_all_from), except that the parameters
+    /// named in `gained` may be missing from the file: a model that gains a
+    /// tensor (such as `action_dit.global.prefix.weight`, initialised to
+    /// zero) fine-tunes one that lacks it. Returns the gained names the file
+    /// lacked, which keep their initial values.
+    pub fn load_all_gaining(
+        &self,
+        dir: impl AsRef<std::path::Path>,
+        gained: &[&str],
+    ) -> Result<Vec<String>, crate::ModelError> {
+        let path = dir.as_ref().join("model.safetensors");
+        let bytes = std::fs::read(&path).map_err(|e| crate::ModelError::io(&path, e))?;
+        let in_file = crate::weights::tensor_names(&bytes)?;
+        let absent: Vec<String> = gained
+            .iter()
+            .filter(|g| !in_file.iter().any(|n| n == *g))
+            .map(|g| g.to_string())
+            .collect();
+        crate::weights::load_into_except(&self.vs, &bytes, |n| absent.iter().any(|a| a == n))?;
+        Ok(absent)
+    }
+
     /// Loads `dir`'s `model.safetensors` strictly into every parameter
     /// whose name is not `skipped`.
     fn load_from_except(
@@ -532,6 +556,7 @@ fn flow_pair(x1: &Tensor) -> (Tensor, Tensor, Tensor) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::action_dit::PREFIX_SUMMARY_WEIGHT;
     use crate::presets;
     use crate::tokenizer::{word_level_json, DEFAULT_WORDS};
     use tch::nn::OptimizerConfig;
@@ -539,6 +564,43 @@ mod tests {
     fn model() -> AdaWam {
         let tok = word_level_json(DEFAULT_WORDS);
         AdaWam::seeded(presets::tiny(), tok.as_bytes(), 3).unwrap()
+    }
+
+    #[test]
+    fn a_model_gaining_the_prefix_summary_loads_one_without_it_and_starts_at_zero() {
+        let old = model();
+        let dir = tempfile::tempdir().unwrap();
+        old.save_dir(dir.path()).unwrap();
+        let mut cfg = presets::tiny();
+        cfg.action_dit.prefix_summary = true;
+        let tok = word_level_json(DEFAULT_WORDS);
+        let new = AdaWam::seeded(cfg, tok.as_bytes(), 4).unwrap();
+        // Strictly, the file lacks a tensor, named.
+        let e = new.load_all_from(dir.path()).unwrap_err().to_string();
+        assert!(e.contains(PREFIX_SUMMARY_WEIGHT), "{e}");
+        let gained = new
+            .load_all_gaining(dir.path(), &[PREFIX_SUMMARY_WEIGHT])
+            .unwrap();
+        assert_eq!(gained, [PREFIX_SUMMARY_WEIGHT]);
+        let (a, b) = (old.var_store().variables(), new.var_store().variables());
+        assert_eq!(b.len(), a.len() + 1);
+        for (name, t) in &a {
+            assert!(t.equal(&b[name]), "{name}");
+        }
+        assert_eq!(
+            b[PREFIX_SUMMARY_WEIGHT]
+                .abs()
+                .sum(Kind::Float)
+                .double_value(&[]),
+            0.0
+        );
+        // From a directory that has it, nothing is gained: all is loaded.
+        let dir2 = tempfile::tempdir().unwrap();
+        new.save_dir(dir2.path()).unwrap();
+        assert!(new
+            .load_all_gaining(dir2.path(), &[PREFIX_SUMMARY_WEIGHT])
+            .unwrap()
+            .is_empty());
     }
 
     fn tokens(m: &AdaWam, text: &str, b: i64) -> TokenBatch {

@@ -81,6 +81,12 @@ pub fn load_into_except(
     Ok(())
 }
 
+/// The tensor names a safetensors buffer holds.
+pub fn tensor_names(bytes: &[u8]) -> Result<Vec<String>, ModelError> {
+    let st = SafeTensors::deserialize(bytes).map_err(|e| WeightError::Format(e.to_string()))?;
+    Ok(st.names().into_iter().cloned().collect())
+}
+
 /// Writes every parameter of `vs` as F32 safetensors.
 pub fn save(vs: &VarStore, path: &Path) -> Result<(), ModelError> {
     let vars: BTreeMap<String, Tensor> = vs.variables().into_iter().collect();

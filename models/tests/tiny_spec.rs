@@ -7,7 +7,11 @@
 //! an action-only chunk given a real-time chunking prefix (the default's
 //! `action_dit.max_prefix_delay` is 8, so the prefix is given, not
 //! guided), from the same initial noise, which the test draws
-//! with the model's own seeded streams and passes on.
+//! with the model's own seeded streams and passes on. A second test does
+//! the same on the default given a prefix summary (`action_dit.
+//! prefix_summary`, which the shipped default does not have) whose weight
+//! is drawn N(0, 1/fan_in), so that the summary's definition is checked at
+//! weights large enough for any slip to show.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -15,18 +19,59 @@ mod support;
 
 use std::path::Path;
 
+use adawam_models::action_dit::PREFIX_SUMMARY_WEIGHT;
 use adawam_models::flow::{seeded_noise, NoiseStream};
 use adawam_models::realtime_chunking::ActionPrefix;
-use adawam_models::{AdaWam, Observation, ReasoningMode, RuntimeOptions, StagedModel, StepRequest};
+use adawam_models::{
+    AdaWam, ModelConfig, Observation, ReasoningMode, RuntimeOptions, StagedModel, StepRequest,
+};
 
 #[test]
 fn an_implementation_from_the_docs_alone_gives_the_same_router_novelty_and_actions() {
     // The shipped default, whose ActionDiT is given prefixes of up to 8
     // actions (`--action-prefix`, docs/training.md).
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("default");
-    let tmp = tempfile::tempdir().unwrap();
     let model = AdaWam::load_dir(&dir, &RuntimeOptions::default()).unwrap();
     assert_eq!(model.config().action_dit.max_prefix_delay, 8);
+    agrees_with_the_docs(&dir, &model);
+}
+
+#[test]
+fn the_prefix_summary_agrees_with_the_docs_at_random_weights() {
+    // The default gaining a prefix summary whose weight is drawn
+    // N(0, 1/fan_in) from a seeded stream, so that any slip in the
+    // summary's definition moves the given chunk.
+    let default = Path::new(env!("CARGO_MANIFEST_DIR")).join("default");
+    let tmp = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(default.join("config.json")).unwrap();
+    let mut cfg = ModelConfig::from_json(&text).unwrap();
+    cfg.action_dit.prefix_summary = true;
+    let tokenizer = std::fs::read(default.join("tokenizer.json")).unwrap();
+    let model = AdaWam::seeded(cfg, &tokenizer, 0).unwrap();
+    model
+        .load_all_gaining(&default, &[PREFIX_SUMMARY_WEIGHT])
+        .unwrap();
+    let vars = model.var_store().variables();
+    let w = &vars[PREFIX_SUMMARY_WEIGHT];
+    let size = w.size();
+    let fan_in = size[1] as f32;
+    let values: Vec<f32> = seeded_noise(7, 0, NoiseStream::Action, (size[0] * size[1]) as usize)
+        .into_iter()
+        .map(|v| v / fan_in.sqrt())
+        .collect();
+    tch::no_grad(|| {
+        w.shallow_clone()
+            .copy_(&tch::Tensor::from_slice(&values).view([size[0], size[1]]))
+    });
+    model.save_dir(tmp.path()).unwrap();
+    let model = AdaWam::load_dir(tmp.path(), &RuntimeOptions::default()).unwrap();
+    agrees_with_the_docs(tmp.path(), &model);
+}
+
+/// `from_docs.py` on `dir` gives `model`'s router probabilities, novelty
+/// and chunks (plain, with foresight, given a prefix) within 1e-5.
+fn agrees_with_the_docs(dir: &Path, model: &AdaWam) {
+    let tmp = tempfile::tempdir().unwrap();
     for (variant, task) in [
         (1, "pick up the red cube"),
         (5, "put the green ball in the basket"),

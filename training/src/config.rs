@@ -53,6 +53,12 @@ pub struct ActionPrefixConfig {
     /// The largest delay `d` trained, in actions: the model's
     /// `action_dit.max_prefix_delay`.
     pub max_delay: usize,
+    /// Give the ActionDiT the prefix's summary (where the prefix leaves the
+    /// robot, the command in force, `d / H`) in its global conditioning:
+    /// the model's `action_dit.prefix_summary`, its weight starting at zero
+    /// on a model that lacks it. Optional, off when absent.
+    #[serde(default)]
+    pub prefix_summary: bool,
     /// Probability that a demonstration sample has a prefix (its own first
     /// `d` actions, `d` uniform in `1..=max_delay`); the others train the
     /// plain sampler.
@@ -279,7 +285,11 @@ impl DaggerConfig {
 impl TrainConfig {
     /// Parses and checks TOML text.
     pub fn from_toml(text: &str) -> Result<Self, TrainError> {
-        let c: TrainConfig = toml::from_str(text).map_err(|e| TrainError::Config(e.to_string()))?;
+        // The field's path leads the message of a bad value (the TOML
+        // error's own text points at its line).
+        let de = toml::Deserializer::parse(text).map_err(|e| TrainError::Config(e.to_string()))?;
+        let c: TrainConfig = serde_path_to_error::deserialize(de)
+            .map_err(|e| TrainError::Config(format!("{}: {}", e.path(), e.inner())))?;
         c.check()?;
         Ok(c)
     }
@@ -465,6 +475,11 @@ mod tests {
                 "max_delay = 8",
                 "max_delay = 8\ntrain_delay = 2",
                 "train_delay",
+            ),
+            (
+                "prefix_summary = false",
+                "prefix_summary = 1",
+                "action_prefix.prefix_summary",
             ),
         ] {
             let bad = TINY.replace(from, to);

@@ -30,6 +30,7 @@ use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use adawam_models::action_dit::PREFIX_SUMMARY_WEIGHT;
 use adawam_models::presets;
 use adawam_models::tokenizer::{word_level_json, DEFAULT_WORDS};
 use adawam_models::training::Stage1Weights;
@@ -676,7 +677,11 @@ fn dagger_rounds(
 
 /// Trains a model from `cfg` into the model directory `out`.
 pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Report, TrainError> {
-    let model_cfg = presets::tiny();
+    let mut model_cfg = presets::tiny();
+    // An --action-prefix run may give its ActionDiT the prefix's summary.
+    let gains_summary =
+        opts.action_prefix && cfg.action_prefix.as_ref().is_some_and(|a| a.prefix_summary);
+    model_cfg.action_dit.prefix_summary = gains_summary;
     // The stride the trained policy is executed at: the DAgger rounds' (the
     // last it is trained at), or without them the data's; checked against
     // the model before any work.
@@ -799,7 +804,14 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     let val1 = val_s.fixed_stage1(160);
     let mut stage1_val;
     if let Some(dir) = &opts.resume_stage1 {
-        if opts.refit_visual || opts.action_prefix {
+        if gains_summary {
+            for name in model.load_all_gaining(dir, &[PREFIX_SUMMARY_WEIGHT])? {
+                ctx.log.line(
+                    &quiet,
+                    &format!("{name}: not in {}; starts at zero", dir.display()),
+                )?;
+            }
+        } else if opts.refit_visual || opts.action_prefix {
             model.load_all_from(dir)?;
         } else {
             model.load_stage1_from(dir)?;

@@ -254,10 +254,6 @@ def action_chunk(cfg, w, z, features, sub_tokens, sub_valid, pooled_subtask, cas
     for i in range(a["context_layers"]):
         ctx = transformer_block(w, ctx, f"action_dit.ctx_blocks.{i}", a["heads"], ctx_valid)
     ctx = layer_norm(w, ctx, "action_dit.ctx_norm")
-    glob = 0
-    if a.get("global_condition"):
-        g_in = torch.cat([state] + ([coords.flatten()] if coords is not None else []))
-        glob = linear(w, gelu(linear(w, g_in, "action_dit.global.fc1")), "action_dit.global.fc2")
     H, A = cfg["action"]["chunk_len"], cfg["action"]["action_dim"]
     x = torch.tensor(case["action_noise"], dtype=torch.float64).view(H, A)
     a_mean = torch.tensor(norm["action_mean"], dtype=torch.float64)
@@ -265,10 +261,20 @@ def action_chunk(cfg, w, z, features, sub_tokens, sub_valid, pooled_subtask, cas
     # A given prefix (d <= max_prefix_delay): its first d actions, normalized,
     # replace the noise's first d rows and stay; those tokens' flow time is 1.
     d = 0
+    summary = torch.zeros(2 * A + 1, dtype=torch.float64)
     if prefix is not None and 0 < prefix["delay"] <= a.get("max_prefix_delay", 0):
         d = prefix["delay"]
-        given = torch.tensor(prefix["actions"], dtype=torch.float64).view(-1, A)[:d]
-        x = torch.cat([(given - a_mean) / a_std, x[d:]])
+        given = (torch.tensor(prefix["actions"], dtype=torch.float64).view(-1, A)[:d] - a_mean) / a_std
+        x = torch.cat([given, x[d:]])
+        # The prefix summary: [sum of the given ‖ the last given ‖ d/H].
+        summary = torch.cat([given.sum(0), given[-1], torch.tensor([d / H], dtype=torch.float64)])
+    glob = 0
+    if a.get("global_condition"):
+        g_in = torch.cat([state] + ([coords.flatten()] if coords is not None else []))
+        hidden = linear(w, g_in, "action_dit.global.fc1")
+        if a.get("prefix_summary"):
+            hidden = hidden + w["action_dit.global.prefix.weight"] @ summary
+        glob = linear(w, gelu(hidden), "action_dit.global.fc2")
     clean = timestep(w, 1.0, "action_dit.t_embed", a["timestep_dim"]) + glob
     steps, shift = a["flow"]["steps"], a["flow"]["shift"]
     sig = [1 - i / steps for i in range(steps + 1)]
