@@ -21,7 +21,7 @@ use crate::flow::FlowSampler;
 use crate::nn::{
     key_mask, layer_norm, table, DitBlock, DitHead, KeyValue, TimestepEmbedder, TransformerBlock,
 };
-use crate::realtime_chunking::{summary_width, PrefixSteering};
+use crate::realtime_chunking::{summary_width, GivenPrefix, PrefixSteering};
 use crate::text_encoder::TextEmbedding;
 
 /// The name of the prefix summary's weight (`action_dit.prefix_summary`).
@@ -86,11 +86,10 @@ pub struct ActionConditioning<'a> {
     pub subtask: &'a TextEmbedding,
     /// Foresight z̃_f `[B, K·N, C]`, for a batch whose `<VR>` fired.
     pub foresight: Option<&'a Tensor>,
-    /// The given prefix's summary `[B, 2A + 1]`
-    /// ([`GivenPrefix::summary`](crate::realtime_chunking::GivenPrefix::summary)),
-    /// read by a model with `action_dit.prefix_summary`; `None` is the
-    /// summary of no prefix (zeros).
-    pub prefix_summary: Option<&'a Tensor>,
+    /// The rows' given prefixes, whose [`GivenPrefix::summary`] a model
+    /// with `action_dit.prefix_summary` reads (computed only then); `None`
+    /// is no prefix (a summary of zeros).
+    pub given_prefix: Option<&'a GivenPrefix>,
 }
 
 impl ActionDit {
@@ -175,8 +174,8 @@ impl ActionDit {
                 inputs.push(coords.reshape([b, -1]).to_kind(cond.state.kind()));
             }
             let mut hidden = fc1.forward(&Tensor::cat(&inputs, 1));
-            if let (Some(w), Some(s)) = (&self.prefix_in, cond.prefix_summary) {
-                hidden += s.to_kind(hidden.kind()).matmul(&w.tr());
+            if let (Some(w), Some(g)) = (&self.prefix_in, cond.given_prefix) {
+                hidden += g.summary().to_kind(hidden.kind()).matmul(&w.tr());
             }
             fc2.forward(&hidden.gelu("tanh"))
         });
@@ -382,7 +381,6 @@ fn spatial_moments(p: &Tensor) -> Tensor {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::realtime_chunking::GivenPrefix;
     use tch::Device;
 
     #[test]
@@ -441,14 +439,14 @@ mod tests {
             mask: Tensor::ones([b, l], (Kind::Bool, Device::Cpu)),
             pooled: Tensor::randn([b, dt], opts),
         };
-        let velocity = |summary: Option<&Tensor>| {
+        let velocity = |given: Option<&GivenPrefix>| {
             let ctx = dit.prefill(&ActionConditioning {
                 latents: &latents,
                 features: None,
                 state: &state,
                 subtask: &subtask,
                 foresight: None,
-                prefix_summary: summary,
+                given_prefix: given,
             });
             let x = Tensor::ones([b, h, a], opts) * 0.3;
             dit.velocity(&ctx, &x, &Tensor::full([b], 0.5, opts))
@@ -456,10 +454,10 @@ mod tests {
         let plain = velocity(None);
         let lens = Tensor::from_slice(&[0i64, 0]);
         let nothing_given = GivenPrefix::from_lengths(Tensor::randn([b, h, a], opts), &lens);
-        assert!(plain.equal(&velocity(Some(&nothing_given.summary()))));
+        assert!(plain.equal(&velocity(Some(&nothing_given))));
         let lens = Tensor::from_slice(&[3i64, 5]);
         let given = GivenPrefix::from_lengths(Tensor::randn([b, h, a], opts), &lens);
-        let moved = (velocity(Some(&given.summary())) - &plain)
+        let moved = (velocity(Some(&given)) - &plain)
             .abs()
             .max()
             .double_value(&[]);

@@ -598,18 +598,16 @@ impl AdaWam {
                     self.device,
                 ))),
             };
-            // A given prefix's summary, for an ActionDiT that reads one.
-            let summary = match &steering {
-                Some(PrefixSteering::Given(g)) => Some(g.summary()),
-                _ => None,
-            };
             let ctx = self.action_dit.prefill(&ActionConditioning {
                 latents: &latents,
                 features: features.as_ref(),
                 state: &state,
                 subtask: &subtask,
                 foresight: foresight.as_ref(),
-                prefix_summary: summary.as_ref(),
+                given_prefix: match &steering {
+                    Some(PrefixSteering::Given(g)) => Some(g),
+                    _ => None,
+                },
             });
             let len = (h * a) as usize;
             let noise = self.batch_noise(

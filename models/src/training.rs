@@ -301,14 +301,13 @@ impl AdaWam {
             let given = pick(&batch.given.to_device(dev));
             let any_given = given.gt(0).any().int64_value(&[]) != 0;
             let g = any_given.then(|| GivenPrefix::from_lengths(actions.shallow_clone(), &given));
-            let summary = g.as_ref().map(GivenPrefix::summary);
             let actx = self.action_dit.prefill(&ActionConditioning {
                 latents: &pick(z),
                 features: Some(&pick(features)),
                 state: &pick(&batch.state),
                 subtask: &sub,
                 foresight: foresight.as_ref(),
-                prefix_summary: summary.as_ref(),
+                given_prefix: g.as_ref(),
             });
             let share = rows.len() as f64 / (b as f64 * draws as f64);
             for _ in 0..draws {
@@ -438,16 +437,7 @@ impl AdaWam {
         dir: impl AsRef<std::path::Path>,
         gained: &[&str],
     ) -> Result<Vec<String>, crate::ModelError> {
-        let path = dir.as_ref().join("model.safetensors");
-        let bytes = std::fs::read(&path).map_err(|e| crate::ModelError::io(&path, e))?;
-        let in_file = crate::weights::tensor_names(&bytes)?;
-        let absent: Vec<String> = gained
-            .iter()
-            .filter(|g| !in_file.iter().any(|n| n == *g))
-            .map(|g| g.to_string())
-            .collect();
-        crate::weights::load_into_except(&self.vs, &bytes, |n| absent.iter().any(|a| a == n))?;
-        Ok(absent)
+        crate::weights::load_into_gaining(&self.vs, &weight_bytes(dir.as_ref())?, gained)
     }
 
     /// Loads `dir`'s `model.safetensors` strictly into every parameter
@@ -457,9 +447,7 @@ impl AdaWam {
         dir: impl AsRef<std::path::Path>,
         skipped: impl Fn(&str) -> bool,
     ) -> Result<(), crate::ModelError> {
-        let path = dir.as_ref().join("model.safetensors");
-        let bytes = std::fs::read(&path).map_err(|e| crate::ModelError::io(&path, e))?;
-        crate::weights::load_into_except(&self.vs, &bytes, skipped)
+        crate::weights::load_into_except(&self.vs, &weight_bytes(dir.as_ref())?, skipped)
     }
 
     /// Freezes the parameters whose names start with `prefix` and makes
@@ -538,6 +526,12 @@ impl AdaWam {
         self.config.router.input_reference = Some(r.clone());
         Ok(r)
     }
+}
+
+/// The bytes of model directory `dir`'s `model.safetensors`.
+fn weight_bytes(dir: &std::path::Path) -> Result<Vec<u8>, crate::ModelError> {
+    let path = dir.join(crate::model::WEIGHTS_FILE);
+    std::fs::read(&path).map_err(|e| crate::ModelError::io(&path, e))
 }
 
 /// A flow-matching pair for data `x1` `[B, ...]`: per-row τ ~ U(0, 1), the

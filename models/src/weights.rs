@@ -34,6 +34,27 @@ pub fn load_into_except(
     bytes: &[u8],
     skipped: impl Fn(&str) -> bool,
 ) -> Result<(), ModelError> {
+    load_strictly(vs, bytes, skipped, &[]).map(|_| ())
+}
+
+/// [`load_into`], except that the parameters named in `gained` may be
+/// missing from the file (a model gaining a tensor loads one without it):
+/// those keep their values. Returns the gained names the file lacked.
+pub fn load_into_gaining(
+    vs: &VarStore,
+    bytes: &[u8],
+    gained: &[&str],
+) -> Result<Vec<String>, ModelError> {
+    load_strictly(vs, bytes, |_| false, gained)
+}
+
+/// The strict load behind [`load_into_except`] and [`load_into_gaining`].
+fn load_strictly(
+    vs: &VarStore,
+    bytes: &[u8],
+    skipped: impl Fn(&str) -> bool,
+    gained: &[&str],
+) -> Result<Vec<String>, ModelError> {
     let st = SafeTensors::deserialize(bytes).map_err(|e| WeightError::Format(e.to_string()))?;
     let vars: BTreeMap<String, Tensor> = vs
         .variables()
@@ -45,12 +66,20 @@ pub fn load_into_except(
         .into_iter()
         .filter(|(n, _)| !skipped(n))
         .collect();
+    let mut lacked = Vec::new();
     for (name, var) in &vars {
         let expected = var.size();
-        let view = file.remove(name).ok_or_else(|| WeightError::Missing {
-            name: name.clone(),
-            expected: expected.clone(),
-        })?;
+        let Some(view) = file.remove(name) else {
+            if gained.contains(&name.as_str()) {
+                lacked.push(name.clone());
+                continue;
+            }
+            return Err(WeightError::Missing {
+                name: name.clone(),
+                expected,
+            }
+            .into());
+        };
         let found: Vec<i64> = view.shape().iter().map(|&d| d as i64).collect();
         if found != expected {
             return Err(WeightError::Shape {
@@ -78,13 +107,7 @@ pub fn load_into_except(
         }
         .into());
     }
-    Ok(())
-}
-
-/// The tensor names a safetensors buffer holds.
-pub fn tensor_names(bytes: &[u8]) -> Result<Vec<String>, ModelError> {
-    let st = SafeTensors::deserialize(bytes).map_err(|e| WeightError::Format(e.to_string()))?;
-    Ok(st.names().into_iter().cloned().collect())
+    Ok(lacked)
 }
 
 /// Writes every parameter of `vs` as F32 safetensors.

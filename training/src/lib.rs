@@ -804,15 +804,18 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     let val1 = val_s.fixed_stage1(160);
     let mut stage1_val;
     if let Some(dir) = &opts.resume_stage1 {
-        if gains_summary {
-            for name in model.load_all_gaining(dir, &[PREFIX_SUMMARY_WEIGHT])? {
+        if opts.refit_visual || opts.action_prefix {
+            let gained: &[&str] = if gains_summary {
+                &[PREFIX_SUMMARY_WEIGHT]
+            } else {
+                &[]
+            };
+            for name in model.load_all_gaining(dir, gained)? {
                 ctx.log.line(
                     &quiet,
                     &format!("{name}: not in {}; starts at zero", dir.display()),
                 )?;
             }
-        } else if opts.refit_visual || opts.action_prefix {
-            model.load_all_from(dir)?;
         } else {
             model.load_stage1_from(dir)?;
         }
