@@ -89,6 +89,19 @@ warmup = 1
 weight_decay = 0.01
 grad_clip = 1.0
 eval_every = 2
+[action_prefix.polish]
+p_given = 0.25
+rollout_delays = [0]
+rounds = 1
+demo_fraction = 0.5
+steps = 2
+batch_size = 4
+lr = 1e-4
+min_lr = 1e-5
+warmup = 1
+weight_decay = 0.01
+grad_clip = 1.0
+eval_every = 2
 "#;
 
 #[test]
@@ -257,7 +270,8 @@ fn a_trained_checkpoint_is_served_and_evaluated_in_closed_loop() {
 /// `router.out` and nothing else; `--reasoner-only` changes only the text
 /// reasoner's tensors; `--action-prefix` only the ActionDiT's, gains the
 /// prefix summary's weight (from zero: trained), and records the delay it
-/// trained and the summary in the model's config.
+/// trained and the summary in the model's config; `--action-prefix-polish`
+/// on that model changes only ActionDiT tensors again and keeps both.
 fn partial_runs_change_only_their_tensors(
     cfg: &std::path::Path,
     model: &std::path::Path,
@@ -270,8 +284,8 @@ fn partial_runs_change_only_their_tensors(
             .var_store()
             .variables()
     };
-    let base = vars(model);
-    let changed = |flag: &str| {
+    let changed_from = |flag: &str, from: &std::path::Path| {
+        let base = vars(from);
         let to = dir.join(flag.trim_start_matches('-'));
         let out = Command::new(workspace_bin("adawam-train"))
             .args([
@@ -279,7 +293,7 @@ fn partial_runs_change_only_their_tensors(
                 cfg.to_str().unwrap(),
                 flag,
                 "--resume-stage1",
-                model.to_str().unwrap(),
+                from.to_str().unwrap(),
                 "--out",
                 to.to_str().unwrap(),
                 "--no-progress",
@@ -295,9 +309,10 @@ fn partial_runs_change_only_their_tensors(
             .map(|(n, _)| n.clone())
             .collect();
         names.sort();
-        (names, v)
+        (base, names, v)
     };
-    let (names, v) = changed("--refit-visual");
+    let changed = |flag: &str| changed_from(flag, model);
+    let (base, names, v) = changed("--refit-visual");
     assert_eq!(names, ["router.out.bias", "router.out.weight"]);
     for t in ["router.out.bias", "router.out.weight"] {
         // Row 0 is <TR>: bit for bit; row 1, <VR>, moved.
@@ -310,13 +325,13 @@ fn partial_runs_change_only_their_tensors(
             "{t}: the <VR> row did not move"
         );
     }
-    let (names, _) = changed("--reasoner-only");
+    let (_, names, _) = changed("--reasoner-only");
     assert!(!names.is_empty(), "--reasoner-only trained nothing");
     assert!(
         names.iter().all(|n| n.starts_with("text_reasoner.")),
         "--reasoner-only changed {names:?}"
     );
-    let (names, v) = changed("--action-prefix");
+    let (_, names, v) = changed("--action-prefix");
     assert!(!names.is_empty(), "--action-prefix trained nothing");
     let gained = &v[adawam_models::action_dit::PREFIX_SUMMARY_WEIGHT];
     assert!(
@@ -330,6 +345,19 @@ fn partial_runs_change_only_their_tensors(
     );
     let config: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(dir.join("action-prefix").join("config.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(config["action_dit"]["max_prefix_delay"], 3);
+    assert_eq!(config["action_dit"]["prefix_summary"], true);
+    let (prefixed, names, v) = changed_from("--action-prefix-polish", &dir.join("action-prefix"));
+    assert!(!names.is_empty(), "--action-prefix-polish trained nothing");
+    assert!(
+        names.iter().all(|n| n.starts_with("action_dit.")),
+        "--action-prefix-polish changed {names:?}"
+    );
+    assert_eq!(v.len(), prefixed.len());
+    let config: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("action-prefix-polish").join("config.json")).unwrap(),
     )
     .unwrap();
     assert_eq!(config["action_dit"]["max_prefix_delay"], 3);

@@ -29,18 +29,21 @@ use adawam_models::{
 #[test]
 fn an_implementation_from_the_docs_alone_gives_the_same_router_novelty_and_actions() {
     // The shipped default, whose ActionDiT is given prefixes of up to 8
-    // actions (`--action-prefix`, docs/training.md).
+    // actions and reads their summary (`--action-prefix`,
+    // docs/training.md).
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("default");
     let model = AdaWam::load_dir(&dir, &RuntimeOptions::default()).unwrap();
     assert_eq!(model.config().action_dit.max_prefix_delay, 8);
+    assert!(model.config().action_dit.prefix_summary);
     agrees_with_the_docs(&dir, &model);
 }
 
 #[test]
 fn the_prefix_summary_agrees_with_the_docs_at_random_weights() {
-    // The default gaining a prefix summary whose weight is drawn
-    // N(0, 1/fan_in) from a seeded stream, so that any slip in the
-    // summary's definition moves the given chunk.
+    // The default with its prefix summary's weight drawn N(0, 1/fan_in)
+    // from a seeded stream in place of the trained one, so that any slip
+    // in the summary's definition moves the given chunk. (The gaining
+    // load also serves a default without the weight.)
     let default = Path::new(env!("CARGO_MANIFEST_DIR")).join("default");
     let tmp = tempfile::tempdir().unwrap();
     let text = std::fs::read_to_string(default.join("config.json")).unwrap();

@@ -79,6 +79,85 @@ pub struct ActionPrefixConfig {
     /// The optimizer schedule of each round's fine-tuning.
     #[serde(flatten)]
     pub schedule: Schedule,
+    /// A second pass of rounds (`adawam-train --action-prefix-polish`) on
+    /// the model these rounds made: the same rounds with these fields in
+    /// place of the section's. Optional.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub polish: Option<ActionPrefixPolish>,
+}
+
+/// `[action_prefix.polish]`: what a second pass of `[action_prefix]`
+/// rounds changes. Its aggregate starts empty and its worlds start again
+/// at [`crate::dagger::ACTION_PREFIX_SEED`] (the policy that rolls out on
+/// them is the one the first pass made). The shipped recipe uses it to
+/// train the plain sampler more (more synchronous rollouts, fewer given
+/// prefixes, a lower learning rate), which the first pass, mostly on
+/// prefixes, left weaker (docs/training.md).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActionPrefixPolish {
+    /// As `action_prefix.p_given`.
+    pub p_given: f64,
+    /// As `action_prefix.rollout_delays`.
+    pub rollout_delays: Vec<usize>,
+    /// As `action_prefix.rounds`.
+    pub rounds: usize,
+    /// As `action_prefix.demo_fraction`.
+    pub demo_fraction: f64,
+    /// As `action_prefix`'s schedule.
+    #[serde(flatten)]
+    pub schedule: Schedule,
+}
+
+impl ActionPrefixConfig {
+    /// The rounds of the polish pass: this section with
+    /// `[action_prefix.polish]`'s fields in place of its own (`None`
+    /// without that subsection).
+    pub fn polished(&self) -> Option<ActionPrefixConfig> {
+        let p = self.polish.as_ref()?;
+        Some(ActionPrefixConfig {
+            p_given: p.p_given,
+            rollout_delays: p.rollout_delays.clone(),
+            rounds: p.rounds,
+            demo_fraction: p.demo_fraction,
+            schedule: p.schedule.clone(),
+            polish: None,
+            ..self.clone()
+        })
+    }
+
+    /// Checks the section's values, naming each field under `section`.
+    fn check(&self, section: &str) -> Result<(), TrainError> {
+        let bad = |f: &str, why: &str| Err(TrainError::Config(format!("{section}.{f}: {why}")));
+        self.schedule.check(section)?;
+        if self.max_delay == 0 {
+            return bad("max_delay", "must be at least 1 action");
+        }
+        if self.rounds == 0 {
+            return bad("rounds", "must be at least 1");
+        }
+        if self.rollout_delays.is_empty() {
+            return bad("rollout_delays", "name at least one delay");
+        }
+        if self.rollout_delays.iter().any(|&d| d > self.max_delay) {
+            return bad(
+                "rollout_delays",
+                "each delay must be at most action_prefix.max_delay",
+            );
+        }
+        if self.episodes == 0 {
+            return bad("episodes", "must be at least 1");
+        }
+        for (f, p) in [
+            ("p_given", self.p_given),
+            ("demo_fraction", self.demo_fraction),
+        ] {
+            if !(0.0..=1.0).contains(&p) {
+                return bad(f, "must be a probability in [0, 1]");
+            }
+        }
+        Ok(())
+    }
 }
 
 /// The `<VR>` refit of a finished model (`adawam-train --refit-visual`).
@@ -354,32 +433,9 @@ impl TrainConfig {
             }
         }
         if let Some(a) = &self.action_prefix {
-            a.schedule.check("action_prefix")?;
-            if a.max_delay == 0 {
-                return bad("action_prefix.max_delay", "must be at least 1 action");
-            }
-            if a.rounds == 0 {
-                return bad("action_prefix.rounds", "must be at least 1");
-            }
-            if a.rollout_delays.is_empty() {
-                return bad("action_prefix.rollout_delays", "name at least one delay");
-            }
-            if a.rollout_delays.iter().any(|&d| d > a.max_delay) {
-                return bad(
-                    "action_prefix.rollout_delays",
-                    "each delay must be at most action_prefix.max_delay",
-                );
-            }
-            if a.episodes == 0 {
-                return bad("action_prefix.episodes", "must be at least 1");
-            }
-            for (f, p) in [
-                ("action_prefix.p_given", a.p_given),
-                ("action_prefix.demo_fraction", a.demo_fraction),
-            ] {
-                if !(0.0..=1.0).contains(&p) {
-                    return bad(f, "must be a probability in [0, 1]");
-                }
+            a.check("action_prefix")?;
+            if let Some(p) = a.polished() {
+                p.check("action_prefix.polish")?;
             }
         }
         if let Some(g) = &self.dagger {
@@ -436,6 +492,36 @@ mod tests {
     }
 
     #[test]
+    fn the_polish_pass_is_the_section_with_its_own_fields() {
+        let c = TrainConfig::from_toml(TINY).unwrap();
+        let a = c.action_prefix.as_ref().unwrap();
+        let p = a.polished().unwrap();
+        let polish = a.polish.as_ref().unwrap();
+        assert_eq!(p.polish, None);
+        assert_eq!(
+            (p.p_given, &p.rollout_delays, p.rounds, p.demo_fraction),
+            (
+                polish.p_given,
+                &polish.rollout_delays,
+                polish.rounds,
+                polish.demo_fraction
+            )
+        );
+        assert_eq!(p.schedule, polish.schedule);
+        assert_ne!(p.schedule, a.schedule);
+        // The rest is the section's.
+        assert_eq!(
+            (p.max_delay, p.prefix_summary, p.episodes),
+            (a.max_delay, a.prefix_summary, a.episodes)
+        );
+        let plain = ActionPrefixConfig {
+            polish: None,
+            ..a.clone()
+        };
+        assert_eq!(plain.polished(), None);
+    }
+
+    #[test]
     fn errors_name_the_field() {
         let bad = TINY.replace("p_foresight = 0.5", "p_foresight = 1.5");
         let e = TrainConfig::from_toml(&bad).unwrap_err().to_string();
@@ -477,10 +563,32 @@ mod tests {
                 "train_delay",
             ),
             (
-                "prefix_summary = false",
+                "prefix_summary = true",
                 "prefix_summary = 1",
                 "action_prefix.prefix_summary",
             ),
+            // [action_prefix.polish]: its own fields, and none other.
+            (
+                "p_given = 0.3",
+                "p_given = 1.3",
+                "action_prefix.polish.p_given",
+            ),
+            (
+                "rollout_delays = [0, 4, 0, 6, 0, 2]",
+                "rollout_delays = [0, 9]",
+                "action_prefix.polish.rollout_delays",
+            ),
+            (
+                "rounds = 4\n",
+                "rounds = 0\n",
+                "action_prefix.polish.rounds",
+            ),
+            (
+                "demo_fraction = 0.4",
+                "demo_fraction = 1.4",
+                "action_prefix.polish.demo_fraction",
+            ),
+            ("p_given = 0.3", "p_given = 0.3\nmax_delay = 4", "max_delay"),
         ] {
             let bad = TINY.replace(from, to);
             assert_ne!(bad, TINY, "{from}");

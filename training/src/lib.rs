@@ -117,6 +117,10 @@ pub struct TrainOptions {
     /// `[action_prefix]` rounds): every other tensor is loaded from the
     /// directory and stays bit for bit. No stage 2, no DAgger round.
     pub action_prefix: bool,
+    /// With `action_prefix`: train the rounds of the config's
+    /// `[action_prefix.polish]` pass (see
+    /// [`config::ActionPrefixConfig::polished`]) in place of the section's.
+    pub action_prefix_polish: bool,
 }
 
 /// Validation results of stage 1.
@@ -599,6 +603,32 @@ fn partial_run(
     Ok(0..0)
 }
 
+/// The `[action_prefix]` rounds an `--action-prefix` run trains: the
+/// section's, or with `action_prefix_polish` its polish pass's (`None` for
+/// any other run, and without the section, which [`dagger_rounds`]
+/// refuses).
+fn action_prefix_pass(
+    cfg: &TrainConfig,
+    opts: &TrainOptions,
+) -> Result<Option<config::ActionPrefixConfig>, TrainError> {
+    let polish = opts.action_prefix_polish;
+    if polish && !opts.action_prefix {
+        return Err(TrainError::Config(
+            "action_prefix_polish: a polish pass is an --action-prefix run".into(),
+        ));
+    }
+    match &cfg.action_prefix {
+        Some(a) if opts.action_prefix && !polish => Ok(Some(a.clone())),
+        Some(a) if polish => a.polished().map(Some).ok_or_else(|| {
+            TrainError::Config(
+                "--action-prefix-polish: needs the config's [action_prefix.polish] section (its rounds)"
+                    .into(),
+            )
+        }),
+        _ => Ok(None),
+    }
+}
+
 /// The DAgger rounds a run executes (0-based), checked against the config
 /// before any work.
 fn dagger_rounds(
@@ -678,9 +708,9 @@ fn dagger_rounds(
 /// Trains a model from `cfg` into the model directory `out`.
 pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Report, TrainError> {
     let mut model_cfg = presets::tiny();
+    let prefix = action_prefix_pass(cfg, opts)?;
     // An --action-prefix run may give its ActionDiT the prefix's summary.
-    let gains_summary =
-        opts.action_prefix && cfg.action_prefix.as_ref().is_some_and(|a| a.prefix_summary);
+    let gains_summary = prefix.as_ref().is_some_and(|a| a.prefix_summary);
     model_cfg.action_dit.prefix_summary = gains_summary;
     // The stride the trained policy is executed at: the DAgger rounds' (the
     // last it is trained at), or without them the data's; checked against
@@ -696,7 +726,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
         )));
     }
     let rounds = dagger_rounds(cfg, opts)?;
-    if let (true, Some(a)) = (opts.action_prefix, &cfg.action_prefix) {
+    if let Some(a) = &prefix {
         if execute_len + a.max_delay > model_cfg.action.chunk_len {
             return Err(TrainError::Config(format!(
                 "action_prefix.max_delay: {} after {stride_field} = {execute_len} actions does not fit in the model's chunk ({} actions)",
@@ -752,7 +782,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     model.set_normalization(norm.clone());
     model.set_execute_len(execute_len);
     // An --action-prefix run's rollouts already sample given prefixes.
-    if let (true, Some(a)) = (opts.action_prefix, &cfg.action_prefix) {
+    if let Some(a) = &prefix {
         model.set_max_prefix_delay(a.max_delay);
     }
     let window = cfg.stage2.transition_window;
@@ -993,7 +1023,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
             )?;
             stage1_val = stage1_val.updated_by(&v);
             refit_seconds = tr.elapsed().as_secs_f64();
-        } else if let (true, Some(a)) = (opts.action_prefix, &cfg.action_prefix) {
+        } else if let Some(a) = &prefix {
             let tp = Instant::now();
             let (v, r) = action_prefix_rounds(
                 &mut ctx,
@@ -1368,8 +1398,12 @@ mod tests {
         let shipped =
             TrainConfig::from_toml(include_str!("../../models/default/training.toml")).unwrap();
         let committed = TrainConfig::from_toml(include_str!("../tiny.toml")).unwrap();
-        // The last run of scripts/train-default.sh is `--action-prefix`.
-        assert!(shipped.action_prefix.is_some());
+        // The last run of scripts/train-default.sh is
+        // `--action-prefix-polish`.
+        assert!(shipped
+            .action_prefix
+            .as_ref()
+            .is_some_and(|a| a.polish.is_some()));
         assert_eq!(
             shipped, committed,
             "models/default was trained with another config; rerun scripts/train-default.sh"
@@ -1584,6 +1618,51 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("action_prefix.max_delay"), "{e}");
+        assert!(std::fs::read_dir(dir.path()).unwrap().next().is_none());
+    }
+
+    #[test]
+    fn a_polish_run_trains_the_polish_rounds_and_is_refused_without_them() {
+        let cfg = TrainConfig::from_toml(include_str!("../tiny.toml")).unwrap();
+        let section = cfg.action_prefix.as_ref().unwrap();
+        let polish = TrainOptions {
+            resume_stage1: Some(PathBuf::from("m")),
+            action_prefix: true,
+            action_prefix_polish: true,
+            ..Default::default()
+        };
+        let first = TrainOptions {
+            action_prefix_polish: false,
+            ..polish.clone()
+        };
+        assert_eq!(
+            action_prefix_pass(&cfg, &polish).unwrap(),
+            section.polished()
+        );
+        assert_eq!(
+            action_prefix_pass(&cfg, &first).unwrap().as_ref(),
+            Some(section)
+        );
+        assert_eq!(
+            action_prefix_pass(&cfg, &TrainOptions::default()).unwrap(),
+            None
+        );
+        let e = action_prefix_pass(
+            &cfg,
+            &TrainOptions {
+                action_prefix: false,
+                ..polish.clone()
+            },
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("action_prefix_polish"), "{e}");
+        // Without [action_prefix.polish]: refused before any work.
+        let mut bare = cfg.clone();
+        bare.action_prefix.as_mut().unwrap().polish = None;
+        let dir = tempfile::tempdir().unwrap();
+        let e = train(&bare, dir.path(), &polish).unwrap_err().to_string();
+        assert!(e.contains("[action_prefix.polish]"), "{e}");
         assert!(std::fs::read_dir(dir.path()).unwrap().next().is_none());
     }
 

@@ -53,6 +53,11 @@ struct Args {
     /// `[action_prefix]` rounds; every other tensor is DIR's.
     #[arg(long, requires = "resume_stage1", conflicts_with_all = ["reasoner_only", "dagger_rounds", "refit_visual"])]
     action_prefix: bool,
+    /// `--action-prefix` for the rounds of the config's
+    /// `[action_prefix.polish]` pass, on a model that `--action-prefix`
+    /// made (the last run of scripts/train-default.sh).
+    #[arg(long, requires = "resume_stage1", conflicts_with_all = ["reasoner_only", "dagger_rounds", "refit_visual", "action_prefix"])]
+    action_prefix_polish: bool,
 }
 
 /// Parses `FIRST-LAST` (or one round, `N`).
@@ -90,7 +95,8 @@ fn main() -> anyhow::Result<()> {
             dagger_rounds: args.dagger_rounds.clone(),
             reasoner_only: args.reasoner_only,
             refit_visual: args.refit_visual,
-            action_prefix: args.action_prefix,
+            action_prefix: args.action_prefix || args.action_prefix_polish,
+            action_prefix_polish: args.action_prefix_polish,
         },
     )
     .with_context(|| format!("training into {}", args.out.display()))?;
