@@ -393,14 +393,18 @@ async fn replicas_racing_on_one_session_never_fork_it() {
     let ca = Client::grpc(a.grpc.clone()).await.unwrap();
     let cb = Client::grpc(b.grpc.clone()).await.unwrap();
     let id = ca.create_session(config(1)).await.unwrap().id().to_string();
-    let (sa, sb) = (ca.session(id.clone()), cb.session(id.clone()));
+    // Both handles name every step from the first (as a robot resuming at
+    // step 0 does): a handle that names none is never resent, so one that
+    // lost every race (a loaded machine lets one replica win them all)
+    // would never learn the step and the race would test no resend.
+    let (sa, sb) = (ca.resume(id.clone(), 0), cb.resume(id.clone(), 0));
     let mut steps = Vec::new();
     let mut replays = Vec::new();
     let mut refused = 0;
     for t in 0..12u64 {
-        // The same session stepped on both replicas at once. Once the
-        // handles know the step, the loser's SDK resends it and gets the
-        // winner's reply from the store.
+        // The same session stepped on both replicas at once: the loser's
+        // SDK resends the step it names and gets the winner's reply from
+        // the store.
         let o = obs(1, t);
         let (ra, rb) = tokio::join!(sa.act(&o), sb.act(&o));
         for r in [ra, rb] {
