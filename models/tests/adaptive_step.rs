@@ -734,10 +734,17 @@ fn a_video_dit_pass_run_one_flow_step_at_a_time_equals_one_pass() {
 #[test]
 fn a_config_without_keypoints_builds_the_earlier_architecture_and_steps() {
     // Model directories written before the keypoint readout have none of its
-    // fields; they must still parse, build without its tensors, and run.
+    // fields (nor the later real-time chunking ones); they must still parse,
+    // build without its tensors, and run.
     let src = ModelSource::embedded();
     let mut cfg: serde_json::Value = serde_json::from_str(&src.config_json).unwrap();
-    for f in ["keypoints", "subtask_keypoints", "global_condition"] {
+    for f in [
+        "keypoints",
+        "subtask_keypoints",
+        "global_condition",
+        "max_prefix_delay",
+        "prefix_summary",
+    ] {
         cfg["action_dit"].as_object_mut().unwrap().remove(f);
     }
     cfg["visual_encoder"]
