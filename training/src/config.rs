@@ -148,15 +148,23 @@ impl ActionPrefixConfig {
         if self.episodes == 0 {
             return bad("episodes", "must be at least 1");
         }
-        for (f, p) in [
-            ("p_given", self.p_given),
-            ("demo_fraction", self.demo_fraction),
-        ] {
-            if !(0.0..=1.0).contains(&p) {
-                return bad(f, "must be a probability in [0, 1]");
-            }
-        }
-        Ok(())
+        probabilities(
+            section,
+            &[
+                ("p_given", self.p_given),
+                ("demo_fraction", self.demo_fraction),
+            ],
+        )
+    }
+}
+
+/// Refuses the first of `fields` (named under `section`) outside [0, 1].
+fn probabilities(section: &str, fields: &[(&str, f64)]) -> Result<(), TrainError> {
+    match fields.iter().find(|(_, p)| !(0.0..=1.0).contains(p)) {
+        Some((f, _)) => Err(TrainError::Config(format!(
+            "{section}.{f}: must be a probability in [0, 1]"
+        ))),
+        None => Ok(()),
     }
 }
 
@@ -402,16 +410,15 @@ impl TrainConfig {
         if d.stride == 0 {
             return bad("data.stride", "must be at least 1");
         }
-        for (f, p) in [
-            ("data.p_stale_subtask", d.p_stale_subtask),
-            ("data.p_task_as_subtask", d.p_task_as_subtask),
-            ("data.p_foresight", d.p_foresight),
-            ("stage2.rename_objects", self.stage2.rename_objects),
-        ] {
-            if !(0.0..=1.0).contains(&p) {
-                return bad(f, "must be a probability in [0, 1]");
-            }
-        }
+        probabilities(
+            "data",
+            &[
+                ("p_stale_subtask", d.p_stale_subtask),
+                ("p_task_as_subtask", d.p_task_as_subtask),
+                ("p_foresight", d.p_foresight),
+            ],
+        )?;
+        probabilities("stage2", &[("rename_objects", self.stage2.rename_objects)])?;
         if d.visual_window == Some(0) {
             return bad("data.visual_window", "must be at least 1 frame");
         }
@@ -458,9 +465,7 @@ impl TrainConfig {
                 return bad("dagger.modes", "name at least one session mode");
             }
             g.session_modes()?;
-            if !(0.0..=1.0).contains(&g.demo_fraction) {
-                return bad("dagger.demo_fraction", "must be a probability in [0, 1]");
-            }
+            probabilities("dagger", &[("demo_fraction", g.demo_fraction)])?;
             if g.demo_fraction == 1.0 {
                 return bad(
                     "dagger.demo_fraction",
