@@ -92,6 +92,7 @@ eval_every = 2
 [action_prefix.polish]
 p_given = 0.25
 rollout_delays = [0]
+rollout_noise_scale = 0.125
 rounds = 1
 demo_fraction = 0.5
 steps = 2
@@ -102,6 +103,8 @@ warmup = 1
 weight_decay = 0.01
 grad_clip = 1.0
 eval_every = 2
+[serve]
+action_noise_scale = 0.5
 "#;
 
 #[test]
@@ -362,4 +365,10 @@ fn partial_runs_change_only_their_tensors(
     .unwrap();
     assert_eq!(config["action_dit"]["max_prefix_delay"], 3);
     assert_eq!(config["action_dit"]["prefix_summary"], true);
+    // [serve] is written into the model it made; the polish pass's rollouts
+    // sampled at its own rollout_noise_scale, the first pass's at the prior.
+    assert_eq!(config["action_dit"]["flow"]["noise_scale"], 0.5);
+    let log = |run: &str| std::fs::read_to_string(dir.join(run).join("training-log.txt")).unwrap();
+    assert!(log("action-prefix").contains("initial noise 1)"));
+    assert!(log("action-prefix-polish").contains("initial noise 0.125)"));
 }

@@ -222,6 +222,81 @@ pub struct FlowConfig {
     pub steps: usize,
     /// Timestep shift s (1 = uniform); larger spends more steps at high noise.
     pub shift: f64,
+    /// Standard deviation of the seeded initial noise x₀ a served sample
+    /// starts from: the training prior N(0, I) has 1; below 1 the samples
+    /// stay nearer the flow's typical path (0: every draw starts at the
+    /// prior's mean, so the sample no longer depends on the seed). Noise a
+    /// caller gives is used as given. Absent in older model directories: 1.
+    #[serde(
+        default = "FlowConfig::unit_noise",
+        skip_serializing_if = "FlowConfig::is_unit_noise"
+    )]
+    pub noise_scale: f64,
+}
+
+impl FlowConfig {
+    /// `steps` Euler steps at timestep shift `shift`, from the unit prior.
+    pub fn new(steps: usize, shift: f64) -> Self {
+        FlowConfig {
+            steps,
+            shift,
+            noise_scale: 1.0,
+        }
+    }
+
+    fn unit_noise() -> f64 {
+        1.0
+    }
+
+    fn is_unit_noise(v: &f64) -> bool {
+        *v == 1.0
+    }
+
+    /// Whether `k` can be a [`noise_scale`](Self::noise_scale): a finite
+    /// number ≥ 0 (the one rule; training's `[serve]` checks it too).
+    pub fn valid_noise_scale(k: f64) -> bool {
+        k.is_finite() && k >= 0.0
+    }
+
+    /// Refuses steps of 0, a shift that is not a finite positive number
+    /// and an invalid noise scale, naming each field under `prefix` (the
+    /// sampler's place in the model config: `action_dit.flow`, `flow`).
+    pub fn check(&self, prefix: &str) -> Result<(), ConfigError> {
+        positive(&format!("{prefix}.steps"), self.steps)?;
+        if !(self.shift.is_finite() && self.shift > 0.0) {
+            return Err(ConfigError::invalid(
+                format!("{prefix}.shift"),
+                format!("is {}; it must be a finite positive number", self.shift),
+            ));
+        }
+        self.check_noise_scale(&format!("{prefix}.noise_scale"))
+    }
+
+    /// Refuses a [`noise_scale`](Self::noise_scale) that is not
+    /// [valid](Self::valid_noise_scale), naming `field`.
+    pub fn check_noise_scale(&self, field: &str) -> Result<(), ConfigError> {
+        if !Self::valid_noise_scale(self.noise_scale) {
+            return Err(ConfigError::invalid(
+                field,
+                format!("is {}; it must be a finite number >= 0", self.noise_scale),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The factor a drawn noise is multiplied by; `None` at 1, where it is
+    /// left untouched, so such a model's samples stay bit for bit.
+    pub fn noise_factor(&self) -> Option<f64> {
+        (self.noise_scale != 1.0).then_some(self.noise_scale)
+    }
+
+    /// Scales a seeded draw in place by its [`noise_factor`](Self::noise_factor).
+    pub fn scale_noise(&self, noise: &mut [f32]) {
+        if let Some(k) = self.noise_factor() {
+            let k = k as f32;
+            noise.iter_mut().for_each(|v| *v *= k);
+        }
+    }
 }
 
 /// VideoDiT M_θ: predicts K future latent frames from the latent history.
@@ -513,14 +588,14 @@ impl ModelConfig {
         positive("video_dit.history_frames", v.history_frames)?;
         positive("video_dit.future_frames", v.future_frames)?;
         even("video_dit.timestep_dim", v.timestep_dim)?;
-        flow("video_dit.flow", &v.flow)?;
+        v.flow.check("video_dit.flow")?;
 
         let a = &self.action_dit;
         heads("action_dit", a.dim, a.heads)?;
         positive("action_dit.layers", a.layers)?;
         positive("action_dit.mlp_dim", a.mlp_dim)?;
         even("action_dit.timestep_dim", a.timestep_dim)?;
-        flow("action_dit.flow", &a.flow)?;
+        a.flow.check("action_dit.flow")?;
         if a.max_prefix_delay >= self.action.chunk_len {
             return Err(ConfigError::invalid(
                 "action_dit.max_prefix_delay",
@@ -574,17 +649,6 @@ fn probability(field: &str, v: f32) -> Result<(), ConfigError> {
         return Err(ConfigError::invalid(
             field,
             format!("is {v}; it must lie in [0, 1]"),
-        ));
-    }
-    Ok(())
-}
-
-fn flow(prefix: &str, f: &FlowConfig) -> Result<(), ConfigError> {
-    positive(&format!("{prefix}.steps"), f.steps)?;
-    if !(f.shift.is_finite() && f.shift > 0.0) {
-        return Err(ConfigError::invalid(
-            format!("{prefix}.shift"),
-            format!("is {}; it must be a finite positive number", f.shift),
         ));
     }
     Ok(())
@@ -648,6 +712,28 @@ mod tests {
     }
 
     #[test]
+    fn a_flow_sampler_names_its_bad_field_under_its_prefix() {
+        let good = FlowConfig::new(10, 5.0);
+        assert!(good.check("flow").is_ok());
+        type Mutation = fn(&mut FlowConfig);
+        let cases: [(&str, Mutation); 4] = [
+            ("flow.steps", |f| f.steps = 0),
+            ("flow.shift", |f| f.shift = f64::INFINITY),
+            ("flow.shift", |f| f.shift = 0.0),
+            ("flow.noise_scale", |f| f.noise_scale = -1.0),
+        ];
+        for (field, mutate) in cases {
+            let mut f = good.clone();
+            mutate(&mut f);
+            let err = f.check("flow").unwrap_err().to_string();
+            assert!(
+                err.contains(&format!("`{field}`")),
+                "expected `{field}` in: {err}"
+            );
+        }
+    }
+
+    #[test]
     fn bad_values_name_their_field() {
         type Mutation = Box<dyn Fn(&mut ModelConfig)>;
         let cases: Vec<(&str, Mutation)> = vec![
@@ -679,6 +765,14 @@ mod tests {
             (
                 "action_dit.flow.shift",
                 Box::new(|c| c.action_dit.flow.shift = f64::NAN),
+            ),
+            (
+                "action_dit.flow.noise_scale",
+                Box::new(|c| c.action_dit.flow.noise_scale = -0.5),
+            ),
+            (
+                "video_dit.flow.noise_scale",
+                Box::new(|c| c.video_dit.flow.noise_scale = f64::INFINITY),
             ),
             (
                 "action_dit.max_prefix_delay",

@@ -259,6 +259,17 @@ impl AdaWam {
         }
     }
 
+    /// Sets the ActionDiT's `action_dit.flow.noise_scale` (the initial
+    /// noise of every chunk sampled from now on; [`save_config`](Self::save_config)
+    /// writes it); refused unless finite and ≥ 0.
+    pub fn set_action_noise_scale(&mut self, k: f64) -> Result<(), ModelError> {
+        let mut flow = self.config.action_dit.flow.clone();
+        flow.noise_scale = k;
+        flow.check_noise_scale("action_dit.flow.noise_scale")?;
+        self.config.action_dit.flow = flow;
+        Ok(())
+    }
+
     /// The configuration.
     pub fn config(&self) -> &ModelConfig {
         &self.config

@@ -189,7 +189,8 @@ impl AdaWam {
     }
 
     /// The seeded noise of `episodes`, stacked: `[rows, shape…]` on the model's
-    /// device and dtype. Each row's draw depends only on its own seed and step.
+    /// device and dtype, scaled by the module's `flow.noise_scale`. Each
+    /// row's draw depends only on its own seed and step.
     fn batch_noise<'e>(
         &self,
         episodes: impl Iterator<Item = &'e EpisodeState>,
@@ -205,6 +206,10 @@ impl AdaWam {
         }
         let mut full = vec![rows];
         full.extend_from_slice(shape);
+        match stream {
+            NoiseStream::Action => self.config.action_dit.flow.scale_noise(&mut noise),
+            NoiseStream::Video => self.config.video_dit.flow.scale_noise(&mut noise),
+        }
         Tensor::from_slice(&noise)
             .view(full.as_slice())
             .to_device(self.device)

@@ -79,10 +79,7 @@ pub fn tiny() -> ModelConfig {
             history_frames: 2,
             future_frames: 2,
             timestep_dim: 64,
-            flow: FlowConfig {
-                steps: 8,
-                shift: 3.0,
-            },
+            flow: FlowConfig::new(8, 3.0),
         },
         action_dit: ActionDitConfig {
             dim: 128,
@@ -91,10 +88,7 @@ pub fn tiny() -> ModelConfig {
             mlp_dim: 384,
             context_layers: 1,
             timestep_dim: 64,
-            flow: FlowConfig {
-                steps: 10,
-                shift: 5.0,
-            },
+            flow: FlowConfig::new(10, 5.0),
             keypoints: 8,
             subtask_keypoints: 4,
             global_condition: true,
@@ -174,10 +168,7 @@ pub fn real_scale_libero() -> ModelConfig {
             history_frames: 1,
             future_frames: 2,
             timestep_dim: 256,
-            flow: FlowConfig {
-                steps: 10,
-                shift: 5.0,
-            },
+            flow: FlowConfig::new(10, 5.0),
         },
         action_dit: ActionDitConfig {
             dim: 1024,
@@ -186,10 +177,7 @@ pub fn real_scale_libero() -> ModelConfig {
             mlp_dim: 4096,
             context_layers: 2,
             timestep_dim: 256,
-            flow: FlowConfig {
-                steps: 10,
-                shift: 5.0,
-            },
+            flow: FlowConfig::new(10, 5.0),
             keypoints: 0,
             subtask_keypoints: 0,
             global_condition: false,

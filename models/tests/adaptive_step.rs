@@ -14,13 +14,18 @@ fn model() -> AdaWam {
     AdaWam::load_embedded(&RuntimeOptions::default()).unwrap()
 }
 
-/// The embedded model with its config changed by `edit`.
-fn model_with(edit: impl FnOnce(&mut serde_json::Value)) -> AdaWam {
+/// The embedded model's files with its config changed by `edit`.
+fn source_with(edit: impl FnOnce(&mut serde_json::Value)) -> ModelSource {
     let mut src = ModelSource::embedded();
     let mut cfg: serde_json::Value = serde_json::from_str(&src.config_json).unwrap();
     edit(&mut cfg);
     src.config_json = cfg.to_string();
-    AdaWam::load(&src, &RuntimeOptions::default()).unwrap()
+    src
+}
+
+/// The embedded model with its config changed by `edit`.
+fn model_with(edit: impl FnOnce(&mut serde_json::Value)) -> AdaWam {
+    AdaWam::load(&source_with(edit), &RuntimeOptions::default()).unwrap()
 }
 
 /// The embedded model with both router thresholds set to `thr`.
@@ -190,6 +195,37 @@ fn same_inputs_and_seed_give_identical_outputs_and_seeds_matter() {
         max_abs_diff(&a[0].chunk.actions, &c[0].chunk.actions) > 1e-3,
         "another seed, other noise"
     );
+}
+
+#[test]
+fn the_action_noise_scale_narrows_the_draw_and_zero_leaves_the_seed_out() {
+    let with =
+        |k: f64| model_with(|c| c["action_dit"]["flow"]["noise_scale"] = serde_json::json!(k));
+    let chunk = |m: &AdaWam, seed: u64| {
+        let mode = [ReasoningMode::Forced {
+            text: false,
+            visual: false,
+        }];
+        let ep = m.new_episode(TASKS[0], seed).unwrap();
+        run(m, &[ep], &[observation(m, 2)], &mode, false)[0]
+            .chunk
+            .actions
+            .clone()
+    };
+    let spread = |m: &AdaWam| max_abs_diff(&chunk(m, 1), &chunk(m, 2));
+    let (unit, half, zero) = (with(1.0), with(0.5), with(0.0));
+    assert_eq!(unit.config().action_dit.flow.noise_scale, 1.0);
+    // At 0 every draw starts at the prior's mean: the seed no longer matters.
+    assert_eq!(chunk(&zero, 1), chunk(&zero, 2));
+    // Below 1 two seeds' chunks lie closer together, and still differ.
+    let (s1, s05) = (spread(&unit), spread(&half));
+    assert!(s05 < s1 && s05 > 1e-4, "spread {s05} at 0.5, {s1} at 1");
+    // The scale is part of the model's config, refused out of range.
+    let src = source_with(|c| c["action_dit"]["flow"]["noise_scale"] = serde_json::json!(-1.0));
+    let e = AdaWam::load(&src, &RuntimeOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("action_dit.flow.noise_scale"), "{e}");
 }
 
 #[test]

@@ -9,6 +9,7 @@ import os
 import pathlib
 import socket
 import subprocess
+import threading
 import time
 import urllib.error
 import urllib.parse
@@ -102,33 +103,60 @@ def rows(page):
                                      "r.dataset.sessionId, r.children[1].textContent])")
 
 
-def test_a_live_session_shows_its_timeline_subtasks_actions_and_dreams(server, evaluator, bobs_session, browser):
+@pytest.fixture
+def alices_robot(server):
+    """A session of alice's that this test steps from a thread, at about
+    10 Hz, until the test ends: unlike the evaluator's, whose episodes end
+    within seconds, it lives as long as the page watches it. Every chunk
+    reasons and dreams, so the page has subtasks and dreams to show."""
+    s = Client(server.http, api_key=KEY_A).create_session("put the red cube in the basket",
+                                                         mode="forced:tr=1,vr=1")
+    stop = threading.Event()
+    errors = []
+
+    def drive():
+        rng = np.random.default_rng(4)
+        while not stop.is_set():
+            try:
+                s.act({c: rng.integers(0, 256, (64, 64, 3), dtype=np.uint8) for c in ("front", "wrist")},
+                      np.zeros(8))
+            except Exception as e:  # reported by the test, not lost in the thread
+                errors.append(e)
+                return
+            stop.wait(0.1)
+
+    t = threading.Thread(target=drive, daemon=True)
+    t.start()
+    yield s.id, errors
+    stop.set()
+    t.join(timeout=30)
+    s.close()
+
+
+def test_a_live_session_shows_its_timeline_subtasks_actions_and_dreams(server, evaluator, bobs_session,
+                                                                       alices_robot, browser):
+    robot, errors = alices_robot
     page = open_page(browser, server, KEY_A)
-    page.wait_for_selector("#sessions tbody tr", timeout=30000)
+    row = f"#sessions tr[data-session-id='{robot}']"
+    page.wait_for_selector(row, timeout=30000)
     listed = rows(page)
     assert listed and all(tenant == "alice" for _, tenant in listed), listed
     assert bobs_session not in [sid for sid, _ in listed]
-    # Follow a session until its timeline has grown while the page watched
-    # (an episode that ends first is replaced by the next one listed).
-    for _ in range(10):
-        page.wait_for_selector("#sessions tbody tr", timeout=30000)
-        listed = rows(page)
-        if not listed:  # the only row went between the wait and the read
-            continue
-        sid = listed[0][0]
-        page.click(f"#sessions tr[data-session-id='{sid}']")
+    # The evaluator's sessions come and go around the row, which can move
+    # while it is clicked: a click that cannot land soon is tried again.
+    for attempt in range(5):
         try:
+            page.click(row, timeout=5000)
             page.wait_for_function("() => Number(document.querySelector('#timeline').dataset.points) >= 1",
                                    timeout=15000)
-            first = int(page.get_attribute("#timeline", "data-points"))
-            page.wait_for_function(
-                f"() => Number(document.querySelector('#timeline').dataset.points) >= {first + 3}",
-                timeout=15000)
             break
         except Exception:
-            continue
-    else:
-        pytest.fail("no session's timeline grew while the page watched it")
+            if attempt == 4:
+                raise
+    first = int(page.get_attribute("#timeline", "data-points"))
+    page.wait_for_function(
+        f"() => Number(document.querySelector('#timeline').dataset.points) >= {first + 3}", timeout=30000)
+    assert not errors, errors
     assert page.locator("#timeline canvas").count() == 1
     assert page.locator("#actions canvas").count() == 1
     assert page.locator("#subtasks li").count() >= 1

@@ -34,6 +34,23 @@ pub struct TrainConfig {
     /// run reads it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub action_prefix: Option<ActionPrefixConfig>,
+    /// How the trained model samples when served, written into its
+    /// `config.json` at the end of the run (absent: the model's defaults).
+    /// It changes no rollout: those sample from the training prior, or a
+    /// prefix pass's `rollout_noise_scale`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub serve: Option<ServeConfig>,
+}
+
+/// The served sampling settings a run writes into its model's
+/// `config.json` (`[serve]`; docs/training.md).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServeConfig {
+    /// The ActionDiT's `action_dit.flow.noise_scale`: the standard
+    /// deviation of the initial noise a served chunk is sampled from (1:
+    /// the training prior).
+    pub action_noise_scale: f64,
 }
 
 /// Training-time action conditioning (Black et al., 2025, "Training-Time
@@ -76,6 +93,13 @@ pub struct ActionPrefixConfig {
     /// Probability that a step draws its batch from the demonstrations
     /// instead of the rollouts' aggregate.
     pub demo_fraction: f64,
+    /// The standard deviation of the initial noise the rollouts' ActionDiT
+    /// samples from (the model's `action_dit.flow.noise_scale` while the
+    /// rounds roll out): set to `[serve]`'s, the rounds see the states of
+    /// the policy as it is served. Optional; absent, the training prior (1).
+    /// It changes no written config: that is `[serve]`'s.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rollout_noise_scale: Option<f64>,
     /// The optimizer schedule of each round's fine-tuning.
     #[serde(flatten)]
     pub schedule: Schedule,
@@ -104,6 +128,9 @@ pub struct ActionPrefixPolish {
     pub rounds: usize,
     /// As `action_prefix.demo_fraction`.
     pub demo_fraction: f64,
+    /// As `action_prefix.rollout_noise_scale`; absent, the section's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rollout_noise_scale: Option<f64>,
     /// As `action_prefix`'s schedule.
     #[serde(flatten)]
     pub schedule: Schedule,
@@ -120,6 +147,7 @@ impl ActionPrefixConfig {
             rollout_delays: p.rollout_delays.clone(),
             rounds: p.rounds,
             demo_fraction: p.demo_fraction,
+            rollout_noise_scale: p.rollout_noise_scale.or(self.rollout_noise_scale),
             schedule: p.schedule.clone(),
             polish: None,
             ..self.clone()
@@ -148,6 +176,9 @@ impl ActionPrefixConfig {
         if self.episodes == 0 {
             return bad("episodes", "must be at least 1");
         }
+        if let Some(k) = self.rollout_noise_scale {
+            noise_scale(&format!("{section}.rollout_noise_scale"), k)?;
+        }
         probabilities(
             section,
             &[
@@ -156,6 +187,17 @@ impl ActionPrefixConfig {
             ],
         )
     }
+}
+
+/// Refuses `k` as the noise scale `field` unless the model config would
+/// take it ([`FlowConfig::valid_noise_scale`](adawam_models::config::FlowConfig::valid_noise_scale)).
+fn noise_scale(field: &str, k: f64) -> Result<(), TrainError> {
+    if adawam_models::config::FlowConfig::valid_noise_scale(k) {
+        return Ok(());
+    }
+    Err(TrainError::Config(format!(
+        "{field}: is {k}; it must be a finite number >= 0"
+    )))
 }
 
 /// Refuses the first of `fields` (named under `section`) outside [0, 1].
@@ -400,6 +442,9 @@ impl TrainConfig {
         if self.stage1.action_draws == 0 {
             return bad("stage1.action_draws", "must be at least 1");
         }
+        if let Some(s) = &self.serve {
+            noise_scale("serve.action_noise_scale", s.action_noise_scale)?;
+        }
         let d = &self.data;
         if d.demos == 0 {
             return bad("data.demos", "must be at least 1");
@@ -594,6 +639,17 @@ mod tests {
                 "action_prefix.polish.demo_fraction",
             ),
             ("p_given = 0.3", "p_given = 0.3\nmax_delay = 4", "max_delay"),
+            // The rollouts' noise scale: a finite number >= 0, in each pass.
+            (
+                "max_delay = 8",
+                "max_delay = 8\nrollout_noise_scale = -1",
+                "action_prefix.rollout_noise_scale",
+            ),
+            (
+                "p_given = 0.3",
+                "p_given = 0.3\nrollout_noise_scale = inf",
+                "action_prefix.polish.rollout_noise_scale",
+            ),
         ] {
             let bad = TINY.replace(from, to);
             assert_ne!(bad, TINY, "{from}");
@@ -603,9 +659,35 @@ mod tests {
         let bad = TINY.replace("rename_objects = 0.5", "rename_objects = -0.1");
         let e = TrainConfig::from_toml(&bad).unwrap_err().to_string();
         assert!(e.contains("stage2.rename_objects"), "{e}");
+        // [serve]: a scale that is not a finite number >= 0, an unknown key.
+        let served = TrainConfig::from_toml(TINY).unwrap().serve;
+        assert!(served.is_some_and(|s| s.action_noise_scale < 1.0));
+        for (to, field) in [
+            ("action_noise_scale = -0.5", "serve.action_noise_scale"),
+            ("action_noise_scale = nan", "serve.action_noise_scale"),
+            ("temperature = 0.5", "temperature"),
+        ] {
+            let bad = TINY.replace("action_noise_scale = 0.25", to);
+            assert_ne!(bad, TINY, "{to}");
+            let e = TrainConfig::from_toml(&bad).unwrap_err().to_string();
+            assert!(e.contains(field), "{field}: {e}");
+        }
         let unknown = TINY.replace("[stage2]", "[stage2]\nlearning_rate = 1");
         let e = TrainConfig::from_toml(&unknown).unwrap_err().to_string();
         assert!(e.contains("learning_rate"), "{e}");
+    }
+
+    #[test]
+    fn the_polish_pass_rolls_out_at_its_own_noise_scale_or_the_sections() {
+        let mut a = TrainConfig::from_toml(TINY).unwrap().action_prefix.unwrap();
+        let noise = |a: &ActionPrefixConfig| a.polished().unwrap().rollout_noise_scale;
+        a.rollout_noise_scale = None;
+        a.polish.as_mut().unwrap().rollout_noise_scale = None;
+        assert_eq!(noise(&a), None);
+        a.rollout_noise_scale = Some(0.5);
+        assert_eq!(noise(&a), Some(0.5));
+        a.polish.as_mut().unwrap().rollout_noise_scale = Some(0.25);
+        assert_eq!(noise(&a), Some(0.25));
     }
 
     #[test]

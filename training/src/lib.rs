@@ -96,31 +96,86 @@ pub struct TrainOptions {
     /// that ran rounds 1 to 6, told to run 7 to 10, rolls out on the worlds
     /// of those rounds; its aggregate starts empty.
     pub dagger_rounds: Option<std::ops::RangeInclusive<usize>>,
+    /// A partial run on the finished model of `resume_stage1`: which part
+    /// alone trains (`None`: a full run).
+    pub pass: Option<Pass>,
+}
+
+impl TrainOptions {
+    fn reasoner_only(&self) -> bool {
+        self.pass == Some(Pass::ReasonerOnly)
+    }
+
+    fn refit_visual(&self) -> bool {
+        self.pass == Some(Pass::RefitVisual)
+    }
+
+    /// The `[action_prefix]` pass of an action-prefix run.
+    fn prefix_pass(&self) -> Option<PrefixPass> {
+        match self.pass {
+            Some(Pass::ActionPrefix(p)) => Some(p),
+            _ => None,
+        }
+    }
+}
+
+/// What a partial run ([`TrainOptions::pass`]) trains, on the model of
+/// `resume_stage1`; one at most, so no two can be asked for together.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pass {
     /// Train the text reasoner alone on the backbone of `resume_stage1`:
     /// no DAgger round and, with a `[dagger]` section, only the stage 2
     /// that follows the rounds (at `dagger.stride`), with the reasoner
     /// from its seed (in a full run that stage 2 continues the reasoner of
     /// the stage 2 before the rounds, trained on the backbone the rounds
     /// then changed). For a reasoner change on a finished model without
-    /// rerunning its rounds.
-    pub reasoner_only: bool,
-    /// Refit the router's `<VR>` logit alone on the backbone of
-    /// `resume_stage1`: only the `<VR>` row of the router's output layer
-    /// (`router.out`) trains, on the `<VR>` BCE of demonstration batches at
-    /// `dagger.stride` with the labels of `refit_visual.visual_window`, for
-    /// its schedule (no weight decay), so every other tensor
-    /// (the text reasoner's included: all are loaded from the directory)
-    /// and the `<TR>` logit stay bit for bit. No stage 2, no round.
-    pub refit_visual: bool,
-    /// Train the ActionDiT alone, on the model of `resume_stage1`, for
-    /// real-time chunking (training-time action conditioning, the config's
-    /// `[action_prefix]` rounds): every other tensor is loaded from the
-    /// directory and stays bit for bit. No stage 2, no DAgger round.
-    pub action_prefix: bool,
-    /// With `action_prefix`: train the rounds of the config's
-    /// `[action_prefix.polish]` pass (see
-    /// [`config::ActionPrefixConfig::polished`]) in place of the section's.
-    pub action_prefix_polish: bool,
+    /// rerunning its rounds (`--reasoner-only`).
+    ReasonerOnly,
+    /// Refit the router's `<VR>` logit alone: only the `<VR>` row of the
+    /// router's output layer (`router.out`) trains, on the `<VR>` BCE of
+    /// demonstration batches at `dagger.stride` with the labels of
+    /// `refit_visual.visual_window`, for its schedule (no weight decay),
+    /// so every other tensor (the text reasoner's included: all are loaded
+    /// from the directory) and the `<TR>` logit stay bit for bit. No stage
+    /// 2, no round (`--refit-visual`).
+    RefitVisual,
+    /// Train the ActionDiT alone for real-time chunking (training-time
+    /// action conditioning, the config's `[action_prefix]` rounds, or its
+    /// polish pass's): every other tensor is loaded from the directory and
+    /// stays bit for bit. No stage 2, no DAgger round.
+    ActionPrefix(PrefixPass),
+}
+
+impl Pass {
+    /// The command-line flag that asks for this run.
+    pub fn flag(self) -> &'static str {
+        match self {
+            Pass::ReasonerOnly => "--reasoner-only",
+            Pass::RefitVisual => "--refit-visual",
+            Pass::ActionPrefix(p) => p.flag(),
+        }
+    }
+}
+
+/// Which rounds an action-prefix run ([`Pass::ActionPrefix`]) trains.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PrefixPass {
+    /// The config's `[action_prefix]` rounds (`--action-prefix`).
+    Section,
+    /// The rounds of its `[action_prefix.polish]` pass (see
+    /// [`config::ActionPrefixConfig::polished`]), on a model the section's
+    /// pass made (`--action-prefix-polish`).
+    Polish,
+}
+
+impl PrefixPass {
+    /// The command-line flag that asks for this pass.
+    pub fn flag(self) -> &'static str {
+        match self {
+            PrefixPass::Section => "--action-prefix",
+            PrefixPass::Polish => "--action-prefix-polish",
+        }
+    }
 }
 
 /// Validation results of stage 1.
@@ -579,23 +634,24 @@ impl<'t> Samplers<'t> {
 }
 
 /// A partial run on a finished model (`flag`) runs no DAgger round; it
-/// needs `--resume-stage1` (naming `resume_what`), none of the flags of
-/// `conflicts` (name, given) and each config section of `sections` (name,
-/// present, what it is read for).
+/// needs `--resume-stage1` (naming `resume_what`), no `--dagger-rounds`, and
+/// each config section of `sections` (name, present, what it is read for).
 fn partial_run(
     flag: &str,
     opts: &TrainOptions,
     resume_what: &str,
-    conflicts: &[(&str, bool)],
     sections: &[(&str, bool, &str)],
 ) -> Result<std::ops::Range<usize>, TrainError> {
     let refuse = |why: String| Err(TrainError::Config(format!("{flag}: {why}")));
     if opts.resume_stage1.is_none() {
         return refuse(format!("needs --resume-stage1 DIR, {resume_what}"));
     }
-    if conflicts.iter().any(|&(_, given)| given) {
-        let names: Vec<&str> = conflicts.iter().map(|&(n, _)| n).collect();
-        return refuse(format!("runs none of {}", names.join(", ")));
+    if let Some(r) = &opts.dagger_rounds {
+        return refuse(format!(
+            "runs no DAgger round (--dagger-rounds {}-{})",
+            r.start(),
+            r.end()
+        ));
     }
     if let Some((name, _, why)) = sections.iter().find(|&&(_, present, _)| !present) {
         return refuse(format!("needs the config's {name} section ({why})"));
@@ -604,22 +660,16 @@ fn partial_run(
 }
 
 /// The `[action_prefix]` rounds an `--action-prefix` run trains: the
-/// section's, or with `action_prefix_polish` its polish pass's (`None` for
+/// section's, or for [`PrefixPass::Polish`] its polish pass's (`None` for
 /// any other run, and without the section, which [`dagger_rounds`]
 /// refuses).
 fn action_prefix_pass(
     cfg: &TrainConfig,
     opts: &TrainOptions,
 ) -> Result<Option<config::ActionPrefixConfig>, TrainError> {
-    let polish = opts.action_prefix_polish;
-    if polish && !opts.action_prefix {
-        return Err(TrainError::Config(
-            "action_prefix_polish: a polish pass is an --action-prefix run".into(),
-        ));
-    }
-    match &cfg.action_prefix {
-        Some(a) if opts.action_prefix && !polish => Ok(Some(a.clone())),
-        Some(a) if polish => a.polished().map(Some).ok_or_else(|| {
+    match (&cfg.action_prefix, opts.prefix_pass()) {
+        (Some(a), Some(PrefixPass::Section)) => Ok(Some(a.clone())),
+        (Some(a), Some(PrefixPass::Polish)) => a.polished().map(Some).ok_or_else(|| {
             TrainError::Config(
                 "--action-prefix-polish: needs the config's [action_prefix.polish] section (its rounds)"
                     .into(),
@@ -636,56 +686,29 @@ fn dagger_rounds(
     opts: &TrainOptions,
 ) -> Result<std::ops::Range<usize>, TrainError> {
     let total = cfg.dagger.as_ref().map_or(0, |g| g.rounds);
-    if opts.action_prefix {
-        return partial_run(
-            "--action-prefix",
-            opts,
-            "the model whose ActionDiT it trains",
-            &[
-                ("--reasoner-only", opts.reasoner_only),
-                ("--dagger-rounds", opts.dagger_rounds.is_some()),
-                ("--refit-visual", opts.refit_visual),
-            ],
-            &[
-                (
-                    "[dagger]",
-                    cfg.dagger.is_some(),
-                    "its stride, modes and batch",
-                ),
-                ("[action_prefix]", cfg.action_prefix.is_some(), "its rounds"),
-            ],
-        );
-    }
-    if opts.refit_visual {
-        return partial_run(
-            "--refit-visual",
-            opts,
-            "the model whose router it refits",
-            &[
-                ("--reasoner-only", opts.reasoner_only),
-                ("--dagger-rounds", opts.dagger_rounds.is_some()),
-            ],
-            &[
-                ("[dagger]", cfg.dagger.is_some(), "its stride"),
-                ("[refit_visual]", cfg.refit_visual.is_some(), "its schedule"),
-            ],
-        );
-    }
-    if opts.reasoner_only {
-        if opts.resume_stage1.is_none() {
-            return Err(TrainError::Config(
-                "--reasoner-only needs --resume-stage1 DIR, the backbone the reasoner is trained on"
-                    .into(),
-            ));
-        }
-        if let Some(r) = &opts.dagger_rounds {
-            return Err(TrainError::Config(format!(
-                "--dagger-rounds {}-{}: --reasoner-only runs no DAgger round",
-                r.start(),
-                r.end()
-            )));
-        }
-        return Ok(0..0);
+    if let Some(pass) = opts.pass {
+        let (resume_what, sections) = match pass {
+            Pass::ActionPrefix(_) => (
+                "the model whose ActionDiT it trains",
+                vec![
+                    (
+                        "[dagger]",
+                        cfg.dagger.is_some(),
+                        "its stride, modes and batch",
+                    ),
+                    ("[action_prefix]", cfg.action_prefix.is_some(), "its rounds"),
+                ],
+            ),
+            Pass::RefitVisual => (
+                "the model whose router it refits",
+                vec![
+                    ("[dagger]", cfg.dagger.is_some(), "its stride"),
+                    ("[refit_visual]", cfg.refit_visual.is_some(), "its schedule"),
+                ],
+            ),
+            Pass::ReasonerOnly => ("the backbone the reasoner is trained on", vec![]),
+        };
+        return partial_run(pass.flag(), opts, resume_what, &sections);
     }
     match &opts.dagger_rounds {
         None => Ok(0..total),
@@ -781,9 +804,14 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     let norm = data::normalization(&train_eps);
     model.set_normalization(norm.clone());
     model.set_execute_len(execute_len);
-    // An --action-prefix run's rollouts already sample given prefixes.
+    // An --action-prefix run's rollouts already sample given prefixes, and
+    // from the pass's rollout noise when it names one.
+    let prior_noise = model.config().action_dit.flow.noise_scale;
     if let Some(a) = &prefix {
         model.set_max_prefix_delay(a.max_delay);
+        if let Some(k) = a.rollout_noise_scale {
+            model.set_action_noise_scale(k)?;
+        }
     }
     let window = cfg.stage2.transition_window;
     let samplers = Samplers {
@@ -834,7 +862,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     let val1 = val_s.fixed_stage1(160);
     let mut stage1_val;
     if let Some(dir) = &opts.resume_stage1 {
-        if opts.refit_visual || opts.action_prefix {
+        if opts.refit_visual() || opts.prefix_pass().is_some() {
             let gained: &[&str] = if gains_summary {
                 &[PREFIX_SUMMARY_WEIGHT]
             } else {
@@ -892,9 +920,9 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     // --reasoner-only and DAgger rounds, only the one after them).
     let t2 = Instant::now();
     let val2 = val_s.fixed_stage2(160);
-    let mut stage2_val = if (opts.reasoner_only && cfg.dagger.is_some())
-        || opts.refit_visual
-        || opts.action_prefix
+    let mut stage2_val = if (opts.reasoner_only() && cfg.dagger.is_some())
+        || opts.refit_visual()
+        || opts.prefix_pass().is_some()
     {
         Stage2Validation::default()
     } else {
@@ -1003,7 +1031,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
             step0 += g.schedule.steps;
         }
         dagger_seconds = td.elapsed().as_secs_f64();
-        if let (true, Some(r)) = (opts.refit_visual, &cfg.refit_visual) {
+        if let (true, Some(r)) = (opts.refit_visual(), &cfg.refit_visual) {
             let labels = config::DataConfig {
                 visual_window: Some(r.visual_window),
                 ..exec.clone()
@@ -1067,6 +1095,23 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
             reference.frames, reference.novelty_p99
         ),
     )?;
+    // The written config serves at [serve]'s noise, or at the prior: a
+    // rollout noise scale is the rounds' alone.
+    let rolled_out_at = model.config().action_dit.flow.noise_scale;
+    model.set_action_noise_scale(
+        cfg.serve
+            .as_ref()
+            .map_or(prior_noise, |s| s.action_noise_scale),
+    )?;
+    if let Some(serve) = &cfg.serve {
+        log.line(
+            &quiet,
+            &format!(
+                "served sampling: action_dit.flow.noise_scale {} ([serve]; the rollouts above sampled at {rolled_out_at})",
+                serve.action_noise_scale
+            ),
+        )?;
+    }
     model.save_dir(out)?;
     curves.write(out)?;
     curves.plot(out)?;
@@ -1108,7 +1153,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
 }
 
 /// `--refit-visual`: trains the `<VR>` row of `router.out` alone
-/// ([`TrainOptions::refit_visual`]) on demonstration batches, with only the
+/// ([`Pass::RefitVisual`]) on demonstration batches, with only the
 /// `<VR>` BCE, for the `[refit_visual]` schedule `sch` (no weight decay,
 /// checked with the config); validates on the stage-1 positions.
 #[allow(clippy::too_many_arguments)]
@@ -1224,7 +1269,7 @@ fn action_prefix_rounds(
         ctx.log.line(
             &quiet,
             &format!(
-                "action prefix round {}/{}: the policy solved {}/{} rollouts (worlds {}..{}, delays {:?} by group of {batch}), {} chunks labelled ({} after a prefix), {:.0}s; aggregate {} samples",
+                "action prefix round {}/{}: the policy solved {}/{} rollouts (worlds {}..{}, delays {:?} by group of {batch}, initial noise {}), {} chunks labelled ({} after a prefix), {:.0}s; aggregate {} samples",
                 round + 1,
                 a.rounds,
                 summary.solved,
@@ -1232,6 +1277,7 @@ fn action_prefix_rounds(
                 first,
                 first + a.episodes as u64,
                 delays,
+                model.config().action_dit.flow.noise_scale,
                 summary.chunks,
                 given,
                 summary.rollout_seconds,
@@ -1529,37 +1575,39 @@ mod tests {
     fn assert_partial_run_refusals(
         cfg: &TrainConfig,
         flag: &str,
-        other_flag: &str,
-        with: impl Fn(bool, bool, bool) -> TrainOptions,
+        with: impl Fn(bool, bool) -> TrainOptions,
         sections: &[(&str, TrainConfig)],
     ) {
-        assert_eq!(dagger_rounds(cfg, &with(true, false, false)).unwrap(), 0..0);
+        assert_eq!(dagger_rounds(cfg, &with(true, false)).unwrap(), 0..0);
         for (opts, why) in [
-            (with(false, false, false), "--resume-stage1"),
-            (with(true, true, false), "--dagger-rounds"),
-            (with(true, false, true), other_flag),
+            (with(false, false), "--resume-stage1"),
+            (with(true, true), "--dagger-rounds"),
         ] {
             let e = dagger_rounds(cfg, &opts).unwrap_err().to_string();
             assert!(e.contains(flag) && e.contains(why), "{e}");
         }
         for (section, c) in sections {
-            let e = dagger_rounds(c, &with(true, false, false))
+            let e = dagger_rounds(c, &with(true, false))
                 .unwrap_err()
                 .to_string();
             assert!(e.contains(section), "{e}");
         }
     }
 
+    /// The options of a partial run `pass`, with or without a model to
+    /// resume and DAgger rounds.
+    fn partial(pass: Pass) -> impl Fn(bool, bool) -> TrainOptions {
+        move |resume, rounds| TrainOptions {
+            resume_stage1: resume.then(|| PathBuf::from("m")),
+            dagger_rounds: rounds.then_some(1..=1),
+            pass: Some(pass),
+            ..Default::default()
+        }
+    }
+
     #[test]
     fn refit_visual_runs_no_round_and_is_refused_without_a_model_rounds_or_dagger() {
         let cfg = TrainConfig::from_toml(include_str!("../tiny.toml")).unwrap();
-        let with = |resume: bool, rounds: bool, reasoner_only: bool| TrainOptions {
-            resume_stage1: resume.then(|| PathBuf::from("m")),
-            dagger_rounds: rounds.then_some(1..=1),
-            reasoner_only,
-            refit_visual: true,
-            ..Default::default()
-        };
         let sections = [
             (
                 "[dagger]",
@@ -1576,19 +1624,14 @@ mod tests {
                 },
             ),
         ];
-        assert_partial_run_refusals(&cfg, "--refit-visual", "--reasoner-only", with, &sections);
+        let with = partial(Pass::RefitVisual);
+        assert_partial_run_refusals(&cfg, "--refit-visual", with, &sections);
     }
 
     #[test]
     fn action_prefix_runs_no_round_and_is_refused_without_a_model_or_its_sections() {
         let cfg = TrainConfig::from_toml(include_str!("../tiny.toml")).unwrap();
-        let with = |resume: bool, rounds: bool, refit: bool| TrainOptions {
-            resume_stage1: resume.then(|| PathBuf::from("m")),
-            dagger_rounds: rounds.then_some(1..=1),
-            refit_visual: refit,
-            action_prefix: true,
-            ..Default::default()
-        };
+        let with = partial(Pass::ActionPrefix(PrefixPass::Section));
         let sections = [
             (
                 "[dagger]",
@@ -1605,7 +1648,7 @@ mod tests {
                 },
             ),
         ];
-        assert_partial_run_refusals(&cfg, "--action-prefix", "--refit-visual", with, &sections);
+        assert_partial_run_refusals(&cfg, "--action-prefix", &with, &sections);
         // A delay that does not fit after the stride in the chunk is
         // refused before any work, naming the field.
         let mut long = cfg.clone();
@@ -1614,7 +1657,7 @@ mod tests {
             a.rollout_delays = vec![13];
         }
         let dir = tempfile::tempdir().unwrap();
-        let e = train(&long, dir.path(), &with(true, false, false))
+        let e = train(&long, dir.path(), &with(true, false))
             .unwrap_err()
             .to_string();
         assert!(e.contains("action_prefix.max_delay"), "{e}");
@@ -1625,16 +1668,8 @@ mod tests {
     fn a_polish_run_trains_the_polish_rounds_and_is_refused_without_them() {
         let cfg = TrainConfig::from_toml(include_str!("../tiny.toml")).unwrap();
         let section = cfg.action_prefix.as_ref().unwrap();
-        let polish = TrainOptions {
-            resume_stage1: Some(PathBuf::from("m")),
-            action_prefix: true,
-            action_prefix_polish: true,
-            ..Default::default()
-        };
-        let first = TrainOptions {
-            action_prefix_polish: false,
-            ..polish.clone()
-        };
+        let polish = partial(Pass::ActionPrefix(PrefixPass::Polish))(true, false);
+        let first = partial(Pass::ActionPrefix(PrefixPass::Section))(true, false);
         assert_eq!(
             action_prefix_pass(&cfg, &polish).unwrap(),
             section.polished()
@@ -1647,16 +1682,21 @@ mod tests {
             action_prefix_pass(&cfg, &TrainOptions::default()).unwrap(),
             None
         );
-        let e = action_prefix_pass(
+        // Refusals name the pass's own flag.
+        let e = train(
             &cfg,
+            tempfile::tempdir().unwrap().path(),
             &TrainOptions {
-                action_prefix: false,
+                resume_stage1: None,
                 ..polish.clone()
             },
         )
         .unwrap_err()
         .to_string();
-        assert!(e.contains("action_prefix_polish"), "{e}");
+        assert!(
+            e.contains("--action-prefix-polish: needs --resume-stage1"),
+            "{e}"
+        );
         // Without [action_prefix.polish]: refused before any work.
         let mut bare = cfg.clone();
         bare.action_prefix.as_mut().unwrap().polish = None;
@@ -1673,7 +1713,7 @@ mod tests {
             |resume: Option<&str>, rounds: Option<std::ops::RangeInclusive<usize>>| TrainOptions {
                 resume_stage1: resume.map(PathBuf::from),
                 dagger_rounds: rounds,
-                reasoner_only: true,
+                pass: Some(Pass::ReasonerOnly),
                 ..Default::default()
             };
         assert_eq!(dagger_rounds(&cfg, &with(Some("m"), None)).unwrap(), 0..0);

@@ -3,6 +3,7 @@
 
 use std::path::PathBuf;
 
+use adawam_training::{Pass, PrefixPass};
 use anyhow::Context as _;
 use clap::Parser;
 
@@ -60,6 +61,23 @@ struct Args {
     action_prefix_polish: bool,
 }
 
+impl Args {
+    /// The partial run the flags ask for (clap lets at most one through).
+    fn pass(&self) -> Option<Pass> {
+        [
+            (self.reasoner_only, Pass::ReasonerOnly),
+            (self.refit_visual, Pass::RefitVisual),
+            (self.action_prefix, Pass::ActionPrefix(PrefixPass::Section)),
+            (
+                self.action_prefix_polish,
+                Pass::ActionPrefix(PrefixPass::Polish),
+            ),
+        ]
+        .into_iter()
+        .find_map(|(given, pass)| given.then_some(pass))
+    }
+}
+
 /// Parses `FIRST-LAST` (or one round, `N`).
 fn round_range(s: &str) -> Result<std::ops::RangeInclusive<usize>, String> {
     let (a, b) = s.split_once('-').unwrap_or((s, s));
@@ -93,13 +111,46 @@ fn main() -> anyhow::Result<()> {
             progress: !args.no_progress,
             resume_stage1: args.resume_stage1.clone(),
             dagger_rounds: args.dagger_rounds.clone(),
-            reasoner_only: args.reasoner_only,
-            refit_visual: args.refit_visual,
-            action_prefix: args.action_prefix || args.action_prefix_polish,
-            action_prefix_polish: args.action_prefix_polish,
+            pass: args.pass(),
         },
     )
     .with_context(|| format!("training into {}", args.out.display()))?;
     println!("{}", serde_json::to_string_pretty(&report)?);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(flags: &[&str]) -> Result<Args, clap::Error> {
+        let base = ["adawam-train", "--out", "o", "--resume-stage1", "m"];
+        Args::try_parse_from(base.iter().chain(flags))
+    }
+
+    #[test]
+    fn each_partial_run_flag_names_its_pass_and_no_two_go_together() {
+        let flags = [
+            ("--reasoner-only", Pass::ReasonerOnly),
+            ("--refit-visual", Pass::RefitVisual),
+            ("--action-prefix", Pass::ActionPrefix(PrefixPass::Section)),
+            (
+                "--action-prefix-polish",
+                Pass::ActionPrefix(PrefixPass::Polish),
+            ),
+        ];
+        assert_eq!(parse(&[]).unwrap().pass(), None);
+        for (i, (flag, pass)) in flags.iter().enumerate() {
+            assert_eq!(parse(&[flag]).unwrap().pass(), Some(*pass), "{flag}");
+            assert_eq!(pass.flag(), *flag);
+            for (other, _) in &flags[i + 1..] {
+                let e = parse(&[flag, other]).err().map(|e| e.kind());
+                assert_eq!(
+                    e,
+                    Some(clap::error::ErrorKind::ArgumentConflict),
+                    "{flag} with {other}"
+                );
+            }
+        }
+    }
 }

@@ -48,14 +48,22 @@ function fmtAge(s) {
   return `${(s / 3600).toFixed(1)} h`;
 }
 
+// Rows are kept per session and updated in place: a poll changes only the
+// cells whose text changed, so a row being clicked is never replaced.
 function renderSessions(list) {
   const body = $("#sessions tbody");
-  body.replaceChildren();
   $("#no-sessions").hidden = list.length > 0;
+  const kept = new Map([...body.children].map((tr) => [tr.dataset.sessionId, tr]));
+  let at = body.firstElementChild;
   for (const s of list) {
-    const tr = document.createElement("tr");
-    tr.dataset.sessionId = s.session_id;
-    if (selected && selected.id === s.session_id) tr.classList.add("selected");
+    let tr = kept.get(s.session_id);
+    kept.delete(s.session_id);
+    if (!tr) {
+      tr = document.createElement("tr");
+      tr.dataset.sessionId = s.session_id;
+      tr.addEventListener("click", () => openSession(s.session_id));
+    }
+    tr.classList.toggle("selected", Boolean(selected && selected.id === s.session_id));
     const cells = [
       s.session_id.slice(0, 8),
       s.tenant,
@@ -67,16 +75,18 @@ function renderSessions(list) {
       `${(100 * s.visual_fire_rate).toFixed(0)}%`,
       s.in_flight ? "stepping" : "",
     ];
-    for (const c of cells) {
-      const td = document.createElement("td");
-      td.textContent = c;
-      tr.appendChild(td);
-    }
+    while (tr.children.length < cells.length) tr.appendChild(document.createElement("td"));
+    cells.forEach((c, i) => {
+      const text = String(c);
+      if (tr.children[i].textContent !== text) tr.children[i].textContent = text;
+    });
     tr.lastChild.className = "busy";
     tr.title = `${s.task} — ${s.subtask}`;
-    tr.addEventListener("click", () => openSession(s.session_id));
-    body.appendChild(tr);
+    // Moved only when out of order (a new row, or one listed earlier).
+    if (tr !== at) body.insertBefore(tr, at);
+    at = tr.nextElementSibling;
   }
+  for (const tr of kept.values()) tr.remove();
 }
 
 const serverHistory = { t: [], stages: {}, queue: [], visual: [], text: [] };

@@ -363,10 +363,7 @@ pub fn convert(src: &Sources, out: &Path) -> Result<Report, ModelError> {
         text_dim,
         proprio_dim,
         action_horizon: 32,
-        flow: FlowConfig {
-            steps: 10,
-            shift: 5.0,
-        },
+        flow: FlowConfig::new(10, 5.0),
         pipeline: Some(PipelineConfig {
             layout: src.layout,
             turn_views_180: false,

@@ -84,10 +84,7 @@ mod tests {
     #[test]
     fn matches_the_reference_schedule() {
         // fastwam.md 1.8 (float32 timesteps; bf16 deltas).
-        let s = FlowSchedule::new(&FlowConfig {
-            steps: 10,
-            shift: 5.0,
-        });
+        let s = FlowSchedule::new(&FlowConfig::new(10, 5.0));
         let expected = [
             1000.0, 978.2609, 952.381, 921.0526, 882.3529, 833.3333, 769.2308, 681.8182, 555.5556,
             357.1429,
@@ -121,10 +118,7 @@ mod tests {
 
     #[test]
     fn euler_rounds_delta_to_the_tensor_dtype() {
-        let s = FlowSchedule::new(&FlowConfig {
-            steps: 10,
-            shift: 5.0,
-        });
+        let s = FlowSchedule::new(&FlowConfig::new(10, 5.0));
         let x = Tensor::zeros([1], (Kind::BFloat16, Device::Cpu));
         let v = Tensor::ones([1], (Kind::BFloat16, Device::Cpu));
         let y = f64::try_from(s.euler(0, &x, &v).to_kind(Kind::Double)).unwrap_or(f64::NAN);

@@ -113,10 +113,7 @@ impl FastWamConfig {
             text_dim: 4096,
             proprio_dim,
             action_horizon: 32,
-            flow: FlowConfig {
-                steps: 10,
-                shift: 5.0,
-            },
+            flow: FlowConfig::new(10, 5.0),
             pipeline: None,
             adawam: None,
         }
@@ -172,12 +169,7 @@ impl FastWamConfig {
                 return Err(ConfigError::invalid(name, "must be at least 1"));
             }
         }
-        if self.flow.steps < 1 {
-            return Err(ConfigError::invalid("flow.steps", "must be at least 1"));
-        }
-        if self.flow.shift.is_nan() || self.flow.shift <= 0.0 {
-            return Err(ConfigError::invalid("flow.shift", "must be positive"));
-        }
+        self.flow.check("flow")?;
         if let Some(p) = &self.pipeline {
             p.text_encoder.validate()?;
             if p.text_encoder.dim != self.text_dim {

@@ -418,7 +418,8 @@ impl FastWamPolicy {
         self.reasoner.as_ref()
     }
 
-    /// A row's initial noise `shape` (leading 1) from its spec, on the CPU.
+    /// A row's initial noise `shape` (leading 1) from its spec, on the CPU:
+    /// a drawn one scaled by `flow.noise_scale`, a given one as given.
     pub(crate) fn noise(
         &self,
         spec: &NoiseSpec,
@@ -429,11 +430,17 @@ impl FastWamPolicy {
             NoiseSpec::Reference { seed } => {
                 let _guard = lock_global_rng();
                 tch::manual_seed(seed as i64);
-                Tensor::randn(shape, (Kind::Float, Device::Cpu))
+                let x = Tensor::randn(shape, (Kind::Float, Device::Cpu));
+                match self.config().flow.noise_factor() {
+                    Some(k) => x * k,
+                    None => x,
+                }
             }
             NoiseSpec::Seeded { seed, step } => {
                 let n: i64 = shape.iter().product();
-                Tensor::from_slice(&seeded_noise(seed, step, stream, n as usize)).view(shape)
+                let mut x = seeded_noise(seed, step, stream, n as usize);
+                self.config().flow.scale_noise(&mut x);
+                Tensor::from_slice(&x).view(shape)
             }
             NoiseSpec::Given {
                 ref action,

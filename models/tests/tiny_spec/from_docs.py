@@ -4,7 +4,7 @@ that the specification is complete: pixels -> visual encoder -> latent
 tokens and keypoint features, the task through the text encoder, the
 router's probabilities and the input novelty, then the ActionDiT (context,
 keypoints, global conditioning, adaLN blocks, the flow grid) from the
-given initial noise to de-normalized actions; the <VR> chunk: the
+drawn initial noise (times flow.noise_scale) to de-normalized actions; the <VR> chunk: the
 VideoDiT's prefill of the history window and its dream, then the ActionDiT
 with the foresight tokens; and, for a model trained for it, the action-only
 chunk with a given real-time chunking prefix (its first d actions clean at
@@ -158,8 +158,9 @@ def dream(cfg, w, z, sub_tokens, sub_valid, pooled_sub, case):
     for b in range(v["layers"]):
         x, h = block(x, f"video_dit.blocks.{b}", cond, None, tok_valid)
         prefixes.append(h)
-    # The dream: K future frames from the given noise.
+    # The dream: K future frames from the drawn noise, times flow.noise_scale.
     xf = torch.tensor(case["video_noise"], dtype=torch.float64).view(K * N, C)
+    xf = xf * v["flow"].get("noise_scale", 1.0)
     steps, shift = v["flow"]["steps"], v["flow"]["shift"]
     ts = [1 - shift * s / (1 + (shift - 1) * s) for s in [1 - i / steps for i in range(steps + 1)]]
     self_valid = torch.cat([tok_valid, torch.ones(K * N, dtype=torch.bool)])
@@ -255,7 +256,8 @@ def action_chunk(cfg, w, z, features, sub_tokens, sub_valid, pooled_subtask, cas
         ctx = transformer_block(w, ctx, f"action_dit.ctx_blocks.{i}", a["heads"], ctx_valid)
     ctx = layer_norm(w, ctx, "action_dit.ctx_norm")
     H, A = cfg["action"]["chunk_len"], cfg["action"]["action_dim"]
-    x = torch.tensor(case["action_noise"], dtype=torch.float64).view(H, A)
+    # The drawn noise times flow.noise_scale (1 when absent).
+    x = torch.tensor(case["action_noise"], dtype=torch.float64).view(H, A) * a["flow"].get("noise_scale", 1.0)
     a_mean = torch.tensor(norm["action_mean"], dtype=torch.float64)
     a_std = torch.tensor(norm["action_std"], dtype=torch.float64)
     # A given prefix (d <= max_prefix_delay): its first d actions, normalized,
