@@ -93,6 +93,23 @@ pub struct Stage1Weights {
     pub action_draws: usize,
 }
 
+impl Stage1Weights {
+    /// Only the ActionDiT's flow matching, `draws` draws per sample (an
+    /// `--action-prefix` step of `adawam-train`): neither the VideoDiT nor
+    /// the decoder runs, the history is not encoded.
+    pub fn action_only(draws: usize) -> Self {
+        Stage1Weights {
+            video_fm: 0.0,
+            action_fm: 1.0,
+            bce_text: 0.0,
+            bce_visual: 0.0,
+            reconstruction: 0.0,
+            latent_scale: 0.0,
+            action_draws: draws,
+        }
+    }
+}
+
 /// Stage-1 loss: the total to back-propagate and each term's value.
 #[derive(Debug)]
 pub struct Stage1Loss {
@@ -175,19 +192,20 @@ impl AdaWam {
         let past = batch.past_images.size()[1];
         let k = batch.future_images.size()[1];
         let video = w.video_fm != 0.0;
-        // One encoder pass over every frame the computed terms read: the
-        // history only for the VideoDiT.
-        let mut frames = Vec::with_capacity(3);
+        // One encoder pass with gradient over the frames the computed terms
+        // learn from (the history only for the VideoDiT), and one without
+        // over the K future frames, whose latents are only targets: their
+        // backward pass would carry no gradient.
+        let mut frames = Vec::with_capacity(2);
         if video {
             frames.push(batch.past_images.shallow_clone());
         }
         frames.push(batch.images.unsqueeze(1));
-        frames.push(batch.future_images.shallow_clone());
         let (z_all, features_all) = self.encode_frames_full(&Tensor::cat(&frames, 1));
+        let future = tch::no_grad(|| self.encode_frames(&batch.future_images));
         let now = if video { past } else { 0 };
         let z = z_all.select(1, now); // [B, N, C]
         let features = features_all.select(1, now); // [B, cams, c, h, w]
-        let future = z_all.narrow(1, now + 1, k).detach(); // targets: no gradient
         let (n, c) = (z.size()[1], z.size()[2]);
         let z1 = future.reshape([b, k * n, c]);
         let skipped = || Tensor::full([], f64::NAN, (Kind::Float, dev));
@@ -680,15 +698,7 @@ mod tests {
     fn a_term_at_weight_zero_is_not_computed_and_only_the_video_dit_reads_the_history() {
         let m = model();
         let batch = stage1(&m);
-        let action_only = Stage1Weights {
-            video_fm: 0.0,
-            action_fm: 1.0,
-            bce_text: 0.0,
-            bce_visual: 0.0,
-            reconstruction: 0.0,
-            latent_scale: 0.0,
-            action_draws: 2,
-        };
+        let action_only = Stage1Weights::action_only(2);
         let at = |w: &Stage1Weights, b: &Stage1Batch| {
             tch::manual_seed(5);
             tch::no_grad(|| m.stage1_loss(b, w))

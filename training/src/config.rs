@@ -3,6 +3,7 @@
 
 use std::path::Path;
 
+use adawam_models::training::Stage1Weights;
 use serde::{Deserialize, Serialize};
 
 use crate::TrainError;
@@ -373,6 +374,22 @@ pub struct Stage1Config {
     /// (`Stage1Weights::action_draws`); 1 when absent.
     #[serde(default = "one")]
     pub action_draws: usize,
+}
+
+impl Stage1Config {
+    /// The loss weights of a stage-1 step: every term on (the DAgger
+    /// rounds' demonstration batches train with these too).
+    pub fn weights(&self) -> Stage1Weights {
+        Stage1Weights {
+            video_fm: 1.0,
+            action_fm: 1.0,
+            bce_text: self.bce_weight,
+            bce_visual: self.bce_weight,
+            reconstruction: self.reconstruction_weight,
+            latent_scale: self.latent_scale_weight,
+            action_draws: self.action_draws,
+        }
+    }
 }
 
 fn one() -> usize {

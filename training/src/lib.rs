@@ -392,7 +392,7 @@ fn bar(steps: usize, prefix: &str, opts: &TrainOptions) -> ProgressBar {
 }
 
 /// A fresh AdamW over the model's parameters (those without gradient are skipped).
-fn adamw(model: &AdaWam, sch: &config::Schedule) -> Result<tch::nn::Optimizer, TrainError> {
+pub fn adamw(model: &AdaWam, sch: &config::Schedule) -> Result<tch::nn::Optimizer, TrainError> {
     Ok(tch::nn::AdamW {
         wd: sch.weight_decay,
         ..Default::default()
@@ -401,7 +401,7 @@ fn adamw(model: &AdaWam, sch: &config::Schedule) -> Result<tch::nn::Optimizer, T
 }
 
 /// One optimizer step on `loss` at learning rate `lr`, with the gradient norm clipped.
-fn descend(opt: &mut tch::nn::Optimizer, loss: &tch::Tensor, lr: f64, clip: f64) {
+pub fn descend(opt: &mut tch::nn::Optimizer, loss: &tch::Tensor, lr: f64, clip: f64) {
     opt.set_lr(lr);
     opt.zero_grad();
     loss.backward();
@@ -848,15 +848,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
 
     // Stage 1: everything but the text reasoner.
     let s1 = &cfg.stage1;
-    let w = Stage1Weights {
-        video_fm: 1.0,
-        action_fm: 1.0,
-        bce_text: s1.bce_weight,
-        bce_visual: s1.bce_weight,
-        reconstruction: s1.reconstruction_weight,
-        latent_scale: s1.latent_scale_weight,
-        action_draws: s1.action_draws,
-    };
+    let w = s1.weights();
     // (The text reasoner gets no gradient from these losses; AdamW skips it.)
     let t1 = Instant::now();
     let val1 = val_s.fixed_stage1(160);
@@ -1234,15 +1226,7 @@ fn action_prefix_rounds(
         .with_action_prefix(a.max_delay, a.p_given);
     // Only the ActionDiT's flow matching trains (the rest is frozen, and
     // neither the VideoDiT nor the decoder runs).
-    let aw = Stage1Weights {
-        video_fm: 0.0,
-        action_fm: 1.0,
-        bce_text: 0.0,
-        bce_visual: 0.0,
-        reconstruction: 0.0,
-        latent_scale: 0.0,
-        action_draws: run.action_draws,
-    };
+    let aw = Stage1Weights::action_only(run.action_draws);
     let mut aggregate: Vec<data::Episode> = Vec::new();
     let mut rounds = Vec::with_capacity(a.rounds);
     let mut last = Stage1Validation::default();
@@ -1487,15 +1471,7 @@ mod tests {
             }
         );
         assert_eq!(action_run.terms(), "action_fm 0.2400 bce tr 0.200 vr 0.250");
-        let w = Stage1Weights {
-            video_fm: 0.0,
-            action_fm: 1.0,
-            bce_text: 0.0,
-            bce_visual: 0.0,
-            reconstruction: 0.0,
-            latent_scale: 0.0,
-            action_draws: 1,
-        };
+        let w = Stage1Weights::action_only(1);
         assert_eq!(action_run.weighted_total(&w), 0.24);
         let full = Stage1Weights {
             video_fm: 1.0,
