@@ -252,10 +252,11 @@ impl FlowConfig {
         *v == 1.0
     }
 
-    /// Whether `k` can be a [`noise_scale`](Self::noise_scale): a finite
-    /// number ≥ 0 (the one rule; training's `[serve]` checks it too).
-    pub fn valid_noise_scale(k: f64) -> bool {
-        k.is_finite() && k >= 0.0
+    /// Why `k` cannot be a [`noise_scale`](Self::noise_scale) (`None`: it
+    /// can, a finite number ≥ 0). The one rule and its message; training's
+    /// `[serve]` and `rollout_noise_scale` check with it too.
+    pub fn noise_scale_problem(k: f64) -> Option<String> {
+        (!(k.is_finite() && k >= 0.0)).then(|| format!("is {k}; it must be a finite number >= 0"))
     }
 
     /// Refuses steps of 0, a shift that is not a finite positive number
@@ -269,19 +270,10 @@ impl FlowConfig {
                 format!("is {}; it must be a finite positive number", self.shift),
             ));
         }
-        self.check_noise_scale(&format!("{prefix}.noise_scale"))
-    }
-
-    /// Refuses a [`noise_scale`](Self::noise_scale) that is not
-    /// [valid](Self::valid_noise_scale), naming `field`.
-    pub fn check_noise_scale(&self, field: &str) -> Result<(), ConfigError> {
-        if !Self::valid_noise_scale(self.noise_scale) {
-            return Err(ConfigError::invalid(
-                field,
-                format!("is {}; it must be a finite number >= 0", self.noise_scale),
-            ));
+        match Self::noise_scale_problem(self.noise_scale) {
+            Some(why) => Err(ConfigError::invalid(format!("{prefix}.noise_scale"), why)),
+            None => Ok(()),
         }
-        Ok(())
     }
 
     /// The factor a drawn noise is multiplied by; `None` at 1, where it is

@@ -14,8 +14,8 @@ use tch::nn::VarStore;
 use tch::{Device, Kind};
 
 use crate::action_dit::ActionDit;
-use crate::config::ModelConfig;
-use crate::error::ModelError;
+use crate::config::{FlowConfig, ModelConfig};
+use crate::error::{ConfigError, ModelError};
 use crate::flow::FlowSampler;
 use crate::router::Router;
 use crate::runtime::RuntimeOptions;
@@ -55,10 +55,7 @@ impl ModelSource {
             std::fs::read(&p).map_err(|e| ModelError::io(&p, e))
         };
         let config_json = String::from_utf8(read(CONFIG_FILE)?).map_err(|e| {
-            ModelError::Config(crate::error::ConfigError::invalid(
-                "(file)",
-                format!("not UTF-8: {e}"),
-            ))
+            ModelError::Config(ConfigError::invalid("(file)", format!("not UTF-8: {e}")))
         })?;
         Ok(ModelSource {
             config_json,
@@ -263,10 +260,10 @@ impl AdaWam {
     /// noise of every chunk sampled from now on; [`save_config`](Self::save_config)
     /// writes it); refused unless finite and ≥ 0.
     pub fn set_action_noise_scale(&mut self, k: f64) -> Result<(), ModelError> {
-        let mut flow = self.config.action_dit.flow.clone();
-        flow.noise_scale = k;
-        flow.check_noise_scale("action_dit.flow.noise_scale")?;
-        self.config.action_dit.flow = flow;
+        if let Some(why) = FlowConfig::noise_scale_problem(k) {
+            return Err(ConfigError::invalid("action_dit.flow.noise_scale", why).into());
+        }
+        self.config.action_dit.flow.noise_scale = k;
         Ok(())
     }
 

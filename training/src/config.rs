@@ -191,14 +191,12 @@ impl ActionPrefixConfig {
 }
 
 /// Refuses `k` as the noise scale `field` unless the model config would
-/// take it ([`FlowConfig::valid_noise_scale`](adawam_models::config::FlowConfig::valid_noise_scale)).
+/// take it ([`FlowConfig::noise_scale_problem`](adawam_models::config::FlowConfig::noise_scale_problem)).
 fn noise_scale(field: &str, k: f64) -> Result<(), TrainError> {
-    if adawam_models::config::FlowConfig::valid_noise_scale(k) {
-        return Ok(());
+    match adawam_models::config::FlowConfig::noise_scale_problem(k) {
+        Some(why) => Err(TrainError::Config(format!("{field}: {why}"))),
+        None => Ok(()),
     }
-    Err(TrainError::Config(format!(
-        "{field}: is {k}; it must be a finite number >= 0"
-    )))
 }
 
 /// Refuses the first of `fields` (named under `section`) outside [0, 1].
