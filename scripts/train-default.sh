@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Makes the embedded default model, from its seed to models/default/
-# (training/tiny.toml, on the CPU, about 4.5 hours on 2 cores; docs/training.md):
+# (training/tiny.toml, on the CPU, 3 to 4.5 hours on 2 cores; docs/training.md):
 #   1. demonstrations of adawam-world, the annotation pipeline, stage 1,
 #      stage 2, DAgger rounds 1-6 and stage 2 again;
 #   2. a run that resumes that backbone for DAgger rounds 7-10 (its
