@@ -13,7 +13,7 @@
 //!   trains; half the samples given a prefix of 1-8 actions).
 //!
 //! Run: `cargo bench -p adawam-training --bench training_step -- --noplot`
-//! (thread count: `tiny.toml`'s `threads`). docs/training.md has a run.
+//! (thread count: `tiny.toml`'s `threads`). docs/benchmarks.md has a run.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 // criterion_group! generates an undocumented public function.
@@ -23,6 +23,7 @@ use adawam_models::presets;
 use adawam_models::tokenizer::{word_level_json, DEFAULT_WORDS};
 use adawam_models::training::Stage1Weights;
 use adawam_models::AdaWam;
+use adawam_training::config::Schedule;
 use adawam_training::data::{self, Sampler};
 use adawam_training::{adamw, descend, TrainConfig};
 use adawam_world::task::Split;
@@ -31,6 +32,20 @@ use criterion::{criterion_group, criterion_main, Criterion};
 /// Demonstrations the batches are drawn from (the step's cost does not
 /// depend on how many).
 const DEMOS: u64 = 16;
+
+/// One timed step: a batch from `s`, the loss at `w`, the clipped AdamW
+/// step at the schedule's batch size, learning rate and clip.
+fn step(
+    model: &AdaWam,
+    s: &mut Sampler<'_>,
+    opt: &mut tch::nn::Optimizer,
+    w: &Stage1Weights,
+    sch: &Schedule,
+) {
+    let batch = s.stage1_batch(sch.batch_size).unwrap();
+    let l = model.stage1_loss(&batch, w);
+    descend(opt, &l.total, sch.lr, sch.grad_clip);
+}
 
 fn bench(c: &mut Criterion) {
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tiny.toml");
@@ -65,7 +80,6 @@ fn bench(c: &mut Criterion) {
     };
     let s1 = &cfg.stage1;
     let w = s1.weights();
-    let bs = s1.schedule.batch_size;
     let cases: [(&str, Stage1Weights); 4] = [
         ("stage1", w),
         (
@@ -93,11 +107,7 @@ fn bench(c: &mut Criterion) {
         let mut s = sampler(cfg.seed);
         let mut opt = adamw(&model, &s1.schedule).unwrap();
         group.bench_function(name, |b| {
-            b.iter(|| {
-                let batch = s.stage1_batch(bs).unwrap();
-                let l = model.stage1_loss(&batch, &w);
-                descend(&mut opt, &l.total, s1.schedule.lr, s1.schedule.grad_clip);
-            })
+            b.iter(|| step(&model, &mut s, &mut opt, &w, &s1.schedule))
         });
     }
     model.freeze_all_but("action_dit.");
@@ -105,16 +115,7 @@ fn bench(c: &mut Criterion) {
     let mut opt = adamw(&model, &prefix.schedule).unwrap();
     let aw = Stage1Weights::action_only(s1.action_draws);
     group.bench_function("action_prefix", |b| {
-        b.iter(|| {
-            let batch = s.stage1_batch(prefix.schedule.batch_size).unwrap();
-            let l = model.stage1_loss(&batch, &aw);
-            descend(
-                &mut opt,
-                &l.total,
-                prefix.schedule.lr,
-                prefix.schedule.grad_clip,
-            );
-        })
+        b.iter(|| step(&model, &mut s, &mut opt, &aw, &prefix.schedule))
     });
     model.unfreeze();
     group.finish();
