@@ -81,6 +81,7 @@ rollout_delays = [2]
 rounds = 1
 episodes = 1
 demo_fraction = 0.5
+action_draws = 2
 steps = 2
 batch_size = 4
 lr = 1e-3
@@ -371,4 +372,12 @@ fn partial_runs_change_only_their_tensors(
     let log = |run: &str| std::fs::read_to_string(dir.join(run).join("training-log.txt")).unwrap();
     assert!(log("action-prefix").contains("initial noise 1)"));
     assert!(log("action-prefix-polish").contains("initial noise 0.125)"));
+    // The first pass's action_draws, inherited by the polish pass.
+    for run in ["action-prefix", "action-prefix-polish"] {
+        assert!(
+            log(run).contains("flow-matching draws per sample: 2"),
+            "{run}: {}",
+            log(run)
+        );
+    }
 }

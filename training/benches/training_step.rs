@@ -10,7 +10,10 @@
 //! * `stage1_without_video`, `stage1_without_action`: the same without
 //!   the VideoDiT's or the ActionDiT's flow matching;
 //! * `action_prefix`: an `--action-prefix` step (only the ActionDiT
-//!   trains; half the samples given a prefix of 1-8 actions).
+//!   trains; half the samples given a prefix of 1-8 actions), at the
+//!   rounds' draws;
+//! * `action_prefix_two_draws`: the same with two draws per sample
+//!   (`action_prefix.action_draws = 2`).
 //!
 //! Run: `cargo bench -p adawam-training --bench training_step -- --noplot`
 //! (thread count: `tiny.toml`'s `threads`). docs/benchmarks.md has a run.
@@ -113,10 +116,15 @@ fn bench(c: &mut Criterion) {
     model.freeze_all_but("action_dit.");
     let mut s = sampler(cfg.seed).with_action_prefix(prefix.max_delay, prefix.p_given);
     let mut opt = adamw(&model, &prefix.schedule).unwrap();
-    let aw = Stage1Weights::action_only(s1.action_draws);
-    group.bench_function("action_prefix", |b| {
-        b.iter(|| step(&model, &mut s, &mut opt, &aw, &prefix.schedule))
-    });
+    // The rounds' draws (`action_prefix.action_draws`, else stage 1's),
+    // then two, a cheaper setting the config can choose.
+    let draws = prefix.action_draws.unwrap_or(s1.action_draws);
+    for (name, d) in [("action_prefix", draws), ("action_prefix_two_draws", 2)] {
+        let aw = Stage1Weights::action_only(d);
+        group.bench_function(name, |b| {
+            b.iter(|| step(&model, &mut s, &mut opt, &aw, &prefix.schedule))
+        });
+    }
     model.unfreeze();
     group.finish();
 }

@@ -101,6 +101,12 @@ pub struct ActionPrefixConfig {
     /// It changes no written config: that is `[serve]`'s.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rollout_noise_scale: Option<f64>,
+    /// Flow-matching draws (τ, x_0) per sample of the rounds' ActionDiT
+    /// loss (as `stage1.action_draws`, which it is when absent). Fewer
+    /// draws make a step cheaper: at 2 instead of 4 an `--action-prefix`
+    /// step costs about 0.55 of the time (docs/benchmarks.md).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action_draws: Option<usize>,
     /// The optimizer schedule of each round's fine-tuning.
     #[serde(flatten)]
     pub schedule: Schedule,
@@ -132,6 +138,9 @@ pub struct ActionPrefixPolish {
     /// As `action_prefix.rollout_noise_scale`; absent, the section's.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rollout_noise_scale: Option<f64>,
+    /// As `action_prefix.action_draws`; absent, the section's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action_draws: Option<usize>,
     /// As `action_prefix`'s schedule.
     #[serde(flatten)]
     pub schedule: Schedule,
@@ -149,6 +158,7 @@ impl ActionPrefixConfig {
             rounds: p.rounds,
             demo_fraction: p.demo_fraction,
             rollout_noise_scale: p.rollout_noise_scale.or(self.rollout_noise_scale),
+            action_draws: p.action_draws.or(self.action_draws),
             schedule: p.schedule.clone(),
             polish: None,
             ..self.clone()
@@ -176,6 +186,9 @@ impl ActionPrefixConfig {
         }
         if self.episodes == 0 {
             return bad("episodes", "must be at least 1");
+        }
+        if self.action_draws == Some(0) {
+            return bad("action_draws", "must be at least 1");
         }
         if let Some(k) = self.rollout_noise_scale {
             noise_scale(&format!("{section}.rollout_noise_scale"), k)?;
@@ -665,6 +678,17 @@ mod tests {
                 "p_given = 0.3\nrollout_noise_scale = inf",
                 "action_prefix.polish.rollout_noise_scale",
             ),
+            // The rounds' flow-matching draws: at least 1, in each pass.
+            (
+                "max_delay = 8",
+                "max_delay = 8\naction_draws = 0",
+                "action_prefix.action_draws",
+            ),
+            (
+                "p_given = 0.3",
+                "p_given = 0.3\naction_draws = 0",
+                "action_prefix.polish.action_draws",
+            ),
         ] {
             let bad = TINY.replace(from, to);
             assert_ne!(bad, TINY, "{from}");
@@ -693,16 +717,21 @@ mod tests {
     }
 
     #[test]
-    fn the_polish_pass_rolls_out_at_its_own_noise_scale_or_the_sections() {
+    fn the_polish_pass_takes_its_own_noise_scale_and_draws_or_the_sections() {
         let mut a = TrainConfig::from_toml(TINY).unwrap().action_prefix.unwrap();
-        let noise = |a: &ActionPrefixConfig| a.polished().unwrap().rollout_noise_scale;
-        a.rollout_noise_scale = None;
-        a.polish.as_mut().unwrap().rollout_noise_scale = None;
-        assert_eq!(noise(&a), None);
-        a.rollout_noise_scale = Some(0.5);
-        assert_eq!(noise(&a), Some(0.5));
-        a.polish.as_mut().unwrap().rollout_noise_scale = Some(0.25);
-        assert_eq!(noise(&a), Some(0.25));
+        let both = |a: &ActionPrefixConfig| {
+            let p = a.polished().unwrap();
+            (p.rollout_noise_scale, p.action_draws)
+        };
+        let p = a.polish.as_mut().unwrap();
+        (p.rollout_noise_scale, p.action_draws) = (None, None);
+        (a.rollout_noise_scale, a.action_draws) = (None, None);
+        assert_eq!(both(&a), (None, None));
+        (a.rollout_noise_scale, a.action_draws) = (Some(0.5), Some(2));
+        assert_eq!(both(&a), (Some(0.5), Some(2)));
+        let p = a.polish.as_mut().unwrap();
+        (p.rollout_noise_scale, p.action_draws) = (Some(0.25), Some(4));
+        assert_eq!(both(&a), (Some(0.25), Some(4)));
     }
 
     #[test]

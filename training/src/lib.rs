@@ -1057,7 +1057,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
                     train_eps: &train_eps,
                     val_eps: &val_eps,
                     val1: &val1,
-                    action_draws: w.action_draws,
+                    action_draws: a.action_draws.unwrap_or(w.action_draws),
                     seed: cfg.seed,
                 },
             )?;
@@ -1284,8 +1284,9 @@ fn action_prefix_rounds(
         ctx.log.line(
             &quiet,
             &format!(
-                "action prefix round {}: {kept} ActionDiT tensors train, the rest frozen",
-                round + 1
+                "action prefix round {}: {kept} ActionDiT tensors train, the rest frozen; flow-matching draws per sample: {}",
+                round + 1,
+                run.action_draws
             ),
         )?;
         last = backbone_steps(
