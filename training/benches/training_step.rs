@@ -116,9 +116,8 @@ fn bench(c: &mut Criterion) {
     model.freeze_all_but("action_dit.");
     let mut s = sampler(cfg.seed).with_action_prefix(prefix.max_delay, prefix.p_given);
     let mut opt = adamw(&model, &prefix.schedule).unwrap();
-    // The rounds' draws (`action_prefix.action_draws`, else stage 1's),
-    // then two, a cheaper setting the config can choose.
-    let draws = prefix.action_draws.unwrap_or(s1.action_draws);
+    // The rounds' draws, then two, a cheaper setting the config can choose.
+    let draws = prefix.draws(s1.action_draws);
     for (name, d) in [("action_prefix", draws), ("action_prefix_two_draws", 2)] {
         let aw = Stage1Weights::action_only(d);
         group.bench_function(name, |b| {

@@ -104,7 +104,7 @@ pub struct ActionPrefixConfig {
     /// Flow-matching draws (τ, x_0) per sample of the rounds' ActionDiT
     /// loss (as `stage1.action_draws`, which it is when absent). Fewer
     /// draws make a step cheaper: at 2 instead of 4 an `--action-prefix`
-    /// step costs about 0.55 of the time (docs/benchmarks.md).
+    /// step costs about half the time (docs/benchmarks.md).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub action_draws: Option<usize>,
     /// The optimizer schedule of each round's fine-tuning.
@@ -163,6 +163,12 @@ impl ActionPrefixConfig {
             polish: None,
             ..self.clone()
         })
+    }
+
+    /// The rounds' flow-matching draws per sample: `action_draws`, else
+    /// stage 1's `stage1_draws`.
+    pub fn draws(&self, stage1_draws: usize) -> usize {
+        self.action_draws.unwrap_or(stage1_draws)
     }
 
     /// Checks the section's values, naming each field under `section`.

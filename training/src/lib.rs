@@ -1057,7 +1057,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
                     train_eps: &train_eps,
                     val_eps: &val_eps,
                     val1: &val1,
-                    action_draws: a.action_draws.unwrap_or(w.action_draws),
+                    action_draws: a.draws(w.action_draws),
                     seed: cfg.seed,
                 },
             )?;
