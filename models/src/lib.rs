@@ -27,6 +27,7 @@
 //! | shared layers (attention, adaLN DiT block) | [`nn`] |
 //! | `config.json`, presets, weights, loading | [`config`], [`presets`], [`weights`], [`model`] |
 //! | device and dtype | [`runtime`] |
+//! | which kernels libtorch's MKL runs on a non-Intel CPU | [`mkl_dispatch`] |
 //! | the device memory plan: weights, caches, batch rows, sessions; the session limit of a device | [`memory_plan`] |
 //! | stage-1 / stage-2 objectives (§3.3): L_FM + λ Σ L_BCE, L_NLL | [`training`] |
 //! | Fast-WAM (the real backbone): video expert, action expert, mixture-of-transformers attention | [`fastwam`] |
@@ -57,6 +58,7 @@ pub mod error;
 pub mod fastwam;
 pub mod flow;
 pub mod memory_plan;
+pub mod mkl_dispatch;
 pub mod mode;
 pub mod model;
 pub mod named_layers;

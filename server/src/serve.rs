@@ -299,6 +299,10 @@ pub async fn serve(args: ServeArgs) -> Result<()> {
         .check_mode(openpi_mode)
         .map_err(|e| anyhow::anyhow!("--openpi-mode: {e}"))?;
     tracing::info!(family = %info.spec.family, model = %info.spec.name, origin = %info.spec.origin, "model loaded");
+    tracing::info!(
+        "{}",
+        adawam_models::mkl_dispatch::MklDispatch::current().describe()
+    );
     let prometheus =
         adawam_api::metrics::install().context("installing the Prometheus recorder")?;
     let store = match &args.redis_url {

@@ -770,6 +770,10 @@ pub fn train(cfg: &TrainConfig, out: &Path, opts: &TrainOptions) -> Result<Repor
     let cfg_path = out.join("training.toml");
     std::fs::write(&cfg_path, cfg.to_toml()).map_err(io(&cfg_path))?;
     let quiet = ProgressBar::hidden();
+    log.line(
+        &quiet,
+        &adawam_models::mkl_dispatch::MklDispatch::current().describe(),
+    )?;
 
     let tok = word_level_json(DEFAULT_WORDS);
     let mut model = AdaWam::seeded(model_cfg.clone(), tok.as_bytes(), cfg.seed as i64)?;
