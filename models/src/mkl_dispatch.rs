@@ -9,8 +9,8 @@
 //! executable takes its place. This module is that definition: it answers
 //! "yes" on every x86-64 CPU, and MKL then selects by the CPU's
 //! instructions, as it does on Intel. On this project's 2-core AMD VM that
-//! made a 3840×128→384 linear 2.5× faster and a training step 1.6× faster
-//! (docs/benchmarks.md).
+//! made a 3840×128→384 linear take 0.41 of the time and a training step
+//! 0.76 (docs/benchmarks.md).
 //!
 //! `ADAWAM_MKL_VENDOR_CHECK=1` in the environment restores MKL's own
 //! answer (Intel or not, by `cpuid`), for whoever wants MKL's stock
